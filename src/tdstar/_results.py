@@ -1,0 +1,27 @@
+"""The result codes of every tdstar entry point.
+
+`RESULTS` extends diffrax's enumeration (which itself extends optimistix's and
+lineax's), so that a result coming back from an inner `diffrax.diffeqsolve` or
+`optimistix.root_find` can be promoted into it without translation
+(`RESULTS.promote(inner.result)`), and every message a user may see says what
+happened and what to try.
+"""
+
+import diffrax as dfx
+
+
+class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
+    successful = ""
+    stage_solve_failed = (
+        "The implicit stage equations of a symplectic integrator did not converge to "
+        "round-off within the allowed iterations. The step is too large for the "
+        "local stiffness of the Hamiltonian vector field: try more `steps`, or an "
+        "adaptive integrator such as `tdstar.Adaptive(diffrax.Dopri8())`."
+    )
+    nonfinite_state = (
+        "The state became non-finite (inf or nan) during the integration. The "
+        "Hamiltonian is probably singular on the path (for example a trajectory "
+        "through the centre of the obstacle's navigation function) or the integration "
+        "blew up. Try another initial state or guess, more steps, or a tighter "
+        "tolerance."
+    )

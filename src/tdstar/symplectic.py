@@ -1,0 +1,603 @@
+"""Integrators for Hamiltonian vector fields on T*D, and the one entry point `flow`.
+
+Two kinds, one entry point:
+
+- fixed-step symplectic integrators for general (non-separable) Hamiltonians:
+  Gauss-Legendre collocation with 1, 2 or 3 stages (orders 2, 4, 6) and symplectic
+  Euler (order 1). Their implicit equations are solved to round-off by simplified
+  Newton iterations inside `lax.while_loop`, and differentiated *implicitly* (a custom
+  JVP from the implicit function theorem), so that `jax.jacfwd` through `flow` is the
+  exact derivative of the discrete flow map, independent of how many iterations the
+  primal solve happened to take. That is what makes the discrete map's Jacobian
+  symplectic to round-off, and the shooting Jacobian exact.
+- adaptive integrators: any `diffrax` solver with a PID step-size controller, via
+  `tdstar.Adaptive`, differentiated in forward mode (`diffrax.ForwardMode`).
+
+The paper (section 6) names symplectic Runge-Kutta and collocation methods as the
+natural integrators for its Hamiltonian formulation; this module provides them.
+"""
+
+import abc
+import functools as ft
+import math
+from typing import ClassVar
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import jax.tree_util as jtu
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._custom_types import Args, State
+from ._results import RESULTS
+from .hamiltonians import Hamiltonian, _check_float
+
+# ---------------------------------------------------------------------------------
+# Butcher tableaux of the Gauss-Legendre collocation methods. Source: E. Hairer,
+# C. Lubich, G. Wanner, "Geometric Numerical Integration", 2nd ed., Springer 2006,
+# section II.1.3 (Table 1.1 for s = 2 and s = 3); s = 1 is the implicit midpoint rule.
+# Order 2s; symplectic for every s (ibid., Theorem VI.4.2).
+# ---------------------------------------------------------------------------------
+_S3 = math.sqrt(3.0)
+_S15 = math.sqrt(15.0)
+_GAUSS_TABLEAUX: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {
+    1: (np.array([[0.5]]), np.array([1.0]), np.array([0.5])),
+    2: (
+        np.array([[1 / 4, 1 / 4 - _S3 / 6], [1 / 4 + _S3 / 6, 1 / 4]]),
+        np.array([1 / 2, 1 / 2]),
+        np.array([1 / 2 - _S3 / 6, 1 / 2 + _S3 / 6]),
+    ),
+    3: (
+        np.array(
+            [
+                [5 / 36, 2 / 9 - _S15 / 15, 5 / 36 - _S15 / 30],
+                [5 / 36 + _S15 / 24, 2 / 9, 5 / 36 - _S15 / 24],
+                [5 / 36 + _S15 / 30, 2 / 9 + _S15 / 15, 5 / 36],
+            ]
+        ),
+        np.array([5 / 18, 4 / 9, 5 / 18]),
+        np.array([1 / 2 - _S15 / 10, 1 / 2, 1 / 2 + _S15 / 10]),
+    ),
+}
+
+
+# ---------------------------------------------------------------------------------
+# Implicit equations: simplified Newton to round-off, differentiated implicitly.
+# ---------------------------------------------------------------------------------
+
+
+def _newton(residual, x0, params, lu, ref_scale, max_steps):
+    """Simplified Newton `x <- x - M^{-1} F(x)` with a fixed matrix `M` (its LU in `lu`).
+
+    Stops when the increment is at round-off relative to `x`, or when it stops
+    decreasing while already tiny (the iteration has hit the noise floor of F's
+    evaluation). Returns the solution and whether it converged.
+    """
+    eps = jnp.finfo(x0.dtype).eps
+
+    def cond(carry):
+        _, _, k, done, _ = carry
+        return (~done) & (k < max_steps)
+
+    def body(carry):
+        x, prev_norm, k, _, _ = carry
+        r = residual(x, params)
+        dx = jsl.lu_solve(lu, r.reshape(-1)).reshape(x.shape)
+        x_new = x - dx
+        norm = jnp.max(jnp.abs(dx))
+        scale = jnp.max(jnp.abs(x_new))
+        converged = norm <= 4 * eps * scale
+        # Noise floor: the increment no longer shrinks, and is already far below the
+        # state's own scale (a diverging iteration is large, not tiny).
+        stalled = (norm >= prev_norm) & (norm <= 1e-12 * (ref_scale + scale))
+        finite = jnp.isfinite(norm)
+        ok = finite & (converged | stalled)
+        done = ok | ~finite
+        return x_new, norm, k + 1, done, ok
+
+    init = (x0, jnp.asarray(jnp.inf, x0.dtype), 0, False, False)
+    x, _, _, _, ok = jax.lax.while_loop(cond, body, init)
+    return x, ok
+
+
+@eqx.filter_custom_jvp
+def _implicit_root(params, *, residual, guess, chord, max_steps):
+    """Solve `residual(x, params) = 0` for `x`; returns `(x, converged)`.
+
+    `guess(params)` gives the starting point, `chord(params)` the fixed Newton matrix
+    and a reference scale. The JVP below differentiates the *solution* implicitly,
+    `dx = -F_x^{-1} F_p dp` at the converged `x`, so derivatives never depend on the
+    data-dependent number of iterations.
+    """
+    x0 = guess(params)
+    M, ref_scale = chord(params)
+    lu = jsl.lu_factor(M)
+    return _newton(residual, x0, params, lu, ref_scale, max_steps)
+
+
+@_implicit_root.def_jvp
+def _implicit_root_jvp(primals, tangents, *, residual, guess, chord, max_steps):
+    (params,) = primals
+    (t_params,) = tangents
+    x, ok = _implicit_root(
+        params, residual=residual, guess=guess, chord=chord, max_steps=max_steps
+    )
+    # Split the parameters into those with a (non-symbolic-zero) tangent and the rest.
+    is_none = lambda t: t is None  # noqa: E731
+    diff = jtu.tree_map(
+        lambda t, p: None if t is None else p, t_params, params, is_leaf=is_none
+    )
+    rest = jtu.tree_map(
+        lambda t, p: p if t is None else None, t_params, params, is_leaf=is_none
+    )
+    fn_p = lambda d: residual(x, eqx.combine(d, rest))  # noqa: E731
+    _, F_p_dp = jax.jvp(fn_p, (diff,), (t_params,))
+    n = x.size
+    # The exact Jacobian at the solution (not the chord matrix of the iteration).
+    F_x = jax.jacfwd(residual)(x, params).reshape(n, n)
+    t_x = -jnp.linalg.solve(F_x, F_p_dp.reshape(n, 1)).reshape(x.shape)
+    return (x, ok), (t_x, None)
+
+
+# ---------------------------------------------------------------------------------
+# Integrators.
+# ---------------------------------------------------------------------------------
+
+
+class AbstractIntegrator(eqx.Module):
+    """Base class of every tdstar integrator: configuration only, no state."""
+
+
+class AbstractSymplectic(AbstractIntegrator):
+    """A fixed-step symplectic one-step method for `z' = Omega^{-1} dH(z)`."""
+
+    order: eqx.AbstractClassVar[int]
+
+    @abc.abstractmethod
+    def step(
+        self, hamiltonian: Hamiltonian, t, z: State, h, args: Args
+    ) -> tuple[State, Bool[Array, ""]]:
+        """One step of size `h` from `(t, z)`: returns `(z_next, converged)`."""
+
+
+def _gauss_residual(Z, params, *, hamiltonian_static, stages):
+    # Stage-increment form (Hairer, Lubich, Wanner, section VIII.6.1):
+    #   Z_i = h sum_j a_ij f(t + c_j h, z + Z_j),
+    # better conditioned than the K form since Z = O(h).
+    A, _, c = _GAUSS_TABLEAUX[stages]
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    F = jax.vmap(lambda tc, Zi: ham.vector_field(tc, z + Zi, args))(
+        t + jnp.asarray(c) * h, Z
+    )
+    return Z - h * (jnp.asarray(A) @ F)
+
+
+def _gauss_guess(params, *, hamiltonian_static, stages):
+    _, _, c = _GAUSS_TABLEAUX[stages]
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    f0 = ham.vector_field(t, z, args)
+    return h * jnp.asarray(c)[:, None] * f0[None, :]
+
+
+def _gauss_chord(params, *, hamiltonian_static, stages):
+    # M = I - h A (x) J(z): the stage Jacobian frozen at the step's start.
+    A, _, _ = _GAUSS_TABLEAUX[stages]
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    J = jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)
+    n = z.size
+    M = jnp.eye(stages * n) - h * jnp.kron(jnp.asarray(A), J)
+    return M, jnp.max(jnp.abs(z))
+
+
+class GaussLegendre(AbstractSymplectic):
+    """Gauss-Legendre collocation with `stages` = 1, 2 or 3 (orders 2, 4, 6).
+
+    Symplectic for any Hamiltonian, separable or not, and symmetric (time-reversible).
+    `stages=1` is the implicit midpoint rule. The stage equations are solved to
+    round-off by simplified Newton iterations (at most `max_newton` of them), and
+    differentiated implicitly.
+
+    **Arguments:**
+
+    - `stages`: 1, 2 or 3.
+    - `max_newton`: the most Newton iterations per step; a step that does not converge
+        returns `RESULTS.stage_solve_failed`.
+
+    **Raises:** `ValueError` for any other number of stages.
+    """
+
+    stages: int = eqx.field(static=True, default=3)
+    max_newton: int = eqx.field(static=True, default=50)
+
+    def __check_init__(self):
+        if self.stages not in _GAUSS_TABLEAUX:
+            raise ValueError(
+                f"`stages` must be 1, 2 or 3 (orders 2, 4, 6); got {self.stages!r}."
+            )
+
+    @property
+    def order(self) -> int:  # pyright: ignore[reportIncompatibleVariableOverride]
+        return 2 * self.stages
+
+    def step(self, hamiltonian, t, z, h, args):
+        _, b, _ = _GAUSS_TABLEAUX[self.stages]
+        A, _, _ = _GAUSS_TABLEAUX[self.stages]
+        ham_dynamic, ham_static = eqx.partition(hamiltonian, eqx.is_array)
+        kw = dict(hamiltonian_static=ham_static, stages=self.stages)
+        Z, ok = _implicit_root(
+            (z, t, h, ham_dynamic, args),
+            residual=ft.partial(_gauss_residual, **kw),
+            guess=ft.partial(_gauss_guess, **kw),
+            chord=ft.partial(_gauss_chord, **kw),
+            max_steps=self.max_newton,
+        )
+        # z_next = z + h sum_i b_i f(z + Z_i) = z + sum_i d_i Z_i with d = b^T A^{-1}
+        # (exact at the stage solution; saves s evaluations of f per step).
+        d = jnp.asarray(np.linalg.solve(A.T, b))
+        return z + d @ Z, ok
+
+
+def _euler_residual(Q1, params, *, hamiltonian_static):
+    # Symplectic Euler, implicit in the positions Q = (q, y), explicit in the momenta
+    # P = (pq, py) (Hairer, Lubich, Wanner, Theorem VI.3.3, the adjoint variant):
+    #   Q1 = Q0 + h dH/dP(Q1, P0),   P1 = P0 - h dH/dQ(Q1, P0).
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    half = z.size // 2
+    f = ham.vector_field(t, jnp.concatenate([Q1, z[half:]]), args)
+    return Q1 - z[:half] - h * f[:half]
+
+
+def _euler_guess(params, *, hamiltonian_static):
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    half = z.size // 2
+    return z[:half] + h * ham.vector_field(t, z, args)[:half]
+
+
+def _euler_chord(params, *, hamiltonian_static):
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    half = z.size // 2
+    J = jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)
+    return jnp.eye(half) - h * J[:half, :half], jnp.max(jnp.abs(z))
+
+
+class SymplecticEuler(AbstractSymplectic):
+    """Symplectic Euler (order 1) for non-separable Hamiltonians.
+
+    Implicit in the positions `(q, y)`, explicit in the momenta `(pq, py)`:
+    `Q1 = Q0 + h dH/dP(Q1, P0)`, `P1 = P0 - h dH/dQ(Q1, P0)`. The implicit equation is
+    solved to round-off and differentiated implicitly, as for `GaussLegendre`.
+
+    **Arguments:** `max_newton`: the most Newton iterations per step.
+    """
+
+    max_newton: int = eqx.field(static=True, default=50)
+    order: ClassVar[int] = 1
+
+    def step(self, hamiltonian, t, z, h, args):
+        ham_dynamic, ham_static = eqx.partition(hamiltonian, eqx.is_array)
+        kw = dict(hamiltonian_static=ham_static)
+        Q1, ok = _implicit_root(
+            (z, t, h, ham_dynamic, args),
+            residual=ft.partial(_euler_residual, **kw),
+            guess=ft.partial(_euler_guess, **kw),
+            chord=ft.partial(_euler_chord, **kw),
+            max_steps=self.max_newton,
+        )
+        half = z.size // 2
+        f = hamiltonian.vector_field(t, jnp.concatenate([Q1, z[half:]]), args)
+        return jnp.concatenate([Q1, z[half:] + h * f[half:]]), ok
+
+
+class Adaptive(AbstractIntegrator):
+    """Any diffrax solver with a PID step-size controller, through `tdstar.flow`.
+
+    Differentiable in forward mode (`jax.jvp`, `jax.jacfwd`) through
+    `diffrax.ForwardMode`. Not symplectic: its flow's Jacobian preserves the
+    symplectic form only to the tolerance.
+
+    **Arguments:**
+
+    - `solver`: a diffrax solver, e.g. `diffrax.Tsit5()`, `diffrax.Dopri8()`,
+        `diffrax.Kvaerno5()`.
+    - `rtol`, `atol`: the controller's tolerances (default `1e-10`, `1e-10`).
+    - `pcoeff`, `icoeff`, `dcoeff`: the PID coefficients (default: an integral
+        controller, `0, 1, 0`).
+    - `max_steps`: the most steps; exceeding it returns `RESULTS.max_steps_reached`.
+    - `dt0`: the first step, or `None` to let diffrax choose.
+    """
+
+    solver: dfx.AbstractSolver
+    rtol: float = 1e-10
+    atol: float = 1e-10
+    pcoeff: float = 0.0
+    icoeff: float = 1.0
+    dcoeff: float = 0.0
+    max_steps: int = eqx.field(static=True, default=16384)
+    dt0: float | None = None
+
+    def __check_init__(self):
+        if not isinstance(self.solver, dfx.AbstractSolver):
+            raise ValueError(
+                "`solver` must be a diffrax solver such as `diffrax.Tsit5()`; got "
+                f"{type(self.solver).__name__}."
+            )
+
+
+# ---------------------------------------------------------------------------------
+# The entry point.
+# ---------------------------------------------------------------------------------
+
+
+class Trajectory(eqx.Module):
+    """What `tdstar.integrate` returns: the states at the requested times, a result.
+
+    **Attributes:**
+
+    - `ts`: the output times (shape `(k,)`; `k = 1` when `t1` was a scalar).
+    - `zs`: the states there, shape `(k, 2 (nq + ny))`.
+    - `result`: a `tdstar.RESULTS` item, `RESULTS.successful` or what went wrong.
+    - `stats`: `{"num_steps": ...}`, the number of steps taken.
+    """
+
+    ts: Float[Array, " k"]
+    zs: Float[Array, "k n2"]
+    result: RESULTS
+    stats: dict[str, Int[Array, ""]]
+
+    @property
+    def z1(self) -> State:
+        """The state at the last output time."""
+        return self.zs[-1]
+
+
+def _traced_floats(tree):
+    # `eqx.filter_jit` treats Python floats as static: a new `kappa` given as a Python
+    # float would recompile. Make them arrays so that they are traced.
+    return jtu.tree_map(
+        lambda x: jnp.asarray(x, dtype=float) if isinstance(x, float) else x, tree
+    )
+
+
+def _fixed_interval(integrator, hamiltonian, z0, t0, t1, steps, args):
+    h = (t1 - t0) / steps
+
+    def body(carry, i):
+        z, ok = carry
+        z_next, step_ok = integrator.step(hamiltonian, t0 + i * h, z, h, args)
+        return (z_next, ok & step_ok), None
+
+    (z1, ok), _ = jax.lax.scan(body, (z0, jnp.asarray(True)), jnp.arange(steps))
+    return z1, ok
+
+
+def _integrate_symplectic(integrator, hamiltonian, z0, t0, ts, steps, args):
+    starts = jnp.concatenate([t0[None], ts[:-1]])
+
+    def body(carry, interval):
+        z, ok = carry
+        a, b = interval
+        z_next, interval_ok = _fixed_interval(
+            integrator, hamiltonian, z, a, b, steps, args
+        )
+        ok = ok & interval_ok
+        return (z_next, ok), (z_next, ok)
+
+    _, (zs, oks) = jax.lax.scan(body, (z0, jnp.asarray(True)), (starts, ts))
+    finite = jnp.all(jnp.isfinite(zs))
+    result = RESULTS.where(oks[-1], RESULTS.successful, RESULTS.stage_solve_failed)
+    result = RESULTS.where(finite, result, RESULTS.nonfinite_state)
+    return zs, result, jnp.asarray(steps * ts.shape[0])
+
+
+def _diffrax_solve(integrator, hamiltonian, z0, t0, ts, steps, args):
+    if steps is None:
+        controller = dfx.PIDController(
+            rtol=integrator.rtol,
+            atol=integrator.atol,
+            pcoeff=integrator.pcoeff,
+            icoeff=integrator.icoeff,
+            dcoeff=integrator.dcoeff,
+        )
+        dt0, max_steps = integrator.dt0, integrator.max_steps
+    else:
+        # Constant steps (used to measure an explicit method's order, or its drift).
+        controller = dfx.ConstantStepSize()
+        dt0, max_steps = (ts[-1] - t0) / steps, steps
+    sol = dfx.diffeqsolve(
+        hamiltonian.term,
+        integrator.solver,
+        t0,
+        ts[-1],
+        dt0,
+        z0,
+        args,
+        saveat=dfx.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        adjoint=dfx.ForwardMode(),
+        max_steps=max_steps,
+        throw=False,
+    )
+    return sol.ys, RESULTS.promote(sol.result), sol.stats["num_steps"]
+
+
+def _integrate_adaptive(integrator, hamiltonian, z0, t0, ts, steps, args):
+    if steps is None:
+        zs, result, num_steps = _diffrax_solve(
+            integrator, hamiltonian, z0, t0, ts, None, args
+        )
+    else:
+        # `steps` constant steps on each output interval, as for the fixed-step
+        # integrators.
+        starts = jnp.concatenate([t0[None], ts[:-1]])
+
+        def body(carry, interval):
+            z, result = carry
+            a, b = interval
+            zs, interval_result, _ = _diffrax_solve(
+                integrator, hamiltonian, z, a, b[None], steps, args
+            )
+            # Keep the first failure.
+            result = RESULTS.where(
+                result == RESULTS.successful, interval_result, result
+            )
+            return (zs[-1], result), zs[-1]
+
+        (_, result), zs = jax.lax.scan(body, (z0, RESULTS.successful), (starts, ts))
+        num_steps = jnp.asarray(steps * ts.shape[0])
+    finite = jnp.all(jnp.isfinite(zs))
+    result = RESULTS.where(
+        (result == RESULTS.successful) & ~finite, RESULTS.nonfinite_state, result
+    )
+    return zs, result, num_steps
+
+
+@eqx.filter_jit
+def _integrate(hamiltonian, z0, t0, ts, args, integrator, steps):
+    if isinstance(integrator, AbstractSymplectic):
+        zs, result, num_steps = _integrate_symplectic(
+            integrator, hamiltonian, z0, t0, ts, steps, args
+        )
+    else:
+        zs, result, num_steps = _integrate_adaptive(
+            integrator, hamiltonian, z0, t0, ts, steps, args
+        )
+    return Trajectory(ts=ts, zs=zs, result=result, stats={"num_steps": num_steps})
+
+
+def _check_flow_inputs(hamiltonian, z0, t0, t1, integrator, steps):
+    if not isinstance(hamiltonian, Hamiltonian):
+        raise ValueError(
+            "`hamiltonian` must be a `tdstar.Hamiltonian`; got "
+            f"{type(hamiltonian).__name__}. Wrap your function: "
+            "`tdstar.Hamiltonian(H, nq, ny)`."
+        )
+    z0 = _check_float("z0", z0)
+    if z0.shape != (hamiltonian.size,):
+        raise ValueError(
+            f"`z0` must have shape ({hamiltonian.size},) = 2 (nq + ny) with "
+            f"nq={hamiltonian.nq}, ny={hamiltonian.ny}; got shape {z0.shape}."
+        )
+    t0 = _check_float("t0", jnp.asarray(t0, dtype=float))
+    t1 = jnp.asarray(t1, dtype=float)
+    if t0.shape != ():
+        raise ValueError(f"`t0` must be a scalar; got shape {t0.shape}.")
+    if t1.ndim > 1 or t1.size == 0:
+        raise ValueError(
+            f"`t1` must be a scalar or a non-empty 1-D array of output times; got shape "
+            f"{t1.shape}."
+        )
+    if isinstance(integrator, dfx.AbstractSolver):
+        integrator = Adaptive(integrator)
+    if not isinstance(integrator, AbstractIntegrator):
+        raise ValueError(
+            "`integrator` must be a tdstar integrator (`tdstar.GaussLegendre(stages)`, "
+            "`tdstar.SymplecticEuler()`, `tdstar.Adaptive(diffrax_solver)`) or a "
+            f"diffrax solver; got {type(integrator).__name__}."
+        )
+    if isinstance(integrator, AbstractSymplectic) and steps is None:
+        raise ValueError(
+            f"`{type(integrator).__name__}` is a fixed-step integrator: pass `steps=N`, "
+            "the number of steps per output interval, or use an adaptive integrator "
+            "such as `tdstar.Adaptive(diffrax.Dopri8())`."
+        )
+    if steps is not None and (
+        isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1
+    ):
+        raise ValueError(f"`steps` must be a positive int or None; got {steps!r}.")
+    return z0, t0, t1, integrator
+
+
+def integrate(
+    hamiltonian: Hamiltonian,
+    z0: State,
+    t0,
+    t1,
+    args: Args = None,
+    *,
+    integrator: AbstractIntegrator | dfx.AbstractSolver = GaussLegendre(3),
+    steps: int | None = None,
+    throw: bool = True,
+) -> Trajectory:
+    """Integrate Hamilton's equations on T*D; return a `Trajectory` with a result code.
+
+    The same as `tdstar.flow`, but returning the states together with the result and
+    statistics, so that a failure can be handled (`throw=False`) instead of raised.
+    Under `jax.vmap` with `throw=False`, a failing element gets its own result code and
+    does not affect the others.
+
+    **Arguments:** as `tdstar.flow`, and
+
+    - `throw`: if `True` (default), raise a runtime error when the integration fails;
+        if `False`, return the `Trajectory` with its `result` set.
+
+    **Returns:** a `tdstar.Trajectory`.
+
+    **Raises:** as `tdstar.flow`.
+    """
+    z0, t0, t1, integrator = _check_flow_inputs(
+        hamiltonian, z0, t0, t1, integrator, steps
+    )
+    ts = jnp.atleast_1d(t1)
+    traj = _integrate(
+        hamiltonian, z0, t0, ts, _traced_floats(args), integrator, steps
+    )
+    if throw:
+        traj = traj.result.error_if(traj, traj.result != RESULTS.successful)
+    return traj
+
+
+def flow(
+    hamiltonian: Hamiltonian,
+    z0: State,
+    t0,
+    t1,
+    args: Args = None,
+    *,
+    integrator: AbstractIntegrator | dfx.AbstractSolver = GaussLegendre(3),
+    steps: int | None = None,
+) -> State | Float[Array, "k n2"]:
+    """The flow of Hamilton's equations on T*D: the state `z(t1)` from `z(t0) = z0`.
+
+    **Arguments:**
+
+    - `hamiltonian`: a `tdstar.Hamiltonian`.
+    - `z0`: the initial state `(q, y, pq, py)`, shape `(2 (nq + ny),)`.
+    - `t0`: the initial time.
+    - `t1`: the final time; or a 1-D array of increasing output times (all `>= t0`), in
+        which case the states at each of them are returned, stacked.
+    - `args`: passed to `H`; traced (Python floats inside are made arrays), so a new
+        value does not recompile.
+    - `integrator`: `tdstar.GaussLegendre(stages)` (default 3 stages, order 6),
+        `tdstar.SymplecticEuler()`, or `tdstar.Adaptive(diffrax_solver, rtol, atol)`;
+        a bare diffrax solver means `tdstar.Adaptive(solver)` with its defaults.
+    - `steps`: for fixed-step integrators (required), the number of uniform steps per
+        output interval (`[t0, t1]`, or each `[t1[k-1], t1[k]]`). For an adaptive
+        integrator, `None` (adaptive steps) or a number of constant steps per interval.
+
+    **Returns:** `z(t1)`, shape `(2 (nq + ny),)`; or, for array `t1`, shape
+    `(len(t1), 2 (nq + ny))`. Differentiable in forward mode (`jax.jacfwd`): for the
+    symplectic integrators this is the exact derivative of the discrete flow map.
+
+    **Raises:**
+
+    - `ValueError` at trace time for a wrong `z0` shape or dtype, a fixed-step
+        integrator without `steps`, a `t1` of the wrong rank, or an `H` that does not
+        return a real scalar.
+    - A runtime error (`equinox.EquinoxRuntimeError`) if the integration fails: a stage
+        solve that does not converge, a non-finite state, or too many adaptive steps.
+        Use `tdstar.integrate(..., throw=False)` to get the result code instead.
+    """
+    traj = integrate(
+        hamiltonian, z0, t0, t1, args, integrator=integrator, steps=steps, throw=True
+    )
+    return traj.zs[-1] if jnp.ndim(t1) == 0 else traj.zs
+
