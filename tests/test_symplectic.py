@@ -1,0 +1,323 @@
+"""Integrators: the closed-form sleigh, orders, symplecticity, exact derivatives of
+the discrete map, long-time energy behaviour, and failure paths."""
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+import tdstar
+from scipy.stats import linregress
+
+OBSTACLE = tdstar.chaplygin_obstacle()  # m = J = 1, b = 0.1, centre (0.5, 0.5)
+KAPPA = {"kappa": 0.25}
+# A state whose unit-time orbit passes well clear of the obstacle centre.
+Z0 = jnp.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -2.0, 0.5, 0.3, 2.0])
+
+SYMPLECTIC = [
+    tdstar.GaussLegendre(1),
+    tdstar.GaussLegendre(2),
+    tdstar.GaussLegendre(3),
+    tdstar.SymplecticEuler(),
+]
+IDS = ["GL1", "GL2", "GL3", "SymplecticEuler"]
+
+
+def omega(n):
+    """The canonical symplectic matrix in the ordering z = (q, y, pq, py)."""
+    return np.block([[np.zeros((n, n)), np.eye(n)], [-np.eye(n), np.zeros((n, n))]])
+
+
+@pytest.fixture(scope="module")
+def reference():
+    # Independent of the symplectic code: diffrax Dopri8 at 1e-14.
+    return tdstar.flow(
+        OBSTACLE,
+        Z0,
+        0.0,
+        1.0,
+        KAPPA,
+        integrator=tdstar.Adaptive(dfx.Dopri8(), rtol=1e-14, atol=1e-14),
+    )
+
+
+# ---------------------------------------------------------------------------------
+# The closed form of section 3.2.
+# ---------------------------------------------------------------------------------
+
+
+def test_sleigh_closed_form_section_3_2():
+    # With kappa = 0 and p_x = p_y = 0, Hamilton's equations (section 4.6) give
+    # p_theta = a (constant), p1 = p10 - a t / J, y1' = J^2 p1 / b^2, theta' = y1 / J,
+    # p2 constant, y2' = m^2 p2. In the paper's constants (section 3.2):
+    #   theta(t) = c3 t^3/(6J) + c4 t^2/(2J) + (c5 t + c6)/J,  y2 = c7 t + c8,
+    # with c3 = -J a / b^2, c4 = J^2 p10 / b^2, c5 = y10, c6 = J theta0, c7 = m^2 p2,
+    # c8 = y20, and x, y by quadrature of cos(theta) y2 / m, sin(theta) y2 / m.
+    # Controls: u1 = c7 / m as printed. The paper prints u2 = (c3 t + c4) / J, but its
+    # own controlled equation b ydot1 / J = u2 (with ydot1 = c3 t + c4) gives
+    # u2 = b (c3 t + c4) / J: the print drops the factor b (harmless only for b = 1).
+    m, J, b = 1.2, 0.8, 0.5
+    x0, y0, th0, y10, y20 = 0.1, -0.2, 0.3, 0.4, 0.5
+    a, p10, p2 = 0.7, -0.3, 0.6
+    H = tdstar.chaplygin_sleigh(m, J, b)
+    z0 = jnp.array([x0, y0, th0, y10, y20, 0.0, 0.0, a, p10, p2])
+    c3, c4, c5, c6 = -J * a / b**2, J**2 * p10 / b**2, y10, J * th0
+    c7, c8 = m**2 * p2, y20
+
+    def theta(t):
+        return c3 * t**3 / (6 * J) + c4 * t**2 / (2 * J) + (c5 * t + c6) / J
+
+    ts = np.array([0.25, 0.5, 0.75, 1.0])
+    for integrator, steps in [
+        (tdstar.GaussLegendre(3), 50),
+        (tdstar.Adaptive(dfx.Dopri8(), rtol=1e-13, atol=1e-13), None),
+    ]:
+        zs = np.asarray(
+            tdstar.flow(H, z0, 0.0, ts, integrator=integrator, steps=steps)
+        )
+        for t, z in zip(ts, zs):
+            quad = lambda f: scipy.integrate.quad(f, 0, t, epsabs=1e-14,  # noqa: E731
+                                                  epsrel=1e-14, limit=200)[0]
+            x = x0 + quad(lambda s: np.cos(theta(s)) * (c7 * s + c8)) / m
+            y = y0 + quad(lambda s: np.sin(theta(s)) * (c7 * s + c8)) / m
+            want_state = [x, y, theta(t), c3 * t**2 / 2 + c4 * t + c5,
+                          c7 * t + c8, 0.0, 0.0, a, p10 - a * t / J, p2]
+            np.testing.assert_allclose(z, want_state, rtol=0, atol=1e-10)
+            u = np.asarray(H.controls(jnp.asarray(z)))
+            u2_derived = b * (c3 * t + c4) / J
+            np.testing.assert_allclose(u, [c7 / m, u2_derived], rtol=0, atol=1e-10)
+            u2_printed = (c3 * t + c4) / J
+            assert abs(u[1] - u2_printed) > 0.1 * abs(u2_printed)
+
+
+# ---------------------------------------------------------------------------------
+# Orders.
+# ---------------------------------------------------------------------------------
+
+ORDER_STEPS = {
+    "GL1": [25, 50, 100, 200, 400],
+    "GL2": [8, 12, 16, 24, 32],
+    "GL3": [14, 20, 28, 40, 48],  # below 14 steps the error is not yet asymptotic
+    "SymplecticEuler": [100, 200, 400, 800, 1600],
+}
+
+
+@pytest.mark.parametrize("integrator,name", list(zip(SYMPLECTIC, IDS)), ids=IDS)
+def test_empirical_order(integrator, name, reference):
+    steps = np.array(ORDER_STEPS[name])
+    errors = []
+    for n in steps:
+        z1 = tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, integrator=integrator,
+                         steps=int(n))
+        errors.append(float(jnp.max(jnp.abs(z1 - reference))))
+    # All errors well above the reference's own accuracy (~1e-13).
+    assert min(errors) > 1e-11
+    slope = linregress(np.log(1.0 / steps), np.log(errors)).slope
+    expected = {"GL1": 2, "GL2": 4, "GL3": 6, "SymplecticEuler": 1}[name]
+    assert abs(slope - expected) < 0.3, (name, slope, errors)
+
+
+# ---------------------------------------------------------------------------------
+# Symplecticity and exact derivatives of the discrete map.
+# ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("integrator", SYMPLECTIC, ids=IDS)
+def test_flow_jacobian_is_symplectic(integrator):
+    steps = 400 if isinstance(integrator, tdstar.SymplecticEuler) else 20
+    fn = jax.jit(
+        lambda z: tdstar.flow(OBSTACLE, z, 0.0, 1.0, KAPPA, integrator=integrator,
+                              steps=steps)
+    )
+    M = np.asarray(jax.jacfwd(fn)(Z0))
+    Om = omega(5)
+    defect = np.max(np.abs(M.T @ Om @ M - Om))
+    assert defect <= 1e-11, defect
+    # And the map is not trivially symplectic: it moves the state a lot.
+    assert np.max(np.abs(M - np.eye(10))) > 1.0
+
+
+def test_adaptive_flow_jacobian_is_not_symplectic():
+    fn = lambda z: tdstar.flow(  # noqa: E731
+        OBSTACLE, z, 0.0, 1.0, KAPPA,
+        integrator=tdstar.Adaptive(dfx.Tsit5(), rtol=1e-4, atol=1e-4),
+    )
+    M = np.asarray(jax.jacfwd(fn)(Z0))
+    Om = omega(5)
+    defect = np.max(np.abs(M.T @ Om @ M - Om))
+    assert defect > 1e-6, defect
+
+
+@pytest.mark.parametrize(
+    "integrator,steps",
+    [(tdstar.GaussLegendre(3), 20), (tdstar.SymplecticEuler(), 50)],
+    ids=["GL3", "SymplecticEuler"],
+)
+def test_jacobian_is_derivative_of_discrete_map(integrator, steps):
+    # jacfwd through the implicit stage solves against central differences of the same
+    # discrete map (steps fixed): they agree to the differences' own accuracy (~1e-8),
+    # so the derivative is that of the discrete map, not of some other iteration.
+    fn = jax.jit(
+        lambda z: tdstar.flow(OBSTACLE, z, 0.0, 1.0, KAPPA, integrator=integrator,
+                              steps=steps)
+    )
+    M = np.asarray(jax.jacfwd(fn)(Z0))
+    eps = 1e-6
+    for i in range(10):
+        e = np.zeros(10)
+        e[i] = eps
+        fd = (np.asarray(fn(Z0 + e)) - np.asarray(fn(Z0 - e))) / (2 * eps)
+        np.testing.assert_allclose(M[:, i], fd, rtol=1e-6, atol=1e-6)
+
+
+def test_jacobian_with_respect_to_args_and_times():
+    # Derivatives with respect to kappa and t1 flow through the implicit solves too.
+    def fn(kappa, t1):
+        return tdstar.flow(OBSTACLE, Z0, 0.0, t1, {"kappa": kappa},
+                           integrator=tdstar.GaussLegendre(3), steps=40)
+
+    dk, dt = jax.jacfwd(fn, argnums=(0, 1))(0.25, 1.0)
+    eps = 1e-6
+    fd_k = (fn(0.25 + eps, 1.0) - fn(0.25 - eps, 1.0)) / (2 * eps)
+    np.testing.assert_allclose(dk, fd_k, rtol=1e-6, atol=1e-6)
+    # d z(t1) / d t1 of the discrete map with fixed steps is close to the vector field
+    # (to the method's accuracy, 1e-6 at 40 steps).
+    np.testing.assert_allclose(
+        dt, OBSTACLE.vector_field(1.0, fn(0.25, 1.0), KAPPA), rtol=1e-5, atol=1e-5
+    )
+
+
+# ---------------------------------------------------------------------------------
+# Long time: bounded energy error against an explicit method's drift.
+# ---------------------------------------------------------------------------------
+
+# A sleigh orbit (b = 1) that stays bounded over t in [0, 1000] (|y1| < 12, |y2| < 21);
+# most orbits of this Hamiltonian grow without bound, this one was found by a search.
+LONG_SLEIGH = tdstar.chaplygin_sleigh(m=1.0, J=1.0, b=1.0)
+LONG_Z0 = jnp.array([0.05, 0.4, -0.2, 8.4, 0.2, -0.9, -0.1, 0.03, 0.0, 0.2])
+LONG_TS = jnp.linspace(0.0, 1000.0, 201)[1:]  # 200 intervals x 500 steps = 10^5 steps
+
+
+def energy_error(integrator):
+    zs = tdstar.flow(LONG_SLEIGH, LONG_Z0, 0.0, LONG_TS, integrator=integrator,
+                     steps=500)
+    return np.asarray(jax.vmap(LONG_SLEIGH)(zs) - LONG_SLEIGH(LONG_Z0))
+
+
+@pytest.mark.slow
+def test_long_time_energy_bounded_for_gauss_drifts_for_explicit():
+    # Same order (2) and the same step h = 0.01: implicit midpoint (GL1) against Heun.
+    gauss = np.abs(energy_error(tdstar.GaussLegendre(1)))
+    heun = np.abs(energy_error(tdstar.Adaptive(dfx.Heun())))
+    t = np.asarray(LONG_TS)
+    # Measured (h = 0.01, 10^5 steps): GL1's error oscillates between 5e-3 and 9e-3
+    # in every window with no trend (least-squares slope x T = -7e-4); Heun's grows,
+    # its minimum over [750, 1000] (1.8e-2) above GL1's maximum, slope x T = 3.8e-2.
+    first, second = gauss[t <= 500].max(), gauss[t > 500].max()
+    assert gauss.max() < 1.5e-2, gauss.max()
+    assert second < 1.5 * first, (first, second)
+    gauss_drift = linregress(t, gauss).slope * 1000
+    heun_drift = linregress(t, heun).slope * 1000
+    assert abs(gauss_drift) < 0.2 * gauss.max(), gauss_drift
+    assert heun_drift > 10 * abs(gauss_drift), (heun_drift, gauss_drift)
+    assert heun[t > 750].min() > gauss.max(), (heun[t > 750].min(), gauss.max())
+
+
+# ---------------------------------------------------------------------------------
+# Failures: result codes, throw, vmap isolation; bad input.
+# ---------------------------------------------------------------------------------
+
+QUARTIC = tdstar.Hamiltonian(
+    lambda q, y, pq, py, args: jnp.sum(pq**2 + py**2) / 2 + jnp.sum(q**4 + y**4) / 4,
+    nq=1,
+    ny=1,
+)
+
+
+def test_stage_solve_failure_is_reported():
+    # One step of length 1 on a stiff quartic oscillator: the simplified Newton
+    # iteration cannot converge.
+    z0 = jnp.array([10.0, 10.0, 0.0, 0.0])
+    traj = tdstar.integrate(QUARTIC, z0, 0.0, 1.0, steps=1, throw=False)
+    assert traj.result == tdstar.RESULTS.stage_solve_failed
+    with pytest.raises(Exception, match="stage equations .* did not converge"):
+        tdstar.flow(QUARTIC, z0, 0.0, 1.0, steps=1)
+    # Enough steps and it succeeds.
+    traj = tdstar.integrate(QUARTIC, z0, 0.0, 1.0, steps=400, throw=False)
+    assert traj.result == tdstar.RESULTS.successful
+
+
+def test_vmap_failure_does_not_poison_the_batch():
+    bad = jnp.array([0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # at centre
+    batch = jnp.stack([Z0, bad, Z0 + 0.01])
+    for integrator, steps in [
+        (tdstar.GaussLegendre(3), 20),
+        (tdstar.Adaptive(dfx.Tsit5(), rtol=1e-8, atol=1e-8), None),
+    ]:
+        trajs = jax.vmap(
+            lambda z: tdstar.integrate(OBSTACLE, z, 0.0, 1.0, KAPPA,
+                                       integrator=integrator, steps=steps,
+                                       throw=False)
+        )(batch)
+        ok = np.asarray(trajs.result == tdstar.RESULTS.successful)
+        assert ok.tolist() == [True, False, True]
+        for i in (0, 2):
+            alone = tdstar.flow(OBSTACLE, batch[i], 0.0, 1.0, KAPPA,
+                                integrator=integrator, steps=steps)
+            np.testing.assert_allclose(trajs.zs[i, -1], alone, rtol=1e-13, atol=1e-13)
+    gl = jax.vmap(
+        lambda z: tdstar.integrate(OBSTACLE, z, 0.0, 1.0, KAPPA, steps=20, throw=False)
+    )(batch)
+    codes = np.asarray(gl.result == tdstar.RESULTS.nonfinite_state)
+    assert codes.tolist() == [False, True, False]
+    with pytest.raises(Exception, match="non-finite"):
+        tdstar.flow(OBSTACLE, bad, 0.0, 1.0, KAPPA, steps=20)
+
+
+def test_adaptive_max_steps_reported():
+    traj = tdstar.integrate(
+        OBSTACLE, Z0, 0.0, 1.0, KAPPA,
+        integrator=tdstar.Adaptive(dfx.Tsit5(), rtol=1e-12, atol=1e-12, max_steps=4),
+        throw=False,
+    )
+    assert traj.result == tdstar.RESULTS.max_steps_reached
+    with pytest.raises(Exception, match="maximum number of solver steps"):
+        tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA,
+                    integrator=tdstar.Adaptive(dfx.Tsit5(), max_steps=4))
+
+
+def test_grid_output_matches_piecewise_flows():
+    ts = jnp.array([0.3, 0.6, 1.0])
+    zs = tdstar.flow(OBSTACLE, Z0, 0.0, ts, KAPPA, steps=10)
+    z = Z0
+    for a, b, row in zip([0.0, 0.3, 0.6], ts, zs):
+        z = tdstar.flow(OBSTACLE, z, a, b, KAPPA, steps=10)
+        np.testing.assert_allclose(row, z, rtol=1e-14, atol=1e-14)
+
+
+def test_new_kappa_does_not_recompile():
+    from tdstar.symplectic import _integrate
+
+    tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, {"kappa": 0.1}, steps=7)
+    size = _integrate._cached._cache_size()
+    tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, {"kappa": 0.2}, steps=7)
+    tdstar.flow(OBSTACLE, Z0, 0.0, 2.0, {"kappa": 0.3}, steps=7)
+    assert _integrate._cached._cache_size() == size
+
+
+def test_bad_flow_input():
+    with pytest.raises(ValueError, match="fixed-step integrator: pass `steps=N`"):
+        tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA)
+    with pytest.raises(ValueError, match="`steps` must be a positive int"):
+        tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, steps=0)
+    with pytest.raises(ValueError, match="`stages` must be 1, 2 or 3"):
+        tdstar.GaussLegendre(4)
+    with pytest.raises(ValueError, match="`integrator` must be a tdstar integrator"):
+        tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, integrator="rk4")
+    with pytest.raises(ValueError, match="`hamiltonian` must be a `tdstar.Hamiltonian`"):
+        tdstar.flow(lambda *a: 0.0, Z0, 0.0, 1.0, steps=2)
+    with pytest.raises(ValueError, match="`t1` must be a scalar or a non-empty 1-D"):
+        tdstar.flow(OBSTACLE, Z0, 0.0, jnp.ones((2, 2)), KAPPA, steps=2)
+    with pytest.raises(ValueError, match="`solver` must be a diffrax solver"):
+        tdstar.Adaptive("tsit5")
