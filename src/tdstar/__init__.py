@@ -16,6 +16,10 @@ from .hamiltonians import (  # noqa: E402
     cvt as cvt,
     Hamiltonian as Hamiltonian,
 )
+from .nonholonomic import (  # noqa: E402
+    NonholonomicSystem as NonholonomicSystem,
+    OptimalControlProblem as OptimalControlProblem,
+)
 from .symplectic import (  # noqa: E402
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,
