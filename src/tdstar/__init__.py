@@ -20,6 +20,14 @@ from .nonholonomic import (  # noqa: E402
     NonholonomicSystem as NonholonomicSystem,
     OptimalControlProblem as OptimalControlProblem,
 )
+from .shooting import (  # noqa: E402
+    BVP as BVP,
+    Fixed as Fixed,
+    load as load,
+    ShootingError as ShootingError,
+    solve as solve,
+    Solution as Solution,
+)
 from .symplectic import (  # noqa: E402
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,

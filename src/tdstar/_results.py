@@ -25,3 +25,15 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "blew up. Try another initial state or guess, more steps, or a tighter "
         "tolerance."
     )
+    shooting_max_steps = (
+        "The shooting root finder reached `max_steps` without matching the boundary "
+        "conditions. Try more `segments`, a better `guess` (a path or a previous "
+        "Solution), a globalised root finder (`optimistix.LevenbergMarquardt` or "
+        "`optimistix.Dogleg`), or continuation from an easier problem "
+        "(`tdstar.sweep`)."
+    )
+    shooting_diverged = (
+        "The shooting Newton iteration diverged. The guess is too far from a solution: "
+        "try more `segments`, a better `guess`, `optimistix.LevenbergMarquardt`, or "
+        "continuation from an easier problem (`tdstar.sweep`)."
+    )

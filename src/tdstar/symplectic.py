@@ -20,7 +20,7 @@ natural integrators for its Hamiltonian formulation; this module provides them.
 import abc
 import functools as ft
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import diffrax as dfx
 import equinox as eqx
@@ -69,11 +69,13 @@ _GAUSS_TABLEAUX: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {
 # ---------------------------------------------------------------------------------
 
 
-def _newton(residual, x0, params, lu, ref_scale, max_steps):
-    """Simplified Newton `x <- x - M^{-1} F(x)` with a fixed matrix `M` (its LU in `lu`).
+def _newton(residual, x0, params, precondition, ref_scale, max_steps):
+    """Quasi-Newton `x <- x - P F(x)`, with `P = precondition` a fixed approximation of
+    the inverse Jacobian.
 
-    Stops when the increment is at round-off relative to `x`, or when it stops
-    decreasing while already tiny (the iteration has hit the noise floor of F's
+    Stops when the increment is at round-off relative to the reference scale (the
+    state the step starts from: increments below its last bit cannot change the
+    result), or when it stops decreasing while already tiny (the noise floor of F's
     evaluation). Returns the solution and whether it converged.
     """
     eps = jnp.finfo(x0.dtype).eps
@@ -85,14 +87,14 @@ def _newton(residual, x0, params, lu, ref_scale, max_steps):
     def body(carry):
         x, prev_norm, k, _, _ = carry
         r = residual(x, params)
-        dx = jsl.lu_solve(lu, r.reshape(-1)).reshape(x.shape)
+        dx = precondition(r)
         x_new = x - dx
         norm = jnp.max(jnp.abs(dx))
-        scale = jnp.max(jnp.abs(x_new))
-        converged = norm <= 4 * eps * scale
+        scale = ref_scale + jnp.max(jnp.abs(x_new))
+        converged = norm <= 2 * eps * scale
         # Noise floor: the increment no longer shrinks, and is already far below the
-        # state's own scale (a diverging iteration is large, not tiny).
-        stalled = (norm >= prev_norm) & (norm <= 1e-12 * (ref_scale + scale))
+        # scale (a diverging iteration is large, not tiny).
+        stalled = (norm >= prev_norm) & (norm <= 1e-12 * scale)
         finite = jnp.isfinite(norm)
         ok = finite & (converged | stalled)
         done = ok | ~finite
@@ -104,27 +106,46 @@ def _newton(residual, x0, params, lu, ref_scale, max_steps):
 
 
 @eqx.filter_custom_jvp
-def _implicit_root(params, *, residual, guess, chord, max_steps):
-    """Solve `residual(x, params) = 0` for `x`; returns `(x, converged)`.
+def _implicit_root(params, x0, *, residual, chord, factorise, linearise, max_steps):
+    """Solve `residual(x, params) = 0` for `x` from `x0`; returns `(x, converged)`.
 
-    `guess(params)` gives the starting point, `chord(params)` the fixed Newton matrix
-    and a reference scale. The JVP below differentiates the *solution* implicitly,
-    `dx = -F_x^{-1} F_p dp` at the converged `x`, so derivatives never depend on the
-    data-dependent number of iterations.
+    `chord(params)` gives `(precondition, data, ref_scale)`: a cheap approximate
+    inverse of `dF/dx` as a function, the data from which `factorise(data)` builds the
+    exact simplified-Newton inverse (used only if the cheap iteration fails), and a
+    reference scale. `linearise(x, params)` gives the exact `dF/dx` at `x` (a matrix).
+
+    The JVP below differentiates the *solution* implicitly, `dx = -F_x^{-1} F_p dp` at
+    the converged `x`, with `F_x` exact: derivatives never depend on the starting point
+    `x0` nor on the data-dependent number of iterations. The linear system is solved
+    by LU, so that it is also transposable (reverse mode).
     """
-    x0 = guess(params)
-    M, ref_scale = chord(params)
-    lu = jsl.lu_factor(M)
-    return _newton(residual, x0, params, lu, ref_scale, max_steps)
+    precondition, data, ref_scale = chord(params)
+    x, ok = _newton(residual, x0, params, precondition, ref_scale, _CHEAP_ITERATIONS)
+
+    def exact_newton(_):
+        return _newton(residual, x0, params, factorise(data), ref_scale, max_steps)
+
+    # Outside vmap only one branch runs: the factorisation is paid for only when the
+    # cheap iteration failed.
+    return jax.lax.cond(ok, lambda _: (x, ok), exact_newton, None)
+
+
+# Iterations of the cheap (Neumann-preconditioned) attempt before factorising.
+_CHEAP_ITERATIONS = 12
 
 
 @_implicit_root.def_jvp
-def _implicit_root_jvp(primals, tangents, *, residual, guess, chord, max_steps):
-    (params,) = primals
-    (t_params,) = tangents
+def _implicit_root_jvp(
+    primals, tangents, *, residual, chord, factorise, linearise, max_steps
+):
+    params, x0 = primals
+    t_params, _ = tangents  # the solution does not depend on the starting point
     x, ok = _implicit_root(
-        params, residual=residual, guess=guess, chord=chord, max_steps=max_steps
+        params, x0, residual=residual, chord=chord, factorise=factorise,
+        linearise=linearise, max_steps=max_steps,
     )
+    if t_params is None or not jtu.tree_leaves(t_params):
+        return (x, ok), (jnp.zeros_like(x), None)
     # Split the parameters into those with a (non-symbolic-zero) tangent and the rest.
     is_none = lambda t: t is None  # noqa: E731
     diff = jtu.tree_map(
@@ -135,10 +156,10 @@ def _implicit_root_jvp(primals, tangents, *, residual, guess, chord, max_steps):
     )
     fn_p = lambda d: residual(x, eqx.combine(d, rest))  # noqa: E731
     _, F_p_dp = jax.jvp(fn_p, (diff,), (t_params,))
-    n = x.size
-    # The exact Jacobian at the solution (not the chord matrix of the iteration).
-    F_x = jax.jacfwd(residual)(x, params).reshape(n, n)
-    t_x = -jnp.linalg.solve(F_x, F_p_dp.reshape(n, 1)).reshape(x.shape)
+    # The exact Jacobian at the solution (not the chord matrix of the iteration),
+    # factorised once and applied to all tangents (jacfwd batches them).
+    F_x = linearise(x, params)
+    t_x = -jnp.linalg.solve(F_x, F_p_dp.reshape(-1, 1)).reshape(x.shape)
     return (x, ok), (t_x, None)
 
 
@@ -152,15 +173,31 @@ class AbstractIntegrator(eqx.Module):
 
 
 class AbstractSymplectic(AbstractIntegrator):
-    """A fixed-step symplectic one-step method for `z' = Omega^{-1} dH(z)`."""
+    """A fixed-step symplectic one-step method for `z' = Omega^{-1} dH(z)`.
+
+    Like a diffrax solver, configuration lives in the object and state in the loop:
+    `init` gives the state carried from step to step (for example the previous step's
+    stage values, to predict the next ones), `step` advances.
+    """
 
     order: eqx.AbstractClassVar[int]
 
+    def init(self, hamiltonian: Hamiltonian, t, z: State, h, args: Args):
+        """The state carried between steps (`None` by default)."""
+        return None
+
     @abc.abstractmethod
     def step(
-        self, hamiltonian: Hamiltonian, t, z: State, h, args: Args
-    ) -> tuple[State, Bool[Array, ""]]:
-        """One step of size `h` from `(t, z)`: returns `(z_next, converged)`."""
+        self, hamiltonian: Hamiltonian, t, z: State, h, args: Args, state,
+        integrand=None,
+    ) -> tuple[State, Bool[Array, ""], Float[Array, ""], Any]:
+        """One step of size `h` from `(t, z)`.
+
+        Returns `(z_next, converged, quadrature, state)`, where `quadrature`
+        approximates `int_t^{t+h} integrand(t, z(t)) dt` with the method's own
+        quadrature (zero if `integrand` is `None`): the method applied to the system
+        augmented by `c' = integrand(t, z)`, so the quadrature has the method's order.
+        """
 
 
 def _gauss_residual(Z, params, *, hamiltonian_static, stages):
@@ -176,23 +213,68 @@ def _gauss_residual(Z, params, *, hamiltonian_static, stages):
     return Z - h * (jnp.asarray(A) @ F)
 
 
-def _gauss_guess(params, *, hamiltonian_static, stages):
-    _, _, c = _GAUSS_TABLEAUX[stages]
-    z, t, h, ham_dynamic, args = params
-    ham = eqx.combine(ham_dynamic, hamiltonian_static)
-    f0 = ham.vector_field(t, z, args)
-    return h * jnp.asarray(c)[:, None] * f0[None, :]
-
-
 def _gauss_chord(params, *, hamiltonian_static, stages):
-    # M = I - h A (x) J(z): the stage Jacobian frozen at the step's start.
+    # The simplified-Newton matrix is M = I - h A (x) J, with J = f'(z) frozen at the
+    # step's start. Factorising the (s n) x (s n) matrix costs more on a CPU than the
+    # rest of a step for n ~ 10, so the first attempt applies M^{-1} by its Neumann
+    # series to second order, I + K + K^2 with K = h A (x) J (each iteration then
+    # contracts the error by O(|K|^3), for four small matrix products); only if that
+    # does not converge (|K| too large: few steps, or a stiff region) is M factorised
+    # (`_gauss_lu`).
     A, _, _ = _GAUSS_TABLEAUX[stages]
     z, t, h, ham_dynamic, args = params
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     J = jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)
+    hA = h * jnp.asarray(A)
+
+    def precondition(R):
+        first = hA @ (R @ J.T)
+        return R + first + hA @ (first @ J.T)
+
+    return precondition, (J, hA), jnp.max(jnp.abs(z))
+
+
+def _gauss_lu(data):
+    J, hA = data
+    s, n = hA.shape[0], J.shape[0]
+    lu = jsl.lu_factor(jnp.eye(s * n) - jnp.kron(hA, J))
+    return lambda R: jsl.lu_solve(lu, R.reshape(-1)).reshape(R.shape)
+
+
+def _gauss_linearise(Z, params, *, hamiltonian_static, stages):
+    # dF/dZ at the solution, T -> T - h A @ [J_j T_j]_j, from the s stage Jacobians
+    # J_j = f'(z + Z_j) (s n Hessian-vector products, not s^2 n).
+    A, _, c = _GAUSS_TABLEAUX[stages]
+    z, t, h, ham_dynamic, args = params
+    ham = eqx.combine(ham_dynamic, hamiltonian_static)
+    Js = jax.vmap(jax.jacfwd(ham.vector_field, argnums=1), in_axes=(0, 0, None))(
+        t + jnp.asarray(c) * h, z + Z, args
+    )
     n = z.size
-    M = jnp.eye(stages * n) - h * jnp.kron(jnp.asarray(A), J)
-    return M, jnp.max(jnp.abs(z))
+    blocks = jnp.asarray(A)[:, :, None, None] * Js[None, :, :, :]  # [i, j, a, b]
+    return jnp.eye(stages * n) - h * blocks.transpose(0, 2, 1, 3).reshape(
+        stages * n, stages * n
+    )
+
+
+def _lagrange_extrapolation(c: np.ndarray) -> np.ndarray:
+    """`E` with `Z_next ~= E @ Z`: the collocation polynomial continued one step.
+
+    The collocation polynomial of a step, `u(t + theta h) - z = sum_j l_j(theta) Z_j`
+    (Lagrange basis on the nodes {0, c_1..c_s}, the node 0 carrying the value 0), is
+    evaluated at the next step's nodes, `Z_next_i = u(t + (1 + c_i) h) - u(t + h)`.
+    (Hairer, Wanner, "Solving ODEs II", section IV.8, starting values.)
+    """
+    nodes = np.concatenate([[0.0], c])
+
+    def basis(j, theta):  # l_j for the node c_j (index j + 1 in `nodes`)
+        others = np.delete(nodes, j + 1)
+        return np.prod((theta - others) / (c[j] - others))
+
+    s = c.size
+    return np.array(
+        [[basis(j, 1 + c[i]) - basis(j, 1.0) for j in range(s)] for i in range(s)]
+    )
 
 
 class GaussLegendre(AbstractSymplectic):
@@ -200,8 +282,8 @@ class GaussLegendre(AbstractSymplectic):
 
     Symplectic for any Hamiltonian, separable or not, and symmetric (time-reversible).
     `stages=1` is the implicit midpoint rule. The stage equations are solved to
-    round-off by simplified Newton iterations (at most `max_newton` of them), and
-    differentiated implicitly.
+    round-off by simplified Newton iterations (at most `max_newton` of them), started
+    from the previous step's collocation polynomial, and differentiated implicitly.
 
     **Arguments:**
 
@@ -225,22 +307,37 @@ class GaussLegendre(AbstractSymplectic):
     def order(self) -> int:  # pyright: ignore[reportIncompatibleVariableOverride]
         return 2 * self.stages
 
-    def step(self, hamiltonian, t, z, h, args):
-        _, b, _ = _GAUSS_TABLEAUX[self.stages]
-        A, _, _ = _GAUSS_TABLEAUX[self.stages]
+    def init(self, hamiltonian, t, z, h, args):
+        # The first step starts from Z_i = c_i h f(z) (explicit Euler to each node).
+        _, _, c = _GAUSS_TABLEAUX[self.stages]
+        f0 = hamiltonian.vector_field(t, z, args)
+        return h * jnp.asarray(c)[:, None] * f0[None, :]
+
+    def step(self, hamiltonian, t, z, h, args, state, integrand=None):
+        A, b, c = _GAUSS_TABLEAUX[self.stages]
         ham_dynamic, ham_static = eqx.partition(hamiltonian, eqx.is_array)
         kw = dict(hamiltonian_static=ham_static, stages=self.stages)
         Z, ok = _implicit_root(
             (z, t, h, ham_dynamic, args),
+            state,
             residual=ft.partial(_gauss_residual, **kw),
-            guess=ft.partial(_gauss_guess, **kw),
             chord=ft.partial(_gauss_chord, **kw),
+            factorise=_gauss_lu,
+            linearise=ft.partial(_gauss_linearise, **kw),
             max_steps=self.max_newton,
         )
         # z_next = z + h sum_i b_i f(z + Z_i) = z + sum_i d_i Z_i with d = b^T A^{-1}
         # (exact at the stage solution; saves s evaluations of f per step).
         d = jnp.asarray(np.linalg.solve(A.T, b))
-        return z + d @ Z, ok
+        if integrand is None:
+            quad = jnp.zeros((), z.dtype)
+        else:
+            # Gauss quadrature on the stage values: exactly what the method computes
+            # for the augmented component c' = integrand(t, z) (order 2s).
+            values = jax.vmap(integrand)(t + jnp.asarray(c) * h, z + Z)
+            quad = h * jnp.asarray(b) @ values
+        next_guess = jnp.asarray(_lagrange_extrapolation(c)) @ Z
+        return z + d @ Z, ok, quad, next_guess
 
 
 def _euler_residual(Q1, params, *, hamiltonian_static):
@@ -254,19 +351,27 @@ def _euler_residual(Q1, params, *, hamiltonian_static):
     return Q1 - z[:half] - h * f[:half]
 
 
-def _euler_guess(params, *, hamiltonian_static):
-    z, t, h, ham_dynamic, args = params
-    ham = eqx.combine(ham_dynamic, hamiltonian_static)
-    half = z.size // 2
-    return z[:half] + h * ham.vector_field(t, z, args)[:half]
-
-
 def _euler_chord(params, *, hamiltonian_static):
+    # As for Gauss-Legendre: M = I - h J_QQ, first applied as its Neumann series.
     z, t, h, ham_dynamic, args = params
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     half = z.size // 2
-    J = jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)
-    return jnp.eye(half) - h * J[:half, :half], jnp.max(jnp.abs(z))
+    hJ = h * jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)[:half, :half]
+
+    def precondition(r):
+        first = hJ @ r
+        return r + first + hJ @ first
+
+    return precondition, hJ, jnp.max(jnp.abs(z))
+
+
+def _euler_lu(hJ):
+    lu = jsl.lu_factor(jnp.eye(hJ.shape[0]) - hJ)
+    return lambda r: jsl.lu_solve(lu, r)
+
+
+def _euler_linearise(Q1, params, *, hamiltonian_static):
+    return jax.jacfwd(_euler_residual)(Q1, params, hamiltonian_static=hamiltonian_static)
 
 
 class SymplecticEuler(AbstractSymplectic):
@@ -282,20 +387,25 @@ class SymplecticEuler(AbstractSymplectic):
     max_newton: int = eqx.field(static=True, default=50)
     order: ClassVar[int] = 1
 
-    def step(self, hamiltonian, t, z, h, args):
+    def step(self, hamiltonian, t, z, h, args, state, integrand=None):
         ham_dynamic, ham_static = eqx.partition(hamiltonian, eqx.is_array)
         kw = dict(hamiltonian_static=ham_static)
+        half = z.size // 2
+        guess = z[:half] + h * hamiltonian.vector_field(t, z, args)[:half]
         Q1, ok = _implicit_root(
             (z, t, h, ham_dynamic, args),
+            guess,
             residual=ft.partial(_euler_residual, **kw),
-            guess=ft.partial(_euler_guess, **kw),
             chord=ft.partial(_euler_chord, **kw),
+            factorise=_euler_lu,
+            linearise=ft.partial(_euler_linearise, **kw),
             max_steps=self.max_newton,
         )
-        half = z.size // 2
-        f = hamiltonian.vector_field(t, jnp.concatenate([Q1, z[half:]]), args)
-        return jnp.concatenate([Q1, z[half:] + h * f[half:]]), ok
-
+        mixed = jnp.concatenate([Q1, z[half:]])
+        f = hamiltonian.vector_field(t, mixed, args)
+        # The augmented component is treated like a momentum: explicit, at (Q1, P0).
+        quad = jnp.zeros((), z.dtype) if integrand is None else h * integrand(t, mixed)
+        return jnp.concatenate([Q1, z[half:] + h * f[half:]]), ok, quad, None
 
 class Adaptive(AbstractIntegrator):
     """Any diffrax solver with a PID step-size controller, through `tdstar.flow`.
@@ -367,16 +477,20 @@ def _traced_floats(tree):
     )
 
 
-def _fixed_interval(integrator, hamiltonian, z0, t0, t1, steps, args):
+def _fixed_interval(integrator, hamiltonian, z0, t0, t1, steps, args, integrand=None):
     h = (t1 - t0) / steps
 
     def body(carry, i):
-        z, ok = carry
-        z_next, step_ok = integrator.step(hamiltonian, t0 + i * h, z, h, args)
-        return (z_next, ok & step_ok), None
+        z, ok, quad, state = carry
+        z_next, step_ok, step_quad, state = integrator.step(
+            hamiltonian, t0 + i * h, z, h, args, state, integrand
+        )
+        return (z_next, ok & step_ok, quad + step_quad, state), None
 
-    (z1, ok), _ = jax.lax.scan(body, (z0, jnp.asarray(True)), jnp.arange(steps))
-    return z1, ok
+    state = integrator.init(hamiltonian, t0, z0, h, args)
+    init = (z0, jnp.asarray(True), jnp.zeros((), z0.dtype), state)
+    (z1, ok, quad, _), _ = jax.lax.scan(body, init, jnp.arange(steps))
+    return z1, ok, quad
 
 
 def _integrate_symplectic(integrator, hamiltonian, z0, t0, ts, steps, args):
@@ -385,7 +499,7 @@ def _integrate_symplectic(integrator, hamiltonian, z0, t0, ts, steps, args):
     def body(carry, interval):
         z, ok = carry
         a, b = interval
-        z_next, interval_ok = _fixed_interval(
+        z_next, interval_ok, _ = _fixed_interval(
             integrator, hamiltonian, z, a, b, steps, args
         )
         ok = ok & interval_ok
@@ -458,6 +572,56 @@ def _integrate_adaptive(integrator, hamiltonian, z0, t0, ts, steps, args):
         (result == RESULTS.successful) & ~finite, RESULTS.nonfinite_state, result
     )
     return zs, result, num_steps
+
+
+def flow_segment(integrator, hamiltonian, z0, t0, t1, steps, args, integrand=None):
+    """One interval `[t0, t1]`, for the shooting solver (no checks, no jit, no throw).
+
+    Returns `(z1, result, quadrature)`, with `quadrature` the integral of
+    `integrand(t, z)` along the step sequence at the method's own order (zero if
+    `integrand` is `None`).
+    """
+    if isinstance(integrator, AbstractSymplectic):
+        z1, ok, quad = _fixed_interval(
+            integrator, hamiltonian, z0, t0, t1, steps, args, integrand
+        )
+        result = RESULTS.where(ok, RESULTS.successful, RESULTS.stage_solve_failed)
+    else:
+        if integrand is None:
+            zs, result, _ = _diffrax_solve(
+                integrator, hamiltonian, z0, t0, t1[None], steps, args
+            )
+            z1, quad = zs[-1], jnp.zeros((), z0.dtype)
+        else:
+            # The cost rides along as one more component of the ODE, so it is
+            # integrated to the same tolerance as the trajectory.
+            augmented = _Augmented(hamiltonian, integrand)
+            zc0 = jnp.concatenate([z0, jnp.zeros((1,), z0.dtype)])
+            zs, result, _ = _diffrax_solve(
+                integrator, augmented, zc0, t0, t1[None], steps, args
+            )
+            z1, quad = zs[-1, :-1], zs[-1, -1]
+    finite = jnp.all(jnp.isfinite(z1)) & jnp.isfinite(quad)
+    result = RESULTS.where(
+        (result == RESULTS.successful) & ~finite, RESULTS.nonfinite_state, result
+    )
+    return z1, result, quad
+
+
+class _Augmented(eqx.Module):
+    """The vector field augmented by a quadrature component, for diffrax."""
+
+    hamiltonian: Hamiltonian
+    integrand: object
+
+    @property
+    def term(self):
+        def vf(t, zc, args):
+            z = zc[:-1]
+            zdot = self.hamiltonian.vector_field(t, z, args)
+            return jnp.concatenate([zdot, jnp.atleast_1d(self.integrand(t, z))])
+
+        return dfx.ODETerm(vf)
 
 
 @eqx.filter_jit
