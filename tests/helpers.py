@@ -29,3 +29,66 @@ def central_difference_gradient(fn, x: np.ndarray, step: float = 1e-5) -> np.nda
             -fn(x + 2 * e) + 8 * fn(x + e) - 8 * fn(x - e) + fn(x - 2 * e)
         ) / (12 * step)
     return grad
+
+
+# ---------------------------------------------------------------------------------
+# The obstacle problem for scipy.integrate.solve_bvp: an independent formulation.
+# Hamilton's equations written out by hand in numpy (end of section 4.6, with the
+# sign of pdot_x, pdot_y derived from the printed H; see test_hamiltonians.py), no
+# JAX, no autodiff.
+# ---------------------------------------------------------------------------------
+
+OBSTACLE_START = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+OBSTACLE_END = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
+
+
+def obstacle_rhs(m=1.0, J=1.0, b=0.1, kappa=0.25, xc=0.5, yc=0.5):
+    def rhs(t, z):
+        x, y, th, y1, y2, px, py, pth, p1, p2 = z
+        r2 = (x - xc) ** 2 + (y - yc) ** 2
+        c, s = np.cos(th), np.sin(th)
+        return np.vstack(
+            [
+                c * y2 / m,
+                s * y2 / m,
+                y1 / J,
+                J**2 * p1 / b**2,
+                m**2 * p2,
+                -kappa * (x - xc) / r2**2,
+                -kappa * (y - yc) / r2**2,
+                (px * s - py * c) * y2 / m,
+                -pth / J,
+                -(px * c + py * s) / m,
+            ]
+        )
+
+    return rhs
+
+
+def obstacle_running_cost(z, m=1.0, J=1.0, b=0.1, kappa=0.25, xc=0.5, yc=0.5):
+    """(u1^2 + u2^2)/2 + kappa/(2 r^2) with u1 = m p2, u2 = J p1 / b (section 3.2)."""
+    x, y, p1, p2 = z[0], z[1], z[8], z[9]
+    r2 = (x - xc) ** 2 + (y - yc) ** 2
+    return ((m * p2) ** 2 + (J * p1 / b) ** 2) / 2 + kappa / (2 * r2)
+
+
+def obstacle_scipy(kappa, guess_t, guess_z, tol=1e-9, max_nodes=100000, **params):
+    """Solve the obstacle BVP with scipy's collocation solver; returns (sol, cost).
+
+    The cost is integrated from scipy's own C1 cubic interpolant with adaptive
+    quadrature (tolerance well below `tol`).
+    """
+    import scipy.integrate
+
+    def bc(za, zb):
+        return np.concatenate([za[:5] - OBSTACLE_START, zb[:5] - OBSTACLE_END])
+
+    sol = scipy.integrate.solve_bvp(
+        obstacle_rhs(kappa=kappa, **params), bc, guess_t, guess_z, tol=tol,
+        max_nodes=max_nodes,
+    )
+    cost = scipy.integrate.quad(
+        lambda t: obstacle_running_cost(sol.sol(t), kappa=kappa, **params),
+        0.0, 1.0, epsabs=1e-13, epsrel=1e-13, limit=500, points=list(sol.x[1:-1])[:400],
+    )[0]
+    return sol, cost

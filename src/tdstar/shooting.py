@@ -568,12 +568,18 @@ def _guess_nodes(bvp: BVP, guess, ts, segments):
     if guess is None:
         return _default_guess(bvp, ts)
     if isinstance(guess, Solution):
-        same_grid = guess.zs.shape == (segments + 1, n2) and bool(
-            jnp.all(guess.ts == ts)
-        )
-        if same_grid:
-            return guess.zs
-        if guess.hamiltonian is not None and guess.integrator is not None:
+        evaluable = guess.hamiltonian is not None and guess.integrator is not None
+        if guess.zs.shape == (segments + 1, n2):
+            same = jnp.all(guess.ts == ts)
+            if not isinstance(same, jax.core.Tracer):
+                if bool(same):
+                    return guess.zs
+            elif evaluable:
+                # Inside a user's jit the grids cannot be compared in Python.
+                return jax.lax.cond(same, lambda: guess.zs, lambda: guess.states(ts))
+            else:
+                return guess.zs
+        if evaluable:
             return guess.states(ts)
         raise ValueError(
             f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments without a "
