@@ -86,8 +86,8 @@ def main(path=pathlib.Path(__file__).with_suffix(".png")):
     # costates) plain Newton overshoots into the stiff part of the flow.
     sol = tdstar.solve(bvp, args, segments=6, steps=10, max_steps=200,
                        root_finder=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
-    print(f"converged in {int(sol.iterations)} Levenberg-Marquardt iterations, residual "
-          f"{float(sol.residual):.1e}, cost {float(sol.cost):.6f}")
+    print(f"converged in {int(sol.iterations)} Levenberg-Marquardt iterations, "
+          f"residual {float(sol.residual):.1e}, cost {float(sol.cost):.6f}")
 
     ts = jnp.linspace(0.0, T, 301)
     q, y, pq, py = sol.evaluate(ts)

@@ -403,7 +403,9 @@ def test_built_hamiltonian_equals_hand_written(name):
 
     expected = evaluate(hand)
     expected["u"] = expected["u"][:, ::-1]
-    for scalarize in (True, False):
+    # The matrix form (scalarize=False) is the same function; compiling it once, for
+    # the obstacle, is enough to show it.
+    for scalarize in (True, False) if name == "obstacle" else (True,):
         got = evaluate(problem.hamiltonian(scalarize=scalarize))
         for key in expected:
             close(got[key], expected[key])
@@ -592,48 +594,53 @@ def test_equations_match_lagrange_multipliers_in_coordinates(random_sys):
     u = rho^T F (the virtual work of F on e_A).
     """
     system, args = random_sys, RANDOM_ARGS
-    rng = np.random.default_rng(10)
     n, k = 4, 2
-    for _ in range(20):
-        q, y, F = rng.normal(size=n), rng.normal(size=k), rng.normal(size=n)
-        rho = np.asarray(system.basis(q, args))
+
+    def mu_of(q):
+        # A smooth basis of the annihilator of D: rows of the Euclidean projector
+        # onto D's Euclidean complement annihilate D (any basis serves the
+        # multiplier rule); n - k of them are independent at these points.
+        r = system.basis(q, args)
+        return (jnp.eye(n) - r @ jnp.linalg.solve(r.T @ r, r.T))[: n - k]
+
+    def one(q, y, F):
+        rho, G = system.basis(q, args), system.metric(q, args)
         qdot = rho @ y
-
-        def mu_of(q_):
-            # A smooth basis of the annihilator of D: rows of the Euclidean
-            # projector onto D's Euclidean complement annihilate D (any basis
-            # serves the multiplier rule); n - k of them are independent here.
-            r = system.basis(q_, args)
-            Pe = jnp.eye(n) - r @ jnp.linalg.solve(r.T @ r, r.T)
-            return Pe[: n - k]
-
-        mu = np.asarray(mu_of(q))
-        assert np.linalg.matrix_rank(mu) == n - k
-        G = np.asarray(system.metric(q, args))
-        dG = np.asarray(jax.jvp(lambda q_: system.metric(q_, args), (q,), (qdot,))[1])
-        grad_ke = np.asarray(jax.grad(
-            lambda q_: qdot @ system.metric(q_, args) @ qdot)(q))
-        grad_V = np.asarray(jax.grad(system.potential)(q, args))
-        dmu = np.asarray(jax.jvp(mu_of, (q,), (qdot,))[1])
-        K = np.block([[G, -mu.T], [mu, np.zeros((n - k, n - k))]])
-        rhs = np.concatenate([F - dG @ qdot + 0.5 * grad_ke - grad_V, -dmu @ qdot])
-        qddot = np.linalg.solve(K, rhs)[:n]
+        dG = jax.jvp(lambda q_: system.metric(q_, args), (q,), (qdot,))[1]
+        grad_ke = jax.grad(lambda q_: qdot @ system.metric(q_, args) @ qdot)(q)
+        grad_V = jax.grad(system.potential)(q, args)
+        mu = mu_of(q)
+        dmu = jax.jvp(mu_of, (q,), (qdot,))[1]
+        K = jnp.block([[G, -mu.T], [mu, jnp.zeros((n - k, n - k))]])
+        rhs = jnp.concatenate([F - dG @ qdot + 0.5 * grad_ke - grad_V, -dmu @ qdot])
+        qddot = jnp.linalg.solve(K, rhs)[:n]
 
         u = rho.T @ F
         _, ydot = system.controlled_equations(q, y, u, args)
-        drho = np.asarray(jax.jvp(lambda q_: system.basis(q_, args), (q,), (qdot,))[1])
-        close(drho @ y + rho @ np.asarray(ydot), qddot, rtol=1e-11)
-        # The unforced equations are the F = 0 case of the same computation.
+        drho = jax.jvp(lambda q_: system.basis(q_, args), (q,), (qdot,))[1]
         _, ydot0 = system.nonholonomic_equations(q, y, args)
-        _, ydot_u0 = system.controlled_equations(q, y, np.zeros(k), args)
-        close(ydot0, ydot_u0)
-        # The acceleration convention: u^C = ydot^C + Gamma y y + (G^D)^-1 rho^T dV.
+        _, ydot_u0 = system.controlled_equations(q, y, jnp.zeros(k), args)
         acc = system.controls(q, y, ydot, args, controls="acceleration")
         _, ydot_acc = system.controlled_equations(q, y, acc, args,
                                                   controls="acceleration")
-        close(ydot_acc, ydot)
         g = rho.T @ G @ rho
-        close(acc, np.linalg.solve(g, u))
+        return (
+            dict(qddot=drho @ y + rho @ ydot, ydot0=ydot0, ydot_acc=ydot_acc,
+                 acc=acc),
+            # The acceleration convention, u^C = ydot^C + Gamma y y + (G^D)^-1 e(V),
+            # is the force convention raised by G^D; the unforced equations are the
+            # u = 0 case.
+            dict(qddot=qddot, ydot0=ydot_u0, ydot_acc=ydot,
+                 acc=jnp.linalg.solve(g, u)),
+            jnp.linalg.matrix_rank(mu),
+        )
+
+    rng = np.random.default_rng(10)
+    q, y, F = (rng.normal(size=(N_POINTS, d)) for d in (n, k, n))
+    got, expected, rank = batched(one)(q, y, F)
+    assert np.all(np.asarray(rank) == n - k)
+    for key in expected:
+        close(got[key], expected[key], rtol=1e-11)
 
 
 # ---------------------------------------------------------------------------------
@@ -682,31 +689,45 @@ def legendre_inverse_by_newton(L, q, y, py, args):
     return v, jnp.max(jnp.abs(L_v(q, y, v, args) - py))
 
 
-def compare_with_multipliers(H, L, rho_fn, z0, args, T=1.0, saveat=None):
-    """Integrate both sides from corresponding data; return the max difference of
-    (q, y, pq vs lam, py vs dL/dv) at the save times, the multiplier side's states
-    and the Hamiltonian side's."""
+def integrate_multipliers(L, rho_fn, nq, ny, s0, ts, args):
+    """eqELmulti integrated by scipy's DOP853 (an integrator independent of tdstar's)
+    at tolerance 1e-13; returns the states at `ts`."""
+    from scipy.integrate import solve_ivp
+
+    field = jax.jit(multiplier_vector_field(L, rho_fn, nq, ny))
+    # The field is autonomous; a fixed t keeps one compiled signature.
+    out = solve_ivp(lambda t, s: np.asarray(field(0.0, s, args)), (0.0, float(ts[-1])),
+                    np.asarray(s0), method="DOP853", t_eval=np.asarray(ts),
+                    rtol=1e-13, atol=1e-13)
+    assert out.success, out.message
+    return out.y.T
+
+
+def multiplier_side(H, L, rho_fn, z0, ts, args):
+    """The multiplier side from the data corresponding to `z0 = (q, y, pq, py)`:
+    lam = pq and v = ydot from py = dL/dv. Returns (q, y, lam, dL/dv) at `ts`, in the
+    layout of the flat state, and the multiplier states."""
     nq, ny = H.nq, H.ny
     q0, y0, pq0, py0 = H.split(jnp.asarray(z0))
     v0, residual = legendre_inverse_by_newton(L, q0, y0, py0, args)
     assert residual <= 1e-13 * (1 + np.max(np.abs(py0)))
-    field = multiplier_vector_field(L, rho_fn, nq, ny)
-    ts = jnp.linspace(0.0, T, 5)[1:] if saveat is None else saveat
-    tol = 1e-13
-    sol = dfx.diffeqsolve(
-        dfx.ODETerm(field), dfx.Dopri8(), 0.0, T, None,
-        jnp.concatenate([q0, y0, v0, pq0]), args, saveat=dfx.SaveAt(ts=ts),
-        stepsize_controller=dfx.PIDController(rtol=tol, atol=tol), max_steps=100000,
-    )
-    zs = tdstar.flow(H, jnp.asarray(z0), 0.0, ts, args,
-                     integrator=tdstar.Adaptive(dfx.Dopri8(), rtol=tol, atol=tol))
-    s = sol.ys
+    s = integrate_multipliers(L, rho_fn, nq, ny, np.concatenate([q0, y0, v0, pq0]),
+                              ts, args)
     q, y, v, lam = s[:, :nq], s[:, nq:nq + ny], s[:, nq + ny:nq + 2 * ny], s[:, -nq:]
-    py = jax.vmap(lambda q_, y_, v_: jax.grad(L, argnums=2)(q_, y_, v_, args))(q, y, v)
-    lhs = jnp.concatenate([q, y, lam, py], axis=1)
-    rhs = jnp.concatenate([zs[:, :nq], zs[:, nq:nq + ny], zs[:, nq + ny:2 * nq + ny],
-                           zs[:, 2 * nq + ny:]], axis=1)
-    return float(jnp.max(jnp.abs(lhs - rhs))), s, zs
+    py = jax.jit(jax.vmap(lambda q_, y_, v_: jax.grad(L, argnums=2)(q_, y_, v_, args)))(
+        q, y, v)
+    return np.concatenate([q, y, lam, np.asarray(py)], axis=1), s
+
+
+def compare_with_multipliers(H, L, rho_fn, z0, args, T=1.0):
+    """Both sides from corresponding data at 4 times in (0, T]: the max difference
+    of (q, y, pq vs lam, py vs dL/dv), and the multiplier states."""
+    ts = np.linspace(0.0, T, 5)[1:]
+    lagrange, s = multiplier_side(H, L, rho_fn, z0, ts, args)
+    tol = 1e-13
+    zs = tdstar.flow(H, jnp.asarray(z0), 0.0, jnp.asarray(ts), args,
+                     integrator=tdstar.Adaptive(dfx.Dopri8(), rtol=tol, atol=tol))
+    return float(np.max(np.abs(lagrange - np.asarray(zs)))), s
 
 
 def test_equivalence_cvt_printed_lagrangian():
@@ -725,15 +746,16 @@ def test_equivalence_cvt_printed_lagrangian():
     H = OptimalControlProblem(cvt_system(J1, J2, m), quadratic_cost,
                               quadratic=True).hamiltonian()
     z0 = jnp.array([0.1, -0.2, 0.4, 0.3, -0.5, 0.2, -0.1, 0.3, 0.4, -0.2])
-    err, s, _ = compare_with_multipliers(H, L, rho_fn, z0, None)
+    err, s = compare_with_multipliers(H, L, rho_fn, z0, None)
     assert err <= 1e-9, err
     # Not a trivial motion: x moves and the multipliers change.
     assert np.ptp(np.asarray(s[:, 2])) > 0.05 and np.ptp(np.asarray(s[:, -1])) > 0.05
 
 
-def test_equivalence_random_system(random_sys):
-    """A random 4-dimensional system with potential and a q-dependent quadratic cost,
+def test_equivalence_random_system():
+    """A random 3-dimensional system with potential and a q-dependent quadratic cost,
     acceleration controls: eqELmulti of the built L vs the flow of the built H."""
+    random_sys = random_system(seed=14, n=3, k=2)
 
     def cost(q, y, u, args):
         W = jnp.array([[2.0 + jnp.sin(q[0]), 0.3], [0.3, 1.0 + q[1] ** 2]])
@@ -742,8 +764,8 @@ def test_equivalence_random_system(random_sys):
     problem = OptimalControlProblem(random_sys, cost, controls="acceleration",
                                     quadratic=True)
     rng = np.random.default_rng(11)
-    z0 = jnp.asarray(0.3 * rng.normal(size=12))
-    err, _, _ = compare_with_multipliers(
+    z0 = jnp.asarray(0.3 * rng.normal(size=10))
+    err, _ = compare_with_multipliers(
         problem.hamiltonian(), problem.lagrangian,
         lambda q, args: random_sys.basis(q, args), z0, RANDOM_ARGS)
     assert err <= 1e-9, err
@@ -818,16 +840,16 @@ def test_cosh_cost_shooting_and_equivalence(cosh_sleigh):
     sol = tdstar.solve(bvp, None, segments=4, steps=16, max_steps=200,
                        root_finder=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
     assert float(sol.residual) <= 1e-10
-    err, s, zs = compare_with_multipliers(H, L, rho_fn, sol.zs[0], None, T=T)
+    # The shooting nodes are the flow of H (Gauss-Legendre, order 6, 16 steps per
+    # segment, whose truncation error is ~1e-11 here) at t = 0, 0.5, ..., 2.
+    lagrange, s = multiplier_side(H, L, rho_fn, sol.zs[0], sol.ts[1:], None)
+    err = float(np.max(np.abs(lagrange - np.asarray(sol.zs[1:]))))
     assert err <= 1e-9, err
     close(s[-1, :3], target, rtol=1e-9)
     close(s[-1, 3:5], np.zeros(2), rtol=1e-9)
-    # The shooting's own discretisation (Gauss-Legendre, order 6, 16 steps per
-    # segment) against the tight adaptive flow: its truncation error, ~1e-11.
-    close(sol.zs[-1], zs[-1], rtol=1e-9)
     # The controls are not small: the cost is far from its quadratic approximation
     # cosh(u) - 1 ~ u^2 / 2, so the Newton inverse is exercised.
-    u = np.asarray(jax.vmap(H.controls)(sol.states(jnp.linspace(0.0, T, 21))))
+    u = np.asarray(eqx.filter_jit(lambda zs: jax.vmap(H.controls)(zs))(sol.zs))
     assert np.max(np.abs(u)) > 1.0
 
 

@@ -168,8 +168,8 @@ def _concrete(name: str, x) -> np.ndarray:
         return np.asarray(x, dtype=float)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         raise ValueError(
-            f"`{name}` must be a concrete array to check it; this check inspects values "
-            "and cannot run under `jax.jit` or `jax.vmap`. Call it outside of "
+            f"`{name}` must be a concrete array to check it; this check inspects "
+            "values and cannot run under `jax.jit` or `jax.vmap`. Call it outside of "
             "transformations, at a sample point."
         ) from None
 
@@ -352,7 +352,7 @@ class NonholonomicSystem(eqx.Module):
         return _spd_solve(GD, lowered.reshape(k, k * k)).reshape(k, k, k)
 
     def nonholonomic_bracket(self, q, args: Args = None) -> Float[Array, "nq ny ny"]:
-        """The nonholonomic brackets `[[e_A, e_B]]^i = (P [e_A, e_B])^i`, `[i, A, B]`."""
+        """The nonholonomic brackets `[[e_A, e_B]]^i = (P [e_A, e_B])^i`, `[i,A,B]`."""
         q = self._q(q)
         return jnp.einsum(
             "ic,cab->iab", self.rho(q, args), self.structure_functions(q, args)
@@ -604,7 +604,8 @@ class _Elements:
         """Reassemble the elements into one array."""
         flat = list(self.el.flat)
         if all(_is_known(e) for e in flat):
-            return jnp.asarray(np.asarray(flat, dtype=self.dtype).reshape(self.el.shape))
+            values = np.asarray(flat, dtype=self.dtype).reshape(self.el.shape)
+            return jnp.asarray(values)
         flat = [_traced(e, self.dtype) for e in flat]
         if self.el.ndim == 0:
             return flat[0]
@@ -809,7 +810,11 @@ def _pad(eqn, x, value):
         before, after = list(x.shape), list(x.shape)
         before[axis], after[axis] = max(lo, 0), max(hi, 0)
         x = np.concatenate(
-            [np.full(before, value, dtype=object), x, np.full(after, value, dtype=object)],
+            [
+                np.full(before, value, dtype=object),
+                x,
+                np.full(after, value, dtype=object),
+            ],
             axis=axis,
         )
     return x
@@ -825,7 +830,8 @@ def _structural(fn):
 def _split(eqn, invals):
     (a,) = invals
     cuts = np.cumsum(eqn.params["sizes"])[:-1]
-    return [_Elements(p, a.dtype) for p in np.split(a.el, cuts, axis=eqn.params["axis"])]
+    parts = np.split(a.el, cuts, axis=eqn.params["axis"])
+    return [_Elements(p, a.dtype) for p in parts]
 
 
 def _iota(eqn, invals):
@@ -924,34 +930,90 @@ def _is_dynamic(x) -> bool:
     return eqx.is_array(x) or isinstance(x, float)
 
 
+def _live_count(jaxpr) -> int:
+    """The number of operations whose results are used (inner calls counted in)."""
+    live = {v for v in jaxpr.outvars if isinstance(v, jcore.Var)}
+    count = 0
+    for eqn in reversed(jaxpr.eqns):
+        if eqn.effects or any(v in live for v in eqn.outvars):
+            if eqn.primitive.name in _CALLS:
+                count += _live_count(_inner_jaxpr(eqn)[0])
+            else:
+                count += 1
+            live.update(v for v in eqn.invars if isinstance(v, jcore.Var))
+    return count
+
+
+def _aval_key(x):
+    aval = jax.typeof(x)
+    return aval.shape, aval.dtype, getattr(aval, "weak_type", False)
+
+
+# Traced programs by structure: a Hamiltonian is traced many times (its value, its
+# vector field, the vector field's Jacobian, inside each integrator), always with the
+# same structure, and writing a program out element by element costs Python time.
+_SCALARIZE_CACHE: dict = {}
+_SCALARIZE_CACHE_SIZE = 64
+
+
 def _scalarize(fn):
     """`fn` with its small arrays written out and its structural zeros folded.
 
     The same function (see the section comment above); its inputs may be any pytree,
-    of which the arrays and Python floats are traced and the rest is static.
+    of which the arrays and Python floats are traced and the rest is static. The
+    element-wise program is used only where it has fewer live operations than the
+    original (a dense metric in a generic frame has few zeros to fold, and writing
+    it out would only lengthen compilation); otherwise the original program is.
     """
 
     def scalarized(*args):
         dynamic, static = eqx.partition(args, _is_dynamic)
         leaves, treedef = jtu.tree_flatten(dynamic)
         leaves = [jnp.asarray(x) for x in leaves]
+        static_leaves, static_def = jtu.tree_flatten(static)
+        key = (fn, treedef, static_def, tuple(static_leaves),
+               tuple(_aval_key(x) for x in leaves))
+        try:
+            entry = _SCALARIZE_CACHE.get(key)
+        except TypeError:  # an unhashable static leaf: no caching
+            key, entry = None, None
+        if entry is None:
+            entry = _trace_scalarized(fn, static, treedef, leaves)
+            if key is not None:
+                if len(_SCALARIZE_CACHE) >= _SCALARIZE_CACHE_SIZE:
+                    _SCALARIZE_CACHE.pop(next(iter(_SCALARIZE_CACHE)))
+                _SCALARIZE_CACHE[key] = entry
+        program, out_tree = entry
+        return jtu.tree_unflatten(out_tree, jcore.jaxpr_as_fun(program)(*leaves))
 
-        def flat_fn(*xs):
-            return fn(*eqx.combine(jtu.tree_unflatten(treedef, xs), static))
+    return scalarized
 
-        closed, out_shape = jax.make_jaxpr(flat_fn, return_shape=True)(*leaves)
-        if _largest_array(closed.jaxpr) > _SCALARIZE_MAX_SIZE:
-            return fn(*args)
+
+def _trace_scalarized(fn, static, treedef, leaves):
+    def flat_fn(*xs):
+        out = fn(*eqx.combine(jtu.tree_unflatten(treedef, xs), static))
+        return jtu.tree_leaves(out)
+
+    closed, out_shape = jax.make_jaxpr(flat_fn, return_shape=True)(*leaves)
+    out_tree = jtu.tree_structure(
+        jax.eval_shape(lambda *xs: fn(*eqx.combine(jtu.tree_unflatten(treedef, xs),
+                                                   static)), *leaves)
+    )
+    if _largest_array(closed.jaxpr) > _SCALARIZE_MAX_SIZE:
+        return closed, out_tree
+
+    def emit(*xs):
         outs = _eval_elements(
             closed.jaxpr,
             [_constant(c) for c in closed.consts],
-            [_Elements.traced(x) for x in leaves],
+            [_Elements.traced(x) for x in xs],
         )
-        out_leaves, out_tree = jtu.tree_flatten(out_shape)
-        outs = [o.array().astype(s.dtype) for o, s in zip(outs, out_leaves)]
-        return jtu.tree_unflatten(out_tree, outs)
+        return [o.array().astype(s.dtype) for o, s in zip(outs, out_shape)]
 
-    return scalarized
+    scalar = jax.make_jaxpr(emit)(*leaves)
+    if _live_count(scalar.jaxpr) < _live_count(closed.jaxpr):
+        return scalar, out_tree
+    return closed, out_tree
 
 
 # ---------------------------------------------------------------------------------
@@ -1157,9 +1219,9 @@ class OptimalControlProblem(eqx.Module):
         self.system.check(q_np, args)
         q, y, ydot = jnp.asarray(q_np), jnp.asarray(y_np), jnp.asarray(ydot_np)
         where = f"at q = {_fmt(q_np)}, y = {_fmt(y_np)}, ydot = {_fmt(ydot_np)}"
-        hess_L = np.asarray(self.regularity_matrix(q, y, ydot, args))
-        u = self.system.controls(q, y, ydot, args, controls=self.controls)
-        hess_C = np.asarray(jax.hessian(self.C, argnums=2)(q, y, u, args))
+        hess_L, hess_C, hess_C0 = (
+            np.asarray(x) for x in _regularity_data(self, q, y, ydot, args)
+        )
         if not (np.all(np.isfinite(hess_L)) and np.all(np.isfinite(hess_C))):
             raise ValueError(
                 f"regularity check failed {where}: the Hessian of L in ydot is not "
@@ -1183,9 +1245,6 @@ class OptimalControlProblem(eqx.Module):
                     "Newton's method needs a strictly convex cost in u."
                 )
         else:
-            hess_C0 = np.asarray(
-                jax.hessian(self.C, argnums=2)(q, y, jnp.zeros_like(u), args)
-            )
             gap = np.max(np.abs(hess_C - hess_C0))
             if gap > 1e-10 * max(1.0, np.max(np.abs(hess_C0))):
                 raise ValueError(
@@ -1194,6 +1253,12 @@ class OptimalControlProblem(eqx.Module):
                     f"u = 0 by {gap:.3e}. Use `quadratic=False` (Newton's method)."
                 )
         return jnp.asarray(np.linalg.det(hess_L))
+
+    def _regularity_data(self, q, y, ydot, args):
+        u = self.system.controls(q, y, ydot, args, controls=self.controls)
+        hess_C = jax.hessian(self.C, argnums=2)
+        return (self.regularity_matrix(q, y, ydot, args), hess_C(q, y, u, args),
+                hess_C(q, y, jnp.zeros_like(u), args))
 
     # -- section 4: the inverse Legendre transform and the Hamiltonian --------------
 
@@ -1290,6 +1355,12 @@ class OptimalControlProblem(eqx.Module):
             ny=self.ny,
             controls_fn=_BuiltControls(self),
         )
+
+
+@eqx.filter_jit
+def _regularity_data(problem, q, y, ydot, args):
+    # One compiled evaluation of the Hessians that `check_regularity` inspects.
+    return problem._regularity_data(q, y, ydot, args)
 
 
 class _BuiltHamiltonian(eqx.Module):
