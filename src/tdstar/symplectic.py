@@ -64,6 +64,35 @@ _GAUSS_TABLEAUX: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {
 }
 
 
+
+
+def _gauss_tableau_from_nodes(stages: int):
+    """The Gauss-Legendre tableau for any number of stages, computed from its nodes.
+
+    c: the zeros of the shifted Legendre polynomial P_s(2 t - 1); b_j = int_0^1 l_j;
+    a_ij = int_0^{c_i} l_j, with l_j the Lagrange basis on the nodes (the collocation
+    conditions, Hairer, Lubich, Wanner, section II.1.3). Used for s > 3, and in the
+    tests to check the printed tableaux for s <= 3.
+    """
+    x, w = np.polynomial.legendre.leggauss(stages)
+    c, b = (x + 1) / 2, w / 2
+    A = np.zeros((stages, stages))
+    for j in range(stages):
+        others = np.delete(c, j)
+        basis = np.polynomial.Polynomial(
+            np.polynomial.polynomial.polyfromroots(others) if others.size else [1.0]
+        ) / np.prod(c[j] - others)
+        antiderivative = basis.integ()
+        A[:, j] = antiderivative(c) - antiderivative(0.0)
+    return A, b, c
+
+
+def _tableau(stages: int):
+    if stages not in _GAUSS_TABLEAUX:
+        _GAUSS_TABLEAUX[stages] = _gauss_tableau_from_nodes(stages)
+    return _GAUSS_TABLEAUX[stages]
+
+
 # ---------------------------------------------------------------------------------
 # Implicit equations: simplified Newton to round-off, differentiated implicitly.
 # ---------------------------------------------------------------------------------
@@ -204,7 +233,7 @@ def _gauss_residual(Z, params, *, hamiltonian_static, stages):
     # Stage-increment form (Hairer, Lubich, Wanner, section VIII.6.1):
     #   Z_i = h sum_j a_ij f(t + c_j h, z + Z_j),
     # better conditioned than the K form since Z = O(h).
-    A, _, c = _GAUSS_TABLEAUX[stages]
+    A, _, c = _tableau(stages)
     z, t, h, ham_dynamic, args = params
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     F = jax.vmap(lambda tc, Zi: ham.vector_field(tc, z + Zi, args))(
@@ -221,7 +250,7 @@ def _gauss_chord(params, *, hamiltonian_static, stages):
     # contracts the error by O(|K|^3), for four small matrix products); only if that
     # does not converge (|K| too large: few steps, or a stiff region) is M factorised
     # (`_gauss_lu`).
-    A, _, _ = _GAUSS_TABLEAUX[stages]
+    A, _, _ = _tableau(stages)
     z, t, h, ham_dynamic, args = params
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     J = jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)
@@ -244,7 +273,7 @@ def _gauss_lu(data):
 def _gauss_linearise(Z, params, *, hamiltonian_static, stages):
     # dF/dZ at the solution, T -> T - h A @ [J_j T_j]_j, from the s stage Jacobians
     # J_j = f'(z + Z_j) (s n Hessian-vector products, not s^2 n).
-    A, _, c = _GAUSS_TABLEAUX[stages]
+    A, _, c = _tableau(stages)
     z, t, h, ham_dynamic, args = params
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     Js = jax.vmap(jax.jacfwd(ham.vector_field, argnums=1), in_axes=(0, 0, None))(
@@ -298,9 +327,14 @@ class GaussLegendre(AbstractSymplectic):
     max_newton: int = eqx.field(static=True, default=50)
 
     def __check_init__(self):
-        if self.stages not in _GAUSS_TABLEAUX:
+        if (
+            isinstance(self.stages, bool)
+            or not isinstance(self.stages, (int, np.integer))
+            or not 1 <= self.stages <= 8
+        ):
             raise ValueError(
-                f"`stages` must be 1, 2 or 3 (orders 2, 4, 6); got {self.stages!r}."
+                "`stages` must be an int from 1 to 8 (order 2 stages); got "
+                f"{self.stages!r}."
             )
 
     @property
@@ -309,12 +343,12 @@ class GaussLegendre(AbstractSymplectic):
 
     def init(self, hamiltonian, t, z, h, args):
         # The first step starts from Z_i = c_i h f(z) (explicit Euler to each node).
-        _, _, c = _GAUSS_TABLEAUX[self.stages]
+        _, _, c = _tableau(self.stages)
         f0 = hamiltonian.vector_field(t, z, args)
         return h * jnp.asarray(c)[:, None] * f0[None, :]
 
     def step(self, hamiltonian, t, z, h, args, state, integrand=None):
-        A, b, c = _GAUSS_TABLEAUX[self.stages]
+        A, b, c = _tableau(self.stages)
         ham_dynamic, ham_static = eqx.partition(hamiltonian, eqx.is_array)
         kw = dict(hamiltonian_static=ham_static, stages=self.stages)
         Z, ok = _implicit_root(

@@ -1,0 +1,58 @@
+"""Shared benchmark helpers: timing medians after compilation, and BENCHMARKS.md
+sections that each benchmark script rewrites between its own markers."""
+
+import os
+import platform
+import statistics
+import subprocess
+import time
+
+import jax
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BENCHMARKS_MD = os.path.join(ROOT, "BENCHMARKS.md")
+
+
+def compile_and_median(fn, *args, repeats=20):
+    """`(first-call seconds, median seconds of `repeats` later calls)`.
+
+    The first call includes tracing and XLA compilation; the later ones are steady
+    state. Every call is synchronised with `jax.block_until_ready`.
+    """
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return first, statistics.median(times)
+
+
+def machine() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                             capture_output=True, text=True).stdout.strip()
+    except OSError:
+        rev = "?"
+    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"Python {platform.python_version()}, jax {jax.__version__}, commit {rev}")
+
+
+def write_section(name: str, text: str) -> None:
+    """Replace the section `name` of BENCHMARKS.md (appended if absent)."""
+    begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    block = f"{begin}\n{text.rstrip()}\n{end}\n"
+    if os.path.exists(BENCHMARKS_MD):
+        content = open(BENCHMARKS_MD).read()
+    else:
+        content = "# Benchmarks\n\nEach section is written by the script it names.\n\n"
+    if begin in content and end in content:
+        head, rest = content.split(begin, 1)
+        _, tail = rest.split(end, 1)
+        content = head + block + tail.lstrip("\n")
+    else:
+        content = content.rstrip() + "\n\n" + block
+    with open(BENCHMARKS_MD, "w") as f:
+        f.write(content)
