@@ -72,11 +72,12 @@ def obstacle_running_cost(z, m=1.0, J=1.0, b=0.1, kappa=0.25, xc=0.5, yc=0.5):
     return ((m * p2) ** 2 + (J * p1 / b) ** 2) / 2 + kappa / (2 * r2)
 
 
-def obstacle_scipy(kappa, guess_t, guess_z, tol=1e-9, max_nodes=100000, **params):
+def obstacle_scipy(kappa, guess_t, guess_z, tol=1e-9, max_nodes=100000,
+                   with_cost=True, **params):
     """Solve the obstacle BVP with scipy's collocation solver; returns (sol, cost).
 
     The cost is integrated from scipy's own C1 cubic interpolant with adaptive
-    quadrature (tolerance well below `tol`).
+    quadrature (tolerance well below `tol`); `None` if `with_cost=False`.
     """
     import scipy.integrate
 
@@ -87,6 +88,8 @@ def obstacle_scipy(kappa, guess_t, guess_z, tol=1e-9, max_nodes=100000, **params
         obstacle_rhs(kappa=kappa, **params), bc, guess_t, guess_z, tol=tol,
         max_nodes=max_nodes,
     )
+    if not with_cost:
+        return sol, None
     cost = scipy.integrate.quad(
         lambda t: obstacle_running_cost(sol.sol(t), kappa=kappa, **params),
         0.0, 1.0, epsabs=1e-13, epsrel=1e-13, limit=500, points=list(sol.x[1:-1])[:400],

@@ -1,0 +1,113 @@
+"""`tdstar.solve` on the paper's obstacle problem (kappa = 0.25) against scipy.
+
+In one run, after compilation: the median time of a cold solve (from the documented
+generic guess: the path bent below/right of the obstacle with consistent velocities
+and zero costates, `lower_right_path` in examples/chaplygin_obstacle.py, Dogleg), of a
+warm solve (from the kappa = 0.24 solution, Newton), and of
+`scipy.integrate.solve_bvp(tol=1e-8)` from the same guess on 41 nodes; each checked
+to reach a cost within 1e-8 (relative) of a tight reference (tdstar on 8 x 32 GL3
+steps, which agrees with scipy at tol 1e-10). Compile times separately. Writes its
+section of BENCHMARKS.md.
+
+Run: `python benchmarks/bench_obstacle.py`.
+"""
+
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import tdstar
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(HERE, "..", "examples"))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+from _common import machine, write_section  # noqa: E402
+from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
+from helpers import obstacle_scipy  # noqa: E402
+
+DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
+
+
+def timed(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        jax.block_until_ready(out.cost if hasattr(out, "cost") else out)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), out
+
+
+def main():
+    bvp = obstacle_problem()
+    kappa = {"kappa": 0.25}
+    reference = tdstar.solve(bvp, kappa, guess=lower_right_path, steps=32,
+                             root_finder=DOGLEG)
+    ref_cost = float(reference.cost)
+
+    cold = lambda: tdstar.solve(bvp, kappa, guess=lower_right_path,  # noqa: E731
+                                root_finder=DOGLEG)
+    start = time.perf_counter()
+    jax.block_until_ready(cold().cost)
+    compile_cold = time.perf_counter() - start
+    t_cold, sol_cold = timed(cold, 10)
+
+    previous = tdstar.solve(bvp, {"kappa": 0.24}, guess=sol_cold)
+    warm = lambda: tdstar.solve(bvp, kappa, guess=previous)  # noqa: E731
+    start = time.perf_counter()
+    jax.block_until_ready(warm().cost)
+    compile_warm = time.perf_counter() - start  # Newton: another compiled solve
+    t_warm, sol_warm = timed(warm, 20)
+
+    t = np.linspace(0.0, 1.0, 41)
+    q, y = jax.vmap(lower_right_path)(jnp.asarray(t))
+    z = np.concatenate([np.asarray(q), np.asarray(y), np.zeros((41, 5))], axis=1).T
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        ref_sol, scipy_cost = obstacle_scipy(0.25, t, z, tol=1e-8, with_cost=False)
+        times.append(time.perf_counter() - start)
+    t_scipy = statistics.median(times)
+    _, scipy_cost = obstacle_scipy(0.25, t, z, tol=1e-8)
+
+    rel = lambda c: abs(c - ref_cost) / ref_cost  # noqa: E731
+    rows = [
+        ("tdstar cold (Dogleg, 8 x 8 GL3 steps)", t_cold, int(sol_cold.iterations),
+         rel(float(sol_cold.cost)), compile_cold),
+        ("tdstar warm from kappa = 0.24 (Newton)", t_warm, int(sol_warm.iterations),
+         rel(float(sol_warm.cost)), compile_warm),
+        (f"scipy solve_bvp(tol=1e-8), {ref_sol.x.size} final nodes", t_scipy,
+         int(ref_sol.niter), rel(scipy_cost), float("nan")),
+    ]
+    lines = [
+        "## The obstacle problem, kappa = 0.25 (`benchmarks/bench_obstacle.py`)",
+        "",
+        f"Machine: {machine()}. Command: `python benchmarks/bench_obstacle.py`.",
+        "",
+        f"Reference cost {ref_cost:.12f} (tdstar, 8 x 32 GL3 steps). Medians: tdstar cold "
+        "of 10 runs, warm of 20, scipy of 3 (its time excludes the cost quadrature).",
+        "",
+        "| solver | median time | iterations | cost rel. error | compile |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, t_, it, err, comp in rows:
+        comp_s = "-" if np.isnan(comp) else f"{comp:.1f} s"
+        lines.append(f"| {name} | {1e3 * t_:.1f} ms | {it} | {err:.1e} | {comp_s} |")
+    lines += [
+        "",
+        f"Cold speed-up over scipy: {t_scipy / t_cold:.0f}x (goal: at least 50x). Warm "
+        f"solve: {1e3 * t_warm:.1f} ms (goal: under 2 ms). Compile: {compile_cold:.1f} s "
+        f"cold (Dogleg), {compile_warm:.1f} s warm (Newton) (goal: under 5 s).",
+    ]
+    write_section("bench_obstacle", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
