@@ -632,7 +632,7 @@ def _fold_sub(a, b):
     if _zero(b):
         return a
     if _zero(a) and not _is_known(b):
-        return lax.neg(b)
+        return _bind(lax.neg_p, {}, [b], [b.dtype])
     return None
 
 
@@ -686,8 +686,36 @@ _ELEMENTWISE = frozenset(
 )
 
 
+# Common subexpressions, while one program is written out: the matrix form computes
+# the same scalar many times (cos(theta) in every entry of the frame and of its
+# derivatives), and JAX would differentiate every copy. Keys are the operation and
+# its operands' identities; the operands are kept alive in the value so that their
+# ids cannot be reused.
+_MEMO: dict | None = None
+_COMMUTATIVE = frozenset({"add", "add_any", "mul", "max", "min"})
+
+
+def _operand_key(e):
+    return ("known", type(e), e) if _is_known(e) else ("traced", id(e))
+
+
 def _bind(prim, params, ins, dtypes):
-    return prim.bind(*[_traced(e, d) for e, d in zip(ins, dtypes)], **params)
+    def emit():
+        return prim.bind(*[_traced(e, d) for e, d in zip(ins, dtypes)], **params)
+
+    if _MEMO is None:
+        return emit()
+    operands = tuple(_operand_key(e) for e in ins)
+    if prim.name in _COMMUTATIVE:
+        operands = tuple(sorted(operands, key=repr))
+    try:
+        key = (prim, tuple(sorted(params.items())), operands, tuple(dtypes))
+        hit = _MEMO.get(key)
+    except TypeError:  # unhashable parameters
+        return emit()
+    if hit is None:
+        hit = _MEMO[key] = (emit(), ins)
+    return hit[0]
 
 
 def _elementwise(eqn, invals):
@@ -725,7 +753,7 @@ def _sum(terms, dtype):
             if _is_known(total) and _is_known(t):
                 r = total + t
             else:
-                r = lax.add(_traced(total, dtype), _traced(t, dtype))
+                r = _bind(lax.add_p, {}, [total, t], [dtype, dtype])
         total = r
     return total
 
@@ -733,8 +761,8 @@ def _sum(terms, dtype):
 def _product(a, b, dtype):
     r = _fold_mul(a, b)
     if r is None:
-        r = a * b if _is_known(a) and _is_known(b) else lax.mul(
-            _traced(a, dtype), _traced(b, dtype)
+        r = a * b if _is_known(a) and _is_known(b) else _bind(
+            lax.mul_p, {}, [a, b], [dtype, dtype]
         )
     return r
 
@@ -1003,12 +1031,17 @@ def _trace_scalarized(fn, static, treedef, leaves):
         return closed, out_tree
 
     def emit(*xs):
-        outs = _eval_elements(
-            closed.jaxpr,
-            [_constant(c) for c in closed.consts],
-            [_Elements.traced(x) for x in xs],
-        )
-        return [o.array().astype(s.dtype) for o, s in zip(outs, out_shape)]
+        global _MEMO
+        _MEMO = {}
+        try:
+            outs = _eval_elements(
+                closed.jaxpr,
+                [_constant(c) for c in closed.consts],
+                [_Elements.traced(x) for x in xs],
+            )
+            return [o.array().astype(s.dtype) for o, s in zip(outs, out_shape)]
+        finally:
+            _MEMO = None
 
     scalar = jax.make_jaxpr(emit)(*leaves)
     if _live_count(scalar.jaxpr) < _live_count(closed.jaxpr):
@@ -1050,17 +1083,6 @@ def _legendre_newton(params, *, cost_static, max_steps):
     phi = lambda u: cost(q, y, u, args) - _vdot(w, u)  # noqa: E731
     eps = jnp.finfo(w.dtype).eps
 
-    def line_search(u, d, phi0, slope):
-        # Halve until the Armijo condition holds (NaN/inf trials fail it).
-        def cond(c):
-            t, it = c
-            return (it < 60) & ~(phi(u + t * d) <= phi0 + 1e-4 * t * slope)
-
-        t, _ = jax.lax.while_loop(
-            cond, lambda c: (0.5 * c[0], c[1] + 1), (jnp.ones((), w.dtype), 0)
-        )
-        return t
-
     def body(carry):
         u, k, _, _ = carry
         g = _legendre_residual(u, params, cost_static=cost_static)
@@ -1070,14 +1092,15 @@ def _legendre_newton(params, *, cost_static, max_steps):
         # Close to the solution the decrease in phi is below round-off of phi, and
         # the Armijo test would reject good steps: take full steps there.
         resolvable = -slope > 1e3 * eps * (1 + jnp.abs(phi0))
-        t = jax.lax.cond(
-            resolvable,
-            line_search,
-            lambda *_: jnp.ones((), w.dtype),
-            u,
-            d,
-            phi0,
-            slope,
+
+        def halve(c):
+            # Backtrack until the Armijo condition holds (NaN/inf trials fail it).
+            t, it = c
+            armijo = phi(u + t * d) <= phi0 + 1e-4 * t * slope
+            return resolvable & (it < 60) & ~armijo
+
+        t, _ = jax.lax.while_loop(
+            halve, lambda c: (0.5 * c[0], c[1] + 1), (jnp.ones((), w.dtype), 0)
         )
         u_new = u + t * d
         norm = jnp.max(jnp.abs(t * d))
