@@ -361,6 +361,41 @@ def test_sleigh_metric_readings():
     assert np.max(np.abs(P_text[:, 2, :2])) > 0.1
 
 
+def test_sleigh_lagrangian_submanifold(sleigh_problem):
+    """Equations (eqlagsub) of section 4.2 for the sleigh, against Remark 4.2's print.
+
+    From the definitions, with L = b^2 ydot1^2 / (2 J^2) + ydot2^2 / (2 m^2) (no q, y
+    dependence) and rho as printed:
+        mu_i = dL/dq^i - gamma_j d_i rho^j_A y^A:  mu_x = mu_y = 0,
+            mu_theta = (y2 / m)(gamma_x sin - gamma_y cos);
+        mu_A = dL/dy^A - gamma_j rho^j_A:  mu_1 = -gamma_theta / J,
+            mu_2 = -(gamma_x cos + gamma_y sin) / m;
+        gamma_1 = b^2 ydot1 / J^2, gamma_2 = ydot2 / m^2.
+    The remark prints mu_1 = -b^2 gamma_theta / J and
+    mu_2 = -m (gamma_x cos + gamma_y cos): a spurious b^2, m for 1/m, and cos for
+    sin. The rest of the print agrees.
+    """
+    m, J, b = SLEIGH_P["m"], SLEIGH_P["J"], SLEIGH_P["b"]
+    system = sleigh_problem.system
+    q, y, ydot, gq, _ = random_points(15)
+
+    def eqlagsub(q, y, ydot, gq):
+        L = sleigh_problem.lagrangian
+        mu_q = jax.grad(L, argnums=0)(q, y, ydot) - jax.grad(
+            lambda q_: gq @ system.rho(q_) @ y)(q)
+        mu_y = jax.grad(L, argnums=1)(q, y, ydot) - system.rho(q).T @ gq
+        return mu_q, mu_y, jax.grad(L, argnums=2)(q, y, ydot)
+
+    mu_q, mu_y, gamma = batched(eqlagsub)(q, y, ydot, gq)
+    c, s_ = np.cos(q[:, 2]), np.sin(q[:, 2])
+    gx, gy, gth = gq.T
+    close(mu_q, np.stack([0 * c, 0 * c, y[:, 1] / m * (gx * s_ - gy * c)], axis=1))
+    close(mu_y, np.stack([-gth / J, -(gx * c + gy * s_) / m], axis=1))
+    close(gamma, np.stack([b**2 * ydot[:, 0] / J**2, ydot[:, 1] / m**2], axis=1))
+    printed_mu = np.stack([-(b**2) * gth / J, -m * (gx * c + gy * c)], axis=1)
+    assert np.min(np.max(np.abs(mu_y - printed_mu), axis=0)) > 0.1
+
+
 # ---------------------------------------------------------------------------------
 # The built Hamiltonians against the hand-written ones (tdstar.hamiltonians).
 # ---------------------------------------------------------------------------------
@@ -894,6 +929,52 @@ def test_rolling_disk_hand_derived():
     got = eqx.filter_jit(jax.vmap(lambda z_: (H(z_, args), jax.grad(H)(z_, args))))(z)
     expected = jax.jit(jax.vmap(lambda z_: (hand(z_), jax.grad(hand)(z_))))(z)
     close(got, expected)
+
+
+# ---------------------------------------------------------------------------------
+# Writing programs out element by element (what makes the construction compile away).
+# ---------------------------------------------------------------------------------
+
+
+def test_elementwise_program_is_the_same_function():
+    """The element-wise, folded program of a function that uses most primitive kinds
+    (batched dot_general, reductions, pads, reversals, splits, iota, select, and a
+    cumulative sum and a max kept whole) has the same value, gradient and
+    Hessian."""
+    from jax.extend import core as jcore
+
+    from tdstar.nonholonomic import _elementwise_program, _live_count, _scalarize
+
+    def f(x, A):
+        z = jnp.zeros(3)
+        M = jnp.stack([jnp.concatenate([x[:2], z[:1]]), z, jnp.array([0.0, 1.0, x[2]])])
+        B = M @ A + jnp.eye(3)
+        C = jnp.einsum("bij,bjk->bik", jnp.stack([B, B.T]), jnp.stack([A, M]))
+        v = jnp.pad(x, (1, 2))[::-1]
+        w = jnp.where(x > 0, x**3, -x) + jnp.sum(C, axis=(0, 2))
+        a, b, c = jnp.split(jnp.concatenate([w, v]), [2, 5])
+        return (jnp.tanh(a).sum() + jnp.sin(b).prod() + jnp.linalg.norm(c)
+                + jnp.max(x) + jnp.cumsum(x)[-1])
+
+    x = jnp.array([0.3, -0.7, 1.1])
+    A = jnp.asarray(np.random.default_rng(16).normal(size=(3, 3)))
+    closed = jax.make_jaxpr(f)(x, A)
+    program = _elementwise_program(closed, [x, A])
+    g = lambda x, A: jcore.jaxpr_as_fun(program)(x, A)[0]  # noqa: E731
+    def derivatives(h):
+        return jax.jit(lambda x, A: (h(x, A), jax.grad(h)(x, A),
+                                     jax.hessian(h)(x, A)))(x, A)
+
+    expected = derivatives(f)
+    close(derivatives(g), expected)
+    # The public wrapper keeps the shorter of the two programs; same function.
+    close(_scalarize(f)(x, A), expected[0])
+    # Structural zeros fold away: the frame of the sleigh, written out.
+    sleigh = SleighBasis(jnp.asarray(1.5), jnp.asarray(0.8))
+    q = jnp.array([0.1, 0.2, 0.3])
+    frame = jax.make_jaxpr(lambda q: sleigh(q, None))(q)
+    assert _live_count(_elementwise_program(frame, [q]).jaxpr) < _live_count(
+        frame.jaxpr)
 
 
 # ---------------------------------------------------------------------------------

@@ -91,6 +91,23 @@ def test_sleigh_closed_form_section_3_2():
             assert abs(u[1] - u2_printed) > 0.1 * abs(u2_printed)
 
 
+def test_tableaux_from_nodes_match_the_printed_ones():
+    # The printed tableaux (Hairer, Lubich, Wanner, Table II.1.1) for s <= 3 against the
+    # collocation construction used for s > 3; and the order conditions B(2s), C(s)
+    # (sum_j a_ij c_j^(k-1) = c_i^k / k) that make it Gauss collocation.
+    from tdstar.symplectic import _GAUSS_TABLEAUX, _gauss_tableau_from_nodes
+
+    for s in (1, 2, 3):
+        for printed, computed in zip(_GAUSS_TABLEAUX[s], _gauss_tableau_from_nodes(s)):
+            np.testing.assert_allclose(computed, printed, rtol=0, atol=1e-15)
+    for s in range(1, 9):
+        A, b, c = _gauss_tableau_from_nodes(s)
+        for k in range(1, 2 * s + 1):
+            np.testing.assert_allclose(b @ c ** (k - 1), 1 / k, rtol=0, atol=1e-13)
+        for k in range(1, s + 1):
+            np.testing.assert_allclose(A @ c ** (k - 1), c**k / k, rtol=0, atol=1e-13)
+
+
 # ---------------------------------------------------------------------------------
 # Orders.
 # ---------------------------------------------------------------------------------
@@ -311,8 +328,8 @@ def test_bad_flow_input():
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA)
     with pytest.raises(ValueError, match="`steps` must be a positive int"):
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, steps=0)
-    with pytest.raises(ValueError, match="`stages` must be 1, 2 or 3"):
-        tdstar.GaussLegendre(4)
+    with pytest.raises(ValueError, match="`stages` must be an int from 1 to 8"):
+        tdstar.GaussLegendre(9)
     with pytest.raises(ValueError, match="`integrator` must be a tdstar integrator"):
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, integrator="rk4")
     with pytest.raises(ValueError, match="`hamiltonian` must be a `tdstar.Hamiltonian`"):

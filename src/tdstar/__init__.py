@@ -28,6 +28,12 @@ from .shooting import (  # noqa: E402
     solve as solve,
     Solution as Solution,
 )
+from .sweeps import (  # noqa: E402
+    ContinuationNewton as ContinuationNewton,
+    sensitivity as sensitivity,
+    Sensitivity as Sensitivity,
+    sweep as sweep,
+)
 from .symplectic import (  # noqa: E402
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,

@@ -632,7 +632,7 @@ def _fold_sub(a, b):
     if _zero(b):
         return a
     if _zero(a) and not _is_known(b):
-        return _bind(lax.neg_p, {}, [b], [b.dtype])
+        return _arith(lax.neg, False, b, dtype=b.dtype)
     return None
 
 
@@ -700,21 +700,38 @@ def _operand_key(e):
 
 
 def _bind(prim, params, ins, dtypes):
-    def emit():
-        return prim.bind(*[_traced(e, d) for e, d in zip(ins, dtypes)], **params)
+    """Emit `prim` on traced scalars, reusing an identical operation already emitted."""
+    return _memoised(
+        (prim, tuple(sorted(params.items()))),
+        prim.name in _COMMUTATIVE,
+        lambda *xs: prim.bind(*xs, **params),
+        ins,
+        dtypes,
+    )
+
+
+def _arith(fn, commutative, *ins, dtype):
+    """Emit the folded arithmetic of sums and products with `lax` (not a bare
+    primitive, whose parameters vary between JAX versions)."""
+    return _memoised((fn,), commutative, fn, ins, [dtype] * len(ins))
+
+
+def _memoised(op_key, commutative, emit, ins, dtypes):
+    def run():
+        return emit(*[_traced(e, d) for e, d in zip(ins, dtypes)])
 
     if _MEMO is None:
-        return emit()
+        return run()
     operands = tuple(_operand_key(e) for e in ins)
-    if prim.name in _COMMUTATIVE:
+    if commutative:
         operands = tuple(sorted(operands, key=repr))
     try:
-        key = (prim, tuple(sorted(params.items())), operands, tuple(dtypes))
+        key = (op_key, operands, tuple(dtypes))
         hit = _MEMO.get(key)
     except TypeError:  # unhashable parameters
-        return emit()
+        return run()
     if hit is None:
-        hit = _MEMO[key] = (emit(), ins)
+        hit = _MEMO[key] = (run(), ins)
     return hit[0]
 
 
@@ -753,7 +770,7 @@ def _sum(terms, dtype):
             if _is_known(total) and _is_known(t):
                 r = total + t
             else:
-                r = _bind(lax.add_p, {}, [total, t], [dtype, dtype])
+                r = _arith(lax.add, True, total, t, dtype=dtype)
         total = r
     return total
 
@@ -761,8 +778,8 @@ def _sum(terms, dtype):
 def _product(a, b, dtype):
     r = _fold_mul(a, b)
     if r is None:
-        r = a * b if _is_known(a) and _is_known(b) else _bind(
-            lax.mul_p, {}, [a, b], [dtype, dtype]
+        r = a * b if _is_known(a) and _is_known(b) else _arith(
+            lax.mul, True, a, b, dtype=dtype
         )
     return r
 
@@ -1022,13 +1039,21 @@ def _trace_scalarized(fn, static, treedef, leaves):
         out = fn(*eqx.combine(jtu.tree_unflatten(treedef, xs), static))
         return jtu.tree_leaves(out)
 
-    closed, out_shape = jax.make_jaxpr(flat_fn, return_shape=True)(*leaves)
+    closed = jax.make_jaxpr(flat_fn)(*leaves)
     out_tree = jtu.tree_structure(
         jax.eval_shape(lambda *xs: fn(*eqx.combine(jtu.tree_unflatten(treedef, xs),
                                                    static)), *leaves)
     )
     if _largest_array(closed.jaxpr) > _SCALARIZE_MAX_SIZE:
         return closed, out_tree
+    scalar = _elementwise_program(closed, leaves)
+    if _live_count(scalar.jaxpr) < _live_count(closed.jaxpr):
+        return scalar, out_tree
+    return closed, out_tree
+
+
+def _elementwise_program(closed, leaves):
+    """The program `closed` written out element by element, folded, as a jaxpr."""
 
     def emit(*xs):
         global _MEMO
@@ -1039,14 +1064,14 @@ def _trace_scalarized(fn, static, treedef, leaves):
                 [_constant(c) for c in closed.consts],
                 [_Elements.traced(x) for x in xs],
             )
-            return [o.array().astype(s.dtype) for o, s in zip(outs, out_shape)]
+            return [
+                o.array().astype(v.aval.dtype)
+                for o, v in zip(outs, closed.jaxpr.outvars)
+            ]
         finally:
             _MEMO = None
 
-    scalar = jax.make_jaxpr(emit)(*leaves)
-    if _live_count(scalar.jaxpr) < _live_count(closed.jaxpr):
-        return scalar, out_tree
-    return closed, out_tree
+    return jax.make_jaxpr(emit)(*leaves)
 
 
 # ---------------------------------------------------------------------------------

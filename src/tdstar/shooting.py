@@ -30,7 +30,7 @@ from .symplectic import (
     AbstractSymplectic,
     Adaptive,
     GaussLegendre,
-    _check_flow_inputs,
+    _check_integrator,
     _traced_floats,
     flow_segment,
 )
@@ -562,30 +562,48 @@ def _default_guess(bvp: BVP, ts):
     return jnp.concatenate([states, jnp.zeros_like(states)], axis=1)
 
 
-def _guess_nodes(bvp: BVP, guess, ts, segments):
-    ham = bvp.hamiltonian
+def _prepare_guess(bvp: BVP, guess, segments):
+    """Check the guess in Python (no JAX dispatch) and reduce it to what `_solve` needs.
+
+    Returns `None`, a callable, an array of node states, or a Solution to evaluate.
+    """
     n2 = 2 * bvp.n
-    if guess is None:
-        return _default_guess(bvp, ts)
+    if guess is None or (callable(guess) and not isinstance(guess, Solution)):
+        return guess
     if isinstance(guess, Solution):
         evaluable = guess.hamiltonian is not None and guess.integrator is not None
         if guess.zs.shape == (segments + 1, n2):
-            same = jnp.all(guess.ts == ts)
-            if not isinstance(same, jax.core.Tracer):
-                if bool(same):
-                    return guess.zs
-            elif evaluable:
-                # Inside a user's jit the grids cannot be compared in Python.
-                return jax.lax.cond(same, lambda: guess.zs, lambda: guess.states(ts))
-            else:
+            try:
+                t0, t1 = float(bvp.t0), float(bvp.t1)
+                ts = t0 + (t1 - t0) * np.arange(segments + 1) / segments
+                same = np.array_equal(np.asarray(guess.ts), ts)
+            except (TypeError, jax.errors.ConcretizationTypeError):
+                same = True  # traced times (inside a user's jit): same segment count
+            if same or not evaluable:
                 return guess.zs
         if evaluable:
-            return guess.states(ts)
+            return guess
         raise ValueError(
             f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments without a "
             f"Hamiltonian, so it cannot be evaluated on {segments} segments: load it "
             "with `tdstar.load(path, hamiltonian)`, or solve with the same `segments`."
         )
+    shape = np.shape(guess)
+    if shape != (segments + 1, n2):
+        raise ValueError(
+            f"An array `guess` must hold the node states, shape (segments + 1, "
+            f"2 (nq + ny)) = ({segments + 1}, {n2}); got shape {shape}."
+        )
+    return _check_float("guess", guess)
+
+
+def _guess_nodes(bvp: BVP, guess, ts):
+    """The node states from a prepared guess (inside the jitted solve)."""
+    ham = bvp.hamiltonian
+    if guess is None:
+        return _default_guess(bvp, ts)
+    if isinstance(guess, Solution):
+        return guess.states(ts)
     if callable(guess):
         parts = jax.vmap(guess)(ts)
         if not isinstance(parts, tuple) or len(parts) not in (2, 4):
@@ -606,13 +624,7 @@ def _guess_nodes(bvp: BVP, guess, ts, segments):
         if len(parts) == 2:
             parts = parts + [jnp.zeros_like(parts[0]), jnp.zeros_like(parts[1])]
         return jnp.concatenate(parts, axis=1)
-    guess = _check_float("guess", jnp.asarray(guess))
-    if guess.shape != (segments + 1, n2):
-        raise ValueError(
-            f"An array `guess` must hold the node states, shape (segments + 1, "
-            f"2 (nq + ny)) = ({segments + 1}, {n2}); got shape {guess.shape}."
-        )
-    return guess
+    return jnp.asarray(guess)
 
 
 def _cost_integrand(hamiltonian, args):
@@ -620,7 +632,9 @@ def _cost_integrand(hamiltonian, args):
 
 
 @eqx.filter_jit
-def _solve(shooting: _Shooting, u0, args, root_finder, max_steps):
+def _solve(shooting: _Shooting, guess, args, root_finder, max_steps):
+    nodes = _guess_nodes(shooting.bvp, guess, shooting.node_times())
+    u0 = shooting.unknowns(nodes[:-1])
     fn = lambda u, args: _residual(u, args, shooting)  # noqa: E731
     root = optx.root_find(
         fn, root_finder, u0, args, max_steps=max_steps, throw=False
@@ -671,6 +685,11 @@ def _solve(shooting: _Shooting, u0, args, root_finder, max_steps):
 
 DEFAULT_SEGMENTS = 8
 DEFAULT_STEPS = 8
+# Newton's cauchy termination stops once a step is below atol + rtol |u| with the
+# residual below atol: by quadratic convergence the iterate after a step of 1e-8 is
+# accurate to ~1e-16, so 1e-8 saves an iteration without costing accuracy (the final
+# residual is reported, measured ~1e-14 on the obstacle problem).
+DEFAULT_ROOT_FINDER = optx.Newton(rtol=1e-8, atol=1e-8)
 
 
 def solve(
@@ -705,7 +724,8 @@ def solve(
     - `steps`: for fixed-step integrators, the steps per segment (default 8); for an
         adaptive integrator, `None`.
     - `root_finder`: an optimistix root finder or least-squares solver; default
-        `optimistix.Newton(rtol=1e-10, atol=1e-10)`. For hard starts try
+        `optimistix.Newton(rtol=1e-8, atol=1e-8)` (on its steps: the solution is then
+        accurate to ~1e-16 by quadratic convergence; `residual` reports it). For hard starts try
         `optimistix.LevenbergMarquardt(rtol, atol)` or `optimistix.Dogleg(rtol, atol)`.
     - `max_steps`: the most root-finder iterations.
     - `throw`: raise `tdstar.ShootingError` (or, inside `jax.jit`, an equinox runtime
@@ -728,18 +748,13 @@ def solve(
         raise ValueError(f"`segments` must be a positive int; got {segments!r}.")
     if isinstance(integrator, Adaptive) and steps == DEFAULT_STEPS:
         steps = None
-    z_probe = jnp.zeros(bvp.hamiltonian.size)
-    _, _, _, integrator = _check_flow_inputs(
-        bvp.hamiltonian, z_probe, bvp.t0, bvp.t1, integrator, steps
-    )
+    integrator = _check_integrator(integrator, steps)
     if root_finder is None:
-        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
+        root_finder = DEFAULT_ROOT_FINDER
     args = _traced_floats(args)
     shooting = _Shooting(bvp, integrator, steps, int(segments))
-    ts = shooting.node_times()
-    nodes = _guess_nodes(bvp, guess, ts, int(segments))
-    u0 = shooting.unknowns(nodes[:-1])
-    sol = _solve(shooting, u0, args, root_finder, max_steps)
+    guess = _prepare_guess(bvp, guess, int(segments))
+    sol = _solve(shooting, guess, args, root_finder, max_steps)
     if throw:
         sol = _raise_if_failed(sol)
     return sol

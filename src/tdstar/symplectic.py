@@ -506,8 +506,9 @@ class Trajectory(eqx.Module):
 def _traced_floats(tree):
     # `eqx.filter_jit` treats Python floats as static: a new `kappa` given as a Python
     # float would recompile. Make them arrays so that they are traced.
+    # (numpy, not jnp: no JAX dispatch on the way in.)
     return jtu.tree_map(
-        lambda x: jnp.asarray(x, dtype=float) if isinstance(x, float) else x, tree
+        lambda x: np.asarray(x, dtype=float) if isinstance(x, float) else x, tree
     )
 
 
@@ -693,6 +694,10 @@ def _check_flow_inputs(hamiltonian, z0, t0, t1, integrator, steps):
             f"`t1` must be a scalar or a non-empty 1-D array of output times; got shape "
             f"{t1.shape}."
         )
+    return z0, t0, t1, _check_integrator(integrator, steps)
+
+
+def _check_integrator(integrator, steps):
     if isinstance(integrator, dfx.AbstractSolver):
         integrator = Adaptive(integrator)
     if not isinstance(integrator, AbstractIntegrator):
@@ -711,7 +716,7 @@ def _check_flow_inputs(hamiltonian, z0, t0, t1, integrator, steps):
         isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1
     ):
         raise ValueError(f"`steps` must be a positive int or None; got {steps!r}.")
-    return z0, t0, t1, integrator
+    return integrator
 
 
 def integrate(
