@@ -100,7 +100,7 @@ def test_tableaux_from_nodes_match_the_printed_ones():
     for s in (1, 2, 3):
         for printed, computed in zip(_GAUSS_TABLEAUX[s], _gauss_tableau_from_nodes(s)):
             np.testing.assert_allclose(computed, printed, rtol=0, atol=1e-15)
-    for s in range(1, 9):
+    for s in range(1, 7):
         A, b, c = _gauss_tableau_from_nodes(s)
         for k in range(1, 2 * s + 1):
             np.testing.assert_allclose(b @ c ** (k - 1), 1 / k, rtol=0, atol=1e-13)
@@ -328,8 +328,8 @@ def test_bad_flow_input():
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA)
     with pytest.raises(ValueError, match="`steps` must be a positive int"):
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, steps=0)
-    with pytest.raises(ValueError, match="`stages` must be an int from 1 to 8"):
-        tdstar.GaussLegendre(9)
+    with pytest.raises(ValueError, match="`stages` must be an int from 1 to 6"):
+        tdstar.GaussLegendre(7)
     with pytest.raises(ValueError, match="`integrator` must be a tdstar integrator"):
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, integrator="rk4")
     with pytest.raises(ValueError, match="`hamiltonian` must be a `tdstar.Hamiltonian`"):

@@ -386,7 +386,7 @@ def _independent(shooting, method, fixed, u0, dyn, *, max_steps, mode, batched_g
         mesh=mesh,
         in_specs=(PartitionSpec(), PartitionSpec(_BATCH)),
         out_specs=PartitionSpec(_BATCH),
-        check_vma=False,
+        check_vma=True,
     )(rep_dynamic, batched)
 
 

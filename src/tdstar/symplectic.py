@@ -330,10 +330,10 @@ class GaussLegendre(AbstractSymplectic):
         if (
             isinstance(self.stages, bool)
             or not isinstance(self.stages, (int, np.integer))
-            or not 1 <= self.stages <= 8
+            or not 1 <= self.stages <= 6
         ):
             raise ValueError(
-                "`stages` must be an int from 1 to 8 (order 2 stages); got "
+                "`stages` must be an int from 1 to 6 (order 2 stages); got "
                 f"{self.stages!r}."
             )
 
