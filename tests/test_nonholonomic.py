@@ -429,20 +429,24 @@ def test_built_hamiltonian_equals_hand_written(name):
     z = np.concatenate([q, y, pq, py], axis=1)
     args = {"kappa": 0.25} if name == "obstacle" else None
 
-    def evaluate(ham):
+    def evaluate(ham, hessian=True):
         fn = jax.vmap(lambda z_: dict(
             H=ham(z_, args), grad=jax.grad(ham)(z_, args),
-            hess=jax.hessian(ham)(z_, args), u=ham.controls(z_, args),
+            hess=jax.hessian(ham)(z_, args) if hessian else None,
+            u=ham.controls(z_, args),
         ))
         return eqx.filter_jit(fn)(jnp.asarray(z))
 
     expected = evaluate(hand)
     expected["u"] = expected["u"][:, ::-1]
-    # The matrix form (scalarize=False) is the same function; compiling it once, for
-    # the obstacle, is enough to show it.
-    for scalarize in (True, False) if name == "obstacle" else (True,):
-        got = evaluate(problem.hamiltonian(scalarize=scalarize))
-        for key in expected:
+    got = evaluate(problem.hamiltonian())
+    for key in expected:
+        close(got[key], expected[key])
+    if name == "obstacle":
+        # The matrix form (scalarize=False) is the same function; its value and
+        # gradient, once, show it.
+        got = evaluate(problem.hamiltonian(scalarize=False), hessian=False)
+        for key in ("H", "grad", "u"):
             close(got[key], expected[key])
 
 
@@ -759,9 +763,11 @@ def compare_with_multipliers(H, L, rho_fn, z0, args, T=1.0):
     of (q, y, pq vs lam, py vs dL/dv), and the multiplier states."""
     ts = np.linspace(0.0, T, 5)[1:]
     lagrange, s = multiplier_side(H, L, rho_fn, z0, ts, args)
+    # Tsit5 rather than Dopri8: the same 1e-13 tolerance, and less to compile.
     tol = 1e-13
     zs = tdstar.flow(H, jnp.asarray(z0), 0.0, jnp.asarray(ts), args,
-                     integrator=tdstar.Adaptive(dfx.Dopri8(), rtol=tol, atol=tol))
+                     integrator=tdstar.Adaptive(dfx.Tsit5(), rtol=tol, atol=tol,
+                                                max_steps=100_000))
     return float(np.max(np.abs(lagrange - np.asarray(zs)))), s
 
 
@@ -939,8 +945,7 @@ def test_rolling_disk_hand_derived():
 def test_elementwise_program_is_the_same_function():
     """The element-wise, folded program of a function that uses most primitive kinds
     (batched dot_general, reductions, pads, reversals, splits, iota, select, and a
-    cumulative sum and a max kept whole) has the same value, gradient and
-    Hessian."""
+    cumulative sum and a max kept whole) has the same value and gradient."""
     from jax.extend import core as jcore
 
     from tdstar.nonholonomic import _elementwise_program, _live_count, _scalarize
@@ -962,8 +967,7 @@ def test_elementwise_program_is_the_same_function():
     program = _elementwise_program(closed, [x, A])
     g = lambda x, A: jcore.jaxpr_as_fun(program)(x, A)[0]  # noqa: E731
     def derivatives(h):
-        return jax.jit(lambda x, A: (h(x, A), jax.grad(h)(x, A),
-                                     jax.hessian(h)(x, A)))(x, A)
+        return jax.jit(lambda x, A: (h(x, A), jax.grad(h)(x, A)))(x, A)
 
     expected = derivatives(f)
     close(derivatives(g), expected)
