@@ -57,7 +57,17 @@ prints the restricted Lagrangian `l = y2^2 / (2 m) + b y1^2 / (2 J)` with
 
 tdstar's tests implement the last reading, which reduces to the printed metric at
 `b = 1`. (The printed regularity determinant `a^4 / J^4` is consistent: it equals
-`b^2 / (J^2 m^2)` for `b = a^2 m / J`.)
+`b^2 / (J^2 m^2)` for `b = a^2 m / J`.) The sleigh's Lagrangian submanifold in the
+remark of section 4.2 is misprinted in two of its equations: from (eqlagsub),
+`mu_1 = -gamma_theta / J` (printed with a spurious `b^2`) and
+`mu_2 = -(gamma_x cos + gamma_y sin) / m` (printed `-m (gamma_x cos + gamma_y cos)`).
+
+**Compiling the construction away.** The construction multiplies small matrices full
+of structural zeros, which XLA cannot remove from floating-point code; the
+Hamiltonian that `OptimalControlProblem.hamiltonian` returns is therefore written out
+element by element at trace time, its zeros folded, before JAX differentiates it (see
+`_scalarize`). What remains is the arithmetic that a hand derivation removes only with
+identities such as `cos^2 + sin^2 = 1`.
 """
 
 from collections.abc import Callable

@@ -246,8 +246,8 @@ def _gauss_chord(params, *, hamiltonian_static, stages):
     # The simplified-Newton matrix is M = I - h A (x) J, with J = f'(z) frozen at the
     # step's start. Factorising the (s n) x (s n) matrix costs more on a CPU than the
     # rest of a step for n ~ 10, so the first attempt applies M^{-1} by its Neumann
-    # series to second order, I + K + K^2 with K = h A (x) J (each iteration then
-    # contracts the error by O(|K|^3), for four small matrix products); only if that
+    # series to second order, P = I + K + K^2 with K = h A (x) J (each iteration then
+    # contracts the error by O(|K|^3), for one matrix-vector product); only if that
     # does not converge (|K| too large: few steps, or a stiff region) is M factorised
     # (`_gauss_lu`).
     A, _, _ = _tableau(stages)
@@ -255,10 +255,12 @@ def _gauss_chord(params, *, hamiltonian_static, stages):
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     J = jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)
     hA = h * jnp.asarray(A)
+    # One (s n) x (s n) matrix, so that each iteration is a single matrix product.
+    K = jnp.kron(hA, J)
+    P = jnp.eye(K.shape[0]) + K + K @ K
 
     def precondition(R):
-        first = hA @ (R @ J.T)
-        return R + first + hA @ (first @ J.T)
+        return (P @ R.reshape(-1)).reshape(R.shape)
 
     return precondition, (J, hA), jnp.max(jnp.abs(z))
 
@@ -391,10 +393,10 @@ def _euler_chord(params, *, hamiltonian_static):
     ham = eqx.combine(ham_dynamic, hamiltonian_static)
     half = z.size // 2
     hJ = h * jax.jacfwd(ham.vector_field, argnums=1)(t, z, args)[:half, :half]
+    P = jnp.eye(half) + hJ + hJ @ hJ
 
     def precondition(r):
-        first = hJ @ r
-        return r + first + hJ @ first
+        return P @ r
 
     return precondition, hJ, jnp.max(jnp.abs(z))
 
