@@ -49,6 +49,8 @@ def main():
 
     candidates = []
     for name, integrator in [
+        ("GaussLegendre(5)", tdstar.GaussLegendre(5)),
+        ("GaussLegendre(4)", tdstar.GaussLegendre(4)),
         ("GaussLegendre(3)", tdstar.GaussLegendre(3)),
         ("GaussLegendre(2)", tdstar.GaussLegendre(2)),
         ("GaussLegendre(1)", tdstar.GaussLegendre(1)),

@@ -58,11 +58,12 @@ def main():
     compile_cold = time.perf_counter() - start
     t_cold, sol_cold = timed(cold, 10)
 
-    previous = tdstar.solve(bvp, {"kappa": 0.24}, guess=sol_cold)
-    warm = lambda: tdstar.solve(bvp, kappa, guess=previous)  # noqa: E731
+    # The first Newton solve compiles (Dogleg and Newton are different programs).
     start = time.perf_counter()
-    jax.block_until_ready(warm().cost)
-    compile_warm = time.perf_counter() - start  # Newton: another compiled solve
+    previous = tdstar.solve(bvp, {"kappa": 0.24}, guess=sol_cold)
+    jax.block_until_ready(previous.cost)
+    compile_warm = time.perf_counter() - start
+    warm = lambda: tdstar.solve(bvp, kappa, guess=previous)  # noqa: E731
     t_warm, sol_warm = timed(warm, 20)
 
     t = np.linspace(0.0, 1.0, 41)
