@@ -295,3 +295,18 @@ def test_save_load_roundtrip(obstacle, tmp_path):
     assert int(warm.iterations) <= 2
     with pytest.raises(ValueError, match="has no Hamiltonian"):
         bare.evaluate(0.5)
+
+
+def test_cost_derivative_in_kappa_by_implicit_differentiation(obstacle):
+    # optimistix's implicit adjoint through the shooting equations (whose custom JVP
+    # carries tangents in `args`) against a central difference of converged costs
+    # (step 1e-4: truncation ~1e-8 relative, residuals ~1e-14).
+    bvp, sol = obstacle
+
+    def cost(kappa):
+        return tdstar.solve(bvp, {"kappa": kappa}, guess=sol).cost
+
+    derivative = jax.jacfwd(cost)(jnp.asarray(0.25))
+    h = 1e-4
+    central = (cost(jnp.asarray(0.25 + h)) - cost(jnp.asarray(0.25 - h))) / (2 * h)
+    np.testing.assert_allclose(derivative, central, rtol=1e-6)

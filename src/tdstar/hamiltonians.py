@@ -315,9 +315,10 @@ class _Sleigh(eqx.Module):
 def cvt(J1: float = 1.0, J2: float = 1.0, m: float = 1.0) -> Hamiltonian:
     """The continuously variable transmission (paper, sections 3.1 and 4.5).
 
-    State `z = (theta1, theta2, x, y1, y2, p_theta1, p_theta2, p_x, p1, p2)`; the cost is
-    `(u1^2 + u2^2) / 2` with controls `u1 = p2 / B(x)` (the force on the belt slider's
-    `y2` equation) and `u2 = m p1`, `B(x) = J1 (1 - x)^2 + J2 x^2`. The model needs
+    State `z = (theta1, theta2, x, y1, y2, p_theta1, p_theta2, p_x, p1, p2)`; the cost
+    is `(u1^2 + u2^2) / 2` with controls `u1 = p2 / B(x)` (the torque, in the `y2`
+    equation) and `u2 = m p1` (the slider force, in the `y1` equation),
+    `B(x) = J1 (1 - x)^2 + J2 x^2`. The model needs
     `0 < x < 1` (finite gear ratio). `args` is unused.
 
     **Arguments:** `J1`, `J2`: the pulleys' inertias; `m`: the belt slider's mass.

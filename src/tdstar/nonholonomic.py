@@ -83,8 +83,9 @@ from jax import lax
 from jax.extend import core as jcore
 from jaxtyping import Array, ArrayLike, Float
 
+from ._ad import jvp_nonzero
 from ._custom_types import Args, Scalar
-from .hamiltonians import _check_float, Hamiltonian
+from .hamiltonians import Hamiltonian, _check_float
 
 _CONVENTIONS = ("force", "acceleration")
 
@@ -1161,17 +1162,9 @@ def _legendre_newton_jvp(primals, tangents, *, cost_static, max_steps):
     (params,) = primals
     (t_params,) = tangents
     u, ok = _legendre_newton(params, cost_static=cost_static, max_steps=max_steps)
-    is_none = lambda t: t is None  # noqa: E731
-    diff = jtu.tree_map(
-        lambda t, p: None if t is None else p, t_params, params, is_leaf=is_none
+    F_p_dp = jvp_nonzero(
+        lambda p: _legendre_residual(u, p, cost_static=cost_static), params, t_params
     )
-    rest = jtu.tree_map(
-        lambda t, p: p if t is None else None, t_params, params, is_leaf=is_none
-    )
-    fn_p = lambda d: _legendre_residual(  # noqa: E731
-        u, eqx.combine(d, rest), cost_static=cost_static
-    )
-    _, F_p_dp = jax.jvp(fn_p, (diff,), (t_params,))
     F_u = _legendre_hessian(u, params, cost_static=cost_static)
     return (u, ok), (-_spd_solve(F_u, F_p_dp), None)
 

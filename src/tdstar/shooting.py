@@ -10,7 +10,6 @@ exact: forward-mode autodiff through the integrator, one `2n x 2n` block per seg
 vmapped over segments, assembled into the block-bidiagonal shooting matrix.
 """
 
-import os
 from collections.abc import Callable
 from typing import Any
 
@@ -22,12 +21,12 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from ._ad import jvp_nonzero
 from ._custom_types import Args
 from ._results import RESULTS
 from .hamiltonians import Hamiltonian, _check_float
 from .symplectic import (
     AbstractIntegrator,
-    AbstractSymplectic,
     Adaptive,
     GaussLegendre,
     _check_integrator,
@@ -307,13 +306,7 @@ def _residual_jvp(primals, tangents):
             )
             return e
 
-        diff = jtu.tree_map(lambda t, a: None if t is None else a, t_args, args,
-                            is_leaf=lambda x: x is None)
-        rest = jtu.tree_map(lambda t, a: a if t is None else None, t_args, args,
-                            is_leaf=lambda x: x is None)
-        _, t_ends_args = jax.jvp(lambda d: ends_of_args(eqx.combine(d, rest)),
-                                 (diff,), (t_args,))
-        t_ends = t_ends + t_ends_args
+        t_ends = t_ends + jvp_nonzero(ends_of_args, args, t_args)
     # `assemble` is linear in (nodes, ends) apart from constants and `bc`.
     if shooting.bvp.bc is None:
         zeros = shooting.assemble(jnp.zeros_like(nodes), jnp.zeros_like(ends), args)
@@ -326,15 +319,9 @@ def _residual_jvp(primals, tangents):
         )
         if t_args is not None:
             # `bc` may also depend on args directly.
-            diff = jtu.tree_map(lambda t, a: None if t is None else a, t_args, args,
-                                is_leaf=lambda x: x is None)
-            rest = jtu.tree_map(lambda t, a: a if t is None else None, t_args, args,
-                                is_leaf=lambda x: x is None)
-            _, t_bc = jax.jvp(
-                lambda d: shooting.assemble(nodes, ends, eqx.combine(d, rest)),
-                (diff,), (t_args,),
+            t_out = t_out + jvp_nonzero(
+                lambda a: shooting.assemble(nodes, ends, a), args, t_args
             )
-            t_out = t_out + t_bc
     return out, t_out
 
 
@@ -725,7 +712,8 @@ def solve(
         adaptive integrator, `None`.
     - `root_finder`: an optimistix root finder or least-squares solver; default
         `optimistix.Newton(rtol=1e-8, atol=1e-8)` (on its steps: the solution is then
-        accurate to ~1e-16 by quadratic convergence; `residual` reports it). For hard starts try
+        accurate to ~1e-16 by quadratic convergence; `residual` reports it). For
+        hard starts try
         `optimistix.LevenbergMarquardt(rtol, atol)` or `optimistix.Dogleg(rtol, atol)`.
     - `max_steps`: the most root-finder iterations.
     - `throw`: raise `tdstar.ShootingError` (or, inside `jax.jit`, an equinox runtime

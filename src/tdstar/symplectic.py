@@ -31,6 +31,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._ad import jvp_nonzero
 from ._custom_types import Args, State
 from ._results import RESULTS
 from .hamiltonians import Hamiltonian, _check_float
@@ -175,16 +176,7 @@ def _implicit_root_jvp(
     )
     if t_params is None or not jtu.tree_leaves(t_params):
         return (x, ok), (jnp.zeros_like(x), None)
-    # Split the parameters into those with a (non-symbolic-zero) tangent and the rest.
-    is_none = lambda t: t is None  # noqa: E731
-    diff = jtu.tree_map(
-        lambda t, p: None if t is None else p, t_params, params, is_leaf=is_none
-    )
-    rest = jtu.tree_map(
-        lambda t, p: p if t is None else None, t_params, params, is_leaf=is_none
-    )
-    fn_p = lambda d: residual(x, eqx.combine(d, rest))  # noqa: E731
-    _, F_p_dp = jax.jvp(fn_p, (diff,), (t_params,))
+    F_p_dp = jvp_nonzero(lambda p: residual(x, p), params, t_params)
     # The exact Jacobian at the solution (not the chord matrix of the iteration),
     # factorised once and applied to all tangents (jacfwd batches them).
     F_x = linearise(x, params)
@@ -407,7 +399,8 @@ def _euler_lu(hJ):
 
 
 def _euler_linearise(Q1, params, *, hamiltonian_static):
-    return jax.jacfwd(_euler_residual)(Q1, params, hamiltonian_static=hamiltonian_static)
+    residual = ft.partial(_euler_residual, hamiltonian_static=hamiltonian_static)
+    return jax.jacfwd(residual)(Q1, params)
 
 
 class SymplecticEuler(AbstractSymplectic):
@@ -693,8 +686,8 @@ def _check_flow_inputs(hamiltonian, z0, t0, t1, integrator, steps):
         raise ValueError(f"`t0` must be a scalar; got shape {t0.shape}.")
     if t1.ndim > 1 or t1.size == 0:
         raise ValueError(
-            f"`t1` must be a scalar or a non-empty 1-D array of output times; got shape "
-            f"{t1.shape}."
+            "`t1` must be a scalar or a non-empty 1-D array of output times; got "
+            f"shape {t1.shape}."
         )
     return z0, t0, t1, _check_integrator(integrator, steps)
 
@@ -710,8 +703,9 @@ def _check_integrator(integrator, steps):
         )
     if isinstance(integrator, AbstractSymplectic) and steps is None:
         raise ValueError(
-            f"`{type(integrator).__name__}` is a fixed-step integrator: pass `steps=N`, "
-            "the number of steps per output interval, or use an adaptive integrator "
+            f"`{type(integrator).__name__}` is a fixed-step integrator: pass "
+            "`steps=N`, the number of steps per output interval, or use an adaptive "
+            "integrator "
             "such as `tdstar.Adaptive(diffrax.Dopri8())`."
         )
     if steps is not None and (
