@@ -365,29 +365,32 @@ def _independent(shooting, method, fixed, u0, dyn, *, max_steps, mode, batched_g
         return _local_independent(
             shooting, method, fixed, max_steps, mode, u0, dyn, batched_guess
         )
-    # JAX's SPMD partitioner does the sharding: the batch is reshaped to one row per
-    # device, the rows are constrained to lie on their devices, and the program is
-    # vmapped over rows (each device then runs its own row: a `lax.map` or a `vmap`
-    # over its points). `shard_map` would avoid the partitioner, but lineax's
-    # structure checks reject its manual-mesh shapes (jax 0.10, lineax 0.1).
-    rows = mesh.devices.size
-    split = NamedSharding(mesh, PartitionSpec(_BATCH))
+    # `shard_map`, not the SPMD partitioner: each device runs its own points with no
+    # communication at all. (Partitioned, the batched while loops would all-reduce
+    # their predicates at every iteration; with 4 host devices on 2 cores that was
+    # seen to deadlock.) shard_map takes arrays only, split into what is replicated
+    # and what is split over the batch axis; the static parts (the Hamiltonian's code,
+    # the integrator's configuration) are closed over.
+    replicated = (shooting, method, fixed) + (() if batched_guess else (u0,))
+    rep_dynamic, rep_static = eqx.partition(replicated, eqx.is_array)
+    batched = (u0 if batched_guess else None, dyn)
 
-    def to_rows(x):
-        x = x.reshape((rows, -1) + x.shape[1:])
-        return jax.lax.with_sharding_constraint(x, split)
+    def body(rep_dynamic, batched):
+        rep = eqx.combine(rep_dynamic, rep_static)
+        shooting_, method_, fixed_ = rep[:3]
+        u0_ = batched[0] if batched_guess else rep[3]
+        return _local_independent(
+            shooting_, method_, fixed_, max_steps, mode, u0_, batched[1],
+            batched_guess,
+        )
 
-    dyn = jtu.tree_map(to_rows, dyn)
-    if batched_guess:
-        u0 = to_rows(u0)
-    points = jax.vmap(
-        lambda u, d: _local_independent(
-            shooting, method, fixed, max_steps, mode, u, d, batched_guess
-        ),
-        in_axes=(0 if batched_guess else None, 0),
-    )(u0, dyn)
-    points = jtu.tree_map(lambda x: jax.lax.with_sharding_constraint(x, split), points)
-    return jtu.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), points)
+    return jax.shard_map(
+        body,
+        mesh=mesh,
+        in_specs=(PartitionSpec(), PartitionSpec(_BATCH)),
+        out_specs=PartitionSpec(_BATCH),
+        check_vma=False,
+    )(rep_dynamic, batched)
 
 
 # ---------------------------------------------------------------------------------
