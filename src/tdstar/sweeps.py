@@ -345,52 +345,40 @@ def _independent_point(shooting, method, u0, args, max_steps) -> _Point:
 # ---------------------------------------------------------------------------------
 
 
-def _local_independent(shooting, method, fixed, max_steps, mode, u0, dyn, batched_guess):
+def _local_independent(shooting, method, fixed, max_steps, mode, u0, dyn):
     def one(u, d):
         return _independent_point(
             shooting, method, u, eqx.combine(d, fixed), max_steps
         )
 
     if mode == "vmap":
-        return jax.vmap(one, in_axes=(0 if batched_guess else None, 0))(u0, dyn)
-    if batched_guess:
-        return jax.lax.map(lambda x: one(*x), (u0, dyn))
-    return jax.lax.map(lambda d: one(u0, d), dyn)
+        return jax.vmap(one)(u0, dyn)
+    return jax.lax.map(lambda x: one(*x), (u0, dyn))
 
 
 @eqx.filter_jit
-def _independent(shooting, method, fixed, u0, dyn, *, max_steps, mode, batched_guess,
-                 mesh):
+def _independent(shooting, method, fixed, u0, dyn, *, max_steps, mode, mesh):
+    # `u0` is always a batch (one guess is broadcast), so that one guess or many use
+    # the same compiled program.
     if mesh is None:
-        return _local_independent(
-            shooting, method, fixed, max_steps, mode, u0, dyn, batched_guess
-        )
+        return _local_independent(shooting, method, fixed, max_steps, mode, u0, dyn)
     # `shard_map`, not the SPMD partitioner: each device runs its own points with no
-    # communication at all. (Partitioned, the batched while loops would all-reduce
-    # their predicates at every iteration; with 4 host devices on 2 cores that was
-    # seen to deadlock.) shard_map takes arrays only, split into what is replicated
-    # and what is split over the batch axis; the static parts (the Hamiltonian's code,
-    # the integrator's configuration) are closed over.
-    replicated = (shooting, method, fixed) + (() if batched_guess else (u0,))
-    rep_dynamic, rep_static = eqx.partition(replicated, eqx.is_array)
-    batched = (u0 if batched_guess else None, dyn)
+    # communication at all. (Partitioned, the batched while loops all-reduce their
+    # predicates at every iteration; with 4 host devices on 2 cores that was seen to
+    # deadlock.) shard_map takes arrays only, split into what is replicated and what
+    # is split over the batch axis; the static parts (the Hamiltonian's code, the
+    # integrator's configuration) are closed over.
+    rep_dynamic, rep_static = eqx.partition((shooting, method, fixed), eqx.is_array)
 
-    def body(rep_dynamic, batched):
-        rep = eqx.combine(rep_dynamic, rep_static)
-        shooting_, method_, fixed_ = rep[:3]
-        u0_ = batched[0] if batched_guess else rep[3]
-        return _local_independent(
-            shooting_, method_, fixed_, max_steps, mode, u0_, batched[1],
-            batched_guess,
-        )
+    def body(rep_dynamic, u0, dyn):
+        shooting_, method_, fixed_ = eqx.combine(rep_dynamic, rep_static)
+        return _local_independent(shooting_, method_, fixed_, max_steps, mode, u0, dyn)
 
+    split = PartitionSpec(_BATCH)
     return jax.shard_map(
-        body,
-        mesh=mesh,
-        in_specs=(PartitionSpec(), PartitionSpec(_BATCH)),
-        out_specs=PartitionSpec(_BATCH),
+        body, mesh=mesh, in_specs=(PartitionSpec(), split, split), out_specs=split,
         check_vma=False,
-    )(rep_dynamic, batched)
+    )(rep_dynamic, u0, dyn)
 
 
 # ---------------------------------------------------------------------------------
@@ -477,7 +465,7 @@ class _TargetState(eqx.Module):
 
 
 @eqx.filter_jit
-def _continuation(shooting, method, fixed, targets, path, *, predictor, max_halvings,
+def _continuation(shooting, method, fixed, targets, path, max_halvings, *, predictor,
                   max_steps):
     degree = _PREDICTOR_DEGREE[predictor]
 
@@ -851,8 +839,7 @@ def sweep(
         steps,
     )
     if root_finder is None:
-        root_finder = (ContinuationNewton() if mode == "continuation"
-                       else DEFAULT_ROOT_FINDER)
+        root_finder = ContinuationNewton()
     if predictor == "tangent" and not isinstance(root_finder, ContinuationNewton):
         raise ValueError(
             "`predictor='tangent'` uses the Jacobian carried by "
@@ -885,6 +872,8 @@ def sweep(
     else:
         nodes = _guess_nodes(bvp, _prepare_guess(bvp, guess, int(segments)), ts)
         u0 = shooting.unknowns(nodes[:-1])
+        if mode != "continuation":
+            u0 = jnp.broadcast_to(u0, (batch,) + u0.shape)
 
     if chunk_size is None:
         chunk_size = max(1, math.ceil(batch / 50)) if progress else batch
@@ -893,13 +882,13 @@ def sweep(
     if mode == "continuation":
         points = _run_continuation(
             shooting, root_finder, fixed, dyn, u0, batch, chunk_size, progress,
-            predictor=predictor, max_halvings=int(max_halvings),
+            predictor=predictor, max_halvings=jnp.asarray(int(max_halvings)),
             max_steps=int(max_steps),
         )
     else:
         points = _run_independent(
-            shooting, root_finder, fixed, dyn, u0, guesses is not None, batch,
-            chunk_size, progress, mode=mode, max_steps=int(max_steps),
+            shooting, root_finder, fixed, dyn, u0, batch, chunk_size, progress,
+            mode=mode, max_steps=int(max_steps),
             devices=devices,
         )
     sol = _to_solution(shooting, points, dyn, fixed, batch)
@@ -909,14 +898,15 @@ def sweep(
 
 
 def _run_continuation(shooting, method, fixed, dyn, u0, batch, chunk_size, progress,
-                      **static):
+                      *, max_halvings, **static):
     path = _initial_path(u0, jtu.tree_map(lambda x: x[0], dyn))
     chunks = []
     bar = _Progress(batch, "tdstar.sweep") if progress else None
     for start in range(0, batch, chunk_size):
         stop = min(start + chunk_size, batch)
         targets = _pad(_slice(dyn, start, stop), chunk_size)
-        points, path = _continuation(shooting, method, fixed, targets, path, **static)
+        points, path = _continuation(shooting, method, fixed, targets, path,
+                                     max_halvings, **static)
         points = _slice(points, 0, stop - start)
         chunks.append(points)
         if bar is not None:
@@ -928,13 +918,22 @@ def _run_continuation(shooting, method, fixed, dyn, u0, batch, chunk_size, progr
     return chunks[0] if len(chunks) == 1 else _stack_points(chunks)
 
 
-def _run_independent(shooting, method, fixed, dyn, u0, batched_guess, batch,
-                     chunk_size, progress, *, mode, max_steps, devices):
+def _run_independent(shooting, method, fixed, dyn, u0, batch, chunk_size, progress,
+                     *, mode, max_steps, devices):
     if devices is None:
         devices = jax.devices()
     devices = list(devices)
     if not devices:
         raise ValueError("`devices` is empty.")
+    if len(devices) > 1 and not isinstance(method, ContinuationNewton):
+        # lineax's structure checks reject the shapes of `jax.shard_map`'s manual mesh
+        # (lineax issue #185, open for lineax 0.1 with jax 0.10), and every optimistix
+        # root finder solves its linear systems with lineax.
+        raise ValueError(
+            f"`root_finder` {type(method).__name__} (optimistix, through lineax) cannot "
+            f"run sharded over {len(devices)} devices with this lineax version: use "
+            "the default `tdstar.ContinuationNewton()`, or `devices=[one device]`."
+        )
     mesh = Mesh(np.asarray(devices), (_BATCH,)) if len(devices) > 1 else None
     per_call = math.ceil(chunk_size / len(devices)) * len(devices)
     chunks = []
@@ -942,17 +941,15 @@ def _run_independent(shooting, method, fixed, dyn, u0, batched_guess, batch,
     for start in range(0, batch, chunk_size):
         stop = min(start + chunk_size, batch)
         chunk_dyn = _pad(_slice(dyn, start, stop), per_call)
-        chunk_u0 = _pad(u0[start:stop], per_call) if batched_guess else u0
+        chunk_u0 = _pad(u0[start:stop], per_call)
         if mesh is not None:
             # Placed explicitly, so that under `jax.distributed` each process gives
             # the same global values and keeps only its own devices' shards.
             split = NamedSharding(mesh, PartitionSpec(_BATCH))
-            chunk_dyn = jax.device_put(chunk_dyn, split)
-            if batched_guess:
-                chunk_u0 = jax.device_put(chunk_u0, split)
+            chunk_dyn, chunk_u0 = jax.device_put((chunk_dyn, chunk_u0), split)
         points = _independent(
             shooting, method, fixed, chunk_u0, chunk_dyn, max_steps=max_steps,
-            mode=mode, batched_guess=batched_guess, mesh=mesh,
+            mode=mode, mesh=mesh,
         )
         if stop - start != per_call:
             points = _slice(points, 0, stop - start)

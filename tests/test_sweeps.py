@@ -1,0 +1,424 @@
+"""Sweeps and continuation over kappa on the paper's obstacle problem (section 3.3):
+agreement with independent `tdstar.solve` calls, sub-stepping, isolation of failing
+points, sensitivities against finite differences and the envelope theorem, sharding.
+
+Every expected value comes from an independent computation: `tdstar.solve` (optimistix
+Newton, no continuation machinery), central finite differences of `solve`'s cost, or
+the envelope theorem's integral along the optimal path. One batch size (12 values) and
+one chunk size are used throughout, so that each compiled function is reused.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+import tdstar
+from tdstar.symplectic import flow_segment
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
+sys.path.insert(0, EXAMPLES)
+from chaplygin_obstacle import CENTRE, lower_right_path, obstacle_problem  # noqa: E402
+
+KAPPAS = np.linspace(1.0, 0.8, 12)
+# The two that cannot converge: kappa < 0 makes the potential attractive, the cost
+# unbounded below and the extremal run into the singularity r = 0 of 1/r^2; nan has
+# no vector field at all.
+SINGULAR = {4: -2.0, 8: np.nan}
+# The sweep's tolerance (ContinuationNewton: the next correction is below
+# 1e-12 (1 + |u|), |u| <= 25 here) and the reference Newton's (~1e-15 after its last
+# quadratic step) both sit well inside this.
+AGREE = 1e-10
+
+
+def kappa_args(values):
+    return {"kappa": jnp.asarray(values, dtype=float)}
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """The obstacle BVP and its kappa = 1 extremal on the lower-right branch.
+
+    At kappa = 1 plain Newton converges from the bent path (at 0.5 it needs a
+    trust-region method), so one compiled solver serves every reference below.
+    """
+    bvp = obstacle_problem()
+    start = tdstar.solve(bvp, {"kappa": 1.0}, guess=lambda t: lower_right_path(t, 0.3))
+    return bvp, start
+
+
+@pytest.fixture(scope="module")
+def references(problem):
+    """Independent solves along KAPPAS: `tdstar.solve`, each warm-started from the
+    previous reference (no sweep code involved)."""
+    bvp, start = problem
+    sols, previous = [], start
+    for kappa in KAPPAS:
+        previous = tdstar.solve(bvp, {"kappa": kappa}, guess=previous)
+        sols.append(previous)
+    return sols
+
+
+@pytest.fixture(scope="module")
+def continuation(problem, sharded_run):
+    # (Requesting `sharded_run` here starts the 4-device subprocess first.)
+    bvp, start = problem
+    return tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start)
+
+
+def point(sol, i):
+    return jax.tree.map(lambda x: x[i], sol)
+
+
+def assert_matches(sweep, references, indices=None):
+    indices = range(len(references)) if indices is None else indices
+    for i in indices:
+        ref = references[i]
+        np.testing.assert_allclose(sweep.cost[i], ref.cost, rtol=0, atol=AGREE)
+        np.testing.assert_allclose(sweep.zs[i], ref.zs, rtol=0, atol=AGREE)
+
+
+# ---------------------------------------------------------------------------------
+# Agreement with independent solves.
+# ---------------------------------------------------------------------------------
+
+
+def test_continuation_equals_independent_solves(continuation, references):
+    sol = continuation
+    assert sol.cost.shape == (12,) and sol.zs.shape == (12, 9, 10)
+    assert np.all(np.asarray(sol.converged))
+    assert np.all(np.asarray(sol.residual) < 1e-9)
+    np.testing.assert_array_equal(sol.args["kappa"], KAPPAS)
+    assert_matches(sol, references)
+    # Point i, split off the batch, is an ordinary Solution (dense output works).
+    one = point(sol, 5)
+    q, _, _, _ = one.evaluate(jnp.asarray([0.0, 1.0]))
+    np.testing.assert_allclose(q, [[0, 0, 0], [1, 1, 0]], atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["map", "vmap"])
+def test_independent_modes_equal_solve_from_the_same_guess(problem, mode):
+    bvp, start = problem
+    sol = tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode)
+    assert np.all(np.asarray(sol.converged))
+    # Each against `solve` from the same guess (not warm-started along the sweep).
+    for i in (0, 5, 11):
+        ref = tdstar.solve(bvp, {"kappa": KAPPAS[i]}, guess=start)
+        np.testing.assert_allclose(sol.cost[i], ref.cost, rtol=0, atol=AGREE)
+        np.testing.assert_allclose(sol.zs[i], ref.zs, rtol=0, atol=AGREE)
+
+
+def test_batch_of_guesses(problem, continuation, references):
+    # An earlier sweep as the guesses: every point starts at its own solution.
+    bvp, _ = problem
+    sol = tdstar.sweep(bvp, kappa_args(KAPPAS), guess=continuation, mode="map")
+    assert np.all(np.asarray(sol.converged))
+    assert np.all(np.asarray(sol.iterations) <= 1)
+    assert_matches(sol, references)
+
+
+def test_halving_reaches_what_a_direct_step_cannot(problem, continuation):
+    # From kappa = 1 straight to 0.01 (then on down): the direct step fails Newton's
+    # monotonicity test, the halved steps get there, on the same (lower-right) branch
+    # as a slow path of independent solves.
+    bvp, start = problem
+    values = np.concatenate([[1.0], np.linspace(0.01, 0.008, 11)])
+    no_halving = tdstar.sweep(bvp, kappa_args(values), guess=start, max_halvings=0)
+    assert not bool(no_halving.converged[1])
+    halved = tdstar.sweep(bvp, kappa_args(values), guess=start)
+    assert np.all(np.asarray(halved.converged))
+    # The halving's rejected attempts count in the point's iterations.
+    assert int(halved.iterations[1]) > int(halved.iterations[2])
+    reference = start
+    for kappa in np.geomspace(1.0, 0.01, 40):
+        reference = tdstar.solve(bvp, {"kappa": kappa}, guess=reference)
+    np.testing.assert_allclose(halved.cost[1], reference.cost, rtol=0, atol=AGREE)
+    np.testing.assert_allclose(halved.zs[1], reference.zs, rtol=0, atol=AGREE)
+
+
+def test_chunks_progress_and_turning_back(problem, continuation, references, capsys):
+    # Down the 12 values and back up, in two chunks of 12 (the compiled chunk of the
+    # one-call sweep is reused), with a progress line.
+    bvp, start = problem
+    values = np.concatenate([KAPPAS, KAPPAS[::-1]])
+    sol = tdstar.sweep(bvp, kappa_args(values), guess=start, chunk_size=12,
+                       progress=True)
+    assert "24" in capsys.readouterr().err
+    assert np.all(np.asarray(sol.converged))
+    # The first chunk is the one-call sweep, bit for bit.
+    np.testing.assert_array_equal(sol.zs[:12], continuation.zs)
+    # Where the sweep turns back, the extrapolation restarts and still lands on the
+    # same solutions.
+    reversed_refs = references[::-1]
+    for i in range(12):
+        np.testing.assert_allclose(sol.zs[12 + i], reversed_refs[i].zs, rtol=0,
+                                   atol=AGREE)
+
+
+# ---------------------------------------------------------------------------------
+# Failing points.
+# ---------------------------------------------------------------------------------
+
+
+def disturbed_kappas():
+    values = KAPPAS.copy()
+    for i, v in SINGULAR.items():
+        values[i] = v
+    return values
+
+
+@pytest.mark.parametrize("mode", ["continuation", "map", "vmap"])
+def test_failing_points_leave_the_others_untouched(problem, continuation, mode):
+    bvp, start = problem
+    clean = (continuation if mode == "continuation"
+             else tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode))
+    sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start, mode=mode)
+    converged = np.asarray(sol.converged)
+    expected = np.ones(12, bool)
+    expected[list(SINGULAR)] = False
+    np.testing.assert_array_equal(converged, expected)
+    for i in SINGULAR:
+        assert not bool(point(sol, i).result == tdstar.RESULTS.successful)
+    if mode == "continuation":
+        # The path steps over the failed values (from the last value reached before
+        # them), so its neighbours are found from other predictors: the same
+        # solutions to the solver's tolerance.
+        np.testing.assert_allclose(np.asarray(sol.zs)[expected],
+                                   np.asarray(clean.zs)[expected], rtol=0, atol=AGREE)
+    else:
+        # Independent lanes: bit for bit.
+        np.testing.assert_array_equal(np.asarray(sol.zs)[expected],
+                                      np.asarray(clean.zs)[expected])
+        np.testing.assert_array_equal(np.asarray(sol.cost)[expected],
+                                      np.asarray(clean.cost)[expected])
+
+
+def test_throw_raises_with_the_partial_results_attached(problem):
+    bvp, start = problem
+    with pytest.raises(tdstar.ShootingError, match=r"2 of 12 points failed") as info:
+        tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start, throw=True)
+    sol = info.value.solution
+    assert int(np.sum(np.asarray(sol.converged))) == 10
+
+
+# ---------------------------------------------------------------------------------
+# Sensitivities.
+# ---------------------------------------------------------------------------------
+
+
+def envelope_dcost_dkappa(sol):
+    """The envelope theorem's dJ*/dkappa along each extremal of a sweep.
+
+    J*(kappa) = min over controls of int_0^T L dt, L = (u1^2 + u2^2)/2 + kappa/(2 r^2),
+    subject to the nonholonomic dynamics and fixed end states. At the optimum the
+    augmented functional int [L + lambda.(f(x, u) - xdot)] dt equals J*, and its first
+    variations in x, u and lambda vanish (Pontryagin's conditions; the variation of x
+    vanishes at both fixed ends). So differentiating J*(kappa) = that functional at
+    the optimum leaves only the explicit dependence:
+
+        dJ*/dkappa = int_0^T dL/dkappa dt = int_0^T 1 / (2 r(t)^2) dt.
+
+    The same holds for the discrete problem: Gauss-Legendre collocation of the
+    state-costate system is the optimality system of the collocation-discretised
+    control problem whose cost is the collocation quadrature of L (Hager 2000;
+    Sanz-Serna 2016: the costate scheme of a Runge-Kutta discretisation with b_i > 0
+    is the symplectic partner of the state's, which for Gauss is Gauss itself), and
+    that is how `Solution.cost` is integrated. So the integral is taken with the same
+    quadrature along the same stages: integrated from each node with the solution's
+    integrator and steps. Nothing here uses the implicit differentiation under test.
+    """
+    ham = obstacle_problem().hamiltonian
+
+    def inverse_square(t, z):
+        return 0.5 / ((z[0] - CENTRE[0]) ** 2 + (z[1] - CENTRE[1]) ** 2)
+
+    @jax.jit
+    def integral(zs, ts, kappa):
+        def segment(z, a, b):
+            _, _, quad = flow_segment(sol.integrator, ham, z, a, b, sol.steps,
+                                      {"kappa": kappa}, inverse_square)
+            return quad
+
+        return jnp.sum(jax.vmap(segment)(zs[:-1], ts[:-1], ts[1:]))
+
+    return np.array([float(integral(sol.zs[i], sol.ts[i], sol.args["kappa"][i]))
+                     for i in range(sol.zs.shape[0])])
+
+
+def central_difference(bvp, sol, kappa, h, what):
+    plus = tdstar.solve(bvp, {"kappa": kappa + h}, guess=sol)
+    minus = tdstar.solve(bvp, {"kappa": kappa - h}, guess=sol)
+    return (np.asarray(what(plus)) - np.asarray(what(minus))) / (2 * h)
+
+
+def test_dcost_dkappa_against_finite_differences_and_the_envelope(problem,
+                                                                   continuation):
+    bvp, _ = problem
+    derivative = np.asarray(tdstar.sensitivity(bvp, continuation).cost["kappa"])
+    assert derivative.shape == (12,)
+    # (a) Central differences of solve's cost, h = 1e-4: truncation h^2 J'''/6 and
+    # round-off 1e-14 / h are both ~1e-9 relative here.
+    for i in (0, 6, 11):
+        fd = central_difference(bvp, point(continuation, i), KAPPAS[i], 1e-4,
+                                lambda s: s.cost)
+        np.testing.assert_allclose(derivative[i], fd, rtol=1e-6)
+    # (b) The envelope theorem (independent of implicit differentiation).
+    np.testing.assert_allclose(derivative, envelope_dcost_dkappa(continuation),
+                               rtol=1e-8)
+
+
+def test_grad_and_jacfwd_through_solve(problem, continuation):
+    bvp, _ = problem
+    i = 3
+    guess, kappa = point(continuation, i), KAPPAS[i]
+
+    def solve(k):
+        return tdstar.solve(bvp, {"kappa": k}, guess=guess, throw=False)
+
+    grad = jax.grad(lambda k: solve(k).cost)(jnp.asarray(kappa))
+    fd = central_difference(bvp, guess, kappa, 1e-4, lambda s: s.cost)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
+    sens = tdstar.sensitivity(bvp, continuation)
+    np.testing.assert_allclose(grad, sens.cost["kappa"][i], rtol=1e-10)
+    # The initial costates (pq, py at t = 0).
+    jac = jax.jacfwd(lambda k: solve(k).zs[0, 5:])(jnp.asarray(kappa))
+    fd = central_difference(bvp, guess, kappa, 1e-4, lambda s: s.zs[0, 5:])
+    np.testing.assert_allclose(jac, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
+    np.testing.assert_allclose(jac, sens.zs["kappa"][i, 0, 5:], rtol=1e-10)
+
+
+# ---------------------------------------------------------------------------------
+# Sharding over devices.
+# ---------------------------------------------------------------------------------
+
+SHARDED_SCRIPT = textwrap.dedent("""
+    import json, os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import jax, jax.numpy as jnp, numpy as np
+    import tdstar
+    sys.path.insert(0, {examples!r})
+    from chaplygin_obstacle import obstacle_problem
+    data = np.load({inputs!r})
+    bvp = obstacle_problem()
+    guess = jnp.asarray(data["guess"])
+    out = {{"devices": len(jax.devices())}}
+    arrays = {{}}
+
+    def run(mode, kappas, devices=None):
+        return tdstar.sweep(bvp, {{"kappa": jnp.asarray(kappas)}}, guess=guess,
+                            mode=mode, devices=devices)
+
+    one = jax.devices()[:1]
+    # map: 12 points, 3 per device. vmap: 3 points padded to 4, one per device (with
+    # more lanes per device, 4 host devices on 2 cores were seen to deadlock XLA:CPU).
+    for mode, kappas in (("map", data["kappas"]), ("vmap", data["kappas"][:3])):
+        sharded, single = run(mode, kappas), run(mode, kappas, one)
+        out[mode] = dict(
+            devices=len(sharded.cost.sharding.device_set),
+            spec=str(getattr(sharded.zs.sharding, "spec", "")),
+            shape=list(sharded.zs.shape),
+            single_devices=len(single.cost.sharding.device_set),
+        )
+        for name in ("zs", "cost", "converged", "iterations"):
+            arrays[f"{{mode}}_sharded_{{name}}"] = np.asarray(getattr(sharded, name))
+            arrays[f"{{mode}}_single_{{name}}"] = np.asarray(getattr(single, name))
+    np.savez({outputs!r}, **arrays)
+    out["max_difference"] = {{m: float(np.max(np.abs(arrays[m + "_sharded_zs"]
+                                                  - arrays[m + "_single_zs"])))
+                               for m in ("map", "vmap")}}
+    print(json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def sharded_run(problem, tmp_path_factory):
+    """Start the 4-device subprocess early, so that it compiles on the other core
+    while the tests below run; `test_sharded_sweep_equals_single_device` collects it."""
+    _, start = problem
+    folder = tmp_path_factory.mktemp("sharded")
+    inputs, outputs = folder / "in.npz", folder / "out.npz"
+    np.savez(inputs, kappas=KAPPAS, guess=np.asarray(start.zs))
+    script = SHARDED_SCRIPT.format(examples=EXAMPLES, inputs=str(inputs),
+                                   outputs=str(outputs))
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=env)
+    yield process, outputs
+    if process.poll() is None:
+        process.kill()
+        process.communicate()
+
+
+def test_sharded_sweep_equals_single_device(sharded_run):
+    process, outputs = sharded_run
+    stdout, stderr = process.communicate(timeout=600)
+    assert process.returncode == 0, stderr[-3000:]
+    info = json.loads(stdout.strip().splitlines()[-1])
+    print(info)
+    data = np.load(outputs)
+    assert info["devices"] == 4
+    for mode, batch in (("map", 12), ("vmap", 3)):
+        # The output lives on the four devices, split along the batch axis, and the
+        # padding (vmap: 3 points on 4 devices) is dropped.
+        assert info[mode]["shape"] == [batch, 9, 10]
+        assert info[mode]["single_devices"] == 1
+        if mode == "map":
+            assert info[mode]["devices"] == 4 and "batch" in info[mode]["spec"]
+        assert np.all(data[f"{mode}_sharded_converged"])
+        # The same iterations point by point; the same values to round-off (measured
+        # <= 1.1e-14 on |z| <= 25, not bit for bit: XLA compiles the per-device
+        # program of `shard_map` separately and fuses it differently).
+        for name in ("converged", "iterations"):
+            np.testing.assert_array_equal(data[f"{mode}_sharded_{name}"],
+                                          data[f"{mode}_single_{name}"])
+        for name in ("zs", "cost"):
+            np.testing.assert_allclose(data[f"{mode}_sharded_{name}"],
+                                       data[f"{mode}_single_{name}"], rtol=0,
+                                       atol=1e-13)
+
+
+# ---------------------------------------------------------------------------------
+# Argument errors.
+# ---------------------------------------------------------------------------------
+
+
+def test_bad_arguments(problem):
+    bvp, start = problem
+    args = kappa_args(KAPPAS)
+    with pytest.raises(ValueError, match="`mode`"):
+        tdstar.sweep(bvp, args, mode="pmap")
+    with pytest.raises(ValueError, match="`predictor`"):
+        tdstar.sweep(bvp, args, predictor="cubic spline")
+    with pytest.raises(ValueError, match="share their leading axis"):
+        tdstar.sweep(bvp, {"kappa": jnp.ones(3), "other": jnp.ones(4)})
+    with pytest.raises(ValueError, match=r"`args\['kappa'\]` is swept"):
+        tdstar.sweep(bvp, {"kappa": 0.5})
+    with pytest.raises(ValueError, match="nothing to sweep"):
+        tdstar.sweep(bvp, {"kappa": 0.5}, in_axes=None)
+    with pytest.raises(ValueError, match="`in_axes` leaves"):
+        tdstar.sweep(bvp, args, in_axes={"kappa": 1})
+    with pytest.raises(ValueError, match="a batch of guesses"):
+        tdstar.sweep(bvp, args, guess=np.zeros((12, 9, 10)))
+    with pytest.raises(ValueError, match="holds 2 guesses"):
+        tdstar.sweep(bvp, args, guess=np.zeros((2, 9, 10)), mode="map")
+    with pytest.raises(ValueError, match="'tangent'"):
+        tdstar.sweep(bvp, args, predictor="tangent",
+                     root_finder=optx.Newton(rtol=1e-8, atol=1e-8))
+    with pytest.raises(ValueError, match="`devices`"):
+        tdstar.sweep(bvp, args, devices=jax.devices())
+    with pytest.raises(ValueError, match="`progress=True`"):
+        jax.jit(lambda k: tdstar.sweep(bvp, {"kappa": k}, progress=True).cost)(
+            jnp.asarray(KAPPAS)
+        )
+    with pytest.raises(ValueError, match="refresh"):
+        tdstar.ContinuationNewton(refresh=0.9, max_contraction=0.5)
+    with pytest.raises(ValueError, match="`sol`"):
+        tdstar.sensitivity(bvp, "not a solution")
+    del start
