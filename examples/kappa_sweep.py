@@ -14,7 +14,14 @@ rest at (0, 0, 0) to rest at (1, 1, 0) in unit time, obstacle at (0.5, 0.5)). ka
 it from there (its predictor and halved steps keep it on the branch as the path closes
 in on the obstacle).
 
-Run: `python examples/kappa_sweep.py [--points 1000] [--out output] [--no-figures]`.
+Accuracy: on the default 8 segments x 8 GL3 steps the costs are accurate to ~1e-9 for
+most of the range but only to ~1e-5 at kappa = 0.01, where the path passes within
+0.037 of the obstacle centre; `--steps 16` gives ~1e-8 everywhere
+(benchmarks/RESULTS_sweep.md). The two derivatives agree to round-off either way: the
+envelope identity holds exactly for the discretised problem.
+
+Run: `python examples/kappa_sweep.py [--points 1000] [--steps 8] [--out output]
+[--no-figures]`.
 """
 
 import argparse
@@ -25,6 +32,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 import tdstar
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -122,6 +130,7 @@ def write_figure(kappas, sol, derivative, envelope, distance, out):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--points", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=8, help="GL3 steps per segment")
     parser.add_argument("--out", default="output", help="folder for the figure")
     parser.add_argument("--no-figures", action="store_true")
     options = parser.parse_args(argv)
@@ -132,11 +141,11 @@ def main(argv=None):
     args = {"kappa": jnp.asarray(kappas)}
 
     begin = time.perf_counter()
-    sol = tdstar.sweep(bvp, args, guess=start)
+    sol = tdstar.sweep(bvp, args, guess=start, steps=options.steps)
     jax.block_until_ready(sol.cost)
     first = time.perf_counter() - begin
     begin = time.perf_counter()
-    sol = tdstar.sweep(bvp, args, guess=start)
+    sol = tdstar.sweep(bvp, args, guess=start, steps=options.steps)
     jax.block_until_ready(sol.cost)
     again = time.perf_counter() - begin
 
@@ -147,7 +156,8 @@ def main(argv=None):
 
     converged = np.asarray(sol.converged)
     print(f"Obstacle problem, {options.points} values of kappa from {KAPPA_FIRST} to "
-          f"{KAPPA_LAST}, continuation from kappa = {KAPPA_FIRST} (lower-right branch)")
+          f"{KAPPA_LAST}, continuation from kappa = {KAPPA_FIRST} (lower-right "
+          f"branch), 8 segments x {options.steps} GL3 steps")
     print(f"converged: {int(converged.sum())}/{converged.size}; sweep {first:.1f} s "
           f"with compilation, {again:.2f} s again ({1e3 * again / converged.size:.2f} "
           f"ms per point); dJ/dkappa for all points {t_sensitivity:.1f} s\n")

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+
 import tdstar
 from tdstar.symplectic import flow_segment
 
@@ -268,9 +269,11 @@ def test_dcost_dkappa_against_finite_differences_and_the_envelope(problem,
         fd = central_difference(bvp, point(continuation, i), KAPPAS[i], 1e-4,
                                 lambda s: s.cost)
         np.testing.assert_allclose(derivative[i], fd, rtol=1e-6)
-    # (b) The envelope theorem (independent of implicit differentiation).
+    # (b) The envelope theorem (independent of implicit differentiation). The issue
+    # asks for 1e-8; being an identity of the discrete problem, it holds to round-off
+    # (measured <= 1e-12).
     np.testing.assert_allclose(derivative, envelope_dcost_dkappa(continuation),
-                               rtol=1e-8)
+                               rtol=1e-10)
 
 
 def test_grad_and_jacfwd_through_solve(problem, continuation):

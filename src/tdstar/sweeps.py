@@ -9,17 +9,18 @@ one compiled call, and returns one `tdstar.Solution` with a leading batch axis:
 
 - `mode="continuation"` (default): natural-parameter continuation along the values in
   the order given, in one `lax.scan`. Each solve starts from a predictor built from the
-  previous solutions (polynomial extrapolation, or the tangent from the implicit
-  derivative), and the Newton iteration keeps its Jacobian from one value to the next,
-  recomputing it only when the iteration contracts slowly. A step that fails is halved
-  towards the failing value and retried, up to `max_halvings` times.
+  previous solutions (polynomial extrapolation in the arc length of the parameter
+  path, or the tangent from the implicit derivative), and the Newton iteration keeps
+  its Jacobian from one value to the next, recomputing it only when the iteration
+  contracts slowly (`ContinuationNewton`). A step that fails is halved towards the
+  failing value and retried, up to `max_halvings` times.
 - `mode="map"`: independent solves from one guess (or a batch of guesses), one after
   another on each device (`lax.map`).
 - `mode="vmap"`: the same independent solves, vectorised with `jax.vmap`.
 
-`map` and `vmap` shard the batch over all devices (`jax.sharding`, through
-`jax.shard_map`), padding it to a multiple of the device count and dropping the padding
-from the result.
+`map` and `vmap` shard the batch over all devices (`jax.shard_map` over a
+`jax.sharding.Mesh`), padding it to a multiple of the device count and dropping the
+padding from the result.
 
 Every inner solve runs with `throw=False`: a failing point gets its own result code and
 never aborts the sweep nor disturbs its neighbours.
@@ -41,7 +42,6 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
-import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Int, PyTree
 
@@ -89,27 +89,36 @@ _BATCH = "batch"  # the mesh axis the sweep is sharded over
 class ContinuationNewton(eqx.Module):
     """Newton's method with a Jacobian carried from one parameter value to the next.
 
-    Along a continuation path the shooting Jacobian changes little from one value to
-    the next, and computing it (forward-mode autodiff through every segment) costs
-    about two residual evaluations. This method reuses the previous point's factorised
-    Jacobian (a chord iteration) and recomputes it at the current iterate only when
-    the iteration contracts slowly, `|du_k| > refresh |du_(k-1)|`. A step whose
-    Newton iteration, with a Jacobian fresh from the previous iterate, still contracts
-    by less than `max_contraction` is rejected (and halved by `tdstar.sweep`): the
-    monotonicity test of Deuflhard's continuation methods (P. Deuflhard, "Newton
-    Methods for Nonlinear Problems", Springer 2004, section 5.1), which keeps the
-    iteration from converging to another branch of solutions.
+    The default root finder of `tdstar.sweep`. Along a continuation path the shooting
+    Jacobian changes little from one value to the next, and computing it (forward-mode
+    autodiff through every segment) costs about two residual evaluations. This method
+    reuses the previous point's factorised Jacobian (a chord iteration) and recomputes
+    it at the current iterate only when the iteration contracts slowly,
+    `|du_k| > refresh |du_(k-1)|` (for independent solves it starts with a Jacobian at
+    the guess). In continuation, a step whose Newton iteration, with a Jacobian fresh
+    from the previous iterate, still contracts by less than `max_contraction` is
+    rejected (and halved by `tdstar.sweep`): the monotonicity test of Deuflhard's
+    continuation methods (P. Deuflhard, "Newton Methods for Nonlinear Problems",
+    Springer 2004, section 5.1), which keeps the iteration from jumping to another
+    branch of solutions.
 
-    The test for convergence is that of `optimistix.Newton`, applied at the returned
-    point: the last correction is below `atol + rtol |u|` and the residual at the
-    returned unknowns is below `atol`. The residual and cost reported are those at
-    the returned unknowns.
+    Convergence: the unknowns `u` are accepted when the correction the iteration
+    would apply next, `du = J~^{-1} R(u)`, is below `atol + rtol |u|` componentwise:
+    an estimate of the error of `u` itself, so the residual and cost reported are
+    those computed at the returned unknowns, and a predictor already within tolerance
+    costs one residual evaluation (`iterations = 0`). `iterations` counts the
+    corrections applied. With the default tolerances the unknowns agree with
+    `tdstar.solve`'s to ~1e-11 on the obstacle problem, and the reported residual is
+    ~1e-11 (Newton's last quadratic step takes `solve`'s to ~1e-14).
 
     **Arguments:**
 
-    - `rtol`, `atol`: the tolerances (default `1e-10`, as `tdstar.solve`).
+    - `rtol`, `atol`: the tolerances on the unknowns (default `1e-12`).
     - `refresh`: the contraction rate above which the Jacobian is recomputed.
     - `max_contraction`: the contraction rate above which a step is rejected.
+
+    It uses no lineax (the linear algebra is `jax.scipy.linalg`'s LU), so it runs
+    inside `jax.shard_map`, where optimistix's root finders currently cannot.
 
     **Raises:** `ValueError` unless `0 < refresh <= max_contraction < 1` and the
     tolerances are positive.
@@ -557,7 +566,8 @@ def _initial_path(u_guess, a_first) -> _Path:
     lu, piv = _identity_lu(nu)
     return _Path(
         us=jnp.zeros((_HISTORY, nu)), ss=jnp.zeros(_HISTORY), count=jnp.asarray(0),
-        a=a_first, direction=jtu.tree_map(jnp.zeros_like, a_first), lu=lu, piv=piv, have_lu=jnp.asarray(False), u_guess=u_guess,
+        a=a_first, direction=jtu.tree_map(jnp.zeros_like, a_first), lu=lu, piv=piv,
+        have_lu=jnp.asarray(False), u_guess=u_guess,
     )
 
 
@@ -695,8 +705,8 @@ class _Progress:
         else:
             seconds = time.perf_counter() - self.start
             sys.stderr.write(
-                f"\r{self.desc}: {self.done}/{self.total} points, {self.failed} failed, "
-                f"{seconds:.1f} s"
+                f"\r{self.desc}: {self.done}/{self.total} points, "
+                f"{self.failed} failed, {seconds:.1f} s"
             )
             sys.stderr.flush()
 
@@ -757,31 +767,36 @@ def sweep(
             from the previous solutions, in one compiled loop. A step that fails is
             halved towards the failing value and retried, up to `max_halvings`
             times; a value still not reached is reported failed, and the path goes
-            on from the last converged point.
+            on from where it was before that value (its sub-steps dropped), so that
+            a failing point does not steer its neighbours.
         - `"map"`: independent solves from `guess`, one after another on each device.
         - `"vmap"`: the same, vectorised with `jax.vmap`. A vmapped loop runs until
-            its slowest lane ends and turns early exits into run-every-branch selects:
-            on a CPU it was measured about twice as slow as `"map"`
+            its slowest lane ends and turns early exits into run-every-branch
+            selects: on a CPU it was measured several times slower than `"map"`
             (`benchmarks/RESULTS_sweep.md`); it is meant for accelerators.
     - `in_axes`: which leaves of `args` are swept, as for `jax.vmap`: `0` (default,
         all) or a pytree prefix of `args` with `0` (swept) and `None` (fixed) leaves.
     - `segments`, `integrator`, `steps`, `max_steps`: as for `tdstar.solve`.
-    - `root_finder`: `None` (default) means `tdstar.ContinuationNewton()` in
-        continuation (Newton with the Jacobian carried from point to point) and
-        `optimistix.Newton(rtol=1e-10, atol=1e-10)` in `map`/`vmap` (so each point is
-        exactly what `tdstar.solve` returns from the same guess). Any optimistix root
-        finder, or a `tdstar.ContinuationNewton`, may be given in any mode.
-    - `predictor`: for continuation, the starting point of each solve:
-        `"secant"` (default, linear extrapolation through the last two converged
-        points), `"quadratic"` (through the last three), `"tangent"` (the implicit
-        derivative `du = -J^{-1} dR/da da`, with the carried Jacobian; needs
-        `ContinuationNewton`), or `"none"` (the previous solution). Extrapolation is
-        in the arc length of the path of parameter values.
+    - `root_finder`: `None` (default) means `tdstar.ContinuationNewton()` (Newton
+        with its Jacobian carried from point to point and recomputed only when the
+        iteration contracts slowly). An optimistix root finder (e.g.
+        `optimistix.Newton(rtol=1e-8, atol=1e-8)`, then each point is exactly what
+        `tdstar.solve` returns from the same start) may be given in any mode, on one
+        device.
+    - `predictor`: for continuation, the starting point of each solve, extrapolated
+        from the newest converged points in the arc length of the path of parameter
+        values: `"quartic"` (default, through the last five; measured the fastest,
+        `benchmarks/RESULTS_sweep.md`), `"cubic"`, `"quadratic"`, `"secant"` (through
+        the last two), `"none"` (the previous solution); or `"tangent"` (the implicit
+        derivative `du = -J^{-1} dR/da da` with the carried Jacobian; needs
+        `ContinuationNewton`). Where the sweep turns back, the extrapolation restarts
+        from the newest point.
     - `max_halvings`: the most failed attempts towards one value in continuation
         (each halves the step); `0` disables sub-stepping.
     - `devices`: for `map`/`vmap`, the devices to shard the batch over; default all
         of `jax.devices()` (every local device, and every host's under
-        `jax.distributed`). The batch is padded to a multiple of the device count
+        `jax.distributed`). Each device solves its share with no communication
+        (`jax.shard_map`). The batch is padded to a multiple of the device count
         and the padding dropped from the result.
     - `chunk_size`: run the sweep in chunks of this many points, one compiled call
         each (the same compiled function for every chunk; the last is padded). By
@@ -805,9 +820,10 @@ def sweep(
 
     - `ValueError` for an unknown `mode` or `predictor`, swept leaves of `args` with
         different leading sizes or no swept leaf, a batch of guesses in
-        continuation, a `"tangent"` predictor with an optimistix root finder,
-        `devices` in continuation, or `progress` inside `jax.jit`; and as
-        `tdstar.solve` for a malformed problem or guess.
+        continuation, a `"tangent"` predictor with an optimistix root finder, an
+        optimistix root finder on several devices (lineax cannot yet run inside
+        `jax.shard_map`), `devices` in continuation, or `progress` inside `jax.jit`;
+        and as `tdstar.solve` for a malformed problem or guess.
     - `tdstar.ShootingError` with `throw=True` if any point failed.
     """
     if not isinstance(bvp, BVP):
@@ -930,9 +946,9 @@ def _run_independent(shooting, method, fixed, dyn, u0, batch, chunk_size, progre
         # (lineax issue #185, open for lineax 0.1 with jax 0.10), and every optimistix
         # root finder solves its linear systems with lineax.
         raise ValueError(
-            f"`root_finder` {type(method).__name__} (optimistix, through lineax) cannot "
-            f"run sharded over {len(devices)} devices with this lineax version: use "
-            "the default `tdstar.ContinuationNewton()`, or `devices=[one device]`."
+            f"`root_finder` {type(method).__name__} (optimistix, through lineax) "
+            f"cannot run sharded over {len(devices)} devices with this lineax version: "
+            "use the default `tdstar.ContinuationNewton()`, or `devices=[one device]`."
         )
     mesh = Mesh(np.asarray(devices), (_BATCH,)) if len(devices) > 1 else None
     per_call = math.ceil(chunk_size / len(devices)) * len(devices)
@@ -942,11 +958,17 @@ def _run_independent(shooting, method, fixed, dyn, u0, batch, chunk_size, progre
         stop = min(start + chunk_size, batch)
         chunk_dyn = _pad(_slice(dyn, start, stop), per_call)
         chunk_u0 = _pad(u0[start:stop], per_call)
-        if mesh is not None:
-            # Placed explicitly, so that under `jax.distributed` each process gives
-            # the same global values and keeps only its own devices' shards.
+        if mesh is not None and not _is_traced((chunk_dyn, chunk_u0)):
+            # Built shard by shard from the (identical) values every process holds, so
+            # that under `jax.distributed` each process places only its own devices'
+            # shards of the global batch.
             split = NamedSharding(mesh, PartitionSpec(_BATCH))
-            chunk_dyn, chunk_u0 = jax.device_put((chunk_dyn, chunk_u0), split)
+            chunk_dyn, chunk_u0 = jtu.tree_map(
+                lambda x: jax.make_array_from_callback(
+                    x.shape, split, lambda index, x=np.asarray(x): x[index]
+                ),
+                (chunk_dyn, chunk_u0),
+            )
         points = _independent(
             shooting, method, fixed, chunk_u0, chunk_dyn, max_steps=max_steps,
             mode=mode, mesh=mesh,
@@ -1087,7 +1109,7 @@ def sensitivity(
     - `sol`: a `tdstar.Solution` from `tdstar.solve`, or a batched one from
         `tdstar.sweep` (then the derivatives have a leading batch axis).
     - `root_finder`, `max_steps`: for the restarted root find; default
-        `optimistix.Newton(rtol=1e-10, atol=1e-10)`.
+        `tdstar.solve`'s default (`optimistix.Newton`).
 
     **Returns:** a `tdstar.Sensitivity` with `cost` and `zs`, pytrees like `args`.
     Points that did not converge get `nan`.
@@ -1098,11 +1120,13 @@ def sensitivity(
     if not isinstance(bvp, BVP):
         raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
     if not isinstance(sol, Solution):
-        raise ValueError(f"`sol` must be a `tdstar.Solution`; got {type(sol).__name__}.")
+        raise ValueError(
+            f"`sol` must be a `tdstar.Solution`; got {type(sol).__name__}."
+        )
     if sol.hamiltonian is None or sol.integrator is None:
         raise ValueError(
-            "`sol` has no Hamiltonian or integrator (loaded with `tdstar.load(path)`?): "
-            "load it with its Hamiltonian."
+            "`sol` has no Hamiltonian or integrator (loaded with "
+            "`tdstar.load(path)`?): load it with its Hamiltonian."
         )
     batched = jnp.ndim(sol.zs) == 3
     n2 = 2 * bvp.n
