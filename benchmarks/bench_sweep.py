@@ -95,6 +95,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--points", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--vmap-points", type=int, default=100,
+                        help="vmap runs on every (points / vmap-points)-th value only")
     parser.add_argument("--benchmarks-md", action="store_true")
     options = parser.parse_args(argv)
     n = options.points
@@ -109,12 +111,14 @@ def main(argv=None):
 
     rows = []
 
-    def record(name, first, median, sol, note=""):
+    def record(name, first, median, sol, note="", index=None):
         converged = np.asarray(sol.converged)
-        error = np.abs(np.asarray(sol.cost) - ref_cost)
+        error = np.abs(np.asarray(sol.cost) - ref_cost[index if index is not None
+                                                        else slice(None)])
         on_branch = int(np.sum(converged & (error <= 1e-4)))
         rows.append(dict(
-            name=name, total=median, per_point=median / n, compile=first - median,
+            name=name, total=median, per_point=median / converged.size,
+            compile=first - median, points=converged.size,
             converged=int(converged.sum()), on_branch=on_branch,
             max_error=float(np.max(error[converged])) if converged.any() else np.nan,
             note=note,
@@ -138,16 +142,27 @@ def main(argv=None):
     # extremals or not at all. From the neighbour's solution: continuation's work
     # per point without its carried state (the same compiled program: guesses are
     # always a batch).
+    # vmap runs on a subset: on this CPU it is so much slower (a vmapped loop runs
+    # until its slowest lane: 1000 points from one guess took 496 s, every lane
+    # waiting for the ones that never converge) that 1000 points would dominate the
+    # benchmark's run time; per-point figures are comparable.
     neighbours = jnp.concatenate([start.zs[None], cont.zs[:-1]])
+    stride = max(1, n // options.vmap_points)
     for mode in ("map", "vmap"):
-        first, median, sol = run_timed(sweep(guess=start, mode=mode), 0)
-        record(f"{mode}, 8 x 8, one guess (the kappa = 0.5 solution)", first, first,
-               sol, note="one call, compile included")
-        first, median, sol = run_timed(sweep(guess=neighbours, mode=mode),
-                                       1 if mode == "vmap" else 2)
+        index = np.arange(0, n, stride) if mode == "vmap" else np.arange(n)
+        sub = {"kappa": args["kappa"][index]}
+        subset = "" if index.size == n else f" ({index.size} of the points)"
+
+        def sweep_sub(**kw):
+            return lambda: tdstar.sweep(bvp, sub, mode=mode, **kw)
+
+        first, median, sol = run_timed(sweep_sub(guess=start), 0)
+        record(f"{mode}, 8 x 8, one guess (the kappa = 0.5 solution){subset}", first,
+               first, sol, note="one call, compile included", index=index)
+        first, median, sol = run_timed(sweep_sub(guess=neighbours[index]), 2)
         # (The first call here reuses the compiled program: no compile to report.)
-        record(f"{mode}, 8 x 8, per-point guesses (the neighbour's solution)",
-               median, median, sol)
+        record(f"{mode}, 8 x 8, per-point guesses (the neighbour's solution){subset}",
+               median, median, sol, index=index)
 
     # scipy at the loosest tolerance meeting the cost tolerance.
     for tol in (1e-6, 1e-7, 1e-8):
@@ -167,10 +182,10 @@ def main(argv=None):
         f"## {n}-point kappa sweep (`benchmarks/bench_sweep.py`)",
         "",
         f"Machine: {machine()}. Command: `python benchmarks/bench_sweep.py"
-        f"{'' if n == 1000 else f' --points {n}'}`. The 2 cores were shared with two "
-        "other engineers' work while this ran: timings are noisy (medians of "
+        f"{'' if n == 1000 else f' --points {n}'} --benchmarks-md`. Medians of "
         f"{options.repeats} calls after compilation for the default continuation, "
-        "2 for the others; every ratio below is from this one run).",
+        "2 for the others; every ratio below is from this one run (the machine is "
+        "shared: timings vary by ~30% from run to run).",
         "",
         f"The obstacle problem of `examples/chaplygin_obstacle.py`, {n} values of "
         f"kappa from {KAPPA_FIRST} to {KAPPA_LAST}, 8 segments x 8 GL3 steps; the "
@@ -191,7 +206,8 @@ def main(argv=None):
         note = f" ({r['note']})" if r["note"] else ""
         lines.append(
             f"| {r['name']}{note} | {r['total']:.2f} s | {1e3 * r['per_point']:.2f} ms "
-            f"| {compile_s} | {r['converged']}/{n} | {r['on_branch']}/{n} | "
+            f"| {compile_s} | {r['converged']}/{r['points']} | "
+            f"{r['on_branch']}/{r['points']} | "
             f"{r['max_error']:.1e} |"
         )
     lines.append(

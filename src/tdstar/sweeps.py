@@ -822,8 +822,9 @@ def sweep(
         different leading sizes or no swept leaf, a batch of guesses in
         continuation, a `"tangent"` predictor with an optimistix root finder, an
         optimistix root finder on several devices (lineax cannot yet run inside
-        `jax.shard_map`), `devices` in continuation, or `progress` inside `jax.jit`;
-        and as `tdstar.solve` for a malformed problem or guess.
+        `jax.shard_map`), `devices` in continuation, or `progress` inside `jax.jit`
+        or with several processes (`jax.distributed`); and as `tdstar.solve` for a
+        malformed problem or guess.
     - `tdstar.ShootingError` with `throw=True` if any point failed.
     """
     if not isinstance(bvp, BVP):
@@ -873,6 +874,12 @@ def sweep(
         raise ValueError(
             "`progress=True` needs concrete `args`: inside `jax.jit` the sweep is one "
             "traced call and there is nothing to report until it ends."
+        )
+    if progress and jax.process_count() > 1:
+        raise ValueError(
+            "`progress=True` reads each chunk's results on this host, which under "
+            f"`jax.distributed` ({jax.process_count()} processes) holds only its own "
+            "devices' shards: use `progress=False` (and `chunk_size` if needed)."
         )
 
     shooting = _Shooting(bvp, integrator, steps, int(segments))
