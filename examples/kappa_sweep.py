@@ -39,6 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from chaplygin_obstacle import (  # noqa: E402
     CENTRE,
     COLD_ROOT_FINDER,
+    PAPER_COSTS,
     lower_right_path,
     obstacle_problem,
 )
@@ -108,8 +109,11 @@ def write_figure(kappas, sol, derivative, envelope, distance, out):
 
     os.makedirs(out, exist_ok=True)
     fig, axes = plt.subplots(3, 1, figsize=(6.5, 8), sharex=True)
-    axes[0].plot(kappas, np.asarray(sol.cost), color="tab:blue")
+    axes[0].plot(kappas, np.asarray(sol.cost), color="tab:blue", label="tdstar")
+    axes[0].plot(list(PAPER_COSTS), list(PAPER_COSTS.values()), "rx", ms=7,
+                 label="paper, section 3.3 (parameters not printed)")
     axes[0].set_ylabel("cost $J$")
+    axes[0].legend(fontsize=8)
     axes[1].plot(kappas, derivative, color="tab:orange",
                  label="implicit differentiation")
     axes[1].plot(kappas[::25], envelope[::25], "k.", ms=3,
