@@ -392,7 +392,7 @@ def test_sharded_sweep_equals_single_device(sharded_run):
 # ---------------------------------------------------------------------------------
 
 
-def test_bad_arguments(problem):
+def test_bad_arguments(problem, monkeypatch):
     bvp, start = problem
     args = kappa_args(KAPPAS)
     with pytest.raises(ValueError, match="`mode`"):
@@ -420,6 +420,12 @@ def test_bad_arguments(problem):
         jax.jit(lambda k: tdstar.sweep(bvp, {"kappa": k}, progress=True).cost)(
             jnp.asarray(KAPPAS)
         )
+    # Under `jax.distributed` a process holds only its own devices' shards, and the
+    # progress bar would read them all (faked here: one process cannot start two).
+    with monkeypatch.context() as patch:
+        patch.setattr(jax, "process_count", lambda: 2)
+        with pytest.raises(ValueError, match="2 processes"):
+            tdstar.sweep(bvp, args, mode="map", progress=True)
     with pytest.raises(ValueError, match="refresh"):
         tdstar.ContinuationNewton(refresh=0.9, max_contraction=0.5)
     with pytest.raises(ValueError, match="`sol`"):
