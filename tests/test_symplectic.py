@@ -252,6 +252,49 @@ QUARTIC = tdstar.Hamiltonian(
 )
 
 
+OMEGA = 3.0
+OSCILLATORS = tdstar.Hamiltonian(
+    lambda q, y, pq, py, args: (jnp.sum(pq**2 + py**2)
+                                + OMEGA**2 * jnp.sum(q**2 + y**2)) / 2,
+    nq=1,
+    ny=1,
+)
+
+
+@pytest.mark.parametrize("stages", [1, 2])
+def test_exact_newton_fallback_on_a_step_too_long_for_the_cheap_iteration(stages):
+    # One step of h = 2 on harmonic oscillators of frequency 3. For a linear system
+    # the cheap iteration's error obeys e <- (I - P M) e = K^3 e, with
+    # K = h A (x) J and P = I + K + K^2 (symplectic.py); here rho(K)^3 > 1, so it
+    # diverges, and only the factorised simplified Newton (exact for a linear system)
+    # can solve the stages. Closed form: Gauss-Legendre with s stages applied to
+    # z' = L z is the (s, s) Pade approximant of exp(h L) (Hairer, Wanner, "Solving
+    # ODEs II", section IV.3): (I - hL/2)^-1 (I + hL/2) for s = 1, and
+    # (I - hL/2 + (hL)^2/12)^-1 (I + hL/2 + (hL)^2/12) for s = 2.
+    from tdstar.symplectic import _tableau
+
+    h = 2.0
+    A = _tableau(stages)[0]
+    L = np.zeros((4, 4))
+    L[0, 2] = L[1, 3] = 1.0
+    L[2, 0] = L[3, 1] = -(OMEGA**2)
+    K = h * np.kron(A, L)
+    assert max(abs(np.linalg.eigvals(K))) ** 3 > 1.5  # the cheap iteration diverges
+    hL = h * L
+    if stages == 1:
+        num, den = np.eye(4) + hL / 2, np.eye(4) - hL / 2
+    else:
+        num = np.eye(4) + hL / 2 + hL @ hL / 12
+        den = np.eye(4) - hL / 2 + hL @ hL / 12
+    z0 = np.array([1.0, -0.5, 0.3, 2.0])
+    expected = np.linalg.solve(den, num @ z0)
+    traj = tdstar.integrate(OSCILLATORS, jnp.asarray(z0), 0.0, jnp.asarray([h]),
+                            integrator=tdstar.GaussLegendre(stages), steps=1,
+                            throw=False)
+    assert traj.result == tdstar.RESULTS.successful
+    np.testing.assert_allclose(traj.zs[-1], expected, rtol=0, atol=1e-13)
+
+
 def test_stage_solve_failure_is_reported():
     # One step of length 1 on a stiff quartic oscillator: the simplified Newton
     # iteration cannot converge.
