@@ -39,16 +39,11 @@ def per_iteration(fn, x0, repeats=50):
     run = jax.jit(lambda x: jax.lax.scan(
         lambda x, _: (x + 1e-12 * fn(x), None), x, None, length=LOOP
     )[0])
-    jax.block_until_ready(run(x0))
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(run(x0))
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) / LOOP
+    return median_call(run, x0, repeats) / LOOP
 
 
 def median_call(fn, x0, repeats=50):
+    """Median seconds of `fn(x0)` after a first (compiling) call."""
     jax.block_until_ready(fn(x0))
     times = []
     for _ in range(repeats):
