@@ -14,13 +14,14 @@ rest at (0, 0, 0) to rest at (1, 1, 0) in unit time, obstacle at (0.5, 0.5)). ka
 it from there (its predictor and halved steps keep it on the branch as the path closes
 in on the obstacle).
 
-Accuracy: on the default 8 segments x 8 GL3 steps the costs are accurate to ~1e-9 for
-most of the range but only to ~1e-5 at kappa = 0.01, where the path passes within
-0.037 of the obstacle centre; `--steps 16` gives ~1e-8 everywhere
-(benchmarks/RESULTS_sweep.md). The two derivatives agree to round-off either way: the
-envelope identity holds exactly for the discretised problem.
+Accuracy: 8 segments x 16 GL3 steps (as examples/chaplygin_obstacle.py), accurate to
+~1e-8 in the cost everywhere (benchmarks/RESULTS_sweep.md). `--steps 8`, the solver's
+default, is ~20% faster and accurate to ~1e-9 for most of the range but only to
+~1e-5 at kappa = 0.01, where the path passes within 0.037 of the obstacle centre. The
+two derivatives agree to round-off either way: the envelope identity holds exactly
+for the discretised problem.
 
-Run: `python examples/kappa_sweep.py [--points 1000] [--steps 8] [--out output]
+Run: `python examples/kappa_sweep.py [--points 1000] [--steps 16] [--out output]
 [--no-figures]`.
 """
 
@@ -134,7 +135,7 @@ def write_figure(kappas, sol, derivative, envelope, distance, out):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--points", type=int, default=1000)
-    parser.add_argument("--steps", type=int, default=8, help="GL3 steps per segment")
+    parser.add_argument("--steps", type=int, default=16, help="GL3 steps per segment")
     parser.add_argument("--out", default="output", help="folder for the figure")
     parser.add_argument("--no-figures", action="store_true")
     options = parser.parse_args(argv)
