@@ -260,14 +260,18 @@ def _over_segments(fn, *xs):
     return jax.lax.map(lambda x: fn(*x), xs)
 
 
-@eqx.filter_custom_jvp
-def _residual(u, args, shooting):
+def _plain_residual(u, args, shooting):
+    """The shooting residual, differentiated by plain autodiff through the flows."""
     nodes = shooting.nodes(u)
     ts = shooting.node_times()
     ends, _ = _over_segments(
         lambda z, a, b: shooting.segment(z, a, b, args), nodes, ts[:-1], ts[1:]
     )
     return shooting.assemble(nodes, ends, args)
+
+
+# The same, with the exact block Jacobian as its JVP (below).
+_residual = eqx.filter_custom_jvp(_plain_residual)
 
 
 @_residual.def_jvp
@@ -618,6 +622,36 @@ def _cost_integrand(hamiltonian, args):
     return lambda t, z: hamiltonian.lagrangian(z, args)
 
 
+def _final_pass(shooting: _Shooting, nodes, args):
+    """Every segment flowed from `nodes` with the cost riding along.
+
+    Returns the residual vector, the cost (the integrator's own quadrature of the
+    running cost), the segments' end states, and what the flows alone say: the first
+    failing segment's result, else `nonfinite_state` for a non-finite residual or
+    cost, else `successful`. Shared by `tdstar.solve` and `tdstar.sweep`, so that both
+    report a point's residual and cost alike.
+    """
+    ts = shooting.node_times()
+    ham = shooting.bvp.hamiltonian
+
+    def segment(z, a, b):
+        return flow_segment(
+            shooting.integrator, ham, z, a, b, shooting.steps, args,
+            _cost_integrand(ham, args),
+        )
+
+    ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
+    residual = shooting.assemble(nodes, ends, args)
+    cost = jnp.sum(costs)
+    seg_ok = jnp.all(seg_results == RESULTS.successful)
+    first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
+    result = RESULTS.where(
+        seg_ok, RESULTS.successful, _result_from_value(seg_results._value[first_bad])
+    )
+    finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
+    return residual, cost, ends, RESULTS.where(finite, result, RESULTS.nonfinite_state)
+
+
 @eqx.filter_jit
 def _solve(shooting: _Shooting, guess, args, root_finder, max_steps):
     nodes = _guess_nodes(shooting.bvp, guess, shooting.node_times())
@@ -627,20 +661,11 @@ def _solve(shooting: _Shooting, guess, args, root_finder, max_steps):
         fn, root_finder, u0, args, max_steps=max_steps, throw=False
     )
     nodes = shooting.nodes(root.value)
-    ts = shooting.node_times()
-    ham = shooting.bvp.hamiltonian
-
-    def final(z, a, b):
-        return flow_segment(
-            shooting.integrator, ham, z, a, b, shooting.steps, args,
-            _cost_integrand(ham, args),
-        )
-
-    ends, seg_results, costs = _over_segments(final, nodes, ts[:-1], ts[1:])
-    residual = jnp.max(jnp.abs(shooting.assemble(nodes, ends, args)))
-    cost = jnp.sum(costs)
-    # The most specific message wins: a failing segment, then non-finite numbers, then
-    # the root finder's own verdict (translated into advice for shooting).
+    R, cost, ends, flows_result = _final_pass(shooting, nodes, args)
+    residual = jnp.max(jnp.abs(R))
+    # The most specific message wins: a failing segment, then non-finite numbers (both
+    # in `flows_result`), then the root finder's own verdict (translated into advice
+    # for shooting).
     result = RESULTS.promote(root.result)
     result = RESULTS.where(
         result == RESULTS.nonlinear_max_steps_reached, RESULTS.shooting_max_steps,
@@ -649,21 +674,16 @@ def _solve(shooting: _Shooting, guess, args, root_finder, max_steps):
     result = RESULTS.where(
         result == RESULTS.nonlinear_divergence, RESULTS.shooting_diverged, result
     )
-    seg_ok = jnp.all(seg_results == RESULTS.successful)
-    first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
-    seg_result = _result_from_value(seg_results._value[first_bad])
-    result = RESULTS.where(seg_ok, result, seg_result)
-    finite = jnp.isfinite(residual) & jnp.isfinite(cost)
-    result = RESULTS.where(finite, result, RESULTS.nonfinite_state)
+    result = RESULTS.where(flows_result == RESULTS.successful, result, flows_result)
     return Solution(
         converged=result == RESULTS.successful,
         result=result,
         iterations=root.stats["num_steps"],
         residual=residual,
         cost=cost,
-        ts=ts,
+        ts=shooting.node_times(),
         zs=jnp.concatenate([nodes, ends[-1:]]),
-        hamiltonian=ham,
+        hamiltonian=shooting.bvp.hamiltonian,
         args=args,
         integrator=shooting.integrator,
         steps=shooting.steps,

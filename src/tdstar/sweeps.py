@@ -54,9 +54,9 @@ from .shooting import (
     DEFAULT_STEPS,
     ShootingError,
     Solution,
-    _cost_integrand,
+    _final_pass,
     _guess_nodes,
-    _over_segments,
+    _plain_residual,
     _prepare_guess,
     _residual,
     _result_from_value,
@@ -69,7 +69,6 @@ from .symplectic import (
     GaussLegendre,
     _check_flow_inputs,
     _traced_floats,
-    flow_segment,
 )
 
 MODES = ("continuation", "map", "vmap")
@@ -158,45 +157,6 @@ class _Point(eqx.Module):
     end: Float[Array, " n2"]  # the end state of the last segment's flow
 
 
-def _flows(shooting: _Shooting, u, args):
-    """Residual, cost, end state and result at the unknowns `u`, in one pass.
-
-    The same computation as the final pass of `tdstar.solve`, so that a point found
-    here reports its residual and cost exactly as `solve` would.
-    """
-    nodes = shooting.nodes(u)
-    ts = shooting.node_times()
-    ham = shooting.bvp.hamiltonian
-
-    def segment(z, a, b):
-        return flow_segment(
-            shooting.integrator, ham, z, a, b, shooting.steps, args,
-            _cost_integrand(ham, args),
-        )
-
-    ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
-    residual = shooting.assemble(nodes, ends, args)
-    cost = jnp.sum(costs)
-    seg_ok = jnp.all(seg_results == RESULTS.successful)
-    first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
-    result = RESULTS.where(
-        seg_ok, RESULTS.successful, _result_from_value(seg_results._value[first_bad])
-    )
-    finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
-    result = RESULTS.where(finite, result, RESULTS.nonfinite_state)
-    return residual, cost, ends[-1], result
-
-
-def _plain_residual(shooting: _Shooting, u, args):
-    """The shooting residual without the custom JVP (for tangents in `args` only)."""
-    nodes = shooting.nodes(u)
-    ts = shooting.node_times()
-    ends, _ = _over_segments(
-        lambda z, a, b: shooting.segment(z, a, b, args), nodes, ts[:-1], ts[1:]
-    )
-    return shooting.assemble(nodes, ends, args)
-
-
 def _factorised_jacobian(shooting: _Shooting, u, args):
     # `_residual`'s custom JVP gives the exact block Jacobian (one forward pass with
     # 2n tangents per segment), so jacfwd here is the exact shooting matrix.
@@ -232,7 +192,7 @@ def _continuation_newton(
         return jnp.max(jnp.abs(du) / (method.atol + method.rtol * jnp.abs(u)))
 
     def body(s: _NewtonState):
-        R, cost, end, result = _flows(shooting, s.u, args)
+        R, cost, ends, result = _final_pass(shooting, shooting.nodes(s.u), args)
         healthy = result == RESULTS.successful
         du = jsl.lu_solve((s.lu, s.piv), R)
         norm = scaled(du, s.u)
@@ -279,7 +239,7 @@ def _continuation_newton(
         stop = converged | ~healthy | reject | out_of_steps
         point = _Point(
             u=s.u, result=result, iterations=s.k, residual=jnp.max(jnp.abs(R)),
-            cost=cost, end=end,
+            cost=cost, end=ends[-1],
         )
         return _NewtonState(
             u=jnp.where(stop, s.u, s.u - du),
@@ -497,7 +457,7 @@ def _continuation(shooting, method, fixed, targets, path, max_halvings, *, predi
             delta = jtu.tree_map(lambda x, y: x - y, a, path.a)
             _, dR = jax.jvp(
                 lambda d: _plain_residual(
-                    shooting, path.us[0], eqx.combine(d, fixed)
+                    path.us[0], eqx.combine(d, fixed), shooting
                 ),
                 (path.a,), (delta,),
             )
@@ -923,14 +883,27 @@ def sweep(
 def _run_continuation(shooting, method, fixed, dyn, u0, batch, chunk_size, progress,
                       *, max_halvings, **static):
     path = _initial_path(u0, jtu.tree_map(lambda x: x[0], dyn))
+
+    def run(start, stop):
+        nonlocal path  # the path goes on from one chunk to the next
+        targets = _pad(_slice(dyn, start, stop), chunk_size)
+        points, path = _continuation(shooting, method, fixed, targets, path,
+                                     max_halvings, **static)
+        return points
+
+    return _in_chunks(run, batch, chunk_size, progress)
+
+
+def _in_chunks(run, batch, chunk_size, progress):
+    """`run(start, stop)` over the chunks of the batch (each result possibly padded),
+    with the progress bar; the points, stacked and unpadded."""
     chunks = []
     bar = _Progress(batch, "tdstar.sweep") if progress else None
     for start in range(0, batch, chunk_size):
         stop = min(start + chunk_size, batch)
-        targets = _pad(_slice(dyn, start, stop), chunk_size)
-        points, path = _continuation(shooting, method, fixed, targets, path,
-                                     max_halvings, **static)
-        points = _slice(points, 0, stop - start)
+        points = run(start, stop)
+        if jnp.shape(points.cost)[0] != stop - start:
+            points = _slice(points, 0, stop - start)
         chunks.append(points)
         if bar is not None:
             bar.update(stop - start, int(np.sum(
@@ -959,10 +932,8 @@ def _run_independent(shooting, method, fixed, dyn, u0, batch, chunk_size, progre
         )
     mesh = Mesh(np.asarray(devices), (_BATCH,)) if len(devices) > 1 else None
     per_call = math.ceil(chunk_size / len(devices)) * len(devices)
-    chunks = []
-    bar = _Progress(batch, "tdstar.sweep") if progress else None
-    for start in range(0, batch, chunk_size):
-        stop = min(start + chunk_size, batch)
+
+    def run(start, stop):
         chunk_dyn = _pad(_slice(dyn, start, stop), per_call)
         chunk_u0 = _pad(u0[start:stop], per_call)
         if mesh is not None and not _is_traced((chunk_dyn, chunk_u0)):
@@ -976,20 +947,12 @@ def _run_independent(shooting, method, fixed, dyn, u0, batch, chunk_size, progre
                 ),
                 (chunk_dyn, chunk_u0),
             )
-        points = _independent(
+        return _independent(
             shooting, method, fixed, chunk_u0, chunk_dyn, max_steps=max_steps,
             mode=mode, mesh=mesh,
         )
-        if stop - start != per_call:
-            points = _slice(points, 0, stop - start)
-        chunks.append(points)
-        if bar is not None:
-            bar.update(stop - start, int(np.sum(
-                np.asarray(points.result._value) != RESULTS.successful._value
-            )))
-    if bar is not None:
-        bar.close()
-    return chunks[0] if len(chunks) == 1 else _stack_points(chunks)
+
+    return _in_chunks(run, batch, chunk_size, progress)
 
 
 def _to_solution(shooting, points: _Point, dyn, fixed, batch) -> Solution:
