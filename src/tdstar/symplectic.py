@@ -712,8 +712,7 @@ def _check_integrator(integrator, steps):
         raise ValueError(
             f"`{type(integrator).__name__}` is a fixed-step integrator: pass "
             "`steps=N`, the number of steps per output interval, or use an adaptive "
-            "integrator "
-            "such as `tdstar.Adaptive(diffrax.Dopri8())`."
+            "integrator such as `tdstar.Adaptive(diffrax.Dopri8())`."
         )
     if steps is not None and (
         isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1
