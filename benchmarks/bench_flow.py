@@ -26,6 +26,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from _common import compile_and_median, machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 TARGET = 1e-10
 ARGS = {"kappa": jnp.asarray(0.25)}
 

@@ -41,6 +41,8 @@ sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from _common import machine  # noqa: E402
 from chaplygin_obstacle import CENTRE, B, J, M, lower_right_path  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 ARGS = {"kappa": jnp.asarray(0.25)}
 LOOP = 10_000
 OUT = os.path.join(HERE, "RESULTS_nonholonomic.md")

@@ -31,6 +31,8 @@ from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
 
 

@@ -44,6 +44,8 @@ from chaplygin_obstacle import obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 from kappa_sweep import KAPPA_FIRST, KAPPA_LAST, start_solution  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 RESULTS_MD = os.path.join(HERE, "RESULTS_sweep.md")
 COST_TOLERANCE = 1e-8  # absolute, "equal accuracy"
 EQUAL_ACCURACY_STEPS = 16

@@ -32,6 +32,8 @@ import numpy as np
 import optimistix as optx
 import tdstar
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 KAPPAS = [0.0, 0.01, 0.1, 0.25, 0.5]
 # GL3 steps per segment (8 segments). `tdstar.solve`'s default of 8 leaves the cost
 # at kappa = 0.01, where the path passes 0.037 from the obstacle centre, 1e-5 off

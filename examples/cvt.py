@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import tdstar
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 START = dict(q=[0.0, 0.0, 0.3], y=[0.0, 0.0])
 END = dict(q=[1.0, 0.5, 0.6], y=[0.0, 0.0])
 

@@ -36,6 +36,8 @@ import numpy as np
 
 import tdstar
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from chaplygin_obstacle import (  # noqa: E402
     CENTRE,
@@ -69,7 +71,7 @@ def path_measures(bvp, sol):
     output, h = 1/128) for the distance.
     """
     ham = bvp.hamiltonian
-    from tdstar.symplectic import flow_segment
+    from tdstar._integrate import flow_segment
 
     def one(zs, ts, kappa):
         args = {"kappa": kappa}

@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import tdstar
 
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
 SLEIGH = tdstar.chaplygin_sleigh(m=1.0, J=1.0, b=1.0)
 Z0 = jnp.array([0.05, 0.4, -0.2, 8.4, 0.2, -0.9, -0.1, 0.03, 0.0, 0.2])
 TS = jnp.linspace(0.0, 1000.0, 201)[1:]  # 200 intervals x 500 steps = 10^5 steps

@@ -31,6 +31,7 @@ def worker(coordinator, processes, process_id, local_devices):
         )
     import jax
 
+    jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
     if local_devices:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     # Before anything else touches the devices.
@@ -72,11 +73,13 @@ def launch_local(n):
     outputs = [p.communicate(timeout=900)[0] for p in procs]
     if any(p.returncode for p in procs):
         sys.exit("a worker failed: " + " / ".join(outputs))
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
     import tdstar
 
+    jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
     sys.path.insert(0, HERE)
     from kappa_sweep import start_solution
     from chaplygin_obstacle import obstacle_problem

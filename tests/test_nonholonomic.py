@@ -17,7 +17,7 @@ import pytest
 from helpers import max_abs_diff
 
 import tdstar
-from tdstar.nonholonomic import NonholonomicSystem, OptimalControlProblem
+from tdstar import NonholonomicSystem, OptimalControlProblem
 
 N_POINTS = 100
 # Identities evaluated by different arithmetic agree to a few ulps of the values'
@@ -948,7 +948,7 @@ def test_elementwise_program_is_the_same_function():
     cumulative sum and a max kept whole) has the same value and gradient."""
     from jax.extend import core as jcore
 
-    from tdstar.nonholonomic import _elementwise_program, _live_count, _scalarize
+    from tdstar._nonholonomic import _elementwise_program, _live_count, _scalarize
 
     def f(x, A):
         z = jnp.zeros(3)

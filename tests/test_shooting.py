@@ -158,7 +158,7 @@ def test_cost_is_the_integral_of_the_running_cost(obstacle, fine):
 
 
 def test_new_kappa_reuses_the_compiled_solve(obstacle):
-    from tdstar.shooting import _solve
+    from tdstar._shooting import compiled_solve as _solve
 
     bvp, sol = obstacle
     warm = tdstar.solve(bvp, {"kappa": 0.26}, guess=sol)

@@ -95,7 +95,7 @@ def test_tableaux_from_nodes_match_the_printed_ones():
     # The printed tableaux (Hairer, Lubich, Wanner, Table II.1.1) for s <= 3 against the
     # collocation construction used for s > 3; and the order conditions B(2s), C(s)
     # (sum_j a_ij c_j^(k-1) = c_i^k / k) that make it Gauss collocation.
-    from tdstar.symplectic import _GAUSS_TABLEAUX, _gauss_tableau_from_nodes
+    from tdstar._integrate import _GAUSS_TABLEAUX, _gauss_tableau_from_nodes
 
     for s in (1, 2, 3):
         for printed, computed in zip(_GAUSS_TABLEAUX[s], _gauss_tableau_from_nodes(s)):
@@ -271,7 +271,7 @@ def test_exact_newton_fallback_on_a_step_too_long_for_the_cheap_iteration(stages
     # z' = L z is the (s, s) Pade approximant of exp(h L) (Hairer, Wanner, "Solving
     # ODEs II", section IV.3): (I - hL/2)^-1 (I + hL/2) for s = 1, and
     # (I - hL/2 + (hL)^2/12)^-1 (I + hL/2 + (hL)^2/12) for s = 2.
-    from tdstar.symplectic import _tableau
+    from tdstar._integrate import _tableau
 
     h = 2.0
     A = _tableau(stages)[0]
@@ -357,7 +357,7 @@ def test_grid_output_matches_piecewise_flows():
 
 
 def test_new_kappa_does_not_recompile():
-    from tdstar.symplectic import _integrate
+    from tdstar._integrate import _integrate
 
     tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, {"kappa": 0.1}, steps=7)
     size = _integrate._cached._cache_size()

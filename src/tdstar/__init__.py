@@ -1,40 +1,19 @@
 """tdstar: optimal control of nonholonomic mechanical systems by the indirect method.
 
-Importing tdstar enables float64 in JAX (`jax_enable_x64`): the shooting method needs
-it, and mixing precisions silently is worse than a global switch.
+This module is the public API: every name below is re-exported from the private
+modules that implement it. tdstar computes in float64 and does not switch JAX's
+global precision itself: put `jax.config.update("jax_enable_x64", True)` at the top
+of your program (every entry point raises a `ValueError` saying so when it is off).
 """
 
-import jax
-
-jax.config.update("jax_enable_x64", True)
-
-from . import hamiltonians as hamiltonians  # noqa: E402
-from ._results import RESULTS as RESULTS  # noqa: E402
-from .hamiltonians import (  # noqa: E402
+from . import hamiltonians as hamiltonians, shooting as shooting, symplectic as symplectic
+from ._hamiltonian import (
     chaplygin_obstacle as chaplygin_obstacle,
     chaplygin_sleigh as chaplygin_sleigh,
     cvt as cvt,
     Hamiltonian as Hamiltonian,
 )
-from .nonholonomic import (  # noqa: E402
-    NonholonomicSystem as NonholonomicSystem,
-    OptimalControlProblem as OptimalControlProblem,
-)
-from .shooting import (  # noqa: E402
-    BVP as BVP,
-    Fixed as Fixed,
-    load as load,
-    ShootingError as ShootingError,
-    solve as solve,
-    Solution as Solution,
-)
-from .sweeps import (  # noqa: E402
-    ContinuationNewton as ContinuationNewton,
-    sensitivity as sensitivity,
-    Sensitivity as Sensitivity,
-    sweep as sweep,
-)
-from .symplectic import (  # noqa: E402
+from ._integrate import (
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,
     Adaptive as Adaptive,
@@ -43,6 +22,25 @@ from .symplectic import (  # noqa: E402
     integrate as integrate,
     SymplecticEuler as SymplecticEuler,
     Trajectory as Trajectory,
+)
+from ._nonholonomic import (
+    NonholonomicSystem as NonholonomicSystem,
+    OptimalControlProblem as OptimalControlProblem,
+)
+from ._results import RESULTS as RESULTS
+from ._shooting import (
+    BVP as BVP,
+    Fixed as Fixed,
+    load as load,
+    ShootingError as ShootingError,
+    solve as solve,
+    Solution as Solution,
+)
+from ._sweep import (
+    ContinuationNewton as ContinuationNewton,
+    sensitivity as sensitivity,
+    Sensitivity as Sensitivity,
+    sweep as sweep,
 )
 
 __version__ = "0.1.0"

@@ -83,9 +83,10 @@ from jax import lax
 from jax.extend import core as jcore
 from jaxtyping import Array, ArrayLike, Float
 
-from ._ad import jvp_nonzero
 from ._custom_types import Args, Scalar
-from .hamiltonians import Hamiltonian, _check_float
+from ._hamiltonian import Hamiltonian
+from ._implicit import implicit_solve
+from ._misc import check_float, check_int
 
 _CONVENTIONS = ("force", "acceleration")
 
@@ -202,7 +203,7 @@ def _shaped(name: str, value, shape: tuple[int, ...], what: str) -> Array:
 
 
 def _check_vector(name: str, x, n: int) -> Array:
-    x = _check_float(name, x)
+    x = check_float(name, x)
     if x.shape != (n,):
         raise ValueError(f"`{name}` must have shape ({n},); got shape {x.shape}.")
     return x
@@ -214,14 +215,6 @@ def _check_convention(controls: str) -> str:
             f"`controls` must be 'force' or 'acceleration'; got {controls!r}."
         )
     return controls
-
-
-def _is_positive_int(value) -> bool:
-    return (
-        not isinstance(value, bool)
-        and isinstance(value, (int, np.integer))
-        and value >= 1
-    )
 
 
 # ---------------------------------------------------------------------------------
@@ -268,10 +261,7 @@ class NonholonomicSystem(eqx.Module):
 
     def __check_init__(self):
         for name in ("nq", "ny"):
-            if not _is_positive_int(getattr(self, name)):
-                raise ValueError(
-                    f"`{name}` must be a positive int, got {getattr(self, name)!r}."
-                )
+            check_int(name, getattr(self, name))
         if self.ny > self.nq:
             raise ValueError(
                 f"`ny` (the rank of D) cannot exceed `nq` (the dimension of Q); got "
@@ -1104,8 +1094,7 @@ def _legendre_hessian(u, params, *, cost_static):
     return jax.hessian(cost, argnums=2)(q, y, u, args)
 
 
-@eqx.filter_custom_jvp
-def _legendre_newton(params, *, cost_static, max_steps):
+def _legendre_damped_newton(params, *, cost_static, max_steps):
     """Solve `grad_u C(q, y, u) = w` by damped Newton; returns `(u, converged)`.
 
     This minimises `phi(u) = C(q, y, u) - w.u`, strictly convex, with Newton steps and
@@ -1153,20 +1142,21 @@ def _legendre_newton(params, *, cost_static, max_steps):
     return jnp.where(ok, u, jnp.nan), ok
 
 
-@_legendre_newton.def_jvp
-def _legendre_newton_jvp(primals, tangents, *, cost_static, max_steps):
-    # Implicit differentiation: F(u, p) = grad_u C - w = 0 gives
-    # du = -(d^2 C / du^2)^{-1} dF/dp dp at the solution, independent of the
-    # iterations the primal solve took. The rule is itself differentiable (it calls
-    # `_legendre_newton` again), so jacfwd-of-jacfwd, the Hessian of H, works.
-    (params,) = primals
-    (t_params,) = tangents
-    u, ok = _legendre_newton(params, cost_static=cost_static, max_steps=max_steps)
-    F_p_dp = jvp_nonzero(
-        lambda p: _legendre_residual(u, p, cost_static=cost_static), params, t_params
+def _legendre_newton(params, *, cost_static, max_steps):
+    """The damped Newton solve, differentiated implicitly (`tdstar._implicit`):
+    `du = -(d^2 C / du^2)^{-1} dF/dp dp` at the solution, independent of the
+    iterations the primal solve took; jacfwd-of-jacfwd (the Hessian of H) works."""
+    residual = lambda u, p: _legendre_residual(u, p, cost_static=cost_static)  # noqa: E731
+    hessian = lambda u, p: _legendre_hessian(u, p, cost_static=cost_static)  # noqa: E731
+    return implicit_solve(
+        params,
+        None,
+        solve=lambda p, _: _legendre_damped_newton(
+            p, cost_static=cost_static, max_steps=max_steps
+        ),
+        residual=residual,
+        linear_solve=lambda u, p, b: _spd_solve(hessian(u, p), b),
     )
-    F_u = _legendre_hessian(u, params, cost_static=cost_static)
-    return (u, ok), (-_spd_solve(F_u, F_p_dp), None)
 
 
 class OptimalControlProblem(eqx.Module):
@@ -1219,10 +1209,7 @@ class OptimalControlProblem(eqx.Module):
         _check_convention(self.controls)
         if not isinstance(self.quadratic, bool):
             raise ValueError(f"`quadratic` must be a bool, got {self.quadratic!r}.")
-        if not _is_positive_int(self.max_newton):
-            raise ValueError(
-                f"`max_newton` must be a positive int, got {self.max_newton!r}."
-            )
+        check_int("max_newton", self.max_newton)
 
     @property
     def nq(self) -> int:

@@ -47,29 +47,29 @@ from jaxtyping import Array, Float, Int, PyTree
 
 from ._custom_types import Args
 from ._results import RESULTS
-from .shooting import (
+from ._shooting import (
     BVP,
     DEFAULT_ROOT_FINDER,
     DEFAULT_SEGMENTS,
     DEFAULT_STEPS,
     ShootingError,
     Solution,
-    _final_pass,
-    _guess_nodes,
-    _plain_residual,
-    _prepare_guess,
-    _residual,
-    _result_from_value,
-    _Shooting,
-    _solve,
+    final_pass,
+    guess_nodes,
+    plain_residual,
+    prepare_guess,
+    shooting_residual,
+    result_from_value,
+    Shooting,
+    compiled_solve,
 )
-from .symplectic import (
+from ._integrate import (
     AbstractIntegrator,
     Adaptive,
+    check_flow_inputs,
     GaussLegendre,
-    _check_flow_inputs,
-    _traced_floats,
 )
+from ._misc import check_int, check_x64, is_traced, traced_args
 
 MODES = ("continuation", "map", "vmap")
 # The degree of each predictor's polynomial extrapolation (the tangent is apart).
@@ -157,10 +157,10 @@ class _Point(eqx.Module):
     end: Float[Array, " n2"]  # the end state of the last segment's flow
 
 
-def _factorised_jacobian(shooting: _Shooting, u, args):
-    # `_residual`'s custom JVP gives the exact block Jacobian (one forward pass with
+def _factorised_jacobian(shooting: Shooting, u, args):
+    # `shooting_residual`'s custom JVP gives the exact block Jacobian (one forward pass with
     # 2n tangents per segment), so jacfwd here is the exact shooting matrix.
-    jac = jax.jacfwd(lambda u_: _residual(u_, args, shooting))(u)
+    jac = jax.jacfwd(lambda u_: shooting_residual(u_, args, shooting))(u)
     return jsl.lu_factor(jac)
 
 
@@ -192,7 +192,7 @@ def _continuation_newton(
         return jnp.max(jnp.abs(du) / (method.atol + method.rtol * jnp.abs(u)))
 
     def body(s: _NewtonState):
-        R, cost, ends, result = _final_pass(shooting, shooting.nodes(s.u), args)
+        R, cost, ends, result = final_pass(shooting, shooting.nodes(s.u), args)
         healthy = result == RESULTS.successful
         du = jsl.lu_solve((s.lu, s.piv), R)
         norm = scaled(du, s.u)
@@ -274,15 +274,15 @@ def _continuation_newton(
     return final.point, final.lu, final.piv, final.polished
 
 
-def _solve_from(shooting: _Shooting, u0, args, root_finder, max_steps) -> Solution:
+def _solve_from(shooting: Shooting, u0, args, root_finder, max_steps) -> Solution:
     """`tdstar.solve`'s compiled solve, started from the shooting unknowns `u0`."""
     nodes = shooting.nodes(u0)
-    # `_solve` takes node states (the last row, the end state, is not an unknown).
-    return _solve(shooting, jnp.concatenate([nodes, nodes[-1:]]), args, root_finder,
+    # `compiled_solve` takes node states (the last row, the end state, is not an unknown).
+    return compiled_solve(shooting, jnp.concatenate([nodes, nodes[-1:]]), args, root_finder,
                   max_steps)
 
 
-def _point_from_solution(shooting: _Shooting, sol: Solution) -> _Point:
+def _point_from_solution(shooting: Shooting, sol: Solution) -> _Point:
     return _Point(
         u=shooting.unknowns(sol.zs[:-1]),
         result=sol.result,
@@ -456,7 +456,7 @@ def _continuation(shooting, method, fixed, targets, path, max_halvings, *, predi
             # or near the newest converged point): the implicit derivative.
             delta = jtu.tree_map(lambda x, y: x - y, a, path.a)
             _, dR = jax.jvp(
-                lambda d: _plain_residual(
+                lambda d: plain_residual(
                     path.us[0], eqx.combine(d, fixed), shooting
                 ),
                 (path.a,), (delta,),
@@ -579,7 +579,7 @@ def _split_args(args, in_axes, mode):
             fixed.append(None)
         else:
             dyn.append(None)
-            fixed.append(_traced_floats(leaf))
+            fixed.append(traced_args(leaf))
     if not sizes:
         raise ValueError(
             "`args` has nothing to sweep over: give at least one array leaf with a "
@@ -675,10 +675,6 @@ class _Progress:
             self.bar.close()
         else:
             sys.stderr.write("\n")
-
-
-def _is_traced(tree):
-    return any(isinstance(x, jax.core.Tracer) for x in jtu.tree_leaves(tree))
 
 
 def _stack_points(chunks):
@@ -787,33 +783,22 @@ def sweep(
         malformed problem or guess.
     - `tdstar.ShootingError` with `throw=True` if any point failed.
     """
+    check_x64("tdstar.sweep")
     if not isinstance(bvp, BVP):
         raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
     if mode not in MODES:
         raise ValueError(f"`mode` must be one of {MODES}; got {mode!r}.")
     if predictor not in PREDICTORS:
         raise ValueError(f"`predictor` must be one of {PREDICTORS}; got {predictor!r}.")
-    if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or (
-        segments < 1
-    ):
-        raise ValueError(f"`segments` must be a positive int; got {segments!r}.")
-    for name, value, low in (("max_halvings", max_halvings, 0),
-                             ("max_steps", max_steps, 1)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or (
-            value < low
-        ):
-            raise ValueError(f"`{name}` must be an int >= {low}; got {value!r}.")
-    if chunk_size is not None and (
-        isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
-        or chunk_size < 1
-    ):
-        raise ValueError(f"`chunk_size` must be a positive int or None; got "
-                         f"{chunk_size!r}.")
+    segments = check_int("segments", segments)
+    max_halvings = check_int("max_halvings", max_halvings, 0)
+    max_steps = check_int("max_steps", max_steps)
+    chunk_size = check_int("chunk_size", chunk_size, optional=True)
     if isinstance(integrator, Adaptive) and steps == DEFAULT_STEPS:
         steps = None
-    _, _, _, integrator = _check_flow_inputs(
+    _, _, _, integrator = check_flow_inputs(
         bvp.hamiltonian, jnp.zeros(bvp.hamiltonian.size), bvp.t0, bvp.t1, integrator,
-        steps,
+        steps, "tdstar.sweep",
     )
     if root_finder is None:
         root_finder = ContinuationNewton()
@@ -829,7 +814,7 @@ def sweep(
             "continuation path is sequential and runs on one device."
         )
     dyn, fixed, batch = _split_args(args, in_axes, mode)
-    traced = _is_traced((dyn, fixed))
+    traced = is_traced((dyn, fixed))
     if progress and traced:
         raise ValueError(
             "`progress=True` needs concrete `args`: inside `jax.jit` the sweep is one "
@@ -842,7 +827,7 @@ def sweep(
             "devices' shards: use `progress=False` (and `chunk_size` if needed)."
         )
 
-    shooting = _Shooting(bvp, integrator, steps, int(segments))
+    shooting = Shooting(bvp, integrator, steps, int(segments))
     ts = shooting.node_times()
     guesses = _batched_guess(bvp, guess, ts, int(segments), batch)
     if guesses is not None:
@@ -853,7 +838,7 @@ def sweep(
             )
         u0 = jax.vmap(shooting.unknowns)(guesses[:, :-1])
     else:
-        nodes = _guess_nodes(bvp, _prepare_guess(bvp, guess, int(segments)), ts)
+        nodes = guess_nodes(bvp, prepare_guess(bvp, guess, int(segments)), ts)
         u0 = shooting.unknowns(nodes[:-1])
         if mode != "continuation":
             u0 = jnp.broadcast_to(u0, (batch,) + u0.shape)
@@ -936,7 +921,7 @@ def _run_independent(shooting, method, fixed, dyn, u0, batch, chunk_size, progre
     def run(start, stop):
         chunk_dyn = _pad(_slice(dyn, start, stop), per_call)
         chunk_u0 = _pad(u0[start:stop], per_call)
-        if mesh is not None and not _is_traced((chunk_dyn, chunk_u0)):
+        if mesh is not None and not is_traced((chunk_dyn, chunk_u0)):
             # Built shard by shard from the (identical) values every process holds, so
             # that under `jax.distributed` each process places only its own devices'
             # shards of the global batch.
@@ -999,7 +984,7 @@ def _raise_if_any_failed(sol: Solution) -> Solution:
         shown = ", ".join(str(i) for i in failed[:10]) + (
             ", ..." if failed.size > 10 else ""
         )
-        message = RESULTS[_result_from_value(sol.result._value[first])]
+        message = RESULTS[result_from_value(sol.result._value[first])]
         error = ShootingError(
             f"tdstar.sweep: {failed.size} of {converged.size} points failed (indices "
             f"{shown}). The first, point {first}: {message}\n"
@@ -1087,6 +1072,7 @@ def sensitivity(
     **Raises:** `ValueError` if `sol` has no Hamiltonian or integrator (loaded
     without one), or does not match `bvp`.
     """
+    check_x64("tdstar.sensitivity")
     if not isinstance(bvp, BVP):
         raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
     if not isinstance(sol, Solution):
@@ -1108,7 +1094,7 @@ def sensitivity(
     segments = jnp.shape(sol.ts)[-1] - 1
     if root_finder is None:
         root_finder = DEFAULT_ROOT_FINDER
-    shooting = _Shooting(bvp, sol.integrator, sol.steps, int(segments))
+    shooting = Shooting(bvp, sol.integrator, sol.steps, int(segments))
     unknowns = jax.vmap(shooting.unknowns) if batched else shooting.unknowns
     u = unknowns(sol.zs[..., :-1, :])
     return _sensitivity(shooting, u, sol.args, sol.converged, root_finder,
