@@ -674,10 +674,24 @@ def check_flow_inputs(hamiltonian, z0, t0, t1, integrator, steps, where="tdstar.
             "`t1` must be a scalar or a non-empty 1-D array of output times; got "
             f"shape {t1.shape}."
         )
-    return z0, t0, t1, check_integrator(integrator, steps)
+    integrator, steps = check_integrator(integrator, steps)
+    return z0, t0, t1, integrator, steps
 
 
-def check_integrator(integrator, steps):
+def check_integrator(integrator, steps, default_steps=None):
+    """The one rule for `integrator` and `steps`, in every entry point.
+
+    A bare diffrax solver means `tdstar.Adaptive(solver)`. For a fixed-step
+    integrator `steps` is the number of uniform steps per interval (`None` takes
+    `default_steps`, and without a default is an error). For `Adaptive`, `None`
+    adapts the steps to its tolerances and an int `N` means `N` constant steps per
+    interval with that solver (no adaptation): a documented meaning, never dropped.
+
+    Returns `(integrator, steps)`.
+
+    **Raises:** `ValueError` for anything that is not an integrator, a fixed-step
+    integrator without steps, or `steps` that is not a positive int or None.
+    """
     if isinstance(integrator, dfx.AbstractSolver):
         integrator = Adaptive(integrator)
     if not isinstance(integrator, AbstractIntegrator):
@@ -686,14 +700,16 @@ def check_integrator(integrator, steps):
             "`tdstar.SymplecticEuler()`, `tdstar.Adaptive(diffrax_solver)`) or a "
             f"diffrax solver; got {type(integrator).__name__}."
         )
+    steps = check_int("steps", steps, optional=True)
     if isinstance(integrator, AbstractSymplectic) and steps is None:
-        raise ValueError(
-            f"`{type(integrator).__name__}` is a fixed-step integrator: pass "
-            "`steps=N`, the number of steps per output interval, or use an adaptive "
-            "integrator such as `tdstar.Adaptive(diffrax.Dopri8())`."
-        )
-    check_int("steps", steps, optional=True)
-    return integrator
+        if default_steps is None:
+            raise ValueError(
+                f"`{type(integrator).__name__}` is a fixed-step integrator: pass "
+                "`steps=N`, the number of steps per output interval, or use an "
+                "adaptive integrator such as `tdstar.Adaptive(diffrax.Dopri8())`."
+            )
+        steps = default_steps
+    return integrator, steps
 
 
 def integrate(
@@ -723,7 +739,7 @@ def integrate(
 
     **Raises:** as `tdstar.flow`.
     """
-    z0, t0, t1, integrator = check_flow_inputs(
+    z0, t0, t1, integrator, steps = check_flow_inputs(
         hamiltonian, z0, t0, t1, integrator, steps
     )
     ts = jnp.atleast_1d(t1)

@@ -27,7 +27,6 @@ from ._hamiltonian import Hamiltonian
 from ._misc import check_float, check_int, check_x64, jvp_nonzero, traced_args
 from ._integrate import (
     AbstractIntegrator,
-    Adaptive,
     check_integrator,
     flow_segment,
     GaussLegendre,
@@ -707,7 +706,7 @@ def solve(
     guess=None,
     segments: int = DEFAULT_SEGMENTS,
     integrator: AbstractIntegrator = GaussLegendre(3),
-    steps: int | None = DEFAULT_STEPS,
+    steps: int | None = None,
     root_finder=None,
     max_steps: int = 64,
     throw: bool = True,
@@ -729,8 +728,10 @@ def solve(
         segments tame the exponential sensitivity of the costates.
     - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
         `tdstar.SymplecticEuler()` or `tdstar.Adaptive(diffrax_solver, ...)`.
-    - `steps`: for fixed-step integrators, the steps per segment (default 8); for an
-        adaptive integrator, `None`.
+    - `steps`: for fixed-step integrators, the steps per segment (`None`, the
+        default, means 8). For `tdstar.Adaptive` (or a bare diffrax solver, which
+        means `Adaptive(solver)`), `None` adapts the steps to its tolerances and an
+        int `N` means `N` constant steps per segment with that solver.
     - `root_finder`: an optimistix root finder or least-squares solver; default
         `optimistix.Newton(rtol=1e-8, atol=1e-8)` (on its steps: the solution is then
         accurate to ~1e-16 by quadratic convergence; `residual` reports it). For
@@ -754,9 +755,7 @@ def solve(
         raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
-    if isinstance(integrator, Adaptive) and steps == DEFAULT_STEPS:
-        steps = None
-    integrator = check_integrator(integrator, steps)
+    integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
     if root_finder is None:
         root_finder = DEFAULT_ROOT_FINDER
     args = traced_args(args)

@@ -65,8 +65,7 @@ from ._shooting import (
 )
 from ._integrate import (
     AbstractIntegrator,
-    Adaptive,
-    check_flow_inputs,
+    check_integrator,
     GaussLegendre,
 )
 from ._misc import check_int, check_x64, is_traced, traced_args
@@ -695,7 +694,7 @@ def sweep(
     in_axes: Any = 0,
     segments: int = DEFAULT_SEGMENTS,
     integrator: AbstractIntegrator = GaussLegendre(3),
-    steps: int | None = DEFAULT_STEPS,
+    steps: int | None = None,
     root_finder=None,
     max_steps: int = 64,
     predictor: str = "quartic",
@@ -794,12 +793,8 @@ def sweep(
     max_halvings = check_int("max_halvings", max_halvings, 0)
     max_steps = check_int("max_steps", max_steps)
     chunk_size = check_int("chunk_size", chunk_size, optional=True)
-    if isinstance(integrator, Adaptive) and steps == DEFAULT_STEPS:
-        steps = None
-    _, _, _, integrator = check_flow_inputs(
-        bvp.hamiltonian, jnp.zeros(bvp.hamiltonian.size), bvp.t0, bvp.t1, integrator,
-        steps, "tdstar.sweep",
-    )
+    check_x64("tdstar.sweep")
+    integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
     if root_finder is None:
         root_finder = ContinuationNewton()
     if predictor == "tangent" and not isinstance(root_finder, ContinuationNewton):
