@@ -21,7 +21,7 @@ import optimistix as optx
 import pytest
 
 import tdstar
-from tdstar._integrate import flow_segment
+from tdstar._integrate import flow_segment  # noqa: F401
 
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 sys.path.insert(0, EXAMPLES)

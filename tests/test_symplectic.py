@@ -95,13 +95,13 @@ def test_tableaux_from_nodes_match_the_printed_ones():
     # The printed tableaux (Hairer, Lubich, Wanner, Table II.1.1) for s <= 3 against the
     # collocation construction used for s > 3; and the order conditions B(2s), C(s)
     # (sum_j a_ij c_j^(k-1) = c_i^k / k) that make it Gauss collocation.
-    from tdstar._integrate import _GAUSS_TABLEAUX, _gauss_tableau_from_nodes
+    from tdstar._integrators.gauss_legendre import PRINTED_TABLEAUX, tableau_from_nodes
 
     for s in (1, 2, 3):
-        for printed, computed in zip(_GAUSS_TABLEAUX[s], _gauss_tableau_from_nodes(s)):
+        for printed, computed in zip(PRINTED_TABLEAUX[s], tableau_from_nodes(s)):
             np.testing.assert_allclose(computed, printed, rtol=0, atol=1e-15)
     for s in range(1, 7):
-        A, b, c = _gauss_tableau_from_nodes(s)
+        A, b, c = tableau_from_nodes(s)
         for k in range(1, 2 * s + 1):
             np.testing.assert_allclose(b @ c ** (k - 1), 1 / k, rtol=0, atol=1e-13)
         for k in range(1, s + 1):
@@ -265,16 +265,16 @@ OSCILLATORS = tdstar.Hamiltonian(
 def test_exact_newton_fallback_on_a_step_too_long_for_the_cheap_iteration(stages):
     # One step of h = 2 on harmonic oscillators of frequency 3. For a linear system
     # the cheap iteration's error obeys e <- (I - P M) e = K^3 e, with
-    # K = h A (x) J and P = I + K + K^2 (symplectic.py); here rho(K)^3 > 1, so it
+    # K = h A (x) J and P = I + K + K^2 (tdstar/_integrators/implicit.py); here rho(K)^3 > 1, so it
     # diverges, and only the factorised simplified Newton (exact for a linear system)
     # can solve the stages. Closed form: Gauss-Legendre with s stages applied to
     # z' = L z is the (s, s) Pade approximant of exp(h L) (Hairer, Wanner, "Solving
     # ODEs II", section IV.3): (I - hL/2)^-1 (I + hL/2) for s = 1, and
     # (I - hL/2 + (hL)^2/12)^-1 (I + hL/2 + (hL)^2/12) for s = 2.
-    from tdstar._integrate import _tableau
+    from tdstar._integrators.gauss_legendre import tableau
 
     h = 2.0
-    A = _tableau(stages)[0]
+    A = tableau(stages)[0]
     L = np.zeros((4, 4))
     L[0, 2] = L[1, 3] = 1.0
     L[2, 0] = L[3, 1] = -(OMEGA**2)

@@ -14,6 +14,7 @@ from ._hamiltonian import (
     Hamiltonian as Hamiltonian,
 )
 from ._integrate import (
+    AbstractFixedStep as AbstractFixedStep,
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,
     Adaptive as Adaptive,

@@ -5,6 +5,7 @@ is also exported from `tdstar` itself, which is the one API.
 """
 
 from ._integrate import (
+    AbstractFixedStep as AbstractFixedStep,
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,
     Adaptive as Adaptive,

@@ -1,0 +1,132 @@
+"""The integrator interface, and its implementation for fixed-step one-step methods.
+
+Every caller (`tdstar.flow`, `tdstar.integrate`, the shooting residual, dense output
+of a `Solution`, sweeps) needs one of two things from an integrator:
+
+- `segment`: the state at the end of one interval `[t0, t1]`, a result code, and the
+  integral of a running cost along it at the method's own order;
+- `states`: the states at a grid of output times.
+
+`AbstractIntegrator` declares both; `AbstractFixedStep` implements them once for any
+one-step method from its `step`, so that a new fixed-step method is one small class
+with an `order`, an optional `init` and a `step`, as a new diffrax solver is.
+"""
+
+import abc
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .._custom_types import Args, State
+from .._hamiltonian import Hamiltonian
+from .._results import RESULTS
+
+
+def first_failure(result: RESULTS, new: RESULTS) -> RESULTS:
+    """Keep the first failure: `result` unless it is successful, else `new`."""
+    return RESULTS.where(result == RESULTS.successful, new, result)
+
+
+def mark_nonfinite(result: RESULTS, *values) -> RESULTS:
+    """`nonfinite_state` if a value is not finite and nothing failed before."""
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in values]))
+    return RESULTS.where(
+        (result == RESULTS.successful) & ~finite, RESULTS.nonfinite_state, result
+    )
+
+
+class AbstractIntegrator(eqx.Module):
+    """Base class of every tdstar integrator: configuration only, no state.
+
+    Concrete integrators implement `segment` and `states`; `steps` is the number of
+    uniform steps per interval for fixed-step methods (for `tdstar.Adaptive`, `None`
+    adapts and an int means constant steps).
+    """
+
+    @abc.abstractmethod
+    def segment(
+        self, hamiltonian: Hamiltonian, z0: State, t0, t1, args: Args,
+        steps: int | None, integrand=None,
+    ) -> tuple[State, RESULTS, Float[Array, ""]]:
+        """Integrate Hamilton's equations over one interval `[t0, t1]`.
+
+        **Arguments:** the Hamiltonian, the initial state `z0` at `t0`, the end `t1`,
+        `args`, `steps`, and optionally `integrand(t, z) -> scalar`, a running cost.
+
+        **Returns:** `(z1, result, quadrature)`: the state at `t1`, a `tdstar.RESULTS`
+        code (the first failure, if any), and the integral of `integrand` along the
+        interval at the method's own order (zero without `integrand`).
+        """
+
+    @abc.abstractmethod
+    def states(
+        self, hamiltonian: Hamiltonian, z0: State, t0, ts, args: Args,
+        steps: int | None,
+    ) -> tuple[Float[Array, "k n2"], RESULTS, Int[Array, ""]]:
+        """The states at the increasing output times `ts` (all `>= t0`).
+
+        **Returns:** `(zs, result, num_steps)`.
+        """
+
+
+class AbstractFixedStep(AbstractIntegrator):
+    """A one-step method with uniform steps: define `order`, `step` (and `init`).
+
+    `segment` takes `steps` uniform steps in a `lax.scan`; `states` takes `steps`
+    steps on each output interval.
+    """
+
+    order: eqx.AbstractClassVar[int]
+
+    def init(self, hamiltonian: Hamiltonian, t, z: State, h, args: Args) -> Any:
+        """The state carried between steps (`None` by default)."""
+        return None
+
+    @abc.abstractmethod
+    def step(
+        self, hamiltonian: Hamiltonian, t, z: State, h, args: Args, state,
+        integrand=None,
+    ) -> tuple[State, RESULTS, Float[Array, ""], Any]:
+        """One step of size `h` from `(t, z)`.
+
+        Returns `(z_next, result, quadrature, state)`, where `quadrature`
+        approximates `int_t^{t+h} integrand(t, z(t)) dt` with the method's own
+        quadrature (zero if `integrand` is `None`): the method applied to the system
+        augmented by `c' = integrand(t, z)`, so the quadrature has the method's order.
+        """
+
+    def segment(self, hamiltonian, z0, t0, t1, args, steps, integrand=None):
+        h = (t1 - t0) / steps
+
+        def body(carry, i):
+            z, result, quad, state = carry
+            z_next, step_result, step_quad, state = self.step(
+                hamiltonian, t0 + i * h, z, h, args, state, integrand
+            )
+            return (z_next, first_failure(result, step_result), quad + step_quad,
+                    state), None
+
+        state = self.init(hamiltonian, t0, z0, h, args)
+        init = (z0, RESULTS.successful, jnp.zeros((), z0.dtype), state)
+        (z1, result, quad, _), _ = jax.lax.scan(body, init, jnp.arange(steps))
+        return z1, mark_nonfinite(result, z1, quad), quad
+
+    def states(self, hamiltonian, z0, t0, ts, args, steps):
+        starts = jnp.concatenate([jnp.asarray(t0)[None], ts[:-1]])
+
+        def body(carry, interval):
+            z, result = carry
+            a, b = interval
+            z_next, interval_result, _ = self.segment(
+                hamiltonian, z, a, b, args, steps
+            )
+            result = first_failure(result, interval_result)
+            return (z_next, result), z_next
+
+        (_, result), zs = jax.lax.scan(
+            body, (z0, RESULTS.successful), (starts, ts)
+        )
+        return zs, result, jnp.asarray(steps * ts.shape[0])
