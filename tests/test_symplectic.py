@@ -135,6 +135,35 @@ def test_empirical_order(integrator, name, reference):
     assert abs(slope - expected) < 0.3, (name, slope, errors)
 
 
+# Explicit Runge-Kutta methods with diffrax's tableaux, fixed steps: their order, and
+# that the cost quadrature riding along has the same order. The reference is the same
+# independent Dopri8 flow at 1e-14 (adaptive, diffrax's own stepping), and for the
+# quadrature an adaptive Dopri8 with the cost as an extra ODE component.
+RK_ORDER_STEPS = {"Dopri8": ([12, 16, 22], 8), "Bosh3": ([100, 140, 200], 3)}
+
+
+@pytest.mark.parametrize("name", list(RK_ORDER_STEPS))
+def test_runge_kutta_empirical_order_of_flow_and_quadrature(name, reference):
+    steps, expected = RK_ORDER_STEPS[name]
+    integrator = tdstar.RungeKutta(getattr(dfx, name)())
+    assert integrator.order == expected
+    integrand = lambda t, z: OBSTACLE.lagrangian(z, KAPPA)  # noqa: E731
+    exact = tdstar.Adaptive(dfx.Dopri8(), rtol=1e-14, atol=1e-14)
+    _, _, cost_ref = exact.segment(OBSTACLE, Z0, 0.0, 1.0, KAPPA, None, integrand)
+    errors, cost_errors = [], []
+    for n in steps:
+        z1, result, cost = integrator.segment(
+            OBSTACLE, Z0, jnp.asarray(0.0), jnp.asarray(1.0), KAPPA, n, integrand
+        )
+        assert result == tdstar.RESULTS.successful
+        errors.append(float(jnp.max(jnp.abs(z1 - reference))))
+        cost_errors.append(float(jnp.abs(cost - cost_ref)))
+    assert min(errors) > 1e-11 and min(cost_errors) > 1e-12
+    for errs in (errors, cost_errors):
+        slope = linregress(np.log(1.0 / np.array(steps)), np.log(errs)).slope
+        assert abs(slope - expected) < 0.3, (name, slope, errs)
+
+
 # ---------------------------------------------------------------------------------
 # Symplecticity and exact derivatives of the discrete map.
 # ---------------------------------------------------------------------------------
@@ -168,8 +197,9 @@ def test_adaptive_flow_jacobian_is_not_symplectic():
 
 @pytest.mark.parametrize(
     "integrator,steps",
-    [(tdstar.GaussLegendre(3), 20), (tdstar.SymplecticEuler(), 50)],
-    ids=["GL3", "SymplecticEuler"],
+    [(tdstar.GaussLegendre(3), 20), (tdstar.SymplecticEuler(), 50),
+     (tdstar.RungeKutta(dfx.Dopri8()), 16)],
+    ids=["GL3", "SymplecticEuler", "DOP853"],
 )
 def test_jacobian_is_derivative_of_discrete_map(integrator, steps):
     # jacfwd through the implicit stage solves against central differences of the same

@@ -28,13 +28,14 @@ from ._integrators.adaptive import Adaptive
 from ._integrators.base import AbstractFixedStep, AbstractIntegrator
 from ._integrators.gauss_legendre import GaussLegendre
 from ._integrators.implicit import AbstractSymplectic
+from ._integrators.runge_kutta import RungeKutta
 from ._integrators.symplectic_euler import SymplecticEuler
 from ._misc import check_float, check_int, check_x64, traced_args
 from ._results import RESULTS
 
 __all__ = [
     "AbstractFixedStep", "AbstractIntegrator", "AbstractSymplectic", "Adaptive",
-    "GaussLegendre", "SymplecticEuler",
+    "GaussLegendre", "RungeKutta", "SymplecticEuler",
 ]
 
 
@@ -118,7 +119,8 @@ def check_integrator(integrator, steps, default_steps=None):
     if not isinstance(integrator, AbstractIntegrator):
         raise ValueError(
             "`integrator` must be a tdstar integrator (`tdstar.GaussLegendre(stages)`, "
-            "`tdstar.SymplecticEuler()`, `tdstar.Adaptive(diffrax_solver)`) or a "
+            "`tdstar.SymplecticEuler()`, `tdstar.RungeKutta(diffrax_solver)`, "
+            "`tdstar.Adaptive(diffrax_solver)`) or a "
             f"diffrax solver; got {type(integrator).__name__}."
         )
     steps = check_int("steps", steps, optional=True)

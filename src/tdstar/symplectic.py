@@ -12,6 +12,7 @@ from ._integrate import (
     flow as flow,
     GaussLegendre as GaussLegendre,
     integrate as integrate,
+    RungeKutta as RungeKutta,
     SymplecticEuler as SymplecticEuler,
     Trajectory as Trajectory,
 )
