@@ -295,9 +295,9 @@ OSCILLATORS = tdstar.Hamiltonian(
 def test_exact_newton_fallback_on_a_step_too_long_for_the_cheap_iteration(stages):
     # One step of h = 2 on harmonic oscillators of frequency 3. For a linear system
     # the cheap iteration's error obeys e <- (I - P M) e = K^3 e, with
-    # K = h A (x) J and P = I + K + K^2 (tdstar/_integrators/implicit.py); here rho(K)^3 > 1, so it
-    # diverges, and only the factorised simplified Newton (exact for a linear system)
-    # can solve the stages. Closed form: Gauss-Legendre with s stages applied to
+    # K = h A (x) J and P = I + K + K^2 (tdstar/_integrators/implicit.py); here
+    # rho(K)^3 > 1, so it diverges, and only the factorised simplified Newton (exact
+    # for a linear system) can solve the stages. Closed form: Gauss-Legendre with s stages applied to
     # z' = L z is the (s, s) Pade approximant of exp(h L) (Hairer, Wanner, "Solving
     # ODEs II", section IV.3): (I - hL/2)^-1 (I + hL/2) for s = 1, and
     # (I - hL/2 + (hL)^2/12)^-1 (I + hL/2 + (hL)^2/12) for s = 2.
@@ -331,8 +331,15 @@ def test_stage_solve_failure_is_reported():
     z0 = jnp.array([10.0, 10.0, 0.0, 0.0])
     traj = tdstar.integrate(QUARTIC, z0, 0.0, 1.0, steps=1, throw=False)
     assert traj.result == tdstar.RESULTS.stage_solve_failed
-    with pytest.raises(Exception, match="stage equations .* did not converge"):
+    with pytest.raises(tdstar.IntegrationError,
+                       match="stage equations .* did not converge"):
         tdstar.flow(QUARTIC, z0, 0.0, 1.0, steps=1)
+    # Inside a user's jit there are no concrete values: equinox's runtime error,
+    # with the same message.
+    with pytest.raises(Exception, match="stage equations .* did not converge"):
+        jax.block_until_ready(
+            jax.jit(lambda z: tdstar.flow(QUARTIC, z, 0.0, 1.0, steps=1))(z0)
+        )
     # Enough steps and it succeeds.
     traj = tdstar.integrate(QUARTIC, z0, 0.0, 1.0, steps=400, throw=False)
     assert traj.result == tdstar.RESULTS.successful

@@ -29,7 +29,7 @@ from ._nonholonomic import (
     NonholonomicSystem as NonholonomicSystem,
     OptimalControlProblem as OptimalControlProblem,
 )
-from ._results import RESULTS as RESULTS
+from ._results import IntegrationError as IntegrationError, RESULTS as RESULTS
 from ._shooting import (
     BVP as BVP,
     Fixed as Fixed,

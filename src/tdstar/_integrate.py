@@ -30,8 +30,8 @@ from ._integrators.gauss_legendre import GaussLegendre
 from ._integrators.implicit import AbstractSymplectic
 from ._integrators.runge_kutta import RungeKutta
 from ._integrators.symplectic_euler import SymplecticEuler
-from ._misc import check_float, check_int, check_x64, traced_args
-from ._results import RESULTS
+from ._misc import check_float, check_int, check_x64, throw_if_failed, traced_args
+from ._results import IntegrationError, RESULTS
 
 __all__ = [
     "AbstractFixedStep", "AbstractIntegrator", "AbstractSymplectic", "Adaptive",
@@ -170,7 +170,13 @@ def integrate(
         hamiltonian, z0, t0, ts, traced_args(args), integrator, steps
     )
     if throw:
-        traj = traj.result.error_if(traj, traj.result != RESULTS.successful)
+        traj = throw_if_failed(
+            traj, traj.result, traj.result != RESULTS.successful,
+            lambda: IntegrationError(
+                f"tdstar.integrate failed: {RESULTS[traj.result]}\n"
+                "Pass `throw=False` to get the Trajectory with its `result` instead."
+            ),
+        )
     return traj
 
 
@@ -211,9 +217,10 @@ def flow(
     - `ValueError` at trace time for a wrong `z0` shape or dtype, a fixed-step
         integrator without `steps`, a `t1` of the wrong rank, or an `H` that does not
         return a real scalar.
-    - A runtime error (`equinox.EquinoxRuntimeError`) if the integration fails: a stage
-        solve that does not converge, a non-finite state, or too many adaptive steps.
-        Use `tdstar.integrate(..., throw=False)` to get the result code instead.
+    - `tdstar.IntegrationError` if the integration fails (a stage solve that does not
+        converge, a non-finite state, too many adaptive steps); inside a user's
+        `jax.jit`, equinox's runtime error with the same message. Use
+        `tdstar.integrate(..., throw=False)` to get the result code instead.
     """
     traj = integrate(
         hamiltonian, z0, t0, t1, args, integrator=integrator, steps=steps, throw=True

@@ -108,6 +108,22 @@ def is_traced(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jtu.tree_leaves(tree))
 
 
+def throw_if_failed(tree, result, failed, make_error):
+    """The one way tdstar's entry points fail when `throw=True`.
+
+    Outside `jax.jit` (concrete values): raise `make_error()`, a Python exception
+    whose message can quote the concrete numbers (residual reached, iterations,
+    which points failed). Inside a user's `jit` (traced values): `result.error_if`,
+    equinox's runtime error carrying the result's message, as diffrax does. Returns
+    `tree` unchanged when nothing failed.
+    """
+    if is_traced(failed):
+        return result.error_if(tree, failed)
+    if bool(np.any(np.asarray(failed))):
+        raise make_error()
+    return tree
+
+
 def jvp_nonzero(fn, primal, tangent):
     """`jax.jvp(fn, (primal,), (tangent,))[1]` where `None` leaves of `tangent` are
     symbolic zeros, as equinox's `filter_custom_jvp` passes them.

@@ -37,3 +37,10 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "try more `segments`, a better `guess`, `optimistix.LevenbergMarquardt`, or "
         "continuation from an easier problem (`tdstar.sweep`)."
     )
+
+
+class IntegrationError(RuntimeError):
+    """Raised by `tdstar.flow` and `tdstar.integrate(..., throw=True)` when the
+    integration fails, outside `jax.jit`; its message is the result's, with what to
+    try. (Inside a user's `jit` the same failure raises equinox's runtime error with
+    the result's message: there are no concrete numbers to report.)"""
