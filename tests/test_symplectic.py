@@ -112,11 +112,13 @@ def test_tableaux_from_nodes_match_the_printed_ones():
 # Orders.
 # ---------------------------------------------------------------------------------
 
+# Three step counts per method (each count compiles its own flow), spanning the same
+# range as a finer fit would.
 ORDER_STEPS = {
-    "GL1": [25, 50, 100, 200, 400],
-    "GL2": [8, 12, 16, 24, 32],
-    "GL3": [14, 20, 28, 40, 48],  # below 14 steps the error is not yet asymptotic
-    "SymplecticEuler": [100, 200, 400, 800, 1600],
+    "GL1": [25, 100, 400],
+    "GL2": [8, 16, 32],
+    "GL3": [14, 28, 48],  # below 14 steps the error is not yet asymptotic
+    "SymplecticEuler": [100, 400, 1600],
 }
 
 

@@ -163,7 +163,7 @@ class GaussLegendre(AbstractSymplectic):
         A, _, c = tableau(self.stages)
         Js = jax.vmap(
             jax.jacfwd(hamiltonian.vector_field, argnums=1), in_axes=(0, 0, None)
-        )(t + jnp.asarray(c) * h, z + Z, args)
+        )(t + jnp.asarray(c) * h, z[None, :] + Z, args)
         s, n = self.stages, z.size
         blocks = jnp.asarray(A)[:, :, None, None] * Js[None, :, :, :]  # [i, j, a, b]
         return jnp.eye(s * n) - h * blocks.transpose(0, 2, 1, 3).reshape(s * n, s * n)
@@ -175,7 +175,7 @@ class GaussLegendre(AbstractSymplectic):
         else:
             # Gauss quadrature on the stage values: exactly what the method computes
             # for the augmented component c' = integrand(t, z) (order 2s).
-            values = jax.vmap(integrand)(t + jnp.asarray(c) * h, z + Z)
+            values = jax.vmap(integrand)(t + jnp.asarray(c) * h, z[None, :] + Z)
             quad = h * jnp.asarray(b) @ values
         # z_next = z + h sum_i b_i f(z + Z_i) = z + sum_i d_i Z_i with d = b^T A^{-1}
         # (exact at the stage solution; saves s evaluations of f per step).
