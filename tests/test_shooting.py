@@ -76,7 +76,7 @@ def test_condition_count_is_checked():
     with pytest.raises(ValueError, match=r"`end.q` must have shape \(1,\)"):
         tdstar.BVP(DOUBLE_INTEGRATOR, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]),
                    tdstar.Fixed(q=[1.0, 2.0], y=[0.0]))
-    with pytest.raises(ValueError, match="`start.free_y` has index 3"):
+    with pytest.raises(ValueError, match="`free_y` has index 3, outside 0..0"):
         tdstar.BVP(DOUBLE_INTEGRATOR, 0.0, 1.0,
                    tdstar.Fixed(q=[0.0], y=[0.0], free_y=[3]),
                    tdstar.Fixed(q=[1.0], y=[0.0]))

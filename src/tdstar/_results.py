@@ -37,3 +37,17 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "try more `segments`, a better `guess`, `optimistix.LevenbergMarquardt`, or "
         "continuation from an easier problem (`tdstar.sweep`)."
     )
+    singular_jacobian = (
+        "The shooting Jacobian is singular (or not finite), so Newton's step is "
+        "undefined. A common cause is a guess at rest for a nonholonomic system: with "
+        "zero velocities the flow's Jacobian loses rank in the constrained directions. "
+        "Give the guess velocities consistent with the path (a callable `guess` "
+        "`t -> (q, y)` with `y` the path's adapted velocities), or use "
+        "`optimistix.LevenbergMarquardt(rtol, atol)`, whose damped steps tolerate a "
+        "singular Jacobian."
+    )
+    invalid_interval = (
+        "The time interval is invalid: `t0` and `t1` must be finite with `t1 > t0`. "
+        "(This is checked when the problem is built with concrete times; this code "
+        "appears when they were traced, inside `jax.jit`.)"
+    )

@@ -10,6 +10,8 @@ exact: forward-mode autodiff through the integrator, one `2n x 2n` block per seg
 vmapped over segments, assembled into the block-bidiagonal shooting matrix.
 """
 
+import json
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -24,7 +26,14 @@ from jaxtyping import Array, Bool, Float, Int
 from ._custom_types import Args
 from ._results import RESULTS
 from ._hamiltonian import Hamiltonian
-from ._misc import check_float, check_int, check_x64, jvp_nonzero, traced_args
+from ._misc import (
+    check_float,
+    check_int,
+    check_x64,
+    is_traced,
+    jvp_nonzero,
+    traced_args,
+)
 from ._integrate import (
     AbstractIntegrator,
     check_integrator,
@@ -37,12 +46,36 @@ from ._integrate import (
 # ---------------------------------------------------------------------------------
 
 
+def _index_tuple(name, value):
+    """Indices given as ints (or an integer array): no silent truncation.
+
+    **Raises:** `ValueError` for a non-integer, a boolean or a repeated index.
+    """
+    array = np.atleast_1d(np.asarray(value))
+    if array.ndim != 1:
+        raise ValueError(f"`{name}` must be a 1-D sequence of indices; got {value!r}.")
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        raise ValueError(
+            f"`{name}` must hold integer indices; got {value!r} (dtype {array.dtype})."
+        )
+    indices = tuple(int(i) for i in array)
+    if len(set(indices)) != len(indices):
+        raise ValueError(f"`{name}` repeats an index: {value!r}.")
+    return indices
+
+
 def _as_index_tuple(name, value, n):
-    value = tuple(int(i) for i in np.atleast_1d(np.asarray(value, dtype=int)))
+    value = _index_tuple(name, value)
     for i in value:
         if not 0 <= i < n:
             raise ValueError(f"`{name}` has index {i}, outside 0..{n - 1}.")
     return value
+
+
+def _check_finite(name, x):
+    """Refuse inf and nan in a concrete array (traced ones are the solve's to check)."""
+    if not is_traced(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+        raise ValueError(f"`{name}` must be finite; got {np.asarray(x).tolist()}.")
 
 
 class Fixed(eqx.Module):
@@ -71,10 +104,17 @@ class Fixed(eqx.Module):
 
     def __init__(self, q=None, y=None, *, free_q=(), free_y=()):
         check_x64("tdstar.Fixed")
-        self.q = None if q is None else check_float("q", jnp.asarray(q, dtype=float))
-        self.y = None if y is None else check_float("y", jnp.asarray(y, dtype=float))
-        self.free_q = tuple(int(i) for i in np.atleast_1d(np.asarray(free_q, int)))
-        self.free_y = tuple(int(i) for i in np.atleast_1d(np.asarray(free_y, int)))
+        self.q = None if q is None else check_float("q", q)
+        self.y = None if y is None else check_float("y", y)
+        self.free_q = _index_tuple("free_q", free_q)
+        self.free_y = _index_tuple("free_y", free_y)
+        for name, value, free in (("q", self.q, self.free_q),
+                                  ("y", self.y, self.free_y)):
+            if value is not None:
+                if value.ndim != 1:
+                    raise ValueError(f"`{name}` must be 1-D; got shape {value.shape}.")
+                _as_index_tuple(f"free_{name}", free, value.shape[0])
+                _check_finite(name, value)
 
     def _masks(self, nq, ny, where):
         """Boolean masks over (q, y) of the fixed components, checked against sizes."""
@@ -111,8 +151,10 @@ class BVP(eqx.Module):
         other condition on the end states.
 
     **Raises:** `ValueError` if the number of conditions is not `2 (nq + ny)` (the
-    count given and the count needed are both named), or an end's arrays have the
-    wrong shape.
+    count given and the count needed are both named; with `bc`, when the solve first
+    traces it), an end's arrays have the wrong shape, `bc` is not callable, or the
+    times are not finite scalars with `t1 > t0`. Traced times (a BVP built inside
+    `jax.jit`) are checked by the solve instead: `RESULTS.invalid_interval`.
     """
 
     hamiltonian: Hamiltonian
@@ -135,9 +177,19 @@ class BVP(eqx.Module):
                     f"`{name}` must be a `tdstar.Fixed(q=..., y=...)` or None; got "
                     f"{type(end_).__name__}."
                 )
+        if bc is not None and not callable(bc):
+            raise ValueError(
+                "`bc` must be a function `bc(z0, z1, args) -> residual` or None; got "
+                f"{type(bc).__name__}."
+            )
         self.hamiltonian = hamiltonian
-        self.t0 = jnp.asarray(t0, dtype=float)
-        self.t1 = jnp.asarray(t1, dtype=float)
+        self.t0 = _check_time("t0", t0)
+        self.t1 = _check_time("t1", t1)
+        if not is_traced((self.t0, self.t1)) and not float(self.t1) > float(self.t0):
+            raise ValueError(
+                f"The interval must run forward: `t1 > t0`; got t0={float(self.t0)}, "
+                f"t1={float(self.t1)}."
+            )
         self.start, self.end, self.bc = start, end, bc
         n = hamiltonian.nq + hamiltonian.ny
         for name, end_ in (("start", start), ("end", end)):
@@ -155,6 +207,47 @@ class BVP(eqx.Module):
     @property
     def n(self) -> int:
         return self.hamiltonian.nq + self.hamiltonian.ny
+
+    def valid_interval(self) -> Bool[Array, ""]:
+        """Whether `t0 < t1`, both finite (for traced times, checked in the solve)."""
+        return jnp.isfinite(self.t0) & jnp.isfinite(self.t1) & (self.t1 > self.t0)
+
+
+def _check_time(name, t):
+    if not is_traced(t) and np.issubdtype(np.asarray(t).dtype, np.integer):
+        t = np.asarray(t, dtype=float)  # an integer time is exact as a float
+    t = check_float(name, t)
+    if t.shape != ():
+        raise ValueError(f"`{name}` must be a scalar; got shape {t.shape}.")
+    _check_finite(name, t)
+    return t
+
+
+def _condition_counts(bvp: BVP):
+    """The conditions given by `start` and `end` (each `nq + ny` or none)."""
+    return bvp.n * (bvp.start is not None), bvp.n * (bvp.end is not None)
+
+
+def _check_bc_count(bvp: BVP, bc_residual):
+    """Trace-time check that `bc` makes the shooting system square.
+
+    A non-square system would be solved in the least-squares sense (lineax picks QR)
+    and reported as converged at a point that is not a solution of the problem posed.
+    """
+    if jnp.ndim(bc_residual) > 1:
+        raise ValueError(
+            "`bc(z0, z1, args)` must return a scalar or a 1-D array of conditions; got "
+            f"shape {jnp.shape(bc_residual)}."
+        )
+    n_bc = int(jnp.size(bc_residual))
+    n_start, n_end = _condition_counts(bvp)
+    if n_start + n_end + n_bc != 2 * bvp.n:
+        raise ValueError(
+            f"The boundary conditions give {n_start + n_end + n_bc} conditions "
+            f"(start {n_start}, end {n_end}, bc {n_bc}) but 2 (nq + ny) = "
+            f"{2 * bvp.n} are needed: `bc(z0, z1, args)` must return "
+            f"{2 * bvp.n - n_start - n_end}."
+        )
 
 
 def _embed_start(bvp: BVP, unknown):
@@ -192,6 +285,10 @@ def _end_residual(bvp: BVP, z1):
 # ---------------------------------------------------------------------------------
 
 
+def _node_times(bvp: BVP, segments: int):
+    return bvp.t0 + (bvp.t1 - bvp.t0) * (jnp.arange(segments + 1) / segments)
+
+
 class Shooting(eqx.Module):
     """Everything the residual needs that is fixed during one solve."""
 
@@ -201,9 +298,7 @@ class Shooting(eqx.Module):
     segments: int = eqx.field(static=True)
 
     def node_times(self):
-        return self.bvp.t0 + (self.bvp.t1 - self.bvp.t0) * (
-            jnp.arange(self.segments + 1) / self.segments
-        )
+        return _node_times(self.bvp, self.segments)
 
     def nodes(self, u):
         """The states at the `segments` left nodes from the unknowns `u`."""
@@ -228,6 +323,11 @@ class Shooting(eqx.Module):
         z1, result, _ = flow_segment(
             self.integrator, self.bvp.hamiltonian, z, a, b, self.steps, args
         )
+        # A failed segment's end state (a stage solve short of round-off) is finite
+        # but wrong: made NaN, it stops the root finder at this iterate (a non-finite
+        # residual fails the linear solve), where the final pass finds the cause,
+        # instead of letting Newton go on with a wrong residual.
+        z1 = jnp.where(result == RESULTS.successful, z1, jnp.nan)
         return z1, result
 
     def assemble(self, nodes, ends, args):
@@ -245,7 +345,9 @@ class Shooting(eqx.Module):
         if self.bvp.end is not None:
             parts.append(_end_residual(self.bvp, ends[-1]))
         if self.bvp.bc is not None:
-            parts.append(jnp.ravel(self.bvp.bc(nodes[0], ends[-1], args)))
+            bc_residual = self.bvp.bc(nodes[0], ends[-1], args)
+            _check_bc_count(self.bvp, bc_residual)
+            parts.append(jnp.ravel(bc_residual))
         return jnp.concatenate(parts)
 
 
@@ -352,7 +454,9 @@ class Solution(eqx.Module):
         with the same integrator and steps as the trajectory.
     - `ts`: the node times, shape `(segments + 1,)`.
     - `zs`: the states at the nodes, shape `(segments + 1, 2 (nq + ny))`; the last is
-        the end of the last segment's flow.
+        the end of the last segment's flow. (When the root finder ends on a
+        non-finite step, these and `residual`, `cost` are at its last finite point,
+        where `result` found the cause.)
     - `hamiltonian`, `args`, `integrator`, `steps`: what produced it, so that
         `evaluate` can re-integrate (absent after `tdstar.load` without a Hamiltonian).
     """
@@ -401,13 +505,16 @@ class Solution(eqx.Module):
         return z[0] if t.ndim == 0 else z
 
     def save(self, path) -> None:
-        """Save to an `.npz` file; every array round-trips bit for bit.
+        """Save to an `.npz` file (`.npz` is appended if `path` lacks it); every array
+        round-trips bit for bit.
 
         The Hamiltonian (a function) is not saved: pass it to
-        `tdstar.load(path, hamiltonian)`. `args` must be `None`, an array, or a dict
-        of arrays.
+        `tdstar.load(path, hamiltonian)`. `args` may be any pytree of arrays built
+        from dicts with string keys, lists, tuples and `None`; its structure is stored
+        as JSON beside the arrays (no pickling), so it loads back exactly.
 
-        **Raises:** `ValueError` for `args` of another kind.
+        **Raises:** `ValueError` for `args` with anything else in it (a string, a
+        function, another object), naming where it sits in `args`.
         """
         arrays = dict(
             converged=np.asarray(self.converged),
@@ -420,21 +527,64 @@ class Solution(eqx.Module):
             steps=np.asarray(-1 if self.steps is None else self.steps),
             integrator=np.asarray(_integrator_name(self.integrator)),
         )
-        if self.args is None:
-            arrays["args_kind"] = np.asarray("none")
-        elif isinstance(self.args, dict):
-            arrays["args_kind"] = np.asarray("dict")
-            for key, value in self.args.items():
-                arrays[f"args.{key}"] = np.asarray(value)
-        elif eqx.is_array_like(self.args):
-            arrays["args_kind"] = np.asarray("array")
-            arrays["args"] = np.asarray(self.args)
-        else:
-            raise ValueError(
-                "`Solution.save` stores `args` that are None, an array or a dict of "
-                f"arrays; got {type(self.args).__name__}."
-            )
+        leaves = []
+        tree = _encode_args(self.args, "args", leaves)
+        arrays["format"] = np.asarray(_FORMAT)
+        arrays["args_tree"] = np.asarray(json.dumps(tree))
+        for i, leaf in enumerate(leaves):
+            arrays[f"args.{i}"] = leaf
         np.savez(path, **arrays)
+
+
+# The marker of a tdstar solution file, and the arrays every such file holds.
+_FORMAT = "tdstar.Solution 1"
+_SOLUTION_KEYS = ("converged", "result", "iterations", "residual", "cost", "ts", "zs",
+                  "steps", "integrator", "args_tree")
+
+
+def _encode_args(node, where, leaves):
+    """A JSON description of the pytree `node`; its arrays appended to `leaves`.
+
+    Only containers that rebuild exactly are accepted (dict with string keys, list,
+    tuple, None), and arrays of booleans or numbers (not strings, not objects).
+    """
+    if node is None:
+        return None
+    if type(node) is dict:
+        for key in node:
+            if not isinstance(key, str):
+                raise ValueError(
+                    f"`Solution.save` stores dicts with string keys; `{where}` has "
+                    f"the key {key!r}."
+                )
+        return {"dict": [[key, _encode_args(value, f"{where}[{key!r}]", leaves)]
+                         for key, value in node.items()]}
+    if type(node) in (list, tuple):
+        return {type(node).__name__: [
+            _encode_args(value, f"{where}[{i}]", leaves) for i, value in enumerate(node)
+        ]}
+    if isinstance(node, (bool, int, float, complex, np.generic, np.ndarray, jax.Array)):
+        array = np.asarray(node)
+        if array.dtype.kind in "biufc":
+            leaves.append(array)
+            return {"array": len(leaves) - 1}
+    raise ValueError(
+        f"`Solution.save` stores `args` made of arrays (in dicts, lists, tuples or "
+        f"None); `{where}` is {type(node).__name__} {node!r:.60}, which cannot be "
+        "saved without pickling. Keep such values out of `args`."
+    )
+
+
+def _decode_args(tree, data):
+    if tree is None:
+        return None
+    (kind, content), = tree.items()
+    if kind == "array":
+        return jnp.asarray(data[f"args.{content}"])
+    if kind == "dict":
+        return {key: _decode_args(value, data) for key, value in content}
+    values = [_decode_args(value, data) for value in content]
+    return values if kind == "list" else tuple(values)
 
 
 def _integrator_name(integrator) -> str:
@@ -488,32 +638,54 @@ def load(path, hamiltonian: Hamiltonian | None = None) -> Solution:
 
     **Arguments:**
 
-    - `path`: the `.npz` file.
+    - `path`: the `.npz` file (`.npz` may be left off, as `save` allows).
     - `hamiltonian`: the Hamiltonian it was solved for; needed for `evaluate` (and for
         warm starts onto another grid). Without it, the node states still serve as a
         guess on the same grid.
 
-    **Returns:** the `Solution`, its arrays equal bit for bit to those saved. The
-    fixed-step integrators are restored; an adaptive one is not, and such a Solution
-    loads without its Hamiltonian (its nodes still serve as a guess on the same grid).
+    **Returns:** the `Solution`, its arrays (and `args`, structure included) equal
+    bit for bit to those saved. The fixed-step integrators are restored; an adaptive
+    one is not, and such a Solution loads without its Hamiltonian (its nodes still
+    serve as a guess on the same grid).
+
+    **Raises:** `ValueError` for a file that is not a tdstar solution (another `.npz`
+    or `.npy`) or whose result code is not one of `tdstar.RESULTS`.
     """
-    with np.load(path, allow_pickle=False) as data:
-        kind = str(data["args_kind"])
-        if kind == "none":
-            args = None
-        elif kind == "dict":
-            args = {
-                key[len("args."):]: jnp.asarray(data[key])
-                for key in data.files
-                if key.startswith("args.")
-            }
-        else:
-            args = jnp.asarray(data["args"])
+    path = os.fspath(path)
+    if not os.path.exists(path) and os.path.exists(path + ".npz"):
+        path = path + ".npz"
+    not_ours = (
+        f"{path!r} is not a tdstar solution file (one written by `Solution.save`)"
+    )
+    try:
+        data = np.load(path, allow_pickle=False)
+    except ValueError as e:  # neither .npy nor .npz, or a pickled object array
+        raise ValueError(f"{not_ours}: {e}") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise ValueError(f"{not_ours}: it holds a single array (an .npy file).")
+    with data:
+        missing = [key for key in ("format",) + _SOLUTION_KEYS if key not in data.files]
+        if missing or str(data["format"]) != _FORMAT:
+            raise ValueError(
+                f"{not_ours}: "
+                + (f"it lacks {', '.join(missing)}." if missing
+                   else f"its format is {str(data['format'])!r}, not {_FORMAT!r}.")
+            )
+        code = data["result"]
+        if not np.issubdtype(code.dtype, np.integer) or not np.all(
+            (0 <= code) & (code < len(RESULTS))
+        ):
+            raise ValueError(
+                f"{path!r} holds the result code {code.tolist()!r}, which is not one "
+                f"of `tdstar.RESULTS` (0..{len(RESULTS) - 1}): the file was altered "
+                "or written by another version of tdstar."
+            )
+        args = _decode_args(json.loads(str(data["args_tree"])), data)
         steps = int(data["steps"])
         integrator = _integrator_from_name(str(data["integrator"]))
         return Solution(
             converged=jnp.asarray(data["converged"]),
-            result=result_from_value(data["result"]),
+            result=result_from_value(code),
             iterations=jnp.asarray(data["iterations"]),
             residual=jnp.asarray(data["residual"]),
             cost=jnp.asarray(data["cost"]),
@@ -554,7 +726,22 @@ def _default_guess(bvp: BVP, ts):
 
 
 def prepare_guess(bvp: BVP, guess, segments):
-    """Check the guess in Python (no JAX dispatch) and reduce it to what `compiled_solve` needs.
+    """The node states of any kind of guess, shape `(segments + 1, 2 (nq + ny))`.
+
+    Evaluated here, outside the jitted solve (a callable path vmapped over the node
+    times, a Solution on another grid by its own jitted `states`), so that
+    `compiled_solve` always receives an array: a new lambda, `functools.partial` or
+    Solution as guess does not change the compiled program. Inside a user's `jit`
+    (traced times, guess or args) the same code is traced into the caller's program.
+
+    **Raises:** `ValueError` for a guess of the wrong kind, shape or state size.
+    """
+    return guess_nodes(bvp, _checked_guess(bvp, guess, segments),
+                       _node_times(bvp, segments))
+
+
+def _checked_guess(bvp: BVP, guess, segments):
+    """Check the guess in Python and reduce a Solution to node states where it can.
 
     Returns `None`, a callable, an array of node states, or a Solution to evaluate.
     """
@@ -562,6 +749,13 @@ def prepare_guess(bvp: BVP, guess, segments):
     if guess is None or (callable(guess) and not isinstance(guess, Solution)):
         return guess
     if isinstance(guess, Solution):
+        if jnp.ndim(guess.zs) != 2 or jnp.shape(guess.zs)[1] != n2:
+            raise ValueError(
+                "`guess` is a Solution with node states of shape "
+                f"{jnp.shape(guess.zs)}, but this problem's states have size "
+                f"2 (nq + ny) = {n2} (nq={bvp.hamiltonian.nq}, "
+                f"ny={bvp.hamiltonian.ny}): it was solved for another system."
+            )
         evaluable = guess.hamiltonian is not None and guess.integrator is not None
         if guess.zs.shape == (segments + 1, n2):
             try:
@@ -589,7 +783,12 @@ def prepare_guess(bvp: BVP, guess, segments):
 
 
 def guess_nodes(bvp: BVP, guess, ts):
-    """The node states from a prepared guess (inside the jitted solve)."""
+    """The node states at times `ts` from a checked guess of any kind.
+
+    `guess` is `None` (the default guess), a callable path, a Solution or an array of
+    node states (returned as it is); `tdstar.solve` and `tdstar.sweep` call it
+    outside their jitted solves, through `prepare_guess`.
+    """
     ham = bvp.hamiltonian
     if guess is None:
         return _default_guess(bvp, ts)
@@ -627,9 +826,10 @@ def final_pass(shooting: Shooting, nodes, args):
 
     Returns the residual vector, the cost (the integrator's own quadrature of the
     running cost), the segments' end states, and what the flows alone say: the first
-    failing segment's result, else `nonfinite_state` for a non-finite residual or
-    cost, else `successful`. Shared by `tdstar.solve` and `tdstar.sweep`, so that both
-    report a point's residual and cost alike.
+    failing segment's own result (max steps, stage solve failure), else
+    `nonfinite_state` for a non-finite residual or cost, else `successful`. Shared by
+    `tdstar.solve` and `tdstar.sweep`, so that both report a point's residual and cost
+    alike.
     """
     ts = shooting.node_times()
     ham = shooting.bvp.hamiltonian
@@ -641,6 +841,14 @@ def final_pass(shooting: Shooting, nodes, args):
         )
 
     ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
+    # The stage Newton iteration stops at the first non-finite iterate and reports
+    # `stage_solve_failed`; with a non-finite end state the cause is the vector field
+    # (a singular Hamiltonian on the path), not the step size.
+    seg_finite = jnp.all(jnp.isfinite(ends), axis=1) & jnp.isfinite(costs)
+    seg_results = result_from_value(jnp.where(
+        (seg_results == RESULTS.stage_solve_failed) & ~seg_finite,
+        RESULTS.nonfinite_state._value, seg_results._value,
+    ))
     residual = shooting.assemble(nodes, ends, args)
     cost = jnp.sum(costs)
     seg_ok = jnp.all(seg_results == RESULTS.successful)
@@ -649,32 +857,38 @@ def final_pass(shooting: Shooting, nodes, args):
         seg_ok, RESULTS.successful, result_from_value(seg_results._value[first_bad])
     )
     finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
-    return residual, cost, ends, RESULTS.where(finite, result, RESULTS.nonfinite_state)
+    # A failing segment's own code is the cause; the non-finite numbers that usually
+    # come with it are its symptom, so they do not overwrite it.
+    result = RESULTS.where(
+        (result == RESULTS.successful) & ~finite, RESULTS.nonfinite_state, result
+    )
+    return residual, cost, ends, result
 
 
 @eqx.filter_jit
 def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
+    """The jitted solve from `guess`, the node states (`prepare_guess`'s output).
+
+    (Other kinds of guess are accepted for compatibility, but a callable or Solution
+    here becomes part of the compiled program: `tdstar.solve` never passes one.)
+    """
     nodes = guess_nodes(shooting.bvp, guess, shooting.node_times())
     u0 = shooting.unknowns(nodes[:-1])
-    fn = lambda u, args: shooting_residual(u, args, shooting)  # noqa: E731
+    # The auxiliary output is the point of the last evaluation: when a linear solve
+    # fails (a singular Jacobian, a non-finite residual), the root finder ends on a
+    # non-finite iterate from which the flows say nothing; the final pass then looks
+    # at that last point instead, where the cause is.
+    fn = lambda u, args: (shooting_residual(u, args, shooting), u)  # noqa: E731
     root = optx.root_find(
-        fn, root_finder, u0, args, max_steps=max_steps, throw=False
+        fn, root_finder, u0, args, max_steps=max_steps, throw=False, has_aux=True
     )
-    nodes = shooting.nodes(root.value)
+    u = jnp.where(
+        jnp.all(jnp.isfinite(root.value)), root.value, jax.lax.stop_gradient(root.aux)
+    )
+    nodes = shooting.nodes(u)
     R, cost, ends, flows_result = final_pass(shooting, nodes, args)
     residual = jnp.max(jnp.abs(R))
-    # The most specific message wins: a failing segment, then non-finite numbers (both
-    # in `flows_result`), then the root finder's own verdict (translated into advice
-    # for shooting).
-    result = RESULTS.promote(root.result)
-    result = RESULTS.where(
-        result == RESULTS.nonlinear_max_steps_reached, RESULTS.shooting_max_steps,
-        result,
-    )
-    result = RESULTS.where(
-        result == RESULTS.nonlinear_divergence, RESULTS.shooting_diverged, result
-    )
-    result = RESULTS.where(flows_result == RESULTS.successful, result, flows_result)
+    result = _first_cause(shooting.bvp, flows_result, RESULTS.promote(root.result))
     return Solution(
         converged=result == RESULTS.successful,
         result=result,
@@ -688,6 +902,37 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
         integrator=shooting.integrator,
         steps=shooting.steps,
     )
+
+
+def _first_cause(bvp: BVP, flows_result: RESULTS, root_result: RESULTS) -> RESULTS:
+    """One result code for a solve: the first cause wins, not its symptoms.
+
+    In order: an invalid (traced) interval; a failing segment's own code (an adaptive
+    integrator's max steps, a stage solve failure); a singular shooting Jacobian
+    (lineax's `singular`: a finite residual but a non-finite Newton step); non-finite
+    numbers (in the final flows, or a non-finite residual met by the root finder);
+    then the root finder's own verdict, translated into advice for shooting.
+    """
+    nonfinite = (flows_result == RESULTS.nonfinite_state) | (
+        root_result == RESULTS.nonfinite_input
+    ) | (root_result == RESULTS.nonfinite)
+    segment_failed = (flows_result != RESULTS.successful) & (
+        flows_result != RESULTS.nonfinite_state
+    )
+    result = RESULTS.where(
+        root_result == RESULTS.nonlinear_max_steps_reached,
+        RESULTS.shooting_max_steps,
+        root_result,
+    )
+    result = RESULTS.where(
+        result == RESULTS.nonlinear_divergence, RESULTS.shooting_diverged, result
+    )
+    result = RESULTS.where(nonfinite, RESULTS.nonfinite_state, result)
+    result = RESULTS.where(
+        root_result == RESULTS.singular, RESULTS.singular_jacobian, result
+    )
+    result = RESULTS.where(segment_failed, flows_result, result)
+    return RESULTS.where(bvp.valid_interval(), result, RESULTS.invalid_interval)
 
 
 DEFAULT_SEGMENTS = 8
@@ -723,7 +968,8 @@ def solve(
         `t -> (q, y)` or `t -> (q, y, pq, py)`: a path (costates zero if not given).
         A previous `tdstar.Solution` (a warm start; evaluated on this solve's nodes, so
         it may have another segment count or interval). An array of node states,
-        shape `(segments + 1, 2 (nq + ny))`.
+        shape `(segments + 1, 2 (nq + ny))`. Every kind is evaluated on the node
+        times before the compiled solve, so a new guess never recompiles it.
     - `segments`: the number of shooting segments (1 is single shooting). More
         segments tame the exponential sensitivity of the costates.
     - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
@@ -760,8 +1006,8 @@ def solve(
         root_finder = DEFAULT_ROOT_FINDER
     args = traced_args(args)
     shooting = Shooting(bvp, integrator, steps, int(segments))
-    guess = prepare_guess(bvp, guess, int(segments))
-    sol = compiled_solve(shooting, guess, args, root_finder, max_steps)
+    nodes = prepare_guess(bvp, guess, int(segments))
+    sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
     if throw:
         sol = raise_if_failed(sol)
     return sol
