@@ -1,0 +1,433 @@
+"""No silent wrong answers (issue 9): every bad input is refused early with a message
+naming it, every failure reports its first cause, and a solve compiles once per
+configuration.
+
+Compiled configurations are shared through module-scoped fixtures: the double
+integrator on 2 segments (GL3, 8 steps) and the sleigh on 2 segments.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+import pytest
+import tdstar
+from tdstar._integrate import check_integrator
+from tdstar._misc import traced_args
+from tdstar._shooting import compiled_solve
+
+# The double integrator with a control weight: H = pq v + kappa py^2 / 2, so that
+# u = v' = kappa py and the running cost is L = u^2 / (2 kappa). Rest at 0 to rest
+# at 1 in unit time: u = 6 - 12 t (x = 3 t^2 - 2 t^3), cost int (6 - 12 t)^2 / (2
+# kappa) = 6 / kappa, py = u / kappa (py(0) = 6 / kappa) and pq = -py' = 12 / kappa.
+WEIGHTED = tdstar.Hamiltonian(
+    lambda q, y, pq, py, args: jnp.sum(pq * y) + args["kappa"] * jnp.sum(py**2) / 2,
+    nq=1, ny=1,
+)
+SEGMENTS = 2
+
+
+def rest_to_rest(t0=0.0, t1=1.0):
+    return tdstar.BVP(WEIGHTED, t0, t1, tdstar.Fixed(q=[0.0], y=[0.0]),
+                      tdstar.Fixed(q=[1.0], y=[0.0]))
+
+
+def closed_form_path(t):
+    return jnp.array([3 * t**2 - 2 * t**3]), jnp.array([6 * t - 6 * t**2])
+
+
+@pytest.fixture(scope="module")
+def weighted():
+    bvp = rest_to_rest()
+    sol = tdstar.solve(bvp, {"kappa": 1.0}, segments=SEGMENTS)
+    return bvp, sol
+
+
+SLEIGH = tdstar.chaplygin_sleigh()
+
+
+def sleigh_rest_to_rest():
+    return tdstar.BVP(SLEIGH, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),
+                      tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))
+
+
+def test_double_integrator_closed_form(weighted):
+    _, sol = weighted
+    assert bool(sol.converged)
+    np.testing.assert_allclose(sol.cost, 6.0, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(sol.zs[0, 2:], [12.0, 6.0], rtol=0, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------
+# Item 1: the number of boundary conditions, with `bc`.
+# ---------------------------------------------------------------------------------
+
+
+def test_bc_count_is_checked_at_trace_time():
+    # The issue's case: the sleigh with its start fixed (5 conditions) and a `bc`
+    # giving 4: before, a least-squares step "converged" to cost 6.65 (the optimum is
+    # 14.5486).
+    bvp = tdstar.BVP(
+        SLEIGH, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]), None,
+        bc=lambda z0, z1, args: z1[:4] - jnp.array([1.0, 1.0, 0.0, 0.0]),
+    )
+    with pytest.raises(ValueError, match=r"give 9 conditions \(start 5, end 0, bc 4\) "
+                                         r"but 2 \(nq \+ ny\) = 10 are needed"):
+        tdstar.solve(bvp, segments=SEGMENTS)
+    too_many = tdstar.BVP(WEIGHTED, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]),
+                          tdstar.Fixed(q=[1.0], y=[0.0]),
+                          bc=lambda z0, z1, args: z1[0] - 1.0)
+    with pytest.raises(ValueError, match=r"\(start 2, end 2, bc 1\)"):
+        tdstar.solve(too_many, {"kappa": 1.0}, segments=SEGMENTS)
+
+
+# ---------------------------------------------------------------------------------
+# Item 2: a bare diffrax solver means Adaptive(solver).
+# ---------------------------------------------------------------------------------
+
+
+def test_bare_diffrax_solver_means_adaptive():
+    adaptive = tdstar.Adaptive(dfx.Tsit5())
+    assert check_integrator(dfx.Tsit5(), None, 8) == (adaptive, None)
+    assert check_integrator(tdstar.Adaptive(dfx.Tsit5()), 8, 8)[1] == 8
+    assert check_integrator(tdstar.GaussLegendre(3), None, 8)[1] == 8
+
+
+@pytest.fixture(scope="module")
+def sleigh_closed_form():
+    # The closed form of section 3.2 (as in test_shooting.py): with p_x = p_y = 0,
+    # theta is a cubic in t and the end state follows by quadrature; `solve` must
+    # return the costates (0, 0, a, p10, p2) that generated it.
+    import scipy.integrate
+
+    m, J, b = 1.2, 0.8, 0.5
+    a, p10, p2 = 0.7, -0.3, 0.6
+    start = np.array([0.1, -0.2, 0.3, 0.4, 0.5])
+    c3, c4, c5, c6 = -J * a / b**2, J**2 * p10 / b**2, start[3], J * start[2]
+    c7, c8 = m**2 * p2, start[4]
+
+    def theta(t):
+        return c3 * t**3 / (6 * J) + c4 * t**2 / (2 * J) + (c5 * t + c6) / J
+
+    def quad(f):
+        return scipy.integrate.quad(f, 0, 1, epsabs=1e-14, epsrel=1e-14)[0]
+
+    end = np.array([
+        start[0] + quad(lambda s: np.cos(theta(s)) * (c7 * s + c8)) / m,
+        start[1] + quad(lambda s: np.sin(theta(s)) * (c7 * s + c8)) / m,
+        theta(1.0), c3 / 2 + c4 + c5, c7 + c8,
+    ])
+    bvp = tdstar.BVP(tdstar.chaplygin_sleigh(m, J, b), 0.0, 1.0,
+                     tdstar.Fixed(q=start[:3], y=start[3:]),
+                     tdstar.Fixed(q=end[:3], y=end[3:]))
+    return bvp, np.array([0.0, 0.0, a, p10, p2])
+
+
+def test_bare_solver_solve_equals_adaptive_and_adapts(sleigh_closed_form):
+    bvp, costates = sleigh_closed_form
+    bare = tdstar.solve(bvp, segments=SEGMENTS, integrator=dfx.Tsit5())
+    adaptive = tdstar.solve(bvp, segments=SEGMENTS,
+                            integrator=tdstar.Adaptive(dfx.Tsit5()))
+    constant = tdstar.solve(bvp, segments=SEGMENTS,
+                            integrator=tdstar.Adaptive(dfx.Tsit5()), steps=8)
+    assert bool(bare.converged) and bool(constant.converged)
+    np.testing.assert_allclose(bare.cost, adaptive.cost, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(bare.zs, adaptive.zs, rtol=0, atol=1e-10)
+    # Both are the adaptive solve (the same compiled program), not 8 constant steps
+    # per segment, which give another answer (measured 2.7e-9 apart in the node states,
+    # an error of 3.8e-9 against the closed form, where adaptive has 1.5e-9).
+    assert float(bare.cost) == float(adaptive.cost)
+    np.testing.assert_allclose(bare.zs[0, 5:], costates, rtol=0, atol=3e-9)
+    assert np.max(np.abs(np.asarray(bare.zs - constant.zs))) > 1e-9
+
+
+# ---------------------------------------------------------------------------------
+# Item 3: times and boundary values.
+# ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "t0, t1, match",
+    [
+        (1.0, 0.0, r"must run forward: `t1 > t0`; got t0=1.0, t1=0.0"),
+        (0.0, 0.0, r"`t1 > t0`; got t0=0.0, t1=0.0"),
+        (np.zeros(2), 1.0, r"`t0` must be a scalar; got shape \(2,\)"),
+        (0.0, np.nan, r"`t1` must be finite"),
+        (-np.inf, 1.0, r"`t0` must be finite"),
+    ],
+)
+def test_bad_times_are_refused_at_construction(t0, t1, match):
+    with pytest.raises(ValueError, match=match):
+        rest_to_rest(t0, t1)
+
+
+def test_nonfinite_boundary_values_are_refused():
+    with pytest.raises(ValueError, match=r"`q` must be finite"):
+        tdstar.Fixed(q=[np.nan], y=[0.0])
+    with pytest.raises(ValueError, match=r"`y` must be finite"):
+        tdstar.Fixed(q=[0.0], y=[np.inf])
+
+
+def test_traced_interval_inside_jit(weighted):
+    # A BVP built inside a user's jit (traced times, kappa and guess): a valid
+    # interval solves as outside; t1 < t0 gets its own result code.
+    @jax.jit
+    def run(t1, kappa, speed):
+        bvp = rest_to_rest(0.0, t1)
+        guess = lambda t: (t / t1 * jnp.ones(1), speed * jnp.ones(1))  # noqa: E731
+        sol = tdstar.solve(bvp, {"kappa": kappa}, guess=guess, segments=SEGMENTS,
+                           throw=False)
+        return sol.cost, sol.result
+
+    cost, result = run(1.0, 2.0, 1.0)
+    assert result == tdstar.RESULTS.successful
+    np.testing.assert_allclose(cost, 3.0, rtol=0, atol=1e-10)
+    _, result = run(-1.0, 2.0, 1.0)
+    assert result == tdstar.RESULTS.invalid_interval
+
+
+# ---------------------------------------------------------------------------------
+# Item 4 (and the tampered file of item 7): save and load.
+# ---------------------------------------------------------------------------------
+
+
+NESTED_ARGS = {
+    "kappa": np.asarray(1.0),
+    "weights": [np.arange(3.0), np.array([[1, 2], [3, 4]], dtype=np.int32)],
+    "pair": (None, {"inner": np.array([True, False])}),
+    "empty": {},
+}
+
+
+def test_nested_args_save_and_load_exactly(weighted, tmp_path):
+    _, sol = weighted
+    sol = eqx.tree_at(lambda s: s.args, sol, NESTED_ARGS)
+    sol.save(tmp_path / "nested.npz")
+    loaded = tdstar.load(tmp_path / "nested.npz", WEIGHTED)
+    assert jtu.tree_structure(loaded.args) == jtu.tree_structure(NESTED_ARGS)
+    for a, b in zip(jtu.tree_leaves(loaded.args), jtu.tree_leaves(NESTED_ARGS)):
+        assert a.dtype == b.dtype and np.array_equal(np.asarray(a), b)
+    assert list(loaded.args) == list(sol.args)  # key order too
+    assert loaded.result == sol.result
+    assert np.array_equal(np.asarray(loaded.zs), np.asarray(sol.zs))
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        ({"kappa": 1.0, "name": "sleigh"}, r"`args\['name'\]` is str"),
+        ({"f": [np.zeros(2), jnp.sin]}, r"`args\['f'\]\[1\]` is"),
+        ({"obj": object()}, r"`args\['obj'\]` is object"),
+        ({1: np.zeros(2)}, r"dicts with string keys; `args` has the key 1"),
+    ],
+)
+def test_unsaveable_args_are_refused_at_save(weighted, tmp_path, args, match):
+    _, sol = weighted
+    sol = eqx.tree_at(lambda s: s.args, sol, args)
+    with pytest.raises(ValueError, match=match):
+        sol.save(tmp_path / "bad.npz")
+    assert not (tmp_path / "bad.npz").exists()
+
+
+def test_save_and_load_without_extension(weighted, tmp_path):
+    _, sol = weighted
+    sol.save(tmp_path / "name")
+    assert (tmp_path / "name.npz").exists()
+    loaded = tdstar.load(tmp_path / "name")
+    assert np.array_equal(np.asarray(loaded.zs), np.asarray(sol.zs))
+    assert np.array_equal(np.asarray(loaded.args["kappa"]), np.asarray(1.0))
+
+
+def test_foreign_files_are_not_tdstar_solutions(tmp_path):
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a tdstar solution file"):
+        tdstar.load(tmp_path / "other.npz")
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    with pytest.raises(ValueError, match=r"not a tdstar solution file.*\.npy"):
+        tdstar.load(tmp_path / "array.npy")
+
+
+@pytest.mark.parametrize("code", [len(tdstar.RESULTS), -1, 2.5])
+def test_tampered_result_code_is_refused(weighted, tmp_path, code):
+    _, sol = weighted
+    sol.save(tmp_path / "sol.npz")
+    with np.load(tmp_path / "sol.npz") as data:
+        arrays = dict(data)
+    arrays["result"] = np.asarray(code)
+    np.savez(tmp_path / "tampered.npz", **arrays)
+    with pytest.raises(ValueError, match="not one of `tdstar.RESULTS`"):
+        tdstar.load(tmp_path / "tampered.npz")
+
+
+# ---------------------------------------------------------------------------------
+# Item 5: the first cause wins.
+# ---------------------------------------------------------------------------------
+
+
+def test_adaptive_max_steps_is_reported_as_such(weighted):
+    bvp, _ = weighted
+    sol = tdstar.solve(bvp, {"kappa": 1.0}, segments=SEGMENTS, throw=False,
+                       integrator=tdstar.Adaptive(dfx.Tsit5(), max_steps=1))
+    assert sol.result == tdstar.RESULTS.max_steps_reached
+    with pytest.raises(tdstar.ShootingError, match="maximum number of solver steps"):
+        tdstar.solve(bvp, {"kappa": 1.0}, segments=SEGMENTS,
+                     integrator=tdstar.Adaptive(dfx.Tsit5(), max_steps=1))
+
+
+def sleigh_path(t):
+    # Straight along the diagonal with heading pi/4 and forward speed sqrt 2 (m = 1):
+    # velocities consistent with the path and the constraint (the ends' heading 0 is
+    # the problem's to impose, not the guess's).
+    return jnp.array([t, t, jnp.pi / 4]), jnp.array([0.0, jnp.sqrt(2.0)])
+
+
+def test_stage_solve_failure_is_reported_as_such():
+    # One GL3 step per segment with a single Newton iteration: the stage equations
+    # cannot reach round-off.
+    sol = tdstar.solve(sleigh_rest_to_rest(), segments=SEGMENTS, steps=1,
+                       integrator=tdstar.GaussLegendre(3, max_newton=1),
+                       guess=sleigh_path, throw=False)
+    assert sol.result == tdstar.RESULTS.stage_solve_failed
+
+
+@pytest.fixture(scope="module")
+def sleigh_from_rest():
+    # The default 8 segments: on 2, GL3 with 8 steps per segment is too coarse for
+    # the sleigh's b = 0.1 from the guess below.
+    return tdstar.solve(sleigh_rest_to_rest(), throw=False)
+
+
+def test_at_rest_guess_gives_singular_jacobian(sleigh_from_rest):
+    # From rest with zero costates the sleigh's shooting Jacobian is singular: the
+    # nonholonomic constraint leaves the lateral direction unreachable to first order.
+    sol = sleigh_from_rest
+    assert sol.result == tdstar.RESULTS.singular_jacobian
+    assert "velocities consistent with the path" in tdstar.RESULTS[sol.result]
+    # The residual and nodes reported are those where the linear solve failed.
+    assert np.isfinite(float(sol.residual))
+    with pytest.raises(tdstar.ShootingError, match="shooting Jacobian is singular"):
+        tdstar.solve(sleigh_rest_to_rest())
+
+
+def test_guess_with_velocities_follows_the_advice(sleigh_from_rest):
+    # The same compiled solve (the guess is an array by the time it is compiled).
+    size = compiled_solve._cached._cache_size()
+    sol = tdstar.solve(sleigh_rest_to_rest(), guess=sleigh_path, throw=False)
+    assert compiled_solve._cached._cache_size() == size
+    assert bool(sol.converged), tdstar.RESULTS[sol.result]
+    # The optimum the issue quotes (Levenberg-Marquardt from the at-rest guess finds
+    # the same extremal: measured 14.54860858 at its tolerance).
+    np.testing.assert_allclose(sol.cost, 14.5486, rtol=1e-5)
+
+
+# ---------------------------------------------------------------------------------
+# Items 6, 7 and 9: dtypes, bad arguments, the x64 flag.
+# ---------------------------------------------------------------------------------
+
+
+def test_float32_state_is_refused():
+    z0 = jnp.zeros(10)
+    with pytest.raises(ValueError, match=r"`z0` has dtype float32"):
+        tdstar.flow(SLEIGH, z0.astype(jnp.float32), 0.0, 1.0, steps=2)
+
+
+def test_negative_max_steps_is_refused(weighted):
+    bvp, _ = weighted
+    with pytest.raises(ValueError, match=r"`max_steps` must be a positive int; got -1"):
+        tdstar.solve(bvp, {"kappa": 1.0}, max_steps=-1)
+
+
+def test_guess_solution_of_another_system_is_refused(weighted):
+    _, sol = weighted
+    with pytest.raises(ValueError, match=r"states have size 2 \(nq \+ ny\) = 10 .*"
+                                         r"solved for another system"):
+        tdstar.solve(sleigh_rest_to_rest(), guess=sol)
+
+
+def test_bc_must_be_callable():
+    with pytest.raises(ValueError, match=r"`bc` must be a function .* got int"):
+        tdstar.BVP(WEIGHTED, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]), None, bc=3)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(q=[0.0, 1.0], free_q=[1.7]), r"`free_q` must hold integer indices"),
+        (dict(q=[0.0, 1.0], free_q=[True]), r"`free_q` must hold integer indices"),
+        (dict(q=[0.0, 1.0], free_q=[2]), r"`free_q` has index 2, outside 0..1"),
+        (dict(q=[0.0, 1.0], free_q=[-1]), r"`free_q` has index -1"),
+        (dict(y=[0.0], free_y=[0, 0]), r"`free_y` repeats an index"),
+    ],
+)
+def test_bad_free_indices_are_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        tdstar.Fixed(**kwargs)
+
+
+def test_free_index_out_of_range_without_values_is_refused_by_bvp():
+    with pytest.raises(ValueError, match=r"`end.free_q` has index 1, outside 0..0"):
+        tdstar.BVP(WEIGHTED, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]),
+                   tdstar.Fixed(y=[0.0], free_q=[1]))
+
+
+def test_python_ints_in_args_are_traced():
+    args = traced_args({"kappa": 1, "on": True, "nested": [2]})
+    for leaf in jtu.tree_leaves(args):
+        assert isinstance(leaf, np.ndarray) and leaf.dtype == np.float64
+
+
+def test_x64_off_is_refused_and_not_switched_on():
+    script = textwrap.dedent(
+        """
+        import jax
+        import tdstar
+        assert not jax.config.read("jax_enable_x64"), "tdstar switched x64 on"
+        try:
+            tdstar.chaplygin_sleigh()
+        except ValueError as e:
+            print(e)
+        else:
+            print("no error")
+        """
+    )
+    env = dict(os.environ, JAX_ENABLE_X64="0", JAX_PLATFORMS="cpu")
+    src = os.path.join(os.path.dirname(__file__), "..", "src")
+    env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "needs float64" in out.stdout
+    assert 'jax.config.update("jax_enable_x64", True)' in out.stdout
+
+
+# ---------------------------------------------------------------------------------
+# Item 8: one compilation per configuration.
+# ---------------------------------------------------------------------------------
+
+
+def test_new_lambdas_and_python_ints_do_not_recompile(weighted):
+    bvp, _ = weighted
+    sizes = []
+    for kappa in (1, 2, 3):
+        # A new lambda each time (and a Python int kappa), as a user writes them.
+        guess = lambda t, k=kappa: (jnp.array([t]), jnp.ones(1) + 0 * k)  # noqa: E731
+        sol = tdstar.solve(bvp, {"kappa": kappa}, guess=guess, segments=SEGMENTS)
+        np.testing.assert_allclose(sol.cost, 6.0 / kappa, rtol=0, atol=1e-10)
+        sizes.append(compiled_solve._cached._cache_size())
+    # The fixture compiled this configuration already (float kappa, default guess):
+    # neither the guesses nor the ints added a compilation.
+    assert sizes[0] == sizes[1] == sizes[2]
+    # And Solutions and arrays as guesses reuse it too.
+    tdstar.solve(bvp, {"kappa": 2}, guess=sol, segments=SEGMENTS)
+    tdstar.solve(bvp, {"kappa": 2}, guess=np.asarray(sol.zs), segments=SEGMENTS)
+    assert compiled_solve._cached._cache_size() == sizes[0]
+    # The counter does count: a new static setting compiles once more.
+    tdstar.solve(bvp, {"kappa": 2}, guess=sol, segments=SEGMENTS, max_steps=63)
+    assert compiled_solve._cached._cache_size() == sizes[0] + 1
