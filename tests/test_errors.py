@@ -351,6 +351,13 @@ def test_guess_solution_of_another_system_is_refused(weighted):
         tdstar.solve(sleigh_rest_to_rest(), guess=sol)
 
 
+def test_batched_guess_solution_is_refused_by_solve(weighted):
+    bvp, sol = weighted
+    batch = jtu.tree_map(lambda x: jnp.stack([x, x]) if eqx.is_array(x) else x, sol)
+    with pytest.raises(ValueError, match=r"a batch of Solutions .* takes one"):
+        tdstar.solve(bvp, {"kappa": 1.0}, guess=batch, segments=SEGMENTS)
+
+
 def test_bc_must_be_callable():
     with pytest.raises(ValueError, match=r"`bc` must be a function .* got int"):
         tdstar.BVP(WEIGHTED, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]), None, bc=3)

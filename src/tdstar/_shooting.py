@@ -749,6 +749,12 @@ def _checked_guess(bvp: BVP, guess, segments):
     if guess is None or (callable(guess) and not isinstance(guess, Solution)):
         return guess
     if isinstance(guess, Solution):
+        if jnp.ndim(guess.zs) == 3:
+            raise ValueError(
+                "`guess` is a batch of Solutions (from `tdstar.sweep`, node states of "
+                f"shape {jnp.shape(guess.zs)}): `tdstar.solve` takes one, e.g. "
+                "`jax.tree_util.tree_map(lambda x: x[i], sol)`."
+            )
         if jnp.ndim(guess.zs) != 2 or jnp.shape(guess.zs)[1] != n2:
             raise ValueError(
                 "`guess` is a Solution with node states of shape "
