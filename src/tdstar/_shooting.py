@@ -721,7 +721,7 @@ def _default_guess(bvp: BVP, ts):
     a = jnp.where(m0, v0, jnp.where(m1, v1, 0.0))
     b = jnp.where(m1, v1, jnp.where(m0, v0, 0.0))
     s = ((ts - bvp.t0) / (bvp.t1 - bvp.t0))[:, None]
-    states = (1 - s) * a + s * b
+    states = (1 - s) * a[None, :] + s * b[None, :]
     return jnp.concatenate([states, jnp.zeros_like(states)], axis=1)
 
 
