@@ -35,8 +35,9 @@ def close(got, expected, rtol=RTOL):
 
 
 # ---------------------------------------------------------------------------------
-# The paper's mechanics, as printed. Parameters are array fields of the modules, so
-# they are traced.
+# The paper's mechanics beyond the library's problems (tdstar.cvt_problem,
+# tdstar.chaplygin_sleigh_problem, tdstar.chaplygin_obstacle_problem). Parameters are
+# array fields of the modules, so they are traced.
 # ---------------------------------------------------------------------------------
 
 
@@ -47,33 +48,6 @@ class Diagonal(eqx.Module):
 
     def __call__(self, q, args):
         return jnp.diag(self.entries)
-
-
-class CVTBasis(eqx.Module):
-    """Section 3.1: X1 = (1/m) d/dx, X2 = (1 - x) d/dtheta1 + x d/dtheta2."""
-
-    m: jax.Array
-
-    def __call__(self, q, args):
-        x = q[2]
-        zero = jnp.zeros_like(x)
-        X1 = jnp.stack([zero, zero, 1 / self.m + zero])
-        X2 = jnp.stack([1 - x, x, zero])
-        return jnp.stack([X1, X2], axis=1)
-
-
-class SleighBasis(eqx.Module):
-    """Section 3.2: X1 = (1/J) d/dtheta, X2 = (cos/m) d/dx + (sin/m) d/dy."""
-
-    m: jax.Array
-    J: jax.Array
-
-    def __call__(self, q, args):
-        th = q[2]
-        zero = jnp.zeros_like(th)
-        X1 = jnp.stack([zero, zero, 1 / self.J + zero])
-        X2 = jnp.stack([jnp.cos(th) / self.m, jnp.sin(th) / self.m, zero])
-        return jnp.stack([X1, X2], axis=1)
 
 
 class CentreOfMassMetric(eqx.Module):
@@ -103,16 +77,6 @@ def quadratic_cost(q, y, u, args):
     return 0.5 * jnp.sum(u**2)
 
 
-class ObstacleCost(eqx.Module):
-    """Section 3.3: (u1^2 + u2^2) / 2 with the navigation function kappa / (2 r^2)."""
-
-    centre: jax.Array
-
-    def __call__(self, q, y, u, args):
-        r2 = (q[0] - self.centre[0]) ** 2 + (q[1] - self.centre[1]) ** 2
-        return 0.5 * jnp.sum(u**2) + args["kappa"] / (2 * r2)
-
-
 def cosh_cost(q, y, u, args):
     return jnp.sum(jnp.cosh(u) - 1)
 
@@ -121,21 +85,10 @@ CVT_P = dict(J1=1.3, J2=0.7, m=2.0)
 SLEIGH_P = dict(m=1.5, J=0.8, b=0.3)
 
 
-def cvt_system(J1, J2, m):
-    return NonholonomicSystem(
-        Diagonal(jnp.array([J1, J2, m])), CVTBasis(jnp.asarray(m)), nq=3, ny=2
-    )
-
-
 def sleigh_system(m, J, b):
-    # The reading tdstar implements (module docstring of tdstar.nonholonomic):
+    # The reading tdstar implements (module docstring of tdstar._nonholonomic):
     # diag(m, m, b J), the printed diag(m, m, J) at b = 1.
-    return NonholonomicSystem(
-        Diagonal(jnp.array([m, m, b * J])),
-        SleighBasis(jnp.asarray(m), jnp.asarray(J)),
-        nq=3,
-        ny=2,
-    )
+    return tdstar.chaplygin_sleigh_problem(m, J, b).system
 
 
 def random_points(seed, n=N_POINTS, cvt=False):
@@ -192,8 +145,7 @@ def cvt_printed(q, y, ydot, J1, J2, m):
 
 @pytest.fixture(scope="module")
 def cvt_problem():
-    system = cvt_system(**CVT_P)
-    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+    return tdstar.cvt_problem(**CVT_P)
 
 
 def test_cvt_against_printed_formulas(cvt_problem):
@@ -202,7 +154,7 @@ def test_cvt_against_printed_formulas(cvt_problem):
     q, y, ydot, _, _ = random_points(1, cvt=True)
 
     def built(q, y, ydot):
-        u = system.controls(q, y, ydot)
+        u = system.controls_from_motion(q, y, ydot)
         return dict(
             P=system.projector(q),
             lie=system.lie_bracket(q)[:, 0, 1],
@@ -284,8 +236,7 @@ def sleigh_printed(q, y, ydot, m, J, b):
 
 @pytest.fixture(scope="module")
 def sleigh_problem():
-    return OptimalControlProblem(sleigh_system(**SLEIGH_P), quadratic_cost,
-                                 quadratic=True)
+    return tdstar.chaplygin_sleigh_problem(**SLEIGH_P)
 
 
 def test_sleigh_against_printed_formulas(sleigh_problem):
@@ -294,7 +245,7 @@ def test_sleigh_against_printed_formulas(sleigh_problem):
     q, y, ydot, _, _ = random_points(3)
 
     def built(q, y, ydot):
-        u = system.controls(q, y, ydot)
+        u = system.controls_from_motion(q, y, ydot)
         det = jnp.linalg.det(sleigh_problem.regularity_matrix(q, y, ydot))
         return dict(
             P=system.projector(q),
@@ -336,7 +287,7 @@ def test_sleigh_metric_readings():
     """
     m, J, b = SLEIGH_P["m"], SLEIGH_P["J"], SLEIGH_P["b"]
     q, y, *_ = random_points(4)
-    basis = SleighBasis(jnp.asarray(m), jnp.asarray(J))
+    basis = sleigh_system(m, J, b).basis
 
     printed_metric = NonholonomicSystem(Diagonal(jnp.array([m, m, J])), basis,
                                         nq=3, ny=2)
@@ -401,28 +352,21 @@ def test_sleigh_lagrangian_submanifold(sleigh_problem):
 # ---------------------------------------------------------------------------------
 
 
-def obstacle_problem(m, J, b, x_C=0.5, y_C=0.5):
-    return OptimalControlProblem(
-        sleigh_system(m, J, b), ObstacleCost(jnp.array([x_C, y_C])), quadratic=True
-    )
-
-
 HAND_WRITTEN = {
-    "cvt": (lambda: tdstar.cvt(**CVT_P),
-            lambda: OptimalControlProblem(cvt_system(**CVT_P), quadratic_cost,
-                                          quadratic=True)),
+    "cvt": (lambda: tdstar.cvt(**CVT_P), lambda: tdstar.cvt_problem(**CVT_P)),
     "sleigh": (lambda: tdstar.chaplygin_sleigh(**SLEIGH_P),
-               lambda: OptimalControlProblem(sleigh_system(**SLEIGH_P),
-                                             quadratic_cost, quadratic=True)),
+               lambda: tdstar.chaplygin_sleigh_problem(**SLEIGH_P)),
     "obstacle": (lambda: tdstar.chaplygin_obstacle(**SLEIGH_P, x_C=0.5, y_C=0.3),
-                 lambda: obstacle_problem(**SLEIGH_P, x_C=0.5, y_C=0.3)),
+                 lambda: tdstar.chaplygin_obstacle_problem(**SLEIGH_P, x_C=0.5,
+                                                           y_C=0.3)),
 }
 
 
 @pytest.mark.parametrize("name", list(HAND_WRITTEN))
 def test_built_hamiltonian_equals_hand_written(name):
-    """Value, gradient and Hessian at 100 points, scalarised and matrix forms; and
-    the controls (the paper's labels permuted)."""
+    """The library's problems built from mechanics: value, gradient and Hessian at 100
+    points, in the entry-wise form of `.hamiltonian()` and the matrix form of
+    `hamiltonian_value`; and the controls (the paper's labels permuted)."""
     hand_fn, problem_fn = HAND_WRITTEN[name]
     hand, problem = hand_fn(), problem_fn()
     q, y, _, pq, py = random_points(5, cvt=name == "cvt")
@@ -442,25 +386,27 @@ def test_built_hamiltonian_equals_hand_written(name):
     got = evaluate(problem.hamiltonian())
     for key in expected:
         close(got[key], expected[key])
-    if name == "obstacle":
-        # The matrix form (scalarize=False) is the same function; its value and
-        # gradient, once, show it.
-        got = evaluate(problem.hamiltonian(scalarize=False), hessian=False)
-        for key in ("H", "grad", "u"):
-            close(got[key], expected[key])
+    matrix_form = tdstar.Hamiltonian(problem.hamiltonian_value, nq=3, ny=2,
+                                     controls_fn=problem.hamiltonian().controls_fn)
+    got = evaluate(matrix_form)
+    for key in expected:
+        close(got[key], expected[key])
 
 
 def test_kappa_is_traced():
     """A new kappa in `args` reuses the compiled vector field (no recompilation)."""
     traces = []
 
-    class Counting(ObstacleCost):
+    class Counting(eqx.Module):
+        cost: eqx.Module
+
         def __call__(self, q, y, u, args):
             traces.append(None)
-            return super().__call__(q, y, u, args)
+            return self.cost(q, y, u, args)
 
-    problem = OptimalControlProblem(sleigh_system(**SLEIGH_P),
-                                    Counting(jnp.array([0.5, 0.5])), quadratic=True)
+    obstacle = tdstar.chaplygin_obstacle_problem(**SLEIGH_P)
+    problem = OptimalControlProblem(obstacle.system, Counting(obstacle.cost),
+                                    quadratic=True)
     H = problem.hamiltonian()
     vf = eqx.filter_jit(H.vector_field)
     z = jnp.linspace(0.1, 1.0, 10)
@@ -659,7 +605,7 @@ def test_equations_match_lagrange_multipliers_in_coordinates(random_sys):
         drho = jax.jvp(lambda q_: system.basis(q_, args), (q,), (qdot,))[1]
         _, ydot0 = system.nonholonomic_equations(q, y, args)
         _, ydot_u0 = system.controlled_equations(q, y, jnp.zeros(k), args)
-        acc = system.controls(q, y, ydot, args, controls="acceleration")
+        acc = system.controls_from_motion(q, y, ydot, args, controls="acceleration")
         _, ydot_acc = system.controlled_equations(q, y, acc, args,
                                                   controls="acceleration")
         g = rho.T @ G @ rho
@@ -784,8 +730,7 @@ def test_equivalence_cvt_printed_lagrangian():
         x = q[2]
         return jnp.array([[0.0, 1 - x], [0.0, x], [1 / m, 0.0]])
 
-    H = OptimalControlProblem(cvt_system(J1, J2, m), quadratic_cost,
-                              quadratic=True).hamiltonian()
+    H = tdstar.cvt_problem(J1, J2, m).hamiltonian()
     z0 = jnp.array([0.1, -0.2, 0.4, 0.3, -0.5, 0.2, -0.1, 0.3, 0.4, -0.2])
     err, s = compare_with_multipliers(H, L, rho_fn, z0, None)
     assert err <= 1e-9, err
@@ -938,47 +883,79 @@ def test_rolling_disk_hand_derived():
 
 
 # ---------------------------------------------------------------------------------
-# Writing programs out element by element (what makes the construction compile away).
+# The structure the built Hamiltonian is written over (what makes it compile to about
+# the arithmetic of a hand-derived one).
 # ---------------------------------------------------------------------------------
 
 
-def test_elementwise_program_is_the_same_function():
-    """The element-wise, folded program of a function that uses most primitive kinds
-    (batched dot_general, reductions, pads, reversals, splits, iota, select, and a
-    cumulative sum and a max kept whole) has the same value and gradient."""
-    from jax.extend import core as jcore
+def test_structure_of_the_paper_systems():
+    """The entries found at random points are those a derivation by hand finds.
 
-    from tdstar._nonholonomic import _elementwise_program, _live_count, _scalarize
+    Sleigh: rho has the entries X1^theta, X2^x, X2^y; G^D = diag(b/J, 1/m) is
+    diagonal and constant (cos^2 + sin^2 = 1); Gamma = 0 (section 3.2: [[X1, X2]] = 0
+    and no free motion), so the spray vanishes. CVT: G^D = diag(1/m, B(x)) depends on
+    x, and the only non-zero symbol Gamma^2_12 (test_cvt_christoffel_closed_form)
+    leaves the spray's second component alone. A generic system keeps everything."""
+    from tdstar._nonholonomic import _find_structure
 
-    def f(x, A):
-        z = jnp.zeros(3)
-        M = jnp.stack([jnp.concatenate([x[:2], z[:1]]), z, jnp.array([0.0, 1.0, x[2]])])
-        B = M @ A + jnp.eye(3)
-        C = jnp.einsum("bij,bjk->bik", jnp.stack([B, B.T]), jnp.stack([A, M]))
-        v = jnp.pad(x, (1, 2))[::-1]
-        w = jnp.where(x > 0, x**3, -x) + jnp.sum(C, axis=(0, 2))
-        a, b, c = jnp.split(jnp.concatenate([w, v]), [2, 5])
-        return (jnp.tanh(a).sum() + jnp.sin(b).prod() + jnp.linalg.norm(c)
-                + jnp.max(x) + jnp.cumsum(x)[-1])
+    sleigh = _find_structure(tdstar.chaplygin_obstacle_problem(**SLEIGH_P),
+                             {"kappa": 0.25})
+    assert sleigh.rho == ((0, 1), (1, 1), (2, 0))
+    assert sleigh.metric == ((0, 0), (1, 1), (2, 2))
+    assert sleigh.restricted == ((0, 0), (1, 1))
+    assert sleigh.restricted_at is not None
+    assert sleigh.spray == () and sleigh.force == ()
+    # |u|^2 / 2: W = I and g = 0, numbers.
+    assert sleigh.cost_hessian == ((0, 0), (1, 1))
+    assert sleigh.cost_hessian_value == (1.0, 1.0) and sleigh.cost_gradient == ()
+    cvt = _find_structure(tdstar.cvt_problem(**CVT_P), None)
+    assert cvt.restricted == ((0, 0), (1, 1)) and cvt.restricted_at is None
+    assert cvt.spray == (1,)
+    generic = _find_structure(
+        OptimalControlProblem(random_system(seed=14, n=3, k=2), cosh_cost),
+        RANDOM_ARGS)
+    assert len(generic.rho) == 6 and len(generic.metric) == 9
+    assert generic.restricted == ((0, 0), (0, 1), (1, 1))
+    assert generic.restricted_at is None
+    assert generic.spray == (0, 1) and generic.force == (0, 1)
 
-    x = jnp.array([0.3, -0.7, 1.1])
-    A = jnp.asarray(np.random.default_rng(16).normal(size=(3, 3)))
-    closed = jax.make_jaxpr(f)(x, A)
-    program = _elementwise_program(closed, [x, A])
-    g = lambda x, A: jcore.jaxpr_as_fun(program)(x, A)[0]  # noqa: E731
-    def derivatives(h):
-        return jax.jit(lambda x, A: (h(x, A), jax.grad(h)(x, A)))(x, A)
 
-    expected = derivatives(f)
-    close(derivatives(g), expected)
-    # The public wrapper keeps the shorter of the two programs; same function.
-    close(_scalarize(f)(x, A), expected[0])
-    # Structural zeros fold away: the frame of the sleigh, written out.
-    sleigh = SleighBasis(jnp.asarray(1.5), jnp.asarray(0.8))
-    q = jnp.array([0.1, 0.2, 0.3])
-    frame = jax.make_jaxpr(lambda q: sleigh(q, None))(q)
-    assert _live_count(_elementwise_program(frame, [q]).jaxpr) < _live_count(
-        frame.jaxpr)
+class ZeroEntry(eqx.Module):
+    """A generic frame with its entry (0, 1) zero for every q."""
+
+    basis: eqx.Module
+
+    def __call__(self, q, args):
+        return self.basis(q, args).at[0, 1].set(0.0)
+
+
+@pytest.mark.parametrize("controls", ["force", "acceleration"])
+def test_entry_form_is_the_matrix_form_generic(controls):
+    """On a generic system with one zero in its frame (a dense metric depending on q,
+    the spray, a potential, a q-dependent quadratic cost with a linear term), the
+    entry-wise Hamiltonian is the matrix-form `hamiltonian_value`: value and gradient
+    at 100 points."""
+    dense = random_system(seed=14, n=3, k=2)
+    system = NonholonomicSystem(dense.metric, ZeroEntry(dense.basis), dense.potential,
+                                nq=3, ny=2)
+
+    def cost(q, y, u, args):
+        W = jnp.array([[2.0 + jnp.sin(q[0]), 0.3], [0.3, 1.0 + q[1] ** 2]])
+        return 0.5 * u @ W @ u + 0.2 * jnp.sum(y * u) + jnp.cos(q[2])
+
+    problem = OptimalControlProblem(system, cost, controls=controls, quadratic=True)
+    built = problem.hamiltonian()
+    matrix = tdstar.Hamiltonian(problem.hamiltonian_value, nq=3, ny=2)
+    z = jnp.asarray(0.5 * np.random.default_rng(17).normal(size=(N_POINTS, 10)))
+
+    def evaluate(H):
+        return eqx.filter_jit(jax.vmap(lambda z_: (
+            H(z_, RANDOM_ARGS), jax.grad(H)(z_, RANDOM_ARGS))))(z)
+
+    from tdstar._nonholonomic import _find_structure
+
+    assert _find_structure(problem, RANDOM_ARGS).folds(3, 2)
+    close(evaluate(built), evaluate(matrix))
 
 
 # ---------------------------------------------------------------------------------

@@ -24,6 +24,9 @@ from ._integrate import (
     Trajectory as Trajectory,
 )
 from ._nonholonomic import (
+    chaplygin_obstacle_problem as chaplygin_obstacle_problem,
+    chaplygin_sleigh_problem as chaplygin_sleigh_problem,
+    cvt_problem as cvt_problem,
     NonholonomicSystem as NonholonomicSystem,
     OptimalControlProblem as OptimalControlProblem,
 )

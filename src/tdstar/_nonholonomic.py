@@ -71,7 +71,7 @@ identities such as `cos^2 + sin^2 = 1`.
 """
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -80,7 +80,6 @@ import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
 from jax import lax
-from jax.extend import core as jcore
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Args, Scalar
@@ -474,7 +473,7 @@ class NonholonomicSystem(eqx.Module):
             return qdot, _spd_solve(GD, u - b)
         return qdot, u - _spd_solve(GD, b)
 
-    def controls(
+    def controls_from_motion(
         self, q, y, ydot, args: Args = None, *, controls: str = "force"
     ) -> Float[Array, " ny"]:
         """The controls `u` that produce the acceleration `ydot` at `(q, y)`.
@@ -540,540 +539,421 @@ class NonholonomicSystem(eqx.Module):
 
 
 # ---------------------------------------------------------------------------------
-# Compiling the construction away.
+# The Hamiltonian written over the non-zero entries.
 #
-# The construction multiplies small matrices full of structural zeros: a frame
-# `rho` with constant zero entries, a diagonal metric, their Jacobians. XLA cannot
-# remove `x * 0` for floats (it would change `inf * 0 = nan`), so the compiled
-# Hamiltonian would carry every one of those products, and every one of their
-# derivatives: 10 to 70 times the arithmetic of a hand-derived Hamiltonian. The
-# remedy is what a person does by hand: write every small array out element by
-# element, fold the constants (`0 * x = 0`, `1 * x = x`, `0 + x = x`, operations on
-# known values), and keep only the arithmetic that remains. `_scalarize` does this to
-# the traced program (the jaxpr) of a function, at trace time, and re-emits it as
-# scalar JAX operations; JAX then differentiates that lean program, and XLA
-# compiles it, exactly as it would a hand-written one. Primitives without a rule here
-# (loops, custom derivatives, gathers) are emitted unchanged on their whole arrays,
-# so the result is always the same function; only the zeros' IEEE special cases
-# (`inf * 0`) differ. Programs with an array larger than `_SCALARIZE_MAX_SIZE`
-# elements are left as they are: element-wise code is only a gain for small arrays.
+# The construction multiplies small matrices full of zeros that are there for every
+# `q`: a frame `rho` with constant zero entries, a diagonal metric, their
+# derivatives. XLA cannot remove `x * 0` from floating-point code (it would change
+# `inf * 0 = nan`), so a matrix-form Hamiltonian carries every one of those products
+# and every one of their derivatives. A person deriving H by hand first notes which
+# entries vanish, which quantities do not depend on `q`, and that the sleigh's
+# connection is zero, and then writes only what remains. The built Hamiltonian does
+# the same: `_find_structure` evaluates the mechanics at a few random points and
+# records, as plain Python tuples,
+#
+# - the non-zero entries of the frame, of the metric and of their derivatives
+#   (exact zeros: a structurally zero entry evaluates to 0.0 at every point);
+# - the entries of `G^D` that vanish identically and whether `G^D` depends on `q`
+#   (to round-off, since these can vanish by identities such as
+#   `cos^2 + sin^2 = 1`, as for the sleigh);
+# - the components of the lowered spray `s_D = G^D_DC Gamma^C_AB y^A y^B` and of
+#   the potential force `e_A(V)` that vanish identically (to round-off: the sleigh's
+#   connection is zero, by the same identity).
+#
+# `_hamiltonian_on_entries` then writes H as sums over those entries only (Python
+# loops, unrolled at trace time, so that the result is scalar arithmetic that XLA
+# fuses), with `None` standing for an entry that is zero for every `q`. Zeros thus
+# never enter a product or a derivative, and JAX differentiates the lean program.
+#
+# The points are random, and so are the values given to the floating parameters and
+# `args` there (uniform in (0.5, 1.5)), so that the structure does not depend on
+# particular values: a parameter that happens to make an entry vanish does not fold
+# it away for other values. An entry that is non-finite at a sample point counts as
+# non-zero and as depending on `q`, so that a domain error can only keep work in.
 # ---------------------------------------------------------------------------------
 
-_SCALARIZE_MAX_SIZE = 256
-_CALLS = ("jit", "pjit", "closed_call", "core_call")
+_SAMPLES = 3
+# An entry counts as vanishing identically where it is below this fraction of the
+# scale of the terms that make it up at every sample point: round-off of O(1)
+# random data is ~1e-16, a non-zero function of O(1) random data is far above.
+_NEGLIGIBLE = 1e-10
 
 
-def _is_known(e) -> bool:
-    """Whether an element is a known constant (a Python scalar) or a traced value."""
-    return not isinstance(e, jax.Array)
+class _Structure(NamedTuple):
+    """The entries of the construction that are not zero for every `q` (static)."""
+
+    rho: tuple[tuple[int, int], ...]  # (i, A): rho^i_A
+    metric: tuple[tuple[int, int], ...]  # (i, j): G_ij
+    restricted: tuple[tuple[int, int], ...]  # (A, B), A <= B: G^D_AB
+    # Where G^D does not depend on q: a point at which to evaluate it (a sample
+    # point, where the mechanics are finite), else None.
+    restricted_at: tuple[float, ...] | None
+    spray: tuple[int, ...]  # D: s_D(q, y) not identically zero
+    force: tuple[int, ...]  # A: e_A(V) not identically zero
+    rho_dot: tuple[tuple[int, int], ...]  # (i, A): d_j rho^i_A != 0 for some j
+    metric_dot: tuple[tuple[int, int], ...]  # (i, j): d_k G_ij != 0 for some k
+    metric_partials: tuple[tuple[int, tuple[tuple[int, int], ...]], ...]
+    potential_grad: tuple[int, ...]  # i: d_i V != 0
+    # A quadratic cost C = C(q, y, 0) + g.u + u.W u / 2: the non-zero entries of
+    # W (A <= B) and g, and their values where they are numbers (the same at every
+    # sample point for all parameter values, as for |u|^2 / 2), else None.
+    cost_hessian: tuple[tuple[int, int], ...] = ()
+    cost_hessian_value: tuple[float, ...] | None = None
+    cost_gradient: tuple[int, ...] = ()
+    cost_gradient_value: tuple[float, ...] | None = None
+
+    def folds(self, nq: int, ny: int) -> bool:
+        """Whether anything vanishes: for a dense frame and metric, a restricted
+        metric that depends on `q` and a full spray, the entry-wise program is only
+        longer to trace and compile than the matrix form."""
+        return (len(self.rho) < nq * ny or len(self.metric) < nq * nq
+                or self.restricted_at is not None or len(self.spray) < ny)
 
 
-def _traced(e, dtype):
-    return jnp.asarray(e, dtype=dtype) if _is_known(e) else e
-
-
-class _Elements:
-    """An array written out element by element: an object array of known Python
-    scalars and 0-d traced arrays, with the array's dtype."""
-
-    __slots__ = ("el", "dtype")
-
-    def __init__(self, el: np.ndarray, dtype):
-        self.el = el
-        self.dtype = np.dtype(dtype)
-
-    @classmethod
-    def known(cls, value, dtype) -> "_Elements":
-        value = np.asarray(value)
-        el = np.empty(value.shape, dtype=object)
-        for idx in np.ndindex(value.shape):
-            el[idx] = value[idx].item()
-        return cls(el, dtype)
-
-    @classmethod
-    def traced(cls, x) -> "_Elements":
-        el = np.empty(x.shape, dtype=object)
-        if x.ndim == 0:
-            el[()] = x
-        else:
-            flat = x.reshape(-1)
-            for i, idx in enumerate(np.ndindex(x.shape)):
-                el[idx] = flat[i]
-        return cls(el, x.dtype)
-
-    def array(self) -> Array:
-        """Reassemble the elements into one array."""
-        flat = list(self.el.flat)
-        if all(_is_known(e) for e in flat):
-            values = np.asarray(flat, dtype=self.dtype).reshape(self.el.shape)
-            return jnp.asarray(values)
-        flat = [_traced(e, self.dtype) for e in flat]
-        if self.el.ndim == 0:
-            return flat[0]
-        return jnp.stack(flat).reshape(self.el.shape)
-
-
-def _zero(e) -> bool:
-    return _is_known(e) and not isinstance(e, bool) and e == 0
-
-
-def _one(e) -> bool:
-    return _is_known(e) and not isinstance(e, bool) and e == 1
-
-
-def _fold_add(a, b):
-    if _zero(a):
-        return b
-    if _zero(b):
-        return a
-    return None
-
-
-def _fold_sub(a, b):
-    if _zero(b):
-        return a
-    if _zero(a) and not _is_known(b):
-        return _arith(lax.neg, False, b, dtype=b.dtype)
-    return None
-
-
-def _fold_mul(a, b):
-    if _zero(a) or _zero(b):
-        return 0.0
-    if _one(a):
-        return b
-    if _one(b):
-        return a
-    return None
-
-
-def _fold_div(a, b):
-    if _zero(a):
-        return 0.0
-    if _one(b):
-        return a
-    return None
-
-
-def _fold_integer_pow(a, *, y):
-    if y == 0:
-        return 1.0
-    if y == 1:
-        return a
-    if y > 0 and _zero(a):
-        return 0.0
-    return None
-
-
-def _fold_select_n(pred, *cases):
-    return cases[int(pred)] if _is_known(pred) else None
-
-
-_FOLDS = {
-    "add": _fold_add,
-    "add_any": _fold_add,
-    "sub": _fold_sub,
-    "mul": _fold_mul,
-    "div": _fold_div,
-    "select_n": _fold_select_n,
-}
-
-_ELEMENTWISE = frozenset(
-    """add add_any sub mul div neg sin cos tan exp exp2 log log1p expm1 sqrt rsqrt
-    cbrt integer_pow pow tanh abs max min sign eq ne lt le gt ge and or not xor
-    select_n is_finite atan2 asin acos atan sinh cosh asinh acosh atanh logistic
-    erf erfc erf_inv lgamma digamma square rem floor ceil round clamp
-    convert_element_type""".split()
-)
-
-
-# Common subexpressions, while one program is written out: the matrix form computes
-# the same scalar many times (cos(theta) in every entry of the frame and of its
-# derivatives), and JAX would differentiate every copy. Keys are the operation and
-# its operands' identities; the operands are kept alive in the value so that their
-# ids cannot be reused.
-_MEMO: dict | None = None
-_COMMUTATIVE = frozenset({"add", "add_any", "mul", "max", "min"})
-
-
-def _operand_key(e):
-    return ("known", type(e), e) if _is_known(e) else ("traced", id(e))
-
-
-def _bind(prim, params, ins, dtypes):
-    """Emit `prim` on traced scalars, reusing an identical operation already emitted."""
-    return _memoised(
-        (prim, tuple(sorted(params.items()))),
-        prim.name in _COMMUTATIVE,
-        lambda *xs: prim.bind(*xs, **params),
-        ins,
-        dtypes,
-    )
-
-
-def _arith(fn, commutative, *ins, dtype):
-    """Emit the folded arithmetic of sums and products with `lax` (not a bare
-    primitive, whose parameters vary between JAX versions)."""
-    return _memoised((fn,), commutative, fn, ins, [dtype] * len(ins))
-
-
-def _memoised(op_key, commutative, emit, ins, dtypes):
-    def run():
-        return emit(*[_traced(e, d) for e, d in zip(ins, dtypes)])
-
-    if _MEMO is None:
-        return run()
-    operands = tuple(_operand_key(e) for e in ins)
-    if commutative:
-        operands = tuple(sorted(operands, key=repr))
+def _concrete(x):
+    """A leaf's concrete value, or None for a traced array."""
+    if not eqx.is_array(x):
+        return x
     try:
-        key = (op_key, operands, tuple(dtypes))
-        hit = _MEMO.get(key)
-    except TypeError:  # unhashable parameters
-        return run()
-    if hit is None:
-        hit = _MEMO[key] = (run(), ins)
-    return hit[0]
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
-def _elementwise(eqn, invals):
-    prim, params, name = eqn.primitive, eqn.params, eqn.primitive.name
-    out = eqn.outvars[0].aval
-    els = [np.broadcast_to(a.el, out.shape) for a in invals]
-    dtypes = [a.dtype for a in invals]
-    result = np.empty(out.shape, dtype=object)
-    for idx in np.ndindex(out.shape):
-        ins = [e[idx] for e in els]
-        r = None
-        if name in _FOLDS:
-            r = _FOLDS[name](*ins)
-        elif name == "integer_pow":
-            r = _fold_integer_pow(ins[0], y=params["y"])
-        elif name == "convert_element_type" and not _is_known(ins[0]):
-            if ins[0].dtype == out.dtype:
-                r = ins[0]
-        if r is None:
-            if all(_is_known(e) for e in ins):
-                # Constant folding: evaluate now, not in the traced program.
-                with jax.ensure_compile_time_eval():
-                    r = np.asarray(_bind(prim, params, ins, dtypes)).item()
-            else:
-                r = _bind(prim, params, ins, dtypes)
-        result[idx] = r
-    return [_Elements(result, out.dtype)]
+def _stand_in(tree, rng, *, keep_concrete: bool):
+    """`tree` with its floating leaves replaced by random values in (0.5, 1.5); with
+    `keep_concrete`, only its traced ones."""
+
+    def leaf(x):
+        kept = _concrete(x)
+        if keep_concrete and kept is not None and eqx.is_array(x):
+            return jnp.asarray(kept)
+        if isinstance(x, float) or (
+            eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating)
+        ):
+            return jnp.asarray(rng.uniform(0.5, 1.5, np.shape(x)), jnp.result_type(x))
+        if eqx.is_array(x):
+            return jnp.ones(x.shape, x.dtype) if kept is None else jnp.asarray(kept)
+        return x
+
+    return jtu.tree_map(leaf, tree)
 
 
-def _sum(terms, dtype):
-    total = 0.0
+class _Parameters:
+    """The problem as it was when its Hamiltonian was built, parameter values
+    included: a static field, compared by identity."""
+
+    def __init__(self, problem):
+        self.problem = problem
+
+
+@eqx.filter_jit
+def _sample(problem, args, q, y) -> dict[str, Array]:
+    """The mechanics and their derivatives at one point."""
+    system = problem.system
+    values = dict(
+        rho=system.rho(q, args),
+        G=system.G(q, args),
+        drho=jax.jacfwd(system.rho)(q, args),  # [i, A, j] = d_j rho^i_A
+        dG=jax.jacfwd(system.G)(q, args),  # [i, j, k] = d_k G_ij
+        dV=jax.grad(system.V)(q, args),
+        GD=system.restricted_metric(q, args),
+        dGD=jax.jacfwd(system.restricted_metric)(q, args),
+        spray=system.spray(q, y, args),
+        q=q,
+        y=y,
+    )
+    if problem.quadratic:
+        u0 = jnp.zeros(system.ny, q.dtype)
+        values["W"] = jax.hessian(problem.C, argnums=2)(q, y, u0, args)
+        values["g"] = jax.grad(problem.C, argnums=2)(q, y, u0, args)
+    return values
+
+
+def _nonzero(x) -> bool:
+    return not np.all(x == 0)  # NaN counts as non-zero
+
+
+def _negligible(x, scale) -> bool:
+    return bool(np.all(np.abs(x) <= _NEGLIGIBLE * scale))  # NaN is not negligible
+
+
+def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
+    """The structure of `problem` (see the section comment), from random points.
+
+    Runs eagerly, also while a caller is being traced: it reads the shapes of
+    `args` and the concrete parameter values of `problem`, never traced values.
+    """
+    nq, ny = problem.nq, problem.ny
+    rng = np.random.default_rng(0)
+    with jax.ensure_compile_time_eval():
+        samples = []
+        for _ in range(_SAMPLES):
+            q = rng.uniform(0.2, 0.8, nq)
+            y = rng.uniform(0.5, 1.5, ny) * rng.choice([-1, 1], ny)
+            values = _sample(_stand_in(problem, rng, keep_concrete=True),
+                             _stand_in(args, rng, keep_concrete=False),
+                             jnp.asarray(q), jnp.asarray(y))
+            samples.append({k: np.asarray(v) for k, v in values.items()})
+
+    def entries(key, shape):
+        # For a derivative, `s[key][idx]` is the vector of its partials.
+        return tuple(idx for idx in np.ndindex(*shape)
+                     if any(_nonzero(s[key][idx]) for s in samples))
+
+    rho = entries("rho", (nq, ny))
+    metric = entries("G", (nq, nq))
+    rho_dot = entries("drho", (nq, ny))
+    metric_dot = entries("dG", (nq, nq))
+    metric_partials = tuple(
+        (k, ij) for k in range(nq)
+        if (ij := tuple(idx for idx in metric_dot
+                        if any(_nonzero(s["dG"][idx + (k,)]) for s in samples)))
+    )
+    potential_grad = tuple(i for i in range(nq)
+                           if any(_nonzero(s["dV"][i]) for s in samples))
+
+    def scale(s, *keys):
+        return np.prod([1 + np.max(np.abs(s[k]), initial=0) for k in keys])
+
+    # G^D_AB is a sum over rho^i_A G_ij rho^j_B: zero if no term is, or if the
+    # terms cancel at every point.
+    restricted = tuple(
+        (a, b) for a in range(ny) for b in range(a, ny)
+        if any((i, a) in rho and (j, b) in rho for i, j in metric)
+        and (a == b or not all(_negligible(s["GD"][a, b], scale(s, "rho", "rho", "G"))
+                               for s in samples))
+    )
+    restricted_at = tuple(float(x) for x in samples[0]["q"]) if all(
+        _negligible(s["dGD"], scale(s, "rho", "rho", "G", "drho", "dG"))
+        for s in samples
+    ) else None
+    spray = tuple(
+        d for d in range(ny)
+        if (rho_dot or metric_dot)
+        and not all(_negligible(s["spray"][d],
+                                scale(s, "rho", "rho", "rho", "G", "drho", "dG", "y",
+                                      "y"))
+                    for s in samples)
+    )
+    force = tuple(a for a in range(ny)
+                  if any((i, a) in rho for i in potential_grad))
+    cost = {}
+    if problem.quadratic:
+        W = tuple((a, b) for a, b in entries("W", (ny, ny)) if a <= b)
+        g = tuple(a for (a,) in entries("g", (ny,)))
+
+        def number(key, idx):
+            values = [s[key] for s in samples]
+            same = all(np.array_equal(v, values[0]) for v in values)
+            return tuple(float(values[0][i]) for i in idx) if same else None
+
+        cost = dict(cost_hessian=W, cost_hessian_value=number("W", W),
+                    cost_gradient=g, cost_gradient_value=number("g", g))
+    return _Structure(rho, metric, restricted, restricted_at, spray, force,
+                      rho_dot, metric_dot, metric_partials, potential_grad, **cost)
+
+
+# Arithmetic on entries, `None` being an entry that is zero for every `q`.
+
+
+def _sum(terms):
+    total = None
     for t in terms:
-        r = _fold_add(total, t)
-        if r is None:
-            if _is_known(total) and _is_known(t):
-                r = total + t
-            else:
-                r = _arith(lax.add, True, total, t, dtype=dtype)
-        total = r
+        if t is not None:
+            total = t if total is None else total + t
     return total
 
 
-def _product(a, b, dtype):
-    r = _fold_mul(a, b)
-    if r is None:
-        r = a * b if _is_known(a) and _is_known(b) else _arith(
-            lax.mul, True, a, b, dtype=dtype
-        )
-    return r
+def _is_one(x) -> bool:
+    return isinstance(x, float) and x == 1.0
 
 
-def _reduce_sum(eqn, invals):
-    (a,) = invals
-    axes = tuple(eqn.params["axes"])
-    shape = eqn.outvars[0].aval.shape
-    keep = [d for d in range(a.el.ndim) if d not in axes]
-    moved = np.transpose(a.el, keep + list(axes)).reshape(shape + (-1,))
-    result = np.empty(shape, dtype=object)
-    for idx in np.ndindex(shape):
-        result[idx] = _sum(list(moved[idx]), a.dtype)
-    return [_Elements(result, a.dtype)]
+def _prod(*factors):
+    if any(f is None for f in factors):
+        return None
+    factors = [f for f in factors if not _is_one(f)] or [1.0]
+    out = factors[0]
+    for f in factors[1:]:
+        out = out * f
+    return out
 
 
-def _dot_general(eqn, invals):
-    lhs, rhs = invals
-    (lc, rc), (lb, rb) = eqn.params["dimension_numbers"]
-    dtype = eqn.outvars[0].aval.dtype
-    lf = [d for d in range(lhs.el.ndim) if d not in lc and d not in lb]
-    rf = [d for d in range(rhs.el.ndim) if d not in rc and d not in rb]
-    L = np.transpose(lhs.el, list(lb) + lf + list(lc))
-    R = np.transpose(rhs.el, list(rb) + rf + list(rc))
-    nb = len(lb)
-    batch, lfree = L.shape[:nb], L.shape[nb : nb + len(lf)]
-    rfree = R.shape[nb : nb + len(rf)]
-    L = L.reshape(batch + lfree + (-1,))
-    R = R.reshape(batch + rfree + (-1,))
-    result = np.empty(batch + lfree + rfree, dtype=object)
-    for b in np.ndindex(batch):
-        for i in np.ndindex(lfree):
-            for j in np.ndindex(rfree):
-                terms = [_product(x, y, dtype) for x, y in zip(L[b + i], R[b + j])]
-                result[b + i + j] = _sum(terms, dtype)
-    return [_Elements(result, dtype)]
+def _div(a, b):
+    if a is None:
+        return None
+    return a if _is_one(b) else a / b
 
 
-def _broadcast_in_dim(eqn, x):
-    shape, dims = eqn.params["shape"], eqn.params["broadcast_dimensions"]
-    expanded = [1] * len(shape)
-    for i, d in enumerate(dims):
-        expanded[d] = x.shape[i]
-    return np.broadcast_to(x.reshape(expanded), shape)
+def _sub(a, b):
+    if b is None:
+        return a
+    return -b if a is None else a - b
 
 
-def _slice(eqn, x):
-    p = eqn.params
-    strides = p["strides"] or (1,) * x.ndim
-    return x[
-        tuple(
-            slice(a, b, s)
-            for a, b, s in zip(p["start_indices"], p["limit_indices"], strides)
-        )
-    ]
+def _dot(a, b):
+    return _sum(_prod(x, y) for x, y in zip(a, b))
 
 
-def _pad(eqn, x, value):
-    value = value[()]
-    for axis, (lo, hi, interior) in enumerate(eqn.params["padding_config"]):
-        n = x.shape[axis]
-        if interior > 0 and n > 0:
-            shape = list(x.shape)
-            shape[axis] = n + (n - 1) * interior
-            y = np.full(shape, value, dtype=object)
-            index = [slice(None)] * x.ndim
-            index[axis] = slice(None, None, interior + 1)
-            y[tuple(index)] = x
-            x = y
-        index = [slice(None)] * x.ndim
-        index[axis] = slice(max(-lo, 0), x.shape[axis] - max(-hi, 0))
-        x = x[tuple(index)]
-        before, after = list(x.shape), list(x.shape)
-        before[axis], after[axis] = max(lo, 0), max(hi, 0)
-        x = np.concatenate(
-            [
-                np.full(before, value, dtype=object),
-                x,
-                np.full(after, value, dtype=object),
-            ],
-            axis=axis,
-        )
+def _spd_solve_entries(A, b):
+    """`A x = b` for symmetric positive definite `A` given as entries (lists, with
+    `None` for zero), by the unrolled `L D L^T` factorisation of `_spd_solve`; the
+    zeros of a diagonal `A` leave one division per entry."""
+    k = len(b)
+    L = [[None] * k for _ in range(k)]
+    d = [None] * k
+    for j in range(k):
+        d[j] = _sub(A[j][j], _sum(_prod(L[j][p], L[j][p], d[p]) for p in range(j)))
+        for i in range(j + 1, k):
+            s = _sub(A[i][j], _sum(_prod(L[i][p], L[j][p], d[p]) for p in range(j)))
+            L[i][j] = _div(s, d[j])
+    z = [None] * k
+    for i in range(k):
+        z[i] = _sub(b[i], _sum(_prod(L[i][p], z[p]) for p in range(i)))
+    x = [None] * k
+    for i in reversed(range(k)):
+        s = _div(z[i], d[i])
+        x[i] = _sub(s, _sum(_prod(L[p][i], x[p]) for p in range(i + 1, k)))
     return x
 
 
-def _structural(fn):
-    def rule(eqn, invals):
-        return [_Elements(fn(eqn, *[a.el for a in invals]), eqn.outvars[0].aval.dtype)]
+def _entries(fn, pattern, shape) -> dict:
+    """The entries `fn()[idx]` for `idx` in `pattern`, of an array of `shape`.
 
-    return rule
-
-
-def _split(eqn, invals):
-    (a,) = invals
-    cuts = np.cumsum(eqn.params["sizes"])[:-1]
-    parts = np.split(a.el, cuts, axis=eqn.params["axis"])
-    return [_Elements(p, a.dtype) for p in parts]
-
-
-def _iota(eqn, invals):
-    del invals
-    p = eqn.params
-    shape, dim = p["shape"], p["dimension"]
-    expanded = [1] * len(shape)
-    expanded[dim] = shape[dim]
-    values = np.arange(shape[dim], dtype=p["dtype"]).reshape(expanded)
-    return [_Elements.known(np.broadcast_to(values, shape), p["dtype"])]
-
-
-_reshape = _structural(lambda e, x: x.reshape(e.outvars[0].aval.shape))
-_RULES = {
-    "slice": _structural(_slice),
-    "squeeze": _reshape,
-    "reshape": _reshape,
-    "broadcast_in_dim": _structural(_broadcast_in_dim),
-    "transpose": _structural(lambda e, x: np.transpose(x, e.params["permutation"])),
-    "concatenate": _structural(
-        lambda e, *xs: np.concatenate(xs, axis=e.params["dimension"])
-    ),
-    "stack": _structural(lambda e, *xs: np.stack(xs, axis=e.params["axis"])),
-    "pad": _structural(_pad),
-    "rev": _structural(lambda e, x: np.flip(x, axis=tuple(e.params["dimensions"]))),
-    "reduce_sum": _reduce_sum,
-    "dot_general": _dot_general,
-    "split": _split,
-    "iota": _iota,
-}
-
-
-def _opaque(eqn, invals):
-    # Emit the primitive unchanged, on whole arrays (as `jax.core.eval_jaxpr` does).
-    params = eqn.primitive.get_bind_params(eqn.params)
-    outs = eqn.primitive.bind(*[a.array() for a in invals], **params)
-    if not eqn.primitive.multiple_results:
-        outs = [outs]
-    return [_Elements.traced(o) for o in outs]
-
-
-def _inner_jaxpr(eqn):
-    closed = eqn.params.get("jaxpr", eqn.params.get("call_jaxpr"))
-    if isinstance(closed, jcore.ClosedJaxpr):
-        return closed.jaxpr, closed.consts
-    return closed, []
-
-
-def _eval_elements(jaxpr, consts, args):
-    env = {}
-
-    def read(v):
-        if isinstance(v, jcore.Literal):
-            return _Elements.known(v.val, v.aval.dtype)
-        return env[v]
-
-    env.update(zip(jaxpr.constvars, consts))
-    env.update(zip(jaxpr.invars, args))
-    for eqn in jaxpr.eqns:
-        invals = [read(v) for v in eqn.invars]
-        name = eqn.primitive.name
-        if name in _CALLS:
-            inner, inner_consts = _inner_jaxpr(eqn)
-            outs = _eval_elements(inner, [_constant(c) for c in inner_consts], invals)
-        elif name in _RULES:
-            outs = _RULES[name](eqn, invals)
-        elif name in _ELEMENTWISE:
-            outs = _elementwise(eqn, invals)
-        else:
-            outs = _opaque(eqn, invals)
-        for v, o in zip(eqn.outvars, outs):
-            env[v] = o
-    return [read(v) for v in jaxpr.outvars]
-
-
-def _constant(c) -> _Elements:
-    if isinstance(c, jax.core.Tracer):
-        return _Elements.traced(c)
-    c = np.asarray(c)
-    return _Elements.known(c, c.dtype)
-
-
-def _largest_array(jaxpr) -> int:
-    size = 0
-    for v in [*jaxpr.invars, *jaxpr.constvars]:
-        size = max(size, int(np.prod(getattr(v.aval, "shape", ()))))
-    for eqn in jaxpr.eqns:
-        for v in eqn.outvars:
-            size = max(size, int(np.prod(getattr(v.aval, "shape", ()))))
-        if eqn.primitive.name in _CALLS:
-            size = max(size, _largest_array(_inner_jaxpr(eqn)[0]))
-    return size
-
-
-def _is_dynamic(x) -> bool:
-    return eqx.is_array(x) or isinstance(x, float)
-
-
-def _live_count(jaxpr) -> int:
-    """The number of operations whose results are used (inner calls counted in)."""
-    live = {v for v in jaxpr.outvars if isinstance(v, jcore.Var)}
-    count = 0
-    for eqn in reversed(jaxpr.eqns):
-        if eqn.effects or any(v in live for v in eqn.outvars):
-            if eqn.primitive.name in _CALLS:
-                count += _live_count(_inner_jaxpr(eqn)[0])
-            else:
-                count += 1
-            live.update(v for v in eqn.invars if isinstance(v, jcore.Var))
-    return count
-
-
-def _aval_key(x):
-    aval = jax.typeof(x)
-    return aval.shape, aval.dtype, getattr(aval, "weak_type", False)
-
-
-# Traced programs by structure: a Hamiltonian is traced many times (its value, its
-# vector field, the vector field's Jacobian, inside each integrator), always with the
-# same structure, and writing a program out element by element costs Python time.
-_SCALARIZE_CACHE: dict = {}
-_SCALARIZE_CACHE_SIZE = 64
-
-
-def _scalarize(fn):
-    """`fn` with its small arrays written out and its structural zeros folded.
-
-    The same function (see the section comment above); its inputs may be any pytree,
-    of which the arrays and Python floats are traced and the rest is static. The
-    element-wise program is used only where it has fewer live operations than the
-    original (a dense metric in a generic frame has few zeros to fold, and writing
-    it out would only lengthen compilation); otherwise the original program is.
+    Where the pattern has zeros, each entry comes from its own call of `fn`: the
+    calls compute the same values and XLA merges them, and what one call per entry
+    buys is the reverse-mode derivative: each entry's cotangent then flows back
+    through the user's code on its own, instead of being scattered into a dense
+    matrix of zeros that XLA cannot fold away. A full pattern has no zeros to
+    scatter, and one call traces and compiles faster.
     """
-
-    def scalarized(*args):
-        dynamic, static = eqx.partition(args, _is_dynamic)
-        leaves, treedef = jtu.tree_flatten(dynamic)
-        leaves = [jnp.asarray(x) for x in leaves]
-        static_leaves, static_def = jtu.tree_flatten(static)
-        key = (fn, treedef, static_def, tuple(static_leaves),
-               tuple(_aval_key(x) for x in leaves))
-        try:
-            entry = _SCALARIZE_CACHE.get(key)
-        except TypeError:  # an unhashable static leaf: no caching
-            key, entry = None, None
-        if entry is None:
-            entry = _trace_scalarized(fn, static, treedef, leaves)
-            if key is not None:
-                if len(_SCALARIZE_CACHE) >= _SCALARIZE_CACHE_SIZE:
-                    _SCALARIZE_CACHE.pop(next(iter(_SCALARIZE_CACHE)))
-                _SCALARIZE_CACHE[key] = entry
-        program, out_tree = entry
-        return jtu.tree_unflatten(out_tree, jcore.jaxpr_as_fun(program)(*leaves))
-
-    return scalarized
+    if len(pattern) == np.prod(shape):
+        value = fn()
+        return {idx: value[idx] for idx in pattern}
+    return {idx: fn()[idx] for idx in pattern}
 
 
-def _trace_scalarized(fn, static, treedef, leaves):
-    def flat_fn(*xs):
-        out = fn(*eqx.combine(jtu.tree_unflatten(treedef, xs), static))
-        return jtu.tree_leaves(out)
-
-    closed = jax.make_jaxpr(flat_fn)(*leaves)
-    out_tree = jtu.tree_structure(
-        jax.eval_shape(lambda *xs: fn(*eqx.combine(jtu.tree_unflatten(treedef, xs),
-                                                   static)), *leaves)
-    )
-    if _largest_array(closed.jaxpr) > _SCALARIZE_MAX_SIZE:
-        return closed, out_tree
-    scalar = _elementwise_program(closed, leaves)
-    if _live_count(scalar.jaxpr) < _live_count(closed.jaxpr):
-        return scalar, out_tree
-    return closed, out_tree
+def _dense(entries, like) -> Array:
+    return jnp.stack([jnp.zeros_like(like) if e is None else e for e in entries])
 
 
-def _elementwise_program(closed, leaves):
-    """The program `closed` written out element by element, folded, as a jaxpr."""
+def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scalar:
+    """`OptimalControlProblem.hamiltonian_value`, written over the entries in `S`."""
+    system = problem.system
+    nq, ny = system.nq, system.ny
+    q, y = system._q(q), system._y(y)
+    pq, py = _check_vector("pq", pq, nq), _check_vector("py", py, ny)
+    ys, pys, pqs = list(y), list(py), list(pq)
 
-    def emit(*xs):
-        global _MEMO
-        _MEMO = {}
-        try:
-            outs = _eval_elements(
-                closed.jaxpr,
-                [_constant(c) for c in closed.consts],
-                [_Elements.traced(x) for x in xs],
-            )
-            return [
-                o.array().astype(v.aval.dtype)
-                for o, v in zip(outs, closed.jaxpr.outvars)
-            ]
-        finally:
-            _MEMO = None
+    r = _entries(lambda: system.rho(q, args), S.rho, (nq, ny))
+    qdot = [_sum(_prod(r.get((i, a)), ys[a]) for a in range(ny)) for i in range(nq)]
 
-    return jax.make_jaxpr(emit)(*leaves)
+    # G^D_AB = rho^i_A G_ij rho^j_B. Where it does not depend on q, it is computed
+    # at a fixed point: no derivative of it is formed, and XLA computes the
+    # frame and metric there once, from the parameters only.
+    if S.restricted_at is not None:
+        q_GD = jnp.asarray(S.restricted_at, q.dtype)
+        r_GD = _entries(lambda: system.rho(q_GD, args), S.rho, (nq, ny))
+    else:
+        q_GD, r_GD = q, r
+    G_GD = _entries(lambda: system.G(q_GD, args), S.metric, (nq, nq))
+    GD = [[None] * ny for _ in range(ny)]
+    for a, b in S.restricted:
+        GD[a][b] = GD[b][a] = _sum(
+            _prod(r_GD.get((i, a)), G_GD[i, j], r_GD.get((j, b))) for i, j in S.metric
+        )
 
+    # b_A = s_A + e_A(V): G^D ydot = u - b for force controls (`_drift`).
+    spray = [None] * ny
+    if S.spray:
+        spray = _spray_on_entries(system, S, q, ys, qdot, r, args)
+    force = [None] * ny
+    if S.force:
+        dV = _entries(lambda: jax.grad(system.V)(q, args),
+                      [(i,) for i in S.potential_grad], (nq,))
+        for a in S.force:
+            force[a] = _sum(_prod(r.get((i, a)), dV[i,]) for i in S.potential_grad)
+    b = [_sum([s, f]) for s, f in zip(spray, force)]
+
+    pq_qdot = _dot(pqs, qdot)
+    if problem.controls == "force":
+        # ydot = (G^D)^{-1} (u - b): py.ydot = w.(u - b), w = (G^D)^{-1} py, and
+        # the maximum condition is grad_u C = w.
+        w = _spd_solve_entries(GD, pys)
+        w_b = _dot(w, b)
+    else:
+        # ydot = u - (G^D)^{-1} b, w = py.
+        w = pys
+        w_b = _dot(_spd_solve_entries(GD, pys), b) if any(
+            x is not None for x in b) else None
+    if problem.quadratic:
+        max_term = _quadratic_maximum(problem, S, q, y, w, args)
+    else:
+        # max_u (w.u - C(q, y, u)) at the Newton solution u.
+        u = problem._controls_from_w(q, y, _dense(w, py[0]), args)
+        max_term = _dot(w, list(u)) - problem.C(q, y, u, args)
+    return _sum([max_term, _sub(pq_qdot, w_b)])
+
+
+def _quadratic_maximum(problem, S, q, y, w, args):
+    """`max_u (w.u - C(q, y, u))` for `C = C0 + g.u + u.W u / 2`:
+    `v.W^{-1} v / 2 - C0` with `v = w - g`, at the maximiser `u = W^{-1} v`."""
+    ny = problem.ny
+    u0 = jnp.zeros(ny, q.dtype)
+    if S.cost_hessian_value is not None:
+        W_entries = dict(zip(S.cost_hessian, S.cost_hessian_value))
+    else:
+        W_dense = jax.hessian(problem.C, argnums=2)(q, y, u0, args)
+        W_entries = {(a, b): W_dense[a, b] for a, b in S.cost_hessian}
+    W = [[W_entries.get((min(a, b), max(a, b))) for b in range(ny)]
+         for a in range(ny)]
+    g = [None] * ny
+    if S.cost_gradient_value is not None:
+        for a, value in zip(S.cost_gradient, S.cost_gradient_value):
+            g[a] = value
+    elif S.cost_gradient:
+        g_dense = jax.grad(problem.C, argnums=2)(q, y, u0, args)
+        for a in S.cost_gradient:
+            g[a] = g_dense[a]
+    v = [_sub(wa, ga) for wa, ga in zip(w, g)]
+    return _sub(0.5 * _dot(v, _spd_solve_entries(W, v)), problem.C(q, y, u0, args))
+
+
+def _spray_on_entries(system, S, q, ys, qdot, r, args):
+    """`NonholonomicSystem.spray` over the entries in `S`:
+    `s_D = rho^i_D (G_ij (D_Y rho)^j_A y^A + (D_Y G)_ij Y^j - (1/2) Y^j d_i G_jk Y^k)`
+    for the components `D` that do not vanish identically."""
+    nq = system.nq
+    Y = _dense(qdot, q[0])
+    G = _entries(lambda: system.G(q, args), S.metric, (nq, nq))
+
+    def along(fn, v):
+        return lambda: jax.jvp(lambda q_: fn(q_, args), (q,), (v,))[1]
+
+    rho_dot = _entries(along(system.rho, Y), S.rho_dot, (nq, system.ny))
+    v = [_sum(rho_dot[i, a] * ys[a] for i_, a in S.rho_dot if i_ == i)
+         for i in range(nq)]
+    Gv = [_sum(_prod(G[i, j], v[j]) for i_, j in S.metric if i_ == i)
+          for i in range(nq)]
+    GdotY = [None] * nq
+    kinetic_grad = [None] * nq
+    if S.metric_dot:
+        G_dot = _entries(along(system.G, Y), S.metric_dot, (nq, nq))
+        GdotY = [_sum(_prod(G_dot[i, j], qdot[j]) for i_, j in S.metric_dot if i_ == i)
+                 for i in range(nq)]
+        for k, pattern in S.metric_partials:
+            unit = jnp.zeros(nq, q.dtype).at[k].set(1)
+            dG = _entries(along(system.G, unit), pattern, (nq, nq))
+            kinetic_grad[k] = _sum(_prod(qdot[i], dG[i, j], qdot[j]) for i, j in pattern)
+    spray = [None] * system.ny
+    for d in S.spray:
+        spray[d] = _sum(
+            _prod(r.get((i, d)),
+                  _sub(_sum([Gv[i], GdotY[i]]),
+                       None if kinetic_grad[i] is None else 0.5 * kinetic_grad[i]))
+            for i in range(nq)
+        )
+    return spray
 
 # ---------------------------------------------------------------------------------
 # The optimal control problem.
@@ -1227,7 +1107,7 @@ class OptimalControlProblem(eqx.Module):
 
     def lagrangian(self, q, y, ydot, args: Args = None) -> Scalar:
         """`L(q, y, ydot) = C(q, y, u(q, y, ydot))` on `D^(2)` (lagrangiancontrol)."""
-        u = self.system.controls(q, y, ydot, args, controls=self.controls)
+        u = self.system.controls_from_motion(q, y, ydot, args, controls=self.controls)
         return self.C(q, y, u, args)
 
     def regularity_matrix(self, q, y, ydot, args: Args = None) -> Float[Array, "k k"]:
@@ -1293,7 +1173,7 @@ class OptimalControlProblem(eqx.Module):
         return jnp.asarray(np.linalg.det(hess_L))
 
     def _regularity_data(self, q, y, ydot, args):
-        u = self.system.controls(q, y, ydot, args, controls=self.controls)
+        u = self.system.controls_from_motion(q, y, ydot, args, controls=self.controls)
         hess_C = jax.hessian(self.C, argnums=2)
         return (self.regularity_matrix(q, y, ydot, args), hess_C(q, y, u, args),
                 hess_C(q, y, jnp.zeros_like(u), args))
@@ -1372,23 +1252,20 @@ class OptimalControlProblem(eqx.Module):
             py_ydot = _vdot(py, u) - _vdot(_spd_solve(GD, py), b)
         return py_ydot + _vdot(pq, qdot) - self.C(q, y, u, args)
 
-    def hamiltonian(self, *, scalarize: bool = True) -> Hamiltonian:
+    def hamiltonian(self) -> Hamiltonian:
         """The Hamiltonian on T*D as a `tdstar.Hamiltonian` (section 4.4).
 
         Usable directly by `tdstar.flow`, `tdstar.BVP`, `tdstar.solve` and
         `tdstar.sweep`; its `controls` gives the optimal controls `u(q, y, py)`,
         numbered like the basis. Parameters come through `args` at call time.
 
-        **Arguments:**
-
-        - `scalarize`: if `True` (default), the traced construction is written out
-            element by element with its structural zeros folded, at trace time, so
-            that it compiles to about the arithmetic of a hand-derived Hamiltonian
-            (see the comment above `_scalarize`). `False` keeps the matrix form, the
-            same function to round-off.
+        It is `hamiltonian_value` written over the entries of the construction that
+        are not zero for every `q` (found at random points when it is traced; see
+        the comment above `_find_structure`), so that it compiles to about the
+        arithmetic of a hand-derived Hamiltonian.
         """
         return Hamiltonian(
-            _BuiltHamiltonian(self, scalarize),
+            _BuiltHamiltonian(self, _Parameters(self)),
             nq=self.nq,
             ny=self.ny,
             controls_fn=_BuiltControls(self),
@@ -1403,18 +1280,14 @@ def _regularity_data(problem, q, y, ydot, args):
 
 class _BuiltHamiltonian(eqx.Module):
     problem: OptimalControlProblem
-    scalarize: bool = eqx.field(static=True)
+    parameters: _Parameters = eqx.field(static=True)
 
     def __call__(self, q, y, pq, py, args):
-        if not self.scalarize:
-            return self.problem.hamiltonian_value(q, y, pq, py, args)
-        # The problem's arrays (masses held by the user's modules) are passed in, not
-        # closed over, so that they stay traced inputs of the scalarised program.
-        return _scalarize(_hamiltonian_value)(self.problem, q, y, pq, py, args)
-
-
-def _hamiltonian_value(problem, q, y, pq, py, args):
-    return problem.hamiltonian_value(q, y, pq, py, args)
+        problem = self.problem
+        structure = _find_structure(self.parameters.problem, args)
+        if not structure.folds(problem.nq, problem.ny):
+            return problem.hamiltonian_value(q, y, pq, py, args)
+        return _hamiltonian_on_entries(problem, structure, q, y, pq, py, args)
 
 
 class _BuiltControls(eqx.Module):
@@ -1424,3 +1297,128 @@ class _BuiltControls(eqx.Module):
         del pq
         return self.problem.optimal_controls(q, y, py, args)
 
+
+# ---------------------------------------------------------------------------------
+# The paper's three systems as problems (sections 3.1 to 3.3). Parameters are array
+# fields of the modules, so that they are traced and a new value does not recompile.
+# ---------------------------------------------------------------------------------
+
+
+def _param(x) -> Array:
+    return jnp.asarray(x, dtype=float)
+
+
+class _DiagonalMetric(eqx.Module):
+    """A constant diagonal metric `diag(entries)`."""
+
+    entries: Array = eqx.field(converter=_param)
+
+    def __call__(self, q, args):
+        return jnp.diag(self.entries)
+
+
+class _CVTFrame(eqx.Module):
+    """Section 3.1: `X1 = (1/m) d/dx`, `X2 = (1 - x) d/dtheta1 + x d/dtheta2`."""
+
+    m: Array = eqx.field(converter=_param)
+
+    def __call__(self, q, args):
+        x = q[2]
+        zero = jnp.zeros_like(x)
+        X1 = jnp.stack([zero, zero, 1 / self.m + zero])
+        X2 = jnp.stack([1 - x, x, zero])
+        return jnp.stack([X1, X2], axis=1)
+
+
+class _SleighFrame(eqx.Module):
+    """Section 3.2: `X1 = (1/J) d/dtheta`, `X2 = (cos/m) d/dx + (sin/m) d/dy`."""
+
+    m: Array = eqx.field(converter=_param)
+    J: Array = eqx.field(converter=_param)
+
+    def __call__(self, q, args):
+        th = q[2]
+        zero = jnp.zeros_like(th)
+        X1 = jnp.stack([zero, zero, 1 / self.J + zero])
+        X2 = jnp.stack([jnp.cos(th) / self.m, jnp.sin(th) / self.m, zero])
+        return jnp.stack([X1, X2], axis=1)
+
+
+def _effort(q, y, u, args):
+    """The paper's cost `(u1^2 + u2^2) / 2`."""
+    return 0.5 * jnp.sum(u**2)
+
+
+class _ObstacleCost(eqx.Module):
+    """Section 3.3: `(u1^2 + u2^2) / 2` plus the navigation function `kappa / (2 r^2)`,
+    `r^2 = (x - x_C)^2 + (y - y_C)^2`, with `kappa` from `args={"kappa": value}`."""
+
+    centre: Array = eqx.field(converter=_param)
+
+    def __call__(self, q, y, u, args):
+        if not isinstance(args, dict) or "kappa" not in args:
+            raise ValueError(
+                "The obstacle problem takes its strength through `args`: pass "
+                f"`args={{'kappa': value}}`; got {args!r}."
+            )
+        r2 = (q[0] - self.centre[0]) ** 2 + (q[1] - self.centre[1]) ** 2
+        return 0.5 * jnp.sum(u**2) + args["kappa"] / (2 * r2)
+
+
+def _sleigh_system(m, J, b) -> NonholonomicSystem:
+    # The reading of section 3.2's print that tdstar implements (module docstring):
+    # the metric diag(m, m, b J), the printed diag(m, m, J) at b = 1.
+    m, J, b = _param(m), _param(J), _param(b)
+    return NonholonomicSystem(
+        _DiagonalMetric(jnp.stack([m, m, b * J])), _SleighFrame(m, J), nq=3, ny=2
+    )
+
+
+def cvt_problem(J1: float = 1.0, J2: float = 1.0, m: float = 1.0) -> OptimalControlProblem:
+    """The continuously variable transmission (paper, sections 3.1 and 4.5), built from
+    its mechanics: `q = (theta1, theta2, x)`, the metric `diag(J1, J2, m)`, the frame
+    `X1 = (1/m) d/dx`, `X2 = (1 - x) d/dtheta1 + x d/dtheta2`, force controls and the
+    cost `(u1^2 + u2^2) / 2`. Its `.hamiltonian()` is `tdstar.cvt(J1, J2, m)`; the
+    model needs `0 < x < 1`.
+
+    **Returns:** a `tdstar.OptimalControlProblem` (`nq = 3`, `ny = 2`).
+    """
+    J1, J2, m = _param(J1), _param(J2), _param(m)
+    system = NonholonomicSystem(
+        _DiagonalMetric(jnp.stack([J1, J2, m])), _CVTFrame(m), nq=3, ny=2
+    )
+    return OptimalControlProblem(system, _effort, quadratic=True)
+
+
+def chaplygin_sleigh_problem(
+    m: float = 1.0, J: float = 1.0, b: float = 0.1
+) -> OptimalControlProblem:
+    """The Chaplygin sleigh (paper, sections 3.2 and 4.6), built from its mechanics:
+    `q = (x, y, theta)`, the metric `diag(m, m, b J)` (the reading of the print that
+    gives its restricted Lagrangian; see the module docstring), the frame
+    `X1 = (1/J) d/dtheta`, `X2 = (cos/m) d/dx + (sin/m) d/dy`, force controls and
+    the cost `(u1^2 + u2^2) / 2`. Its `.hamiltonian()` is
+    `tdstar.chaplygin_sleigh(m, J, b)`.
+
+    **Returns:** a `tdstar.OptimalControlProblem` (`nq = 3`, `ny = 2`).
+    """
+    return OptimalControlProblem(_sleigh_system(m, J, b), _effort, quadratic=True)
+
+
+def chaplygin_obstacle_problem(
+    m: float = 1.0,
+    J: float = 1.0,
+    b: float = 0.1,
+    x_C: float = 0.5,
+    y_C: float = 0.5,
+) -> OptimalControlProblem:
+    """The Chaplygin sleigh avoiding a circular obstacle centred at `(x_C, y_C)`
+    (paper, section 3.3 and the end of section 4.6): the sleigh of
+    `chaplygin_sleigh_problem` with the cost `(u1^2 + u2^2) / 2 + kappa / (2 r^2)`,
+    `r^2 = (x - x_C)^2 + (y - y_C)^2`, the strength through `args={"kappa": value}`.
+    Its `.hamiltonian()` is `tdstar.chaplygin_obstacle(m, J, b, x_C, y_C)`.
+
+    **Returns:** a `tdstar.OptimalControlProblem` (`nq = 3`, `ny = 2`).
+    """
+    cost = _ObstacleCost(jnp.stack([_param(x_C), _param(y_C)]))
+    return OptimalControlProblem(_sleigh_system(m, J, b), cost, quadratic=True)
