@@ -2,11 +2,10 @@
 
 The obstacle problem of section 3.3 (m = J = 1, b = 0.1, centre (0.5, 0.5),
 kappa = 0.25): `tdstar.chaplygin_obstacle` (the paper's H, typed in by hand) against
-`tdstar.OptimalControlProblem(...).hamiltonian()` built from the sleigh's metric
+`tdstar.chaplygin_obstacle_problem().hamiltonian()`, built from the sleigh's metric
 diag(m, m, b J), its frame X1 = (1/J) d/dtheta, X2 = (cos/m, sin/m, 0) and the cost
-(u1^2 + u2^2)/2 + kappa/(2 r^2), in the matrix form (`scalarize=False`) and in the
-default element-wise form. Measured in one run, the variants interleaved so that load
-from other processes affects them alike:
+(u1^2 + u2^2)/2 + kappa/(2 r^2). Measured in one run, the variants interleaved so
+that load from other processes affects them alike:
 
 - one evaluation of the jitted vector field (a Python call: dispatch included);
 - the same, amortised over 10^4 evaluations inside one compiled loop (the arithmetic
@@ -27,7 +26,6 @@ import statistics
 import sys
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,46 +46,13 @@ LOOP = 10_000
 OUT = os.path.join(HERE, "RESULTS_nonholonomic.md")
 
 
-class SleighMetric(eqx.Module):
-    m: jax.Array
-    J: jax.Array
-    b: jax.Array
-
-    def __call__(self, q, args):
-        return jnp.diag(jnp.stack([self.m, self.m, self.b * self.J]))
-
-
-class SleighBasis(eqx.Module):
-    m: jax.Array
-    J: jax.Array
-
-    def __call__(self, q, args):
-        th = q[2]
-        zero = jnp.zeros_like(th)
-        X1 = jnp.stack([zero, zero, 1 / self.J + zero])
-        X2 = jnp.stack([jnp.cos(th) / self.m, jnp.sin(th) / self.m, zero])
-        return jnp.stack([X1, X2], axis=1)
-
-
-class ObstacleCost(eqx.Module):
-    centre: jax.Array
-
-    def __call__(self, q, y, u, args):
-        r2 = (q[0] - self.centre[0]) ** 2 + (q[1] - self.centre[1]) ** 2
-        return 0.5 * jnp.sum(u**2) + args["kappa"] / (2 * r2)
-
-
 def hamiltonians():
-    m, j, b = (jnp.asarray(v) for v in (M, J, B))
-    system = tdstar.NonholonomicSystem(SleighMetric(m, j, b), SleighBasis(m, j),
-                                       nq=3, ny=2)
-    problem = tdstar.OptimalControlProblem(system, ObstacleCost(jnp.asarray(CENTRE)),
-                                           quadratic=True)
+    problem = tdstar.chaplygin_obstacle_problem(m=M, J=J, b=B, x_C=CENTRE[0],
+                                                y_C=CENTRE[1])
     return {
         "hand-written": tdstar.chaplygin_obstacle(m=M, J=J, b=B, x_C=CENTRE[0],
                                                   y_C=CENTRE[1]),
-        "built, element-wise (default)": problem.hamiltonian(),
-        "built, matrix form": problem.hamiltonian(scalarize=False),
+        "built": problem.hamiltonian(),
     }
 
 

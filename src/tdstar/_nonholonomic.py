@@ -62,12 +62,20 @@ remark of section 4.2 is misprinted in two of its equations: from (eqlagsub),
 `mu_1 = -gamma_theta / J` (printed with a spurious `b^2`) and
 `mu_2 = -(gamma_x cos + gamma_y sin) / m` (printed `-m (gamma_x cos + gamma_y cos)`).
 
-**Compiling the construction away.** The construction multiplies small matrices full
-of structural zeros, which XLA cannot remove from floating-point code; the
-Hamiltonian that `OptimalControlProblem.hamiltonian` returns is therefore written out
-element by element at trace time, its zeros folded, before JAX differentiates it (see
-`_scalarize`). What remains is the arithmetic that a hand derivation removes only with
-identities such as `cos^2 + sin^2 = 1`.
+**What the built Hamiltonian computes.** The construction multiplies small matrices
+full of entries that are zero for every `q`, which XLA cannot remove from
+floating-point code. The Hamiltonian that `OptimalControlProblem.hamiltonian` returns
+is therefore written over the entries that are not: those of the frame, the metric
+and their derivatives, of the restricted metric (and whether it depends on `q`), of
+the spray and of the cost's quadratic form, found by evaluating the mechanics at a
+few random points (see `_find_structure`). Zeros never enter a product or a
+derivative, and the sleigh's vanishing connection (`cos^2 + sin^2 = 1`) is dropped as
+a hand derivation drops it. The matrix form, `OptimalControlProblem.hamiltonian_value`,
+is the same function.
+
+The paper's three systems are `cvt_problem`, `chaplygin_sleigh_problem` and
+`chaplygin_obstacle_problem`, whose Hamiltonians are the hand-written `tdstar.cvt`,
+`tdstar.chaplygin_sleigh` and `tdstar.chaplygin_obstacle`.
 """
 
 from collections.abc import Callable
@@ -99,8 +107,8 @@ _CONVENTIONS = ("force", "acceleration")
 # hand-written Hamiltonian's whole vector field. An unrolled square-root-free
 # Cholesky factorisation `A = L D L^T` is a handful of scalar operations instead, and
 # for a diagonal `A` (a frame orthogonal for the metric, as in all of the paper's
-# examples) it reduces to one division per entry once the structural zeros are
-# folded (see `_scalarize` below). Both matrices solved with, the restricted metric
+# examples) it reduces to one division per entry when written over the non-zero
+# entries (`_spd_solve_entries` below). Both matrices solved with, the restricted metric
 # and the cost's Hessian in u, are symmetric, and positive definite where the
 # construction is valid (`NonholonomicSystem.check`,
 # `OptimalControlProblem.check_regularity`).
@@ -610,7 +618,7 @@ class _Structure(NamedTuple):
                 or self.restricted_at is not None or len(self.spray) < ny)
 
 
-def _concrete(x):
+def _concrete_leaf(x):
     """A leaf's concrete value, or None for a traced array."""
     if not eqx.is_array(x):
         return x
@@ -625,7 +633,7 @@ def _stand_in(tree, rng, *, keep_concrete: bool):
     `keep_concrete`, only its traced ones."""
 
     def leaf(x):
-        kept = _concrete(x)
+        kept = _concrete_leaf(x)
         if keep_concrete and kept is not None and eqx.is_array(x):
             return jnp.asarray(kept)
         if isinstance(x, float) or (
