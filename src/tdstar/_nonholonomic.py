@@ -573,11 +573,16 @@ class NonholonomicSystem(eqx.Module):
 # fuses), with `None` standing for an entry that is zero for every `q`. Zeros thus
 # never enter a product or a derivative, and JAX differentiates the lean program.
 #
-# The points are random, and so are the values given to the floating parameters and
-# `args` there (uniform in (0.5, 1.5)), so that the structure does not depend on
-# particular values: a parameter that happens to make an entry vanish does not fold
-# it away for other values. An entry that is non-finite at a sample point counts as
-# non-zero and as depending on `q`, so that a domain error can only keep work in.
+# The points are random, and so are the values given to `args` there (uniform in
+# (0.5, 1.5)), so that the structure does not depend on values that change between
+# calls. The problem's own parameters (the array fields of its modules) keep the
+# values they have when `hamiltonian()` is called, because the identities that make
+# entries vanish relate them (the sleigh's metric has m twice): an entry that
+# vanishes only for those particular values (a parameter set to zero) would be
+# dropped for other values too, so such a parameter belongs in `args`. The cost's
+# quadratic form becomes numbers only where it is also the same for random
+# parameter values. An entry that is non-finite at a sample point counts as non-zero
+# and as depending on `q`, so that a domain error can only keep work in.
 # ---------------------------------------------------------------------------------
 
 _SAMPLES = 3
@@ -649,33 +654,60 @@ def _stand_in(tree, rng, *, keep_concrete: bool):
 
 class _Parameters:
     """The problem as it was when its Hamiltonian was built, parameter values
-    included: a static field, compared by identity."""
+    included, and its structure for each kind of `args` met so far (a Hamiltonian
+    is traced many times, by its value, its vector field and their derivatives in
+    each integrator): a static field, compared by identity."""
 
     def __init__(self, problem):
         self.problem = problem
+        self._structures = {}
+
+    def structure(self, args) -> "_Structure":
+        leaves, treedef = jtu.tree_flatten(args)
+        key = (treedef, tuple((np.shape(x), jnp.result_type(x)) if eqx.is_array(x)
+                              or isinstance(x, float) else x for x in leaves))
+        try:
+            hash(key)
+        except TypeError:  # an unhashable static leaf in args
+            return _find_structure(self.problem, args)
+        if key not in self._structures:
+            self._structures[key] = _find_structure(self.problem, args)
+        return self._structures[key]
 
 
 @eqx.filter_jit
-def _sample(problem, args, q, y) -> dict[str, Array]:
-    """The mechanics and their derivatives at one point."""
+def _derivatives(problem, args, q, y) -> dict[str, Array]:
+    """The frame, metric, potential and cost and their derivatives at one point."""
     system = problem.system
     values = dict(
         rho=system.rho(q, args),
         G=system.G(q, args),
-        drho=jax.jacfwd(system.rho)(q, args),  # [i, A, j] = d_j rho^i_A
+        drho=jax.jacfwd(system.rho)(q, args),  # [i, A, k] = d_k rho^i_A
         dG=jax.jacfwd(system.G)(q, args),  # [i, j, k] = d_k G_ij
         dV=jax.grad(system.V)(q, args),
-        GD=system.restricted_metric(q, args),
-        dGD=jax.jacfwd(system.restricted_metric)(q, args),
-        spray=system.spray(q, y, args),
-        q=q,
-        y=y,
     )
     if problem.quadratic:
         u0 = jnp.zeros(system.ny, q.dtype)
         values["W"] = jax.hessian(problem.C, argnums=2)(q, y, u0, args)
         values["g"] = jax.grad(problem.C, argnums=2)(q, y, u0, args)
     return values
+
+
+def _sample(problem, args, q, y) -> dict[str, np.ndarray]:
+    """The mechanics at one point, as numpy arrays: `_derivatives`, and from them
+    `G^D`, its derivatives and the spray (`NonholonomicSystem.spray`)."""
+    s = {k: np.asarray(v) for k, v in _derivatives(problem, args, jnp.asarray(q),
+                                                    jnp.asarray(y)).items()}
+    rho, G, drho, dG = s["rho"], s["G"], s["drho"], s["dG"]
+    s["GD"] = rho.T @ G @ rho
+    s["dGD"] = (np.einsum("iak,ij,jb->abk", drho, G, rho)
+                + np.einsum("ia,ijk,jb->abk", rho, dG, rho)
+                + np.einsum("ia,ij,jbk->abk", rho, G, drho))
+    Y = rho @ y
+    kinetic_grad = np.einsum("i,ijk,j->k", Y, dG, Y)
+    s["spray"] = rho.T @ (G @ (drho @ Y) @ y + (dG @ Y) @ Y - 0.5 * kinetic_grad)
+    s["q"], s["y"] = q, y
+    return s
 
 
 def _nonzero(x) -> bool:
@@ -699,10 +731,8 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
         for _ in range(_SAMPLES):
             q = rng.uniform(0.2, 0.8, nq)
             y = rng.uniform(0.5, 1.5, ny) * rng.choice([-1, 1], ny)
-            values = _sample(_stand_in(problem, rng, keep_concrete=True),
-                             _stand_in(args, rng, keep_concrete=False),
-                             jnp.asarray(q), jnp.asarray(y))
-            samples.append({k: np.asarray(v) for k, v in values.items()})
+            samples.append(_sample(_stand_in(problem, rng, keep_concrete=True),
+                                   _stand_in(args, rng, keep_concrete=False), q, y))
 
     def entries(key, shape):
         # For a derivative, `s[key][idx]` is the vector of its partials.
@@ -756,6 +786,11 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
             same = all(np.array_equal(v, values[0]) for v in values)
             return tuple(float(values[0][i]) for i in idx) if same else None
 
+        # The numbers must not depend on the parameters either: one more sample
+        # with random values for them.
+        with jax.ensure_compile_time_eval():
+            samples.append(_sample(_stand_in(problem, rng, keep_concrete=False),
+                                   _stand_in(args, rng, keep_concrete=False), q, y))
         cost = dict(cost_hessian=W, cost_hessian_value=number("W", W),
                     cost_gradient=g, cost_gradient_value=number("g", g))
     return _Structure(rho, metric, restricted, restricted_at, spray, force,
@@ -1292,7 +1327,7 @@ class _BuiltHamiltonian(eqx.Module):
 
     def __call__(self, q, y, pq, py, args):
         problem = self.problem
-        structure = _find_structure(self.parameters.problem, args)
+        structure = self.parameters.structure(args)
         if not structure.folds(problem.nq, problem.ny):
             return problem.hamiltonian_value(q, y, pq, py, args)
         return _hamiltonian_on_entries(problem, structure, q, y, pq, py, args)
