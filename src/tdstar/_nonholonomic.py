@@ -87,7 +87,6 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
-from jax import lax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Args, Scalar
@@ -987,7 +986,8 @@ def _spray_on_entries(system, S, q, ys, qdot, r, args):
         for k, pattern in S.metric_partials:
             unit = jnp.zeros(nq, q.dtype).at[k].set(1)
             dG = _entries(along(system.G, unit), pattern, (nq, nq))
-            kinetic_grad[k] = _sum(_prod(qdot[i], dG[i, j], qdot[j]) for i, j in pattern)
+            kinetic_grad[k] = _sum(_prod(qdot[i], dG[i, j], qdot[j])
+                                   for i, j in pattern)
     spray = [None] * system.ny
     for d in S.spray:
         spray[d] = _sum(
@@ -1417,7 +1417,9 @@ def _sleigh_system(m, J, b) -> NonholonomicSystem:
     )
 
 
-def cvt_problem(J1: float = 1.0, J2: float = 1.0, m: float = 1.0) -> OptimalControlProblem:
+def cvt_problem(
+    J1: float = 1.0, J2: float = 1.0, m: float = 1.0
+) -> OptimalControlProblem:
     """The continuously variable transmission (paper, sections 3.1 and 4.5), built from
     its mechanics: `q = (theta1, theta2, x)`, the metric `diag(J1, J2, m)`, the frame
     `X1 = (1/m) d/dx`, `X2 = (1 - x) d/dtheta1 + x d/dtheta2`, force controls and the
