@@ -6,7 +6,8 @@ compile time is the first call minus that median):
 
 - continuation from kappa = 0.5 down to 0.01 (the default: `ContinuationNewton`, the
   quartic predictor), and with the secant predictor for comparison;
-- independent solves, `mode="map"` and `mode="vmap"`, from one guess (the kappa = 0.5
+- independent solves, `tdstar.Independent()` ("map") and `Independent(vmap=True)`
+  ("vmap"), from one guess (the kappa = 0.5
   solution) and from per-point guesses (each point from its neighbour's solution: the
   same work per point as continuation, without the loop-carried state);
 - scipy's collocation solver in a loop, each solve started from the previous point's
@@ -132,7 +133,9 @@ def main(argv=None):
     first, median, cont = run_timed(sweep(guess=start), options.repeats)
     record("continuation, 8 x 8 steps (defaults: quartic predictor)", first, median,
            cont)
-    first, median, sol = run_timed(sweep(guess=start, predictor="secant"), 2)
+    first, median, sol = run_timed(
+        sweep(guess=start, mode=tdstar.Continuation(predictor="secant")), 2
+    )
     record("continuation, 8 x 8 steps, secant predictor", first, median, sol)
     first, median, sol = run_timed(
         sweep(guess=start, steps=EQUAL_ACCURACY_STEPS), 2
@@ -150,20 +153,21 @@ def main(argv=None):
     # benchmark's run time; per-point figures are comparable.
     neighbours = jnp.concatenate([start.zs[None], cont.zs[:-1]])
     stride = max(1, n // options.vmap_points)
-    for mode in ("map", "vmap"):
-        index = np.arange(0, n, stride) if mode == "vmap" else np.arange(n)
+    for name, mode in (("map", tdstar.Independent()),
+                       ("vmap", tdstar.Independent(vmap=True))):
+        index = np.arange(0, n, stride) if mode.vmap else np.arange(n)
         sub = {"kappa": args["kappa"][index]}
         subset = "" if index.size == n else f" ({index.size} of the points)"
 
-        def sweep_sub(**kw):
+        def sweep_sub(mode=mode, **kw):
             return lambda: tdstar.sweep(bvp, sub, mode=mode, **kw)
 
         first, median, sol = run_timed(sweep_sub(guess=start), 0)
-        record(f"{mode}, 8 x 8, one guess (the kappa = 0.5 solution){subset}", first,
+        record(f"{name}, 8 x 8, one guess (the kappa = 0.5 solution){subset}", first,
                first, sol, note="one call, compile included", index=index)
         first, median, sol = run_timed(sweep_sub(guess=neighbours[index]), 2)
         # (The first call here reuses the compiled program: no compile to report.)
-        record(f"{mode}, 8 x 8, per-point guesses (the neighbour's solution){subset}",
+        record(f"{name}, 8 x 8, per-point guesses (the neighbour's solution){subset}",
                median, median, sol, index=index)
 
     # scipy at the loosest tolerance meeting the cost tolerance.

@@ -147,12 +147,15 @@ def main(argv=None):
     kappas = np.linspace(KAPPA_FIRST, KAPPA_LAST, options.points)
     args = {"kappa": jnp.asarray(kappas)}
 
+    # The default mode, spelled out: quartic extrapolation along the path, failed
+    # steps halved up to 8 times.
+    mode = tdstar.Continuation(predictor="quartic", max_halvings=8)
     begin = time.perf_counter()
-    sol = tdstar.sweep(bvp, args, guess=start, steps=options.steps)
+    sol = tdstar.sweep(bvp, args, guess=start, mode=mode, steps=options.steps)
     jax.block_until_ready(sol.cost)
     first = time.perf_counter() - begin
     begin = time.perf_counter()
-    sol = tdstar.sweep(bvp, args, guess=start, steps=options.steps)
+    sol = tdstar.sweep(bvp, args, guess=start, mode=mode, steps=options.steps)
     jax.block_until_ready(sol.cost)
     again = time.perf_counter() - begin
 

@@ -50,7 +50,10 @@ def worker(coordinator, processes, process_id, local_devices):
     bvp = obstacle_problem()
     start = start_solution(bvp)  # kappa = 0.5, solved on every process alike
     kappas = jnp.linspace(0.5, 0.4, 10)
-    sols = tdstar.sweep(bvp, {"kappa": kappas}, guess=start, mode="map")
+    # Independent solves, sharded over every process's devices (the default
+    # `devices=None` is all of `jax.devices()`).
+    sols = tdstar.sweep(bvp, {"kappa": kappas}, guess=start,
+                        mode=tdstar.Independent())
     cost = np.asarray(multihost_utils.process_allgather(sols.cost, tiled=True))
     converged = np.asarray(multihost_utils.process_allgather(sols.converged,
                                                              tiled=True))
@@ -86,7 +89,7 @@ def launch_local(n):
 
     bvp = obstacle_problem()
     single = tdstar.sweep(bvp, {"kappa": jnp.linspace(0.5, 0.4, 10)},
-                          guess=start_solution(bvp), mode="map")
+                          guess=start_solution(bvp), mode=tdstar.Independent())
     for out in outputs:
         lines = out.strip().splitlines()  # (gloo logs its connections on stdout)
         print(next(line for line in lines if line.startswith("process ")))

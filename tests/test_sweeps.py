@@ -103,7 +103,7 @@ def test_continuation_equals_independent_solves(continuation, references):
     np.testing.assert_allclose(q, [[0, 0, 0], [1, 1, 0]], atol=1e-9)
 
 
-@pytest.mark.parametrize("mode", ["map", "vmap"])
+@pytest.mark.parametrize("mode", [tdstar.Independent(), tdstar.Independent(vmap=True)])
 def test_independent_modes_equal_solve_from_the_same_guess(problem, mode):
     bvp, start = problem
     sol = tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode)
@@ -130,8 +130,12 @@ def test_halving_reaches_what_a_direct_step_cannot(problem, continuation):
     # as a slow path of independent solves.
     bvp, start = problem
     values = np.concatenate([[1.0], np.linspace(0.01, 0.008, 11)])
-    no_halving = tdstar.sweep(bvp, kappa_args(values), guess=start, max_halvings=0)
+    no_halving = tdstar.sweep(bvp, kappa_args(values), guess=start,
+                              mode=tdstar.Continuation(max_halvings=0))
     assert not bool(no_halving.converged[1])
+    # Rejected by the monotonicity test, and said so (not "diverged").
+    assert bool(point(no_halving, 1).result
+                == tdstar.RESULTS.continuation_step_rejected)
     halved = tdstar.sweep(bvp, kappa_args(values), guess=start)
     assert np.all(np.asarray(halved.converged))
     # The halving's rejected attempts count in the point's iterations.
@@ -149,7 +153,7 @@ def test_chunks_progress_and_turning_back(problem, continuation, references, cap
     bvp, start = problem
     values = np.concatenate([KAPPAS, KAPPAS[::-1]])
     sol = tdstar.sweep(bvp, kappa_args(values), guess=start, chunk_size=12,
-                       progress=True)
+                       progress_meter=tdstar.TextProgressMeter())
     assert "24" in capsys.readouterr().err
     assert np.all(np.asarray(sol.converged))
     # The first chunk is the one-call sweep, bit for bit.
@@ -314,8 +318,9 @@ SHARDED_SCRIPT = textwrap.dedent("""
     arrays = {{}}
 
     def run(mode, kappas, devices=None):
+        mode = tdstar.Independent(vmap=mode == "vmap", devices=devices)
         return tdstar.sweep(bvp, {{"kappa": jnp.asarray(kappas)}}, guess=guess,
-                            mode=mode, devices=devices)
+                            mode=mode)
 
     one = jax.devices()[:1]
     # map: 12 points, 3 per device. vmap: 3 points padded to 4, one per device (with
@@ -397,8 +402,6 @@ def test_bad_arguments(problem, monkeypatch):
     args = kappa_args(KAPPAS)
     with pytest.raises(ValueError, match="`mode`"):
         tdstar.sweep(bvp, args, mode="pmap")
-    with pytest.raises(ValueError, match="`predictor`"):
-        tdstar.sweep(bvp, args, predictor="cubic spline")
     with pytest.raises(ValueError, match="share their leading axis"):
         tdstar.sweep(bvp, {"kappa": jnp.ones(3), "other": jnp.ones(4)})
     with pytest.raises(ValueError, match=r"`args\['kappa'\]` is swept"):
@@ -412,22 +415,46 @@ def test_bad_arguments(problem, monkeypatch):
     with pytest.raises(ValueError, match="holds 2 guesses"):
         tdstar.sweep(bvp, args, guess=np.zeros((2, 9, 10)), mode="map")
     with pytest.raises(ValueError, match="'tangent'"):
-        tdstar.sweep(bvp, args, predictor="tangent",
+        tdstar.sweep(bvp, args, mode=tdstar.Continuation(predictor="tangent"),
                      root_finder=optx.Newton(rtol=1e-8, atol=1e-8))
-    with pytest.raises(ValueError, match="`devices`"):
-        tdstar.sweep(bvp, args, devices=jax.devices())
-    with pytest.raises(ValueError, match="`progress=True`"):
-        jax.jit(lambda k: tdstar.sweep(bvp, {"kappa": k}, progress=True).cost)(
+    with pytest.raises(ValueError, match="`root_finder` Newton"):
+        # Checked before anything is traced: two devices named, one available.
+        devices = jax.devices() * 2
+        tdstar.sweep(bvp, args, mode=tdstar.Independent(devices=devices),
+                     root_finder=optx.Newton(rtol=1e-8, atol=1e-8))
+    with pytest.raises(ValueError, match="`progress_meter`"):
+        jax.jit(lambda k: tdstar.sweep(
+            bvp, {"kappa": k}, progress_meter=tdstar.TextProgressMeter()).cost)(
             jnp.asarray(KAPPAS)
         )
+    with pytest.raises(ValueError, match="`progress_meter` must be"):
+        tdstar.sweep(bvp, args, progress_meter=True)
     # Under `jax.distributed` a process holds only its own devices' shards, and the
-    # progress bar would read them all (faked here: one process cannot start two).
+    # progress meter would read them all (faked here: one process cannot start two).
     with monkeypatch.context() as patch:
         patch.setattr(jax, "process_count", lambda: 2)
         with pytest.raises(ValueError, match="2 processes"):
-            tdstar.sweep(bvp, args, mode="map", progress=True)
+            tdstar.sweep(bvp, args, mode="map",
+                         progress_meter=tdstar.TextProgressMeter())
     with pytest.raises(ValueError, match="refresh"):
         tdstar.ContinuationNewton(refresh=0.9, max_contraction=0.5)
     with pytest.raises(ValueError, match="`sol`"):
         tdstar.sensitivity(bvp, "not a solution")
     del start
+
+
+def test_mode_objects_validate_themselves():
+    with pytest.raises(ValueError, match="`predictor`"):
+        tdstar.Continuation(predictor="cubic spline")
+    with pytest.raises(ValueError, match="`max_halvings`"):
+        tdstar.Continuation(max_halvings=-1)
+    with pytest.raises(ValueError, match="`max_halvings`"):
+        tdstar.Continuation(max_halvings=2.5)
+    with pytest.raises(ValueError, match="`vmap`"):
+        tdstar.Independent(vmap="yes")
+    with pytest.raises(ValueError, match="`devices` is empty"):
+        tdstar.Independent(devices=[])
+    with pytest.raises(ValueError, match="`devices` must hold"):
+        tdstar.Independent(devices=["cpu:0"])
+    # Lists of devices are kept as tuples (a mode object is immutable).
+    assert tdstar.Independent(devices=jax.devices()).devices == tuple(jax.devices())

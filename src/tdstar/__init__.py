@@ -36,11 +36,16 @@ from ._shooting import (
     solve as solve,
     Solution as Solution,
 )
-from ._sweep import (
-    ContinuationNewton as ContinuationNewton,
-    sensitivity as sensitivity,
-    Sensitivity as Sensitivity,
-    sweep as sweep,
+from ._batching import Independent as Independent
+from ._continuation import Continuation as Continuation
+from ._continuation_newton import ContinuationNewton as ContinuationNewton
+from ._progress import (
+    AbstractProgressMeter as AbstractProgressMeter,
+    NoProgressMeter as NoProgressMeter,
+    TextProgressMeter as TextProgressMeter,
+    TqdmProgressMeter as TqdmProgressMeter,
 )
+from ._sensitivity import sensitivity as sensitivity, Sensitivity as Sensitivity
+from ._sweep import sweep as sweep
 
 __version__ = "0.1.0"

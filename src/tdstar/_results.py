@@ -37,3 +37,12 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "try more `segments`, a better `guess`, `optimistix.LevenbergMarquardt`, or "
         "continuation from an easier problem (`tdstar.sweep`)."
     )
+    continuation_step_rejected = (
+        "A continuation step was rejected: even with a Jacobian fresh from the "
+        "previous iterate, the Newton iteration from the predictor contracted too "
+        "slowly (Deuflhard's monotonicity test), so the step towards this value was "
+        "halved until `Continuation(max_halvings=...)` was spent. The solutions change "
+        "fast here, or a fold (turning point) is near: give a finer sequence of "
+        "values, raise `max_halvings`, try another `predictor`, or raise "
+        "`ContinuationNewton(max_contraction=...)`."
+    )

@@ -1,0 +1,205 @@
+"""Independent solves (the `tdstar.Independent` mode of `tdstar.sweep`), and the
+chunking, padding and progress reporting that every mode shares.
+
+Independent solves run one after another on each device (`lax.map`) or vectorised
+(`jax.vmap`), sharded over the devices with `jax.shard_map`: the batch is padded to a
+multiple of the device count and the padding dropped from the result.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._continuation_newton import ContinuationNewton, identity_lu, solve_point
+from ._misc import is_traced
+from ._point import Point
+from ._progress import AbstractProgressMeter
+from ._results import RESULTS
+
+_BATCH = "batch"  # the mesh axis the sweep is sharded over
+
+
+def _devices_tuple(devices):
+    return None if devices is None else tuple(devices)
+
+
+class Independent(eqx.Module):
+    """Independent solves, every point from its own guess (or one shared guess).
+
+    **Arguments:**
+
+    - `vmap`: `False` (default): the points one after another on each device
+        (`lax.map`). `True`: vectorised with `jax.vmap`. A vmapped loop runs until
+        its slowest lane ends and turns early exits into run-every-branch selects:
+        on a CPU it was measured several times slower (BENCHMARKS.md); it is meant
+        for accelerators.
+    - `devices`: the devices to shard the batch over; default (`None`) all of
+        `jax.devices()` (every local device, and every host's under
+        `jax.distributed`). Each device solves its share with no communication
+        (`jax.shard_map`).
+
+    **Raises:** `ValueError` if `vmap` is not a bool, or `devices` is empty or holds
+    something other than `jax.Device`s.
+    """
+
+    vmap: bool = False
+    devices: tuple | None = eqx.field(default=None, converter=_devices_tuple)
+
+    def __check_init__(self):
+        if not isinstance(self.vmap, (bool, np.bool_)):
+            raise ValueError(f"`vmap` must be a bool; got {self.vmap!r}.")
+        if self.devices is not None:
+            if not self.devices:
+                raise ValueError("`devices` is empty: give at least one device, or "
+                                 "`None` for all of `jax.devices()`.")
+            for d in self.devices:
+                if not isinstance(d, jax.Device):
+                    raise ValueError(
+                        "`devices` must hold `jax.Device`s (e.g. `jax.devices()[:2]`); "
+                        f"got {d!r}."
+                    )
+
+
+# ---------------------------------------------------------------------------------
+# Padding, chunks, progress.
+# ---------------------------------------------------------------------------------
+
+
+def pad(tree, size):
+    """Pad the leading axis to `size` by repeating the last entry."""
+
+    def pad_leaf(x):
+        extra = size - x.shape[0]
+        if extra == 0:
+            return x
+        return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+
+    return jtu.tree_map(pad_leaf, tree)
+
+
+def slice_tree(tree, start, stop):
+    return jtu.tree_map(lambda x: x[start:stop], tree)
+
+
+def _stack(chunks):
+    return jtu.tree_map(lambda *xs: jnp.concatenate(xs), *chunks)
+
+
+def in_chunks(run, batch: int, chunk_size: int,
+              progress_meter: AbstractProgressMeter) -> Point:
+    """`run(start, stop)` over the chunks of the batch (each result possibly padded),
+    reporting to the progress meter; the points, stacked and unpadded."""
+    chunks = []
+    state = progress_meter.init(batch, "tdstar.sweep")
+    for start in range(0, batch, chunk_size):
+        stop = min(start + chunk_size, batch)
+        points = run(start, stop)
+        if jnp.shape(points.cost)[0] != stop - start:
+            points = slice_tree(points, 0, stop - start)
+        chunks.append(points)
+        state = progress_meter.update(
+            state, stop - start,
+            int(np.sum(np.asarray(points.result != RESULTS.successful))),
+        )
+    progress_meter.close(state)
+    return chunks[0] if len(chunks) == 1 else _stack(chunks)
+
+
+# ---------------------------------------------------------------------------------
+# Independent solves: map or vmap, sharded over devices.
+# ---------------------------------------------------------------------------------
+
+
+def _independent_point(shooting, root_finder, u0, args, max_steps) -> Point:
+    # A cold start: no Jacobian to carry, and no rejection of slowly contracting
+    # steps (Newton from a user's guess may well need a few).
+    carried = (*identity_lu(u0.shape[0]), False)
+    point, _, _ = solve_point(shooting, root_finder, u0, args, carried, False,
+                              max_steps)
+    return point
+
+
+def _local(shooting, root_finder, fixed, max_steps, vmap, u0, dyn):
+    def one(u, d):
+        return _independent_point(shooting, root_finder, u, eqx.combine(d, fixed),
+                                  max_steps)
+
+    if vmap:
+        return jax.vmap(one)(u0, dyn)
+    return jax.lax.map(lambda x: one(*x), (u0, dyn))
+
+
+@eqx.filter_jit
+def _independent(shooting, root_finder, fixed, u0, dyn, *, max_steps, vmap, mesh):
+    # `u0` is always a batch (one guess is broadcast), so that one guess or many use
+    # the same compiled program.
+    if mesh is None:
+        return _local(shooting, root_finder, fixed, max_steps, vmap, u0, dyn)
+    # `shard_map`, not the SPMD partitioner: each device runs its own points with no
+    # communication at all (partitioned, the batched while loops would all-reduce
+    # their predicates at every iteration). shard_map takes arrays only, split into
+    # what is replicated and what is split over the batch axis; the static parts
+    # (the Hamiltonian's code, the integrator's configuration) are closed over.
+    rep_dynamic, rep_static = eqx.partition((shooting, root_finder, fixed),
+                                            eqx.is_array)
+
+    def body(rep_dynamic, u0, dyn):
+        shooting_, root_finder_, fixed_ = eqx.combine(rep_dynamic, rep_static)
+        return _local(shooting_, root_finder_, fixed_, max_steps, vmap, u0, dyn)
+
+    split = PartitionSpec(_BATCH)
+    return jax.shard_map(
+        body, mesh=mesh, in_specs=(PartitionSpec(), split, split), out_specs=split,
+        check_vma=False,
+    )(rep_dynamic, u0, dyn)
+
+
+def check_devices(mode: Independent, root_finder) -> list:
+    """The devices a sweep in `mode` runs on.
+
+    **Raises:** `ValueError` for an optimistix `root_finder` on several devices.
+    """
+    devices = list(jax.devices() if mode.devices is None else mode.devices)
+    if len(devices) > 1 and not isinstance(root_finder, ContinuationNewton):
+        # lineax's structure checks reject the shapes of `jax.shard_map`'s manual mesh
+        # (lineax issue #185, open for lineax 0.1 with jax 0.10), and every optimistix
+        # root finder solves its linear systems with lineax.
+        raise ValueError(
+            f"`root_finder` {type(root_finder).__name__} (optimistix, through lineax) "
+            f"cannot run sharded over {len(devices)} devices with this lineax version: "
+            "use the default `tdstar.ContinuationNewton()`, or "
+            "`tdstar.Independent(devices=[one device])`."
+        )
+    return devices
+
+
+def run_independent(mode: Independent, shooting, root_finder, fixed, dyn, u0, batch,
+                    chunk_size, progress_meter, max_steps) -> Point:
+    """The points of independent solves from the batch of unknowns `u0`."""
+    devices = check_devices(mode, root_finder)
+    mesh = Mesh(np.asarray(devices), (_BATCH,)) if len(devices) > 1 else None
+    per_call = math.ceil(chunk_size / len(devices)) * len(devices)
+
+    def run(start, stop):
+        chunk_dyn = pad(slice_tree(dyn, start, stop), per_call)
+        chunk_u0 = pad(u0[start:stop], per_call)
+        if mesh is not None and not is_traced((chunk_dyn, chunk_u0)):
+            # Built shard by shard from the (identical) values every process holds, so
+            # that under `jax.distributed` each process places only its own devices'
+            # shards of the global batch.
+            split = NamedSharding(mesh, PartitionSpec(_BATCH))
+            chunk_dyn, chunk_u0 = jtu.tree_map(
+                lambda x: jax.make_array_from_callback(
+                    x.shape, split, lambda index, x=np.asarray(x): x[index]
+                ),
+                (chunk_dyn, chunk_u0),
+            )
+        return _independent(shooting, root_finder, fixed, chunk_u0, chunk_dyn,
+                            max_steps=max_steps, vmap=bool(mode.vmap), mesh=mesh)
+
+    return in_chunks(run, batch, chunk_size, progress_meter)

@@ -1,0 +1,105 @@
+"""The arguments of `tdstar.sweep`: which leaves of `args` are swept, and a batch of
+guesses for independent solves."""
+
+import equinox as eqx
+import jax.numpy as jnp
+import jax.tree_util as jtu
+
+from ._misc import traced_args
+from ._shooting import Solution
+
+
+def split_args(args, in_axes, interpolated: bool):
+    """Split `args` into the swept leaves (leading axis) and the fixed ones.
+
+    `interpolated`: whether the sweep interpolates between values (continuation), so
+    that the swept leaves must be floating point. Returns `(dyn, fixed, batch)`: two
+    pytrees like `args` (`None` where the other has the leaf) and the sweep's size.
+    """
+    is_none = lambda x: x is None  # noqa: E731
+    try:
+        axes = jtu.tree_map(
+            lambda ax, sub: jtu.tree_map(lambda _: ax, sub), in_axes, args,
+            is_leaf=is_none,
+        )
+    except ValueError as e:
+        raise ValueError(
+            "`in_axes` must be 0, None, or a pytree prefix of `args` with leaves 0 or "
+            f"None (as for `jax.vmap`); got {in_axes!r} for args {args!r}."
+        ) from e
+    for ax in jtu.tree_leaves(axes, is_leaf=is_none):
+        if ax not in (0, None):
+            raise ValueError(
+                f"`in_axes` leaves must be 0 (swept) or None (fixed); got {ax!r}."
+            )
+    paths_axes = jtu.tree_leaves_with_path(axes, is_leaf=is_none)
+    leaves = jtu.tree_leaves(args, is_leaf=is_none)
+    treedef = jtu.tree_structure(args, is_leaf=is_none)
+    dyn, fixed, sizes = [], [], {}
+    for (path, ax), leaf in zip(paths_axes, leaves):
+        name = "args" + jtu.keystr(path)
+        if ax == 0 and leaf is not None:
+            x = jnp.asarray(leaf)
+            if x.ndim == 0:
+                raise ValueError(
+                    f"`{name}` is swept (in_axes 0) but is a scalar: give it a leading "
+                    "axis of parameter values, or `in_axes=None` for it to be fixed."
+                )
+            if interpolated and not jnp.issubdtype(x.dtype, jnp.floating):
+                raise ValueError(
+                    f"`{name}` has dtype {x.dtype}; continuation interpolates between "
+                    "values, so swept leaves must be floating point."
+                )
+            if jnp.issubdtype(x.dtype, jnp.floating):
+                x = x.astype(float)
+            sizes[name] = x.shape[0]
+            dyn.append(x)
+            fixed.append(None)
+        else:
+            dyn.append(None)
+            fixed.append(traced_args(leaf))
+    if not sizes:
+        raise ValueError(
+            "`args` has nothing to sweep over: give at least one array leaf with a "
+            "leading axis of parameter values (e.g. `{'kappa': jnp.linspace(0.5, 0.01, "
+            "100)}`), swept by `in_axes=0`."
+        )
+    if len(set(sizes.values())) != 1:
+        raise ValueError(
+            "The swept leaves of `args` must share their leading axis; got sizes "
+            + ", ".join(f"{k}: {v}" for k, v in sizes.items()) + "."
+        )
+    batch = next(iter(sizes.values()))
+    if batch == 0:
+        raise ValueError("`args` has zero parameter values to sweep over.")
+    return (jtu.tree_unflatten(treedef, dyn), jtu.tree_unflatten(treedef, fixed),
+            batch)
+
+
+def batched_guess(bvp, guess, ts, segments, batch):
+    """Node states of a batch of guesses, shape (batch, segments + 1, 2n), or None."""
+    n2 = 2 * bvp.n
+    if isinstance(guess, Solution) and jnp.ndim(guess.zs) == 3:
+        zs = guess.zs
+        if zs.shape[1:] != (segments + 1, n2) or not bool(
+            jnp.all(guess.ts == ts[None])
+        ):
+            raise ValueError(
+                f"A batched `guess` Solution must be on this sweep's {segments} "
+                f"segments; got node states of shape {zs.shape[1:]}."
+            )
+    elif eqx.is_array_like(guess) and jnp.ndim(guess) == 3:
+        zs = jnp.asarray(guess, dtype=float)
+        if zs.shape[1:] != (segments + 1, n2):
+            raise ValueError(
+                "A batched array `guess` must have shape (batch, segments + 1, "
+                f"2 (nq + ny)) = ({batch}, {segments + 1}, {n2}); got {zs.shape}."
+            )
+    else:
+        return None
+    if zs.shape[0] != batch:
+        raise ValueError(
+            f"`guess` holds {zs.shape[0]} guesses but `args` sweeps over {batch} "
+            "values."
+        )
+    return zs
