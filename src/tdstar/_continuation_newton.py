@@ -1,17 +1,41 @@
-"""The continuation root finder: Newton with a Jacobian carried from point to point."""
+"""The continuation root finder: Newton with a Jacobian carried from point to point.
+
+`ContinuationNewton` is an `optimistix.AbstractRootFinder` (init / step / terminate /
+postprocess, run by `optimistix.root_find`'s loop) whose linear algebra is
+`jax.scipy.linalg`'s LU rather than lineax's, so that it also runs inside
+`jax.shard_map`, where lineax's structure checks currently fail (lineax issue #185).
+`continuation_newton` is how `tdstar.sweep` calls it on the shooting equations.
+"""
+
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
-from jaxtyping import Array
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
 
-from ._point import empty_point, Point, point_from_solution, solve_from
+from ._point import Point, point_from_solution, solve_from
 from ._results import RESULTS
 from ._shooting import final_pass, Shooting, shooting_residual
 
 
-class ContinuationNewton(eqx.Module):
+class _NewtonState(eqx.Module):
+    k: Int[Array, ""]  # corrections applied so far
+    age: Int[Array, ""]  # corrections applied since the Jacobian was computed
+    lu: Float[Array, "n n"]
+    piv: Array
+    have_lu: Bool[Array, ""]  # whether `lu` is a Jacobian's (else a placeholder)
+    du_norm: Float[Array, ""]  # scaled norm of the last correction
+    stop: Bool[Array, ""]
+    rejected: Bool[Array, ""]
+    evaluated: Float[Array, " n"]  # the last iterate `fn` was evaluated at...
+    iterations: Int[Array, ""]  # ...and the corrections applied to reach it
+    polished: Float[Array, " n"]  # that iterate with its next correction applied
+
+
+class ContinuationNewton(optx.AbstractRootFinder):
     """Newton's method with a Jacobian carried from one parameter value to the next.
 
     The default root finder of `tdstar.sweep`. Along a continuation path the shooting
@@ -22,28 +46,35 @@ class ContinuationNewton(eqx.Module):
     `|du_k| > refresh |du_(k-1)|` (for independent solves it starts with a Jacobian at
     the guess). In continuation, a step whose Newton iteration, with a Jacobian fresh
     from the previous iterate, still contracts by less than `max_contraction` is
-    rejected (and halved by `tdstar.sweep`): the monotonicity test of Deuflhard's
+    rejected (and halved by `tdstar.sweep`, reported as
+    `RESULTS.continuation_step_rejected`): the monotonicity test of Deuflhard's
     continuation methods (P. Deuflhard, "Newton Methods for Nonlinear Problems",
     Springer 2004, section 5.1), which keeps the iteration from jumping to another
     branch of solutions.
 
     Convergence: the unknowns `u` are accepted when the correction the iteration
-    would apply next, `du = J~^{-1} R(u)`, is below `atol + rtol |u|` componentwise:
-    an estimate of the error of `u` itself, so the residual and cost reported are
-    those computed at the returned unknowns, and a predictor already within tolerance
-    costs one residual evaluation (`iterations = 0`). `iterations` counts the
-    corrections applied. With the default tolerances the unknowns agree with
-    `tdstar.solve`'s to ~1e-11 on the obstacle problem, and the reported residual is
-    ~1e-11 (Newton's last quadratic step takes `solve`'s to ~1e-14).
+    would apply next, `du = J~^{-1} R(u)`, is below `atol + rtol |u|` componentwise
+    (in `norm`, the max norm by default): an estimate of the error of `u` itself, so
+    the residual and cost reported are those computed at the returned unknowns, and a
+    predictor already within tolerance costs one residual evaluation (`iterations =
+    0`). With the default tolerances the unknowns agree with `tdstar.solve`'s to
+    ~1e-11 on the obstacle problem.
+
+    It is an `optimistix.AbstractRootFinder`, so `optimistix.root_find(fn,
+    tdstar.ContinuationNewton(), y0, options=...)` works for any `fn(y, args) -> R`
+    with `y` and `R` one-dimensional arrays of one size. The `options`, all optional:
+    `"jacobian"` (a callable `(y, args) -> dR/dy`, default `jax.jacfwd` of `fn`),
+    `"lu"`, `"piv"` (a carried factorisation, as from `jax.scipy.linalg.lu_factor`)
+    with `"have_lu": True`, and `"guarded"` (turn on the rejection test; a rejected
+    step ends with `optimistix.RESULTS.nonlinear_divergence`). The final state holds
+    the factorisation to carry on (`sol.state.lu`, `.piv`).
 
     **Arguments:**
 
     - `rtol`, `atol`: the tolerances on the unknowns (default `1e-12`).
+    - `norm`: the norm of the scaled correction (default `optimistix.max_norm`).
     - `refresh`: the contraction rate above which the Jacobian is recomputed.
     - `max_contraction`: the contraction rate above which a step is rejected.
-
-    It uses no lineax (the linear algebra is `jax.scipy.linalg`'s LU), so it runs
-    inside `jax.shard_map`, where optimistix's root finders currently cannot.
 
     **Raises:** `ValueError` unless `0 < refresh <= max_contraction < 1` and the
     tolerances are positive.
@@ -51,6 +82,7 @@ class ContinuationNewton(eqx.Module):
 
     rtol: float = 1e-12
     atol: float = 1e-12
+    norm: Callable = optx.max_norm
     refresh: float = 0.1
     max_contraction: float = 0.5
 
@@ -66,127 +98,142 @@ class ContinuationNewton(eqx.Module):
                 f"refresh={self.refresh!r}, max_contraction={self.max_contraction!r}."
             )
 
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        if "lu" in options:
+            lu, piv = options["lu"], options["piv"]
+        else:
+            lu, piv = identity_lu(y.shape[0])
+        zero = jnp.asarray(0)
+        return _NewtonState(
+            k=zero,
+            age=jnp.asarray(2),  # a carried Jacobian is stale
+            lu=lu,
+            piv=piv,
+            have_lu=jnp.asarray(options.get("have_lu", False)),
+            du_norm=jnp.asarray(jnp.inf, y.dtype),
+            stop=jnp.asarray(False),
+            rejected=jnp.asarray(False),
+            evaluated=y,
+            iterations=zero,
+            polished=y,
+        )
 
-def factorised_jacobian(shooting: Shooting, u, args):
-    # `shooting_residual`'s custom JVP gives the exact block Jacobian (one forward pass with
-    # 2n tangents per segment), so jacfwd here is the exact shooting matrix.
-    jac = jax.jacfwd(lambda u_: shooting_residual(u_, args, shooting))(u)
-    return jsl.lu_factor(jac)
+    def step(self, fn, y, args, options, state, tags):
+        s = state
+        guarded = options.get("guarded", False)
+        jacobian = options.get("jacobian")
+        if jacobian is None:
+            jacobian = lambda y_, args_: jax.jacfwd(lambda u: fn(u, args_)[0])(y_)  # noqa: E731
 
+        def scaled(du):
+            return self.norm(du / (self.atol + self.rtol * jnp.abs(y)))
 
-class _NewtonState(eqx.Module):
-    u: Array
-    k: Array
-    age: Array  # corrections applied since the Jacobian was computed
-    lu: Array
-    piv: Array
-    have_lu: Array
-    du_norm: Array  # scaled norm of the last correction
-    stop: Array
-    point: Point
-    polished: Array  # u - du at the last iterate: the predictor's data
-
-
-def continuation_newton(
-    shooting, method: ContinuationNewton, u0, args, lu, piv, have_lu, guarded,
-    max_steps,
-):
-    """Solve from `u0` with a carried (possibly stale) factorised Jacobian.
-
-    Returns the `_Point` and the factorisation to carry on. `guarded` turns on the
-    rejection of slowly contracting steps (off for a cold start from a user's guess,
-    where Newton may well need a few poorly contracting iterations).
-    """
-
-    def scaled(du, u):
-        return jnp.max(jnp.abs(du) / (method.atol + method.rtol * jnp.abs(u)))
-
-    def body(s: _NewtonState):
-        R, cost, ends, result = final_pass(shooting, shooting.nodes(s.u), args)
-        healthy = result == RESULTS.successful
+        R, aux = fn(y, args)
+        healthy = jnp.all(jnp.isfinite(R))
         du = jsl.lu_solve((s.lu, s.piv), R)
-        norm = scaled(du, s.u)
+        norm = scaled(du)
         rate = norm / s.du_norm
         # The correction `du = J~^{-1} R(u)` estimates the error of `u` itself (to
         # first order, for a Jacobian approximation J~ under which the iteration
-        # contracts): `u` is accepted, with the residual and cost just computed at it,
-        # when that estimate is within tolerance. So a good predictor costs a single
-        # evaluation.
+        # contracts): `u` is accepted, with `fn`'s values at it, when that estimate is
+        # within tolerance. So a good predictor costs a single evaluation.
         small = healthy & s.have_lu & (norm <= 1)
         # Deuflhard's monotonicity test: the Jacobian is fresh from the previous
         # iterate, yet the simplified Newton correction did not shrink enough.
         reject = (
             guarded & healthy & ~small & (s.k >= 1) & (s.age == 1)
-            & ~(rate <= method.max_contraction)
+            & ~(rate <= self.max_contraction)
         )
         refresh = (
             healthy & ~small & ~reject
-            & (~s.have_lu | ((s.k >= 1) & ~(rate <= method.refresh)))
+            & (~s.have_lu | ((s.k >= 1) & ~(rate <= self.refresh)))
         )
 
         def fresh(_):
-            lu_, piv_ = factorised_jacobian(shooting, s.u, args)
+            lu_, piv_ = jsl.lu_factor(jacobian(y, args))
             return lu_, piv_, jsl.lu_solve((lu_, piv_), R)
 
         # Outside vmap only one branch runs: the Jacobian is paid for only when needed.
-        lu_, piv_, du = jax.lax.cond(
-            refresh, fresh, lambda _: (s.lu, s.piv, du), None
-        )
-        norm = jnp.where(refresh, scaled(du, s.u), norm)
+        lu, piv, du = jax.lax.cond(refresh, fresh, lambda _: (s.lu, s.piv, du), None)
+        norm = jnp.where(refresh, scaled(du), norm)
         converged = small | (refresh & (norm <= 1))
-        out_of_steps = healthy & ~converged & (s.k >= max_steps)
-        result = RESULTS.where(
-            healthy,
-            RESULTS.where(
-                reject,
-                RESULTS.continuation_step_rejected,
-                RESULTS.where(
-                    out_of_steps, RESULTS.shooting_max_steps, RESULTS.successful
-                ),
-            ),
-            result,
-        )
-        stop = converged | ~healthy | reject | out_of_steps
-        point = Point(
-            u=s.u, result=result, iterations=s.k, residual=jnp.max(jnp.abs(R)),
-            cost=cost, end=ends[-1],
-        )
-        return _NewtonState(
-            u=jnp.where(stop, s.u, s.u - du),
+        stop = converged | ~healthy | reject
+        new_state = _NewtonState(
             k=s.k + jnp.where(stop, 0, 1),
             age=jnp.where(refresh, 0, s.age) + 1,
-            lu=lu_,
-            piv=piv_,
+            lu=lu,
+            piv=piv,
             have_lu=s.have_lu | refresh,
             du_norm=norm,
             stop=stop,
-            point=point,
-            polished=s.u - du,
+            rejected=reject,
+            evaluated=y,
+            iterations=s.k,
+            polished=y - du,
         )
+        return jnp.where(stop, y, y - du), new_state, aux
 
-    init = _NewtonState(
-        u=u0,
-        k=jnp.asarray(0),
-        age=jnp.asarray(2),  # a carried Jacobian is stale
-        lu=lu,
-        piv=piv,
-        have_lu=jnp.asarray(have_lu),
-        du_norm=jnp.asarray(jnp.inf, u0.dtype),
-        stop=jnp.asarray(False),
-        point=Point(
-            u=u0, result=RESULTS.successful, iterations=jnp.asarray(0),
-            residual=jnp.asarray(jnp.inf, u0.dtype),
-            cost=jnp.asarray(jnp.nan, u0.dtype), end=jnp.zeros(2 * shooting.bvp.n),
-        ),
-        polished=u0,
-    )
-    final = jax.lax.while_loop(lambda s: ~s.stop, body, init)
-    return final.point, final.lu, final.piv, final.polished
+    def terminate(self, fn, y, args, options, state, tags):
+        result = optx.RESULTS.where(
+            state.rejected, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful
+        )
+        return state.stop, result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
+
+
+def shooting_jacobian(shooting: Shooting, u, args):
+    # `shooting_residual`'s custom JVP gives the exact block Jacobian (one forward pass
+    # with 2n tangents per segment), cheaper than differentiating `final_pass`, which
+    # also carries the cost quadrature.
+    return jax.jacfwd(lambda u_: shooting_residual(u_, args, shooting))(u)
 
 
 def identity_lu(nu):
     """A placeholder factorisation (`have_lu=False` says it is not a Jacobian's)."""
     return jnp.eye(nu), jnp.arange(nu, dtype=jnp.int32)
+
+
+def _residual_and_outcome(u, args, shooting: Shooting):
+    R, cost, ends, result = final_pass(shooting, shooting.nodes(u), args)
+    # A failing flow (stage solve, non-finite state) stops the iteration at once: the
+    # root finder sees a non-finite residual, and the flows' own result rides along.
+    ok = result == RESULTS.successful
+    return jnp.where(ok, R, jnp.nan), (cost, ends[-1], result, jnp.max(jnp.abs(R)))
+
+
+def continuation_newton(shooting, method: ContinuationNewton, u0, args, carried,
+                        guarded, max_steps):
+    """`method` on the shooting equations from `u0`, with the carried factorisation.
+
+    Returns the `Point`, the factorisation to carry on and the unknowns with their
+    next correction applied (the predictor's data). `guarded` turns on the rejection
+    of slowly contracting steps (off for a cold start from a user's guess, where
+    Newton may well need a few poorly contracting iterations).
+    """
+    lu, piv, have_lu = carried
+    options = dict(lu=lu, piv=piv, have_lu=have_lu, guarded=guarded,
+                   jacobian=eqx.Partial(shooting_jacobian, shooting))
+    # `max_steps` corrections, then one more evaluation to accept or reject the last.
+    sol = optx.root_find(
+        eqx.Partial(_residual_and_outcome, shooting=shooting), method, u0, args,
+        options, has_aux=True, max_steps=max_steps + 1, throw=False,
+    )
+    state = sol.state
+    cost, end, flows_result, residual = sol.aux
+    root_result = RESULTS.promote(sol.result)
+    result = RESULTS.where(
+        root_result == RESULTS.nonlinear_max_steps_reached, RESULTS.shooting_max_steps,
+        RESULTS.where(
+            root_result == RESULTS.nonlinear_divergence,
+            RESULTS.continuation_step_rejected, root_result,
+        ),
+    )
+    result = RESULTS.where(flows_result == RESULTS.successful, result, flows_result)
+    point = Point(u=state.evaluated, result=result, iterations=state.iterations,
+                  residual=residual, cost=cost, end=end)
+    return point, (state.lu, state.piv, state.have_lu), state.polished
 
 
 def solve_point(shooting, root_finder, u0, args, carried, guarded, max_steps):
@@ -197,12 +244,9 @@ def solve_point(shooting, root_finder, u0, args, carried, guarded, max_steps):
     on, and the unknowns to extrapolate from (with the last correction applied).
     An optimistix root finder carries nothing and starts from scratch each time.
     """
-    lu, piv, have_lu = carried
     if isinstance(root_finder, ContinuationNewton):
-        point, lu, piv, polished = continuation_newton(
-            shooting, root_finder, u0, args, lu, piv, have_lu, guarded, max_steps
-        )
-        return point, (lu, piv, jnp.asarray(True)), polished
+        return continuation_newton(shooting, root_finder, u0, args, carried, guarded,
+                                   max_steps)
     sol = solve_from(shooting, u0, args, root_finder, max_steps)
     point = point_from_solution(shooting, sol)
-    return point, (lu, piv, have_lu), point.u
+    return point, carried, point.u
