@@ -443,6 +443,24 @@ def test_bad_arguments(problem, monkeypatch):
     del start
 
 
+
+def test_continuation_newton_is_an_optimistix_root_finder():
+    # On its own, through `optimistix.root_find` (no carried Jacobian: it computes one
+    # at the guess): the same root as optimistix's Newton, the regular root x = (1, 2)
+    # of x0^2 + x1^2 = 5, x0 x1 = 2 near (1.2, 1.7).
+    def fn(x, args):
+        return jnp.stack([x[0] ** 2 + x[1] ** 2 - 5.0, x[0] * x[1] - 2.0])
+
+    x0 = jnp.asarray([1.2, 1.7])
+    ours = optx.root_find(fn, tdstar.ContinuationNewton(), x0, throw=False)
+    ref = optx.root_find(fn, optx.Newton(rtol=1e-12, atol=1e-12), x0)
+    assert ours.result == optx.RESULTS.successful
+    np.testing.assert_allclose(ours.value, [1.0, 2.0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ours.value, ref.value, rtol=0, atol=1e-12)
+    # The factorisation it ends with is that of the Jacobian at (or near) the root.
+    lu = np.asarray(ours.state.lu)
+    assert np.all(np.isfinite(lu)) and not np.allclose(lu, np.eye(2))
+
 def test_mode_objects_validate_themselves():
     with pytest.raises(ValueError, match="`predictor`"):
         tdstar.Continuation(predictor="cubic spline")
@@ -458,3 +476,13 @@ def test_mode_objects_validate_themselves():
         tdstar.Independent(devices=["cpu:0"])
     # Lists of devices are kept as tuples (a mode object is immutable).
     assert tdstar.Independent(devices=jax.devices()).devices == tuple(jax.devices())
+
+
+def test_tqdm_meter_without_tqdm(problem, monkeypatch):
+    # Refused before anything is compiled (a `None` module makes the import fail).
+    bvp, start = problem
+    monkeypatch.setitem(sys.modules, "tqdm", None)
+    monkeypatch.setitem(sys.modules, "tqdm.auto", None)
+    with pytest.raises(ValueError, match="needs tqdm"):
+        tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start,
+                     progress_meter=tdstar.TqdmProgressMeter())
