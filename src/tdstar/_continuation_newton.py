@@ -123,7 +123,9 @@ class ContinuationNewton(optx.AbstractRootFinder):
         guarded = options.get("guarded", False)
         jacobian = options.get("jacobian")
         if jacobian is None:
-            jacobian = lambda y_, args_: jax.jacfwd(lambda u: fn(u, args_)[0])(y_)  # noqa: E731
+
+            def jacobian(y_, args_):
+                return jax.jacfwd(lambda u: fn(u, args_)[0])(y_)
 
         def scaled(du):
             return self.norm(du / (self.atol + self.rtol * jnp.abs(y)))
