@@ -52,6 +52,16 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "appears when they were traced, inside `jax.jit`.)"
     )
 
+    continuation_step_rejected = (
+        "A continuation step was rejected: even with a Jacobian fresh from the "
+        "previous iterate, the Newton iteration from the predictor contracted too "
+        "slowly (Deuflhard's monotonicity test), so the step towards this value was "
+        "halved until `Continuation(max_halvings=...)` was spent. The solutions change "
+        "fast here, or a fold (turning point) is near: give a finer sequence of "
+        "values, raise `max_halvings`, try another `predictor`, or raise "
+        "`ContinuationNewton(max_contraction=...)`."
+    )
+
 
 class IntegrationError(RuntimeError):
     """Raised by `tdstar.flow` and `tdstar.integrate(..., throw=True)` when the
