@@ -16,7 +16,6 @@ import sys
 import diffrax as dfx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
 import tdstar
 

@@ -106,7 +106,7 @@ def solve_all(bvp):
 def profiles(sol, ts):
     q, y, pq, py = sol.evaluate(ts)
     z = jnp.concatenate([q, y, pq, py], axis=1)
-    u = jax.vmap(lambda z: sol.hamiltonian.controls(z, sol.args))(z)
+    u = jax.vmap(lambda z: sol.hamiltonian.optimal_controls(z, sol.args))(z)
     return np.asarray(q), np.asarray(y), np.asarray(u)
 
 

@@ -45,7 +45,7 @@ def main(argv=None):
     ts = jnp.linspace(0.0, 1.0, 401)
     q, y, pq, py = (np.asarray(a) for a in sol.evaluate(ts))
     z = jnp.concatenate([jnp.asarray(a) for a in (q, y, pq, py)], axis=1)
-    u = np.asarray(jax.vmap(lambda z: H.controls(z))(z))
+    u = np.asarray(jax.vmap(lambda z: H.optimal_controls(z))(z))
 
     print("CVT (J1 = J2 = m = 1): rest at (0, 0, 0.3) -> rest at (1, 0.5, 0.6), T = 1")
     print(f"converged {bool(sol.converged)} in {int(sol.iterations)} Newton iterations, "

@@ -71,14 +71,13 @@ def path_measures(bvp, sol):
     output, h = 1/128) for the distance.
     """
     ham = bvp.hamiltonian
-    from tdstar._integrate import flow_segment
 
     def one(zs, ts, kappa):
         args = {"kappa": kappa}
 
         def segment(z, a, b):
-            _, _, quad = flow_segment(sol.integrator, ham, z, a, b, sol.steps, args,
-                                      inverse_square)
+            _, _, quad = sol.integrator.segment(ham, z, a, b, args, sol.steps,
+                                                inverse_square)
             grid = a + (b - a) * jnp.arange(1, 17) / 16
             traj = tdstar.integrate(ham, z, a, grid, args, steps=1, throw=False)
             xy = jnp.concatenate([z[None, :2], traj.zs[:, :2]])

@@ -93,7 +93,7 @@ def main(path=pathlib.Path(__file__).with_suffix(".png")):
 
     ts = jnp.linspace(0.0, T, 301)
     q, y, pq, py = sol.evaluate(ts)
-    u = np.asarray(jax.vmap(lambda z: H.controls(z, args))(sol.states(ts)))
+    u = np.asarray(jax.vmap(lambda z: H.optimal_controls(z, args))(sol.states(ts)))
     q, y = np.asarray(q), np.asarray(y)
     print("end state (x, y, phi; y1, y2):", np.round(q[-1, [0, 1, 3]], 12),
           np.round(y[-1], 12), f"rolling angle theta(T) = {q[-1, 2]:.4f} (free)")

@@ -177,7 +177,7 @@ def test_lagrangian_is_running_cost_and_controls():
         got = obstacle.lagrangian(jnp.asarray(z), {"kappa": kappa})
         np.testing.assert_allclose(got, want, rtol=1e-12)
         np.testing.assert_allclose(
-            obstacle.controls(jnp.asarray(z), {"kappa": kappa}), [u1, u2], rtol=1e-12
+            obstacle.optimal_controls(jnp.asarray(z), {"kappa": kappa}), [u1, u2], rtol=1e-12
         )
         # The controls reproduce the controlled equations of section 3.2:
         # ydot2 / m = u1, b ydot1 / J = u2.
@@ -191,7 +191,7 @@ def test_lagrangian_is_running_cost_and_controls():
         B = J1 * (1 - xc) ** 2 + J2 * xc**2
         zcdot = cvt.vector_field(0.0, jnp.asarray(zc), None)
         u = np.array([zcdot[4] * B - y1c * y2c * A / mc, zcdot[3] / mc])
-        np.testing.assert_allclose(cvt.controls(jnp.asarray(zc)), u, rtol=1e-12,
+        np.testing.assert_allclose(cvt.optimal_controls(jnp.asarray(zc)), u, rtol=1e-12,
                                    atol=1e-12)
         np.testing.assert_allclose(cvt.lagrangian(jnp.asarray(zc)), u @ u / 2,
                                    rtol=1e-12)

@@ -377,7 +377,7 @@ def test_built_hamiltonian_equals_hand_written(name):
         fn = jax.vmap(lambda z_: dict(
             H=ham(z_, args), grad=jax.grad(ham)(z_, args),
             hess=jax.hessian(ham)(z_, args) if hessian else None,
-            u=ham.controls(z_, args),
+            u=ham.optimal_controls(z_, args),
         ))
         return eqx.filter_jit(fn)(jnp.asarray(z))
 
@@ -387,7 +387,7 @@ def test_built_hamiltonian_equals_hand_written(name):
     for key in expected:
         close(got[key], expected[key])
     matrix_form = tdstar.Hamiltonian(problem.hamiltonian_value, nq=3, ny=2,
-                                     controls_fn=problem.hamiltonian().controls_fn)
+                                     optimal_controls_fn=problem.hamiltonian().optimal_controls_fn)
     got = evaluate(matrix_form)
     for key in expected:
         close(got[key], expected[key])
@@ -791,7 +791,7 @@ def test_cosh_cost_hamiltonian_closed_form(cosh_sleigh):
 
     def both(z):
         hand = lambda z_: cosh_sleigh_printed_H(z_, **p)  # noqa: E731
-        u = H.controls(z)
+        u = H.optimal_controls(z)
         return (dict(H=H(z), g=jax.grad(H)(z), h=jax.hessian(H)(z), u=u),
                 dict(H=hand(z), g=jax.grad(hand)(z), h=jax.hessian(hand)(z),
                      u=jnp.arcsinh(jnp.array([p["J"] * z[8] / p["b"], p["m"] * z[9]]))))
@@ -835,7 +835,7 @@ def test_cosh_cost_shooting_and_equivalence(cosh_sleigh):
     close(s[-1, 3:5], np.zeros(2), rtol=1e-9)
     # The controls are not small: the cost is far from its quadratic approximation
     # cosh(u) - 1 ~ u^2 / 2, so the Newton inverse is exercised.
-    u = np.asarray(eqx.filter_jit(lambda zs: jax.vmap(H.controls)(zs))(sol.zs))
+    u = np.asarray(eqx.filter_jit(lambda zs: jax.vmap(H.optimal_controls)(zs))(sol.zs))
     assert np.max(np.abs(u)) > 1.0
 
 

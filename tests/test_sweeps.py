@@ -21,7 +21,6 @@ import optimistix as optx
 import pytest
 
 import tdstar
-from tdstar._integrate import flow_segment  # noqa: F401
 
 EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
 sys.path.insert(0, EXAMPLES)
@@ -246,8 +245,8 @@ def envelope_dcost_dkappa(sol):
     @jax.jit
     def integral(zs, ts, kappa):
         def segment(z, a, b):
-            _, _, quad = flow_segment(sol.integrator, ham, z, a, b, sol.steps,
-                                      {"kappa": kappa}, inverse_square)
+            _, _, quad = sol.integrator.segment(ham, z, a, b, {"kappa": kappa},
+                                                sol.steps, inverse_square)
             return quad
 
         return jnp.sum(jax.vmap(segment)(zs[:-1], ts[:-1], ts[1:]))

@@ -84,7 +84,7 @@ def test_sleigh_closed_form_section_3_2():
             want_state = [x, y, theta(t), c3 * t**2 / 2 + c4 * t + c5,
                           c7 * t + c8, 0.0, 0.0, a, p10 - a * t / J, p2]
             np.testing.assert_allclose(z, want_state, rtol=0, atol=1e-10)
-            u = np.asarray(H.controls(jnp.asarray(z)))
+            u = np.asarray(H.optimal_controls(jnp.asarray(z)))
             u2_derived = b * (c3 * t + c4) / J
             np.testing.assert_allclose(u, [c7 / m, u2_derived], rtol=0, atol=1e-10)
             u2_printed = (c3 * t + c4) / J

@@ -6,7 +6,15 @@ global precision itself: put `jax.config.update("jax_enable_x64", True)` at the 
 of your program (every entry point raises a `ValueError` saying so when it is off).
 """
 
-from . import hamiltonians as hamiltonians, shooting as shooting, symplectic as symplectic
+from . import (
+    hamiltonians as hamiltonians,
+    shooting as shooting,
+    symplectic as symplectic,
+)
+from ._batching import Independent as Independent
+from ._bvp import BVP as BVP, Fixed as Fixed
+from ._continuation import Continuation as Continuation
+from ._continuation_newton import ContinuationNewton as ContinuationNewton
 from ._hamiltonian import (
     chaplygin_obstacle as chaplygin_obstacle,
     chaplygin_sleigh as chaplygin_sleigh,
@@ -32,25 +40,21 @@ from ._nonholonomic import (
     NonholonomicSystem as NonholonomicSystem,
     OptimalControlProblem as OptimalControlProblem,
 )
-from ._results import IntegrationError as IntegrationError, RESULTS as RESULTS
-from ._shooting import (
-    BVP as BVP,
-    Fixed as Fixed,
-    load as load,
-    ShootingError as ShootingError,
-    solve as solve,
-    Solution as Solution,
-)
-from ._batching import Independent as Independent
-from ._continuation import Continuation as Continuation
-from ._continuation_newton import ContinuationNewton as ContinuationNewton
 from ._progress import (
     AbstractProgressMeter as AbstractProgressMeter,
     NoProgressMeter as NoProgressMeter,
     TextProgressMeter as TextProgressMeter,
     TqdmProgressMeter as TqdmProgressMeter,
 )
-from ._sensitivity import sensitivity as sensitivity, Sensitivity as Sensitivity
+from ._results import (
+    IntegrationError as IntegrationError,
+    RESULTS as RESULTS,
+    ShootingError as ShootingError,
+)
+from ._sensitivity import Sensitivity as Sensitivity, sensitivity as sensitivity
+from ._shooting import solve as solve
+from ._solution import load as load, Solution as Solution
 from ._sweep import sweep as sweep
+
 
 __version__ = "0.1.0"

@@ -21,6 +21,7 @@ from ._point import Point
 from ._progress import AbstractProgressMeter
 from ._results import RESULTS
 
+
 _BATCH = "batch"  # the mesh axis the sweep is sharded over
 
 

@@ -20,6 +20,7 @@ from ._point import empty_point, Point, tree_select
 from ._results import RESULTS
 from ._shooting import plain_residual
 
+
 # The degree of each predictor's polynomial extrapolation (the tangent is apart).
 PREDICTOR_DEGREE = {"none": 0, "secant": 1, "quadratic": 2, "cubic": 3, "quartic": 4,
                     "tangent": 0}

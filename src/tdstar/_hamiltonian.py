@@ -13,12 +13,10 @@ flat state. The paper's three examples are at the bottom of this module.
 """
 
 from collections.abc import Callable
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Args, Scalar, State
@@ -38,8 +36,9 @@ class Hamiltonian(eqx.Module):
         parameters (the paper's examples below are), which are then traced too.
     - `nq`: the number of configuration coordinates `q^i` (the dimension of Q).
     - `ny`: the number of adapted velocities `y^A` (the rank of D).
-    - `controls`: optional, `controls(q, y, pq, py, args) -> u`, the controls recovered
-        from state and costate (the maximum condition of Pontryagin's principle).
+    - `optimal_controls_fn`: optional, `optimal_controls_fn(q, y, pq, py, args) -> u`,
+        the optimal controls recovered from state and costate (the maximum condition
+        of Pontryagin's principle), for `Hamiltonian.optimal_controls`.
 
     **Raises:**
 
@@ -51,7 +50,7 @@ class Hamiltonian(eqx.Module):
     H: Callable[..., ArrayLike]
     nq: int = eqx.field(static=True)
     ny: int = eqx.field(static=True)
-    controls_fn: Callable[..., ArrayLike] | None = None
+    optimal_controls_fn: Callable[..., ArrayLike] | None = None
 
     def __check_init__(self):
         check_x64("tdstar.Hamiltonian")
@@ -158,17 +157,18 @@ class Hamiltonian(eqx.Module):
         half = self.nq + self.ny
         return jnp.dot(z[half:], grad[half:]) - value
 
-    def controls(self, z: State, args: Args = None) -> Array:
-        """The controls `u` recovered from the state and costate.
+    def optimal_controls(self, z: State, args: Args = None) -> Array:
+        """The optimal controls `u` recovered from the state and costate.
 
-        **Raises:** `ValueError` if this Hamiltonian was built without `controls_fn`.
+        **Raises:** `ValueError` if this Hamiltonian was built without
+        `optimal_controls_fn`.
         """
-        if self.controls_fn is None:
+        if self.optimal_controls_fn is None:
             raise ValueError(
-                "This Hamiltonian has no `controls_fn`: pass "
-                "`controls_fn=lambda q, y, pq, py, args: u` when building it."
+                "This Hamiltonian has no `optimal_controls_fn`: pass "
+                "`optimal_controls_fn=lambda q, y, pq, py, args: u` when building it."
             )
-        return jnp.asarray(self.controls_fn(*self.split(z), args))
+        return jnp.asarray(self.optimal_controls_fn(*self.split(z), args))
 
 
 # ---------------------------------------------------------------------------------
@@ -224,7 +224,7 @@ class _CVT(eqx.Module):
             + pq[2] * y1 / m
         )
 
-    def controls(self, q, y, pq, py, args):
+    def optimal_controls(self, q, y, pq, py, args):
         # The paper's controlled equations (section 3.1) are
         #   u1 = ydot2 B - y1 y2 A / m,   u2 = ydot1 / m.
         # With ydot1 = dH/dp1 = m^2 p1 and ydot2 = dH/dp2 = p2 / B^2 + A y1 y2 / (m B):
@@ -285,7 +285,7 @@ class _Sleigh(eqx.Module):
             H = H - self.kappa(args) / (2 * r2)
         return H
 
-    def controls(self, q, y, pq, py, args):
+    def optimal_controls(self, q, y, pq, py, args):
         # The controlled equations of section 3.2 are b ydot1 / J = u2 and
         # ydot2 / m = u1 (note the paper's permuted labels: u1 drives y2). With
         # ydot1 = J^2 p1 / b^2 and ydot2 = m^2 p2: u1 = m p2, u2 = J p1 / b.
@@ -307,7 +307,7 @@ def cvt(J1: float = 1.0, J2: float = 1.0, m: float = 1.0) -> Hamiltonian:
     **Returns:** a `tdstar.Hamiltonian` with `nq = 3`, `ny = 2`.
     """
     H = _CVT(J1, J2, m)
-    return Hamiltonian(H, nq=3, ny=2, controls_fn=H.controls)
+    return Hamiltonian(H, nq=3, ny=2, optimal_controls_fn=H.optimal_controls)
 
 
 def chaplygin_sleigh(m: float = 1.0, J: float = 1.0, b: float = 0.1) -> Hamiltonian:
@@ -322,7 +322,7 @@ def chaplygin_sleigh(m: float = 1.0, J: float = 1.0, b: float = 0.1) -> Hamilton
     **Returns:** a `tdstar.Hamiltonian` with `nq = 3`, `ny = 2`.
     """
     H = _Sleigh(m, J, b)
-    return Hamiltonian(H, nq=3, ny=2, controls_fn=H.controls)
+    return Hamiltonian(H, nq=3, ny=2, optimal_controls_fn=H.optimal_controls)
 
 
 def chaplygin_obstacle(
@@ -344,4 +344,4 @@ def chaplygin_obstacle(
     **Returns:** a `tdstar.Hamiltonian` with `nq = 3`, `ny = 2`.
     """
     H = _Sleigh(m, J, b, centre=jnp.asarray([x_C, y_C], dtype=float), obstacle=True)
-    return Hamiltonian(H, nq=3, ny=2, controls_fn=H.controls)
+    return Hamiltonian(H, nq=3, ny=2, optimal_controls_fn=H.optimal_controls)

@@ -11,7 +11,6 @@ theorem, `dx = -F_x^{-1} F_p dp` at the converged `x`, for any iteration.
 from collections.abc import Callable
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 

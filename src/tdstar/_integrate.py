@@ -33,6 +33,7 @@ from ._integrators.symplectic_euler import SymplecticEuler
 from ._misc import check_float, check_int, check_x64, throw_if_failed, traced_args
 from ._results import IntegrationError, RESULTS
 
+
 __all__ = [
     "AbstractFixedStep", "AbstractIntegrator", "AbstractSymplectic", "Adaptive",
     "GaussLegendre", "RungeKutta", "SymplecticEuler",
@@ -59,12 +60,6 @@ class Trajectory(eqx.Module):
     def z1(self) -> State:
         """The state at the last output time."""
         return self.zs[-1]
-
-
-def flow_segment(integrator, hamiltonian, z0, t0, t1, steps, args, integrand=None):
-    """`integrator.segment(...)`: one interval `[t0, t1]`, for the shooting solver
-    (no checks, no jit, no throw). Returns `(z1, result, quadrature)`."""
-    return integrator.segment(hamiltonian, z0, t0, t1, args, steps, integrand)
 
 
 @eqx.filter_jit

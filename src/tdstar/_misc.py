@@ -13,6 +13,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array
 
+
 X64_LINE = 'jax.config.update("jax_enable_x64", True)'
 
 

@@ -39,28 +39,12 @@ tdstar's `u_1`; for the Chaplygin sleigh the paper's `u1 = ydot2 / m` is `u_2` a
 Lagrangians and Hamiltonians do not depend on the labels. tdstar always numbers `u`
 like the basis, `u_A` or `u^A` paired with `e_A`.
 
-**The Chaplygin sleigh's metric.** The paper's print is not consistent with itself
-(section 3.2): it prints the metric `diag(m, m, J)`, says the kinetic energy is that
-of the centre of mass at distance `a` from the knife edge plus the rotation, and
-prints the restricted Lagrangian `l = y2^2 / (2 m) + b y1^2 / (2 J)` with
-`b = a^2 m / J`, for the basis `X1 = (1/J) d/dtheta`,
-`X2 = (cos/m) d/dx + (sin/m) d/dy`. With these `X1, X2`:
-
-- `diag(m, m, J)` gives `l = y2^2 / (2 m) + y1^2 / (2 J)`, i.e. `b = 1`;
-- the kinetic energy `m |v_C|^2 / 2 + J thetadot^2 / 2` with `x_C = x + a cos`,
-  `y_C = y + a sin` gives `b = 1 + a^2 m / J`, and its metric has off-diagonal
-  entries `-m a sin`, `m a cos` that make its projector `P` differ from the printed
-  one in the `theta` row;
-- `diag(m, m, b J)` (i.e. `diag(m, m, m a^2)`) gives the printed `l`, the printed
-  projector `P` (any `diag(m, m, c)` does), the printed bracket `[[X1, X2]] = 0`, the
-  printed controlled equations and the printed Hamiltonian.
-
-tdstar's tests implement the last reading, which reduces to the printed metric at
-`b = 1`. (The printed regularity determinant `a^4 / J^4` is consistent: it equals
-`b^2 / (J^2 m^2)` for `b = a^2 m / J`.) The sleigh's Lagrangian submanifold in the
-remark of section 4.2 is misprinted in two of its equations: from (eqlagsub),
-`mu_1 = -gamma_theta / J` (printed with a spurious `b^2`) and
-`mu_2 = -(gamma_x cos + gamma_y sin) / m` (printed `-m (gamma_x cos + gamma_y cos)`).
+**The paper's misprints.** The sleigh's metric as printed in section 3.2 is not
+consistent with the rest of that section; tdstar implements the reading
+`diag(m, m, b J)`, which reproduces every printed formula (it is the printed metric at
+`b = 1`), and two equations of the sleigh's Lagrangian submanifold (remark of section
+4.2) are misprinted. The derivations are in `docs/errata.md`, with the tests that pin
+them.
 
 **What the built Hamiltonian computes.** The construction multiplies small matrices
 full of entries that are zero for every `q`, which XLA cannot remove from
@@ -93,6 +77,7 @@ from ._custom_types import Args, Scalar
 from ._hamiltonian import Hamiltonian
 from ._implicit import implicit_solve
 from ._misc import check_float, check_int
+
 
 _CONVENTIONS = ("force", "acceleration")
 
@@ -1311,7 +1296,7 @@ class OptimalControlProblem(eqx.Module):
             _BuiltHamiltonian(self, _Parameters(self)),
             nq=self.nq,
             ny=self.ny,
-            controls_fn=_BuiltControls(self),
+            optimal_controls_fn=_BuiltControls(self),
         )
 
 

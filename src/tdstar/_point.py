@@ -6,7 +6,8 @@ import jax.tree_util as jtu
 from jaxtyping import Array, Float, Int
 
 from ._results import RESULTS
-from ._shooting import compiled_solve, Shooting, Solution
+from ._shooting import compiled_solve, Shooting
+from ._solution import Solution
 
 
 class Point(eqx.Module):

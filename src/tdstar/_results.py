@@ -8,6 +8,8 @@ happened and what to try.
 """
 
 import diffrax as dfx
+import jax.numpy as jnp
+import jax.tree_util as jtu
 
 
 class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
@@ -68,3 +70,31 @@ class IntegrationError(RuntimeError):
     integration fails, outside `jax.jit`; its message is the result's, with what to
     try. (Inside a user's `jit` the same failure raises equinox's runtime error with
     the result's message: there are no concrete numbers to report.)"""
+
+
+class ShootingError(RuntimeError):
+    """Raised by `tdstar.solve(..., throw=True)` when the solve fails."""
+
+
+def result_code(result: RESULTS):
+    """The integer code of a `RESULTS` item (or batch of them), for saving to a file.
+
+    A `RESULTS` item is a pytree with one integer leaf; reading it as a leaf keeps us
+    off equinox's private attribute."""
+    (code,) = jtu.tree_leaves(result)
+    return code
+
+
+def result_from_code(code) -> RESULTS:
+    """The `RESULTS` item with the integer `code` (the inverse of `result_code`)."""
+    return jtu.tree_map(lambda _: jnp.asarray(code), RESULTS.successful)
+
+
+def result_where(pred, a: RESULTS, b: RESULTS) -> RESULTS:
+    """`RESULTS.where` for a batched predicate (elementwise; `a`, `b` broadcast)."""
+    return jtu.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def result_at(result: RESULTS, index) -> RESULTS:
+    """Entry `index` of a batch of `RESULTS` items."""
+    return jtu.tree_map(lambda code: code[index], result)

@@ -10,9 +10,11 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 from jaxtyping import PyTree
 
+from ._bvp import BVP
 from ._misc import check_x64
 from ._point import solve_from
-from ._shooting import BVP, DEFAULT_ROOT_FINDER, Shooting, Solution
+from ._shooting import DEFAULT_ROOT_FINDER, Shooting
+from ._solution import Solution
 
 
 class Sensitivity(eqx.Module):

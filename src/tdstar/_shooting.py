@@ -10,10 +10,6 @@ exact: forward-mode autodiff through the integrator, one `2n x 2n` block per seg
 vmapped over segments, assembled into the block-bidiagonal shooting matrix.
 """
 
-import json
-import os
-from collections.abc import Callable
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -21,272 +17,26 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
 
+from ._bvp import (
+    BVP,
+    check_bc_count,
+    embed_start,
+    end_residual,
+    node_times,
+    start_unknowns,
+)
 from ._custom_types import Args
-from ._results import RESULTS
-from ._hamiltonian import Hamiltonian
-from ._misc import (
-    check_float,
-    check_int,
-    check_x64,
-    is_traced,
-    jvp_nonzero,
-    traced_args,
-)
-from ._integrate import (
-    AbstractIntegrator,
-    check_integrator,
-    flow_segment,
-    GaussLegendre,
-)
-
-# ---------------------------------------------------------------------------------
-# Boundary conditions.
-# ---------------------------------------------------------------------------------
-
-
-def _index_tuple(name, value):
-    """Indices given as ints (or an integer array): no silent truncation.
-
-    **Raises:** `ValueError` for a non-integer, a boolean or a repeated index.
-    """
-    array = np.atleast_1d(np.asarray(value))
-    if array.ndim != 1:
-        raise ValueError(f"`{name}` must be a 1-D sequence of indices; got {value!r}.")
-    if array.size and not np.issubdtype(array.dtype, np.integer):
-        raise ValueError(
-            f"`{name}` must hold integer indices; got {value!r} (dtype {array.dtype})."
-        )
-    indices = tuple(int(i) for i in array)
-    if len(set(indices)) != len(indices):
-        raise ValueError(f"`{name}` repeats an index: {value!r}.")
-    return indices
-
-
-def _as_index_tuple(name, value, n):
-    value = _index_tuple(name, value)
-    for i in value:
-        if not 0 <= i < n:
-            raise ValueError(f"`{name}` has index {i}, outside 0..{n - 1}.")
-    return value
-
-
-def _check_finite(name, x):
-    """Refuse inf and nan in a concrete array (traced ones are the solve's to check)."""
-    if not is_traced(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
-        raise ValueError(f"`{name}` must be finite; got {np.asarray(x).tolist()}.")
-
-
-class Fixed(eqx.Module):
-    """An end of the trajectory prescribed on D: `q` and `y` given, or some left free.
-
-    A component left free gets the transversality condition instead: its momentum is
-    zero there (`pq_i = 0` for a free `q_i`, `py_A = 0` for a free `y_A`), the
-    first-order condition for a free end point. Either way an end gives exactly
-    `nq + ny` conditions.
-
-    **Arguments:**
-
-    - `q`: the configuration at this end, shape `(nq,)`; `None` leaves all of `q` free.
-    - `y`: the adapted velocities at this end, shape `(ny,)`; `None` leaves all free.
-    - `free_q`: indices of components of `q` left free (their values in `q` ignored).
-    - `free_y`: indices of components of `y` left free.
-
-    **Example:** `tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0], free_y=[1])` fixes the
-    position and heading and `y1 = 0`, and leaves `y2` free (so `p2 = 0` there).
-    """
-
-    q: Float[Array, " nq"] | None = None
-    y: Float[Array, " ny"] | None = None
-    free_q: tuple[int, ...] = eqx.field(static=True, default=())
-    free_y: tuple[int, ...] = eqx.field(static=True, default=())
-
-    def __init__(self, q=None, y=None, *, free_q=(), free_y=()):
-        check_x64("tdstar.Fixed")
-        self.q = None if q is None else check_float("q", q)
-        self.y = None if y is None else check_float("y", y)
-        self.free_q = _index_tuple("free_q", free_q)
-        self.free_y = _index_tuple("free_y", free_y)
-        for name, value, free in (("q", self.q, self.free_q),
-                                  ("y", self.y, self.free_y)):
-            if value is not None:
-                if value.ndim != 1:
-                    raise ValueError(f"`{name}` must be 1-D; got shape {value.shape}.")
-                _as_index_tuple(f"free_{name}", free, value.shape[0])
-                _check_finite(name, value)
-
-    def _masks(self, nq, ny, where):
-        """Boolean masks over (q, y) of the fixed components, checked against sizes."""
-        masks = []
-        for name, value, free, n in (("q", self.q, self.free_q, nq),
-                                     ("y", self.y, self.free_y, ny)):
-            if value is not None and value.shape != (n,):
-                raise ValueError(
-                    f"`{where}.{name}` must have shape ({n},) for nq={nq}, ny={ny}; "
-                    f"got shape {value.shape}."
-                )
-            free = _as_index_tuple(f"{where}.free_{name}", free, n)
-            mask = np.ones(n, bool) if value is not None else np.zeros(n, bool)
-            mask[list(free)] = False
-            masks.append(mask)
-        return np.concatenate(masks)
-
-    def _values(self, nq, ny):
-        q = jnp.zeros(nq) if self.q is None else self.q
-        y = jnp.zeros(ny) if self.y is None else self.y
-        return jnp.concatenate([q, y])
-
-
-class BVP(eqx.Module):
-    """A two-point boundary-value problem for Hamilton's equations on T*D.
-
-    **Arguments:**
-
-    - `hamiltonian`: a `tdstar.Hamiltonian`.
-    - `t0`, `t1`: the ends of the time interval.
-    - `start`, `end`: `tdstar.Fixed(...)` conditions at `t0` and `t1` (each gives
-        `nq + ny` conditions), or `None` for none.
-    - `bc`: optional escape hatch, `bc(z0, z1, args) -> residual` (a 1-D array), for any
-        other condition on the end states.
-
-    **Raises:** `ValueError` if the number of conditions is not `2 (nq + ny)` (the
-    count given and the count needed are both named; with `bc`, when the solve first
-    traces it), an end's arrays have the wrong shape, `bc` is not callable, or the
-    times are not finite scalars with `t1 > t0`. Traced times (a BVP built inside
-    `jax.jit`) are checked by the solve instead: `RESULTS.invalid_interval`.
-    """
-
-    hamiltonian: Hamiltonian
-    t0: Float[Array, ""]
-    t1: Float[Array, ""]
-    start: Fixed | None
-    end: Fixed | None
-    bc: Callable | None = None
-
-    def __init__(self, hamiltonian, t0, t1, start, end, *, bc=None):
-        check_x64("tdstar.BVP")
-        if not isinstance(hamiltonian, Hamiltonian):
-            raise ValueError(
-                "`hamiltonian` must be a `tdstar.Hamiltonian`; got "
-                f"{type(hamiltonian).__name__}."
-            )
-        for name, end_ in (("start", start), ("end", end)):
-            if end_ is not None and not isinstance(end_, Fixed):
-                raise ValueError(
-                    f"`{name}` must be a `tdstar.Fixed(q=..., y=...)` or None; got "
-                    f"{type(end_).__name__}."
-                )
-        if bc is not None and not callable(bc):
-            raise ValueError(
-                "`bc` must be a function `bc(z0, z1, args) -> residual` or None; got "
-                f"{type(bc).__name__}."
-            )
-        self.hamiltonian = hamiltonian
-        self.t0 = _check_time("t0", t0)
-        self.t1 = _check_time("t1", t1)
-        if not is_traced((self.t0, self.t1)) and not float(self.t1) > float(self.t0):
-            raise ValueError(
-                f"The interval must run forward: `t1 > t0`; got t0={float(self.t0)}, "
-                f"t1={float(self.t1)}."
-            )
-        self.start, self.end, self.bc = start, end, bc
-        n = hamiltonian.nq + hamiltonian.ny
-        for name, end_ in (("start", start), ("end", end)):
-            if end_ is not None:
-                end_._masks(hamiltonian.nq, hamiltonian.ny, name)
-        if bc is None:
-            counted = n * ((start is not None) + (end is not None))
-            if counted != 2 * n:
-                raise ValueError(
-                    f"The boundary conditions give {counted} conditions but "
-                    f"2 (nq + ny) = {2 * n} are needed: give both `start` and `end`, "
-                    "or the missing ones through `bc(z0, z1, args)`."
-                )
-
-    @property
-    def n(self) -> int:
-        return self.hamiltonian.nq + self.hamiltonian.ny
-
-    def valid_interval(self) -> Bool[Array, ""]:
-        """Whether `t0 < t1`, both finite (for traced times, checked in the solve)."""
-        return jnp.isfinite(self.t0) & jnp.isfinite(self.t1) & (self.t1 > self.t0)
-
-
-def _check_time(name, t):
-    if not is_traced(t) and np.issubdtype(np.asarray(t).dtype, np.integer):
-        t = np.asarray(t, dtype=float)  # an integer time is exact as a float
-    t = check_float(name, t)
-    if t.shape != ():
-        raise ValueError(f"`{name}` must be a scalar; got shape {t.shape}.")
-    _check_finite(name, t)
-    return t
-
-
-def _condition_counts(bvp: BVP):
-    """The conditions given by `start` and `end` (each `nq + ny` or none)."""
-    return bvp.n * (bvp.start is not None), bvp.n * (bvp.end is not None)
-
-
-def _check_bc_count(bvp: BVP, bc_residual):
-    """Trace-time check that `bc` makes the shooting system square.
-
-    A non-square system would be solved in the least-squares sense (lineax picks QR)
-    and reported as converged at a point that is not a solution of the problem posed.
-    """
-    if jnp.ndim(bc_residual) > 1:
-        raise ValueError(
-            "`bc(z0, z1, args)` must return a scalar or a 1-D array of conditions; got "
-            f"shape {jnp.shape(bc_residual)}."
-        )
-    n_bc = int(jnp.size(bc_residual))
-    n_start, n_end = _condition_counts(bvp)
-    if n_start + n_end + n_bc != 2 * bvp.n:
-        raise ValueError(
-            f"The boundary conditions give {n_start + n_end + n_bc} conditions "
-            f"(start {n_start}, end {n_end}, bc {n_bc}) but 2 (nq + ny) = "
-            f"{2 * bvp.n} are needed: `bc(z0, z1, args)` must return "
-            f"{2 * bvp.n - n_start - n_end}."
-        )
-
-
-def _embed_start(bvp: BVP, unknown):
-    """The state at t0 from the `n` unknowns, when `start` is `Fixed`.
-
-    For each component of (q, y): if fixed, the state value is known and its momentum
-    unknown; if free, the state is unknown and its momentum zero (transversality).
-    """
-    ham = bvp.hamiltonian
-    mask = bvp.start._masks(ham.nq, ham.ny, "start")
-    values = bvp.start._values(ham.nq, ham.ny)
-    state = jnp.where(mask, values, unknown)
-    momentum = jnp.where(mask, unknown, 0.0)
-    return jnp.concatenate([state, momentum])
-
-
-def _start_unknowns(bvp: BVP, z0):
-    """The inverse of `_embed_start` on a full state (for building guesses)."""
-    ham = bvp.hamiltonian
-    mask = bvp.start._masks(ham.nq, ham.ny, "start")
-    n = bvp.n
-    return jnp.where(mask, z0[n:], z0[:n])
-
-
-def _end_residual(bvp: BVP, z1):
-    ham = bvp.hamiltonian
-    mask = bvp.end._masks(ham.nq, ham.ny, "end")
-    values = bvp.end._values(ham.nq, ham.ny)
-    n = bvp.n
-    return jnp.where(mask, z1[:n] - values, z1[n:])
+from ._guess import guess_nodes, prepare_guess
+from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from ._misc import check_int, check_x64, jvp_nonzero, throw_if_failed, traced_args
+from ._results import result_at, result_where, RESULTS, ShootingError
+from ._solution import Solution
 
 
 # ---------------------------------------------------------------------------------
 # The shooting residual, with its exact block Jacobian.
 # ---------------------------------------------------------------------------------
-
-
-def _node_times(bvp: BVP, segments: int):
-    return bvp.t0 + (bvp.t1 - bvp.t0) * (jnp.arange(segments + 1) / segments)
 
 
 class Shooting(eqx.Module):
@@ -298,13 +48,13 @@ class Shooting(eqx.Module):
     segments: int = eqx.field(static=True)
 
     def node_times(self):
-        return _node_times(self.bvp, self.segments)
+        return node_times(self.bvp, self.segments)
 
     def nodes(self, u):
         """The states at the `segments` left nodes from the unknowns `u`."""
         n2 = 2 * self.bvp.n
         if self.bvp.start is not None and self.bvp.bc is None:
-            first = _embed_start(self.bvp, u[: self.bvp.n])
+            first = embed_start(self.bvp, u[: self.bvp.n])
             rest = u[self.bvp.n :].reshape(self.segments - 1, n2)
         else:
             first = u[:n2]
@@ -314,14 +64,14 @@ class Shooting(eqx.Module):
     def unknowns(self, nodes):
         """The inverse of `nodes`, for guesses."""
         if self.bvp.start is not None and self.bvp.bc is None:
-            first = _start_unknowns(self.bvp, nodes[0])
+            first = start_unknowns(self.bvp, nodes[0])
         else:
             first = nodes[0]
         return jnp.concatenate([first, nodes[1:].reshape(-1)])
 
     def segment(self, z, a, b, args):
-        z1, result, _ = flow_segment(
-            self.integrator, self.bvp.hamiltonian, z, a, b, self.steps, args
+        z1, result, _ = self.integrator.segment(
+            self.bvp.hamiltonian, z, a, b, args, self.steps
         )
         # A failed segment's end state (a stage solve short of round-off) is finite
         # but wrong: made NaN, it stops the root finder at this iterate (a non-finite
@@ -343,10 +93,10 @@ class Shooting(eqx.Module):
             parts.append(jnp.where(mask, z0[:n] - values, z0[n:]))
         parts.append((ends[:-1] - nodes[1:]).reshape(-1))
         if self.bvp.end is not None:
-            parts.append(_end_residual(self.bvp, ends[-1]))
+            parts.append(end_residual(self.bvp, ends[-1]))
         if self.bvp.bc is not None:
             bc_residual = self.bvp.bc(nodes[0], ends[-1], args)
-            _check_bc_count(self.bvp, bc_residual)
+            check_bc_count(self.bvp, bc_residual)
             parts.append(jnp.ravel(bc_residual))
         return jnp.concatenate(parts)
 
@@ -431,397 +181,6 @@ def _residual_jvp(primals, tangents):
     return out, t_out
 
 
-# ---------------------------------------------------------------------------------
-# The Solution.
-# ---------------------------------------------------------------------------------
-
-
-class ShootingError(RuntimeError):
-    """Raised by `tdstar.solve(..., throw=True)` when the solve fails."""
-
-
-class Solution(eqx.Module):
-    """The result of `tdstar.solve`: an extremal, how it was found, and its cost.
-
-    **Attributes:**
-
-    - `converged`: whether the solve succeeded (a boolean array: per point in a sweep).
-    - `result`: a `tdstar.RESULTS` item; `tdstar.RESULTS[sol.result]` is its message.
-    - `iterations`: the number of Newton (or other root-finder) iterations.
-    - `residual`: the max norm of the final shooting residual (continuity and boundary
-        conditions).
-    - `cost`: the integral of `hamiltonian.lagrangian` along the extremal, integrated
-        with the same integrator and steps as the trajectory.
-    - `ts`: the node times, shape `(segments + 1,)`.
-    - `zs`: the states at the nodes, shape `(segments + 1, 2 (nq + ny))`; the last is
-        the end of the last segment's flow. (When the root finder ends on a
-        non-finite step, these and `residual`, `cost` are at its last finite point,
-        where `result` found the cause.)
-    - `hamiltonian`, `args`, `integrator`, `steps`: what produced it, so that
-        `evaluate` can re-integrate (absent after `tdstar.load` without a Hamiltonian).
-    """
-
-    converged: Bool[Array, ""]
-    result: RESULTS
-    iterations: Int[Array, ""]
-    residual: Float[Array, ""]
-    cost: Float[Array, ""]
-    ts: Float[Array, " N1"]
-    zs: Float[Array, "N1 n2"]
-    hamiltonian: Hamiltonian | None = None
-    args: Any = None
-    integrator: AbstractIntegrator | None = eqx.field(static=True, default=None)
-    steps: int | None = eqx.field(static=True, default=None)
-
-    def evaluate(self, t):
-        """The extremal `(q, y, pq, py)` at time(s) `t` (scalar or 1-D array).
-
-        Dense output by re-integration from the nearest node on the left, with the
-        solve's integrator (for fixed-step integrators, `steps` steps over the partial
-        segment, so at least the solve's accuracy).
-
-        **Raises:** `ValueError` if this Solution has no Hamiltonian (loaded without
-        one) or `t` has more than one dimension.
-        """
-        if self.hamiltonian is None:
-            raise ValueError(
-                "This Solution has no Hamiltonian (loaded with `tdstar.load(path)`): "
-                "use `tdstar.load(path, hamiltonian)` to evaluate it."
-            )
-        t = jnp.asarray(t, dtype=float)
-        if t.ndim > 1:
-            raise ValueError(f"`t` must be a scalar or 1-D; got shape {t.shape}.")
-        z = _evaluate(self, jnp.atleast_1d(t))
-        if t.ndim == 0:
-            z = z[0]
-        return self.hamiltonian.split(z) if t.ndim == 0 else _split_batch(
-            self.hamiltonian, z
-        )
-
-    def states(self, t) -> Float[Array, "... n2"]:
-        """The flat states `z(t)` (same as `evaluate`, not split)."""
-        t = jnp.asarray(t, dtype=float)
-        z = _evaluate(self, jnp.atleast_1d(t))
-        return z[0] if t.ndim == 0 else z
-
-    def save(self, path) -> None:
-        """Save to an `.npz` file (`.npz` is appended if `path` lacks it); every array
-        round-trips bit for bit.
-
-        The Hamiltonian (a function) is not saved: pass it to
-        `tdstar.load(path, hamiltonian)`. `args` may be any pytree of arrays built
-        from dicts with string keys, lists, tuples and `None`; its structure is stored
-        as JSON beside the arrays (no pickling), so it loads back exactly.
-
-        **Raises:** `ValueError` for `args` with anything else in it (a string, a
-        function, another object), naming where it sits in `args`.
-        """
-        arrays = dict(
-            converged=np.asarray(self.converged),
-            result=np.asarray(self.result._value),
-            iterations=np.asarray(self.iterations),
-            residual=np.asarray(self.residual),
-            cost=np.asarray(self.cost),
-            ts=np.asarray(self.ts),
-            zs=np.asarray(self.zs),
-            steps=np.asarray(-1 if self.steps is None else self.steps),
-            integrator=np.asarray(_integrator_name(self.integrator)),
-        )
-        leaves = []
-        tree = _encode_args(self.args, "args", leaves)
-        arrays["format"] = np.asarray(_FORMAT)
-        arrays["args_tree"] = np.asarray(json.dumps(tree))
-        for i, leaf in enumerate(leaves):
-            arrays[f"args.{i}"] = leaf
-        np.savez(path, **arrays)
-
-
-# The marker of a tdstar solution file, and the arrays every such file holds.
-_FORMAT = "tdstar.Solution 1"
-_SOLUTION_KEYS = ("converged", "result", "iterations", "residual", "cost", "ts", "zs",
-                  "steps", "integrator", "args_tree")
-
-
-def _encode_args(node, where, leaves):
-    """A JSON description of the pytree `node`; its arrays appended to `leaves`.
-
-    Only containers that rebuild exactly are accepted (dict with string keys, list,
-    tuple, None), and arrays of booleans or numbers (not strings, not objects).
-    """
-    if node is None:
-        return None
-    if type(node) is dict:
-        for key in node:
-            if not isinstance(key, str):
-                raise ValueError(
-                    f"`Solution.save` stores dicts with string keys; `{where}` has "
-                    f"the key {key!r}."
-                )
-        return {"dict": [[key, _encode_args(value, f"{where}[{key!r}]", leaves)]
-                         for key, value in node.items()]}
-    if type(node) in (list, tuple):
-        return {type(node).__name__: [
-            _encode_args(value, f"{where}[{i}]", leaves) for i, value in enumerate(node)
-        ]}
-    if isinstance(node, (bool, int, float, complex, np.generic, np.ndarray, jax.Array)):
-        array = np.asarray(node)
-        if array.dtype.kind in "biufc":
-            leaves.append(array)
-            return {"array": len(leaves) - 1}
-    raise ValueError(
-        f"`Solution.save` stores `args` made of arrays (in dicts, lists, tuples or "
-        f"None); `{where}` is {type(node).__name__} {node!r:.60}, which cannot be "
-        "saved without pickling. Keep such values out of `args`."
-    )
-
-
-def _decode_args(tree, data):
-    if tree is None:
-        return None
-    (kind, content), = tree.items()
-    if kind == "array":
-        return jnp.asarray(data[f"args.{content}"])
-    if kind == "dict":
-        return {key: _decode_args(value, data) for key, value in content}
-    values = [_decode_args(value, data) for value in content]
-    return values if kind == "list" else tuple(values)
-
-
-def _integrator_name(integrator) -> str:
-    if isinstance(integrator, GaussLegendre):
-        return f"GaussLegendre:{integrator.stages}:{integrator.max_newton}"
-    from ._integrate import SymplecticEuler
-
-    if isinstance(integrator, SymplecticEuler):
-        return f"SymplecticEuler:{integrator.max_newton}"
-    # Adaptive diffrax solvers are not reconstructed from a file.
-    return ""
-
-
-def _integrator_from_name(name: str):
-    from ._integrate import SymplecticEuler
-
-    kind, *rest = name.split(":")
-    if kind == "GaussLegendre":
-        return GaussLegendre(int(rest[0]), int(rest[1]))
-    if kind == "SymplecticEuler":
-        return SymplecticEuler(int(rest[0]))
-    return None
-
-
-def result_from_value(value) -> RESULTS:
-    return eqx.tree_at(lambda r: r._value, RESULTS.successful, jnp.asarray(value))
-
-
-def _split_batch(hamiltonian, zs):
-    nq, ny = hamiltonian.nq, hamiltonian.ny
-    return (zs[:, :nq], zs[:, nq : nq + ny], zs[:, nq + ny : 2 * nq + ny],
-            zs[:, 2 * nq + ny :])
-
-
-@eqx.filter_jit
-def _evaluate(sol: Solution, t):
-    ts = sol.ts
-    k = jnp.clip(jnp.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
-
-    def one(k, t):
-        z, _, _ = flow_segment(
-            sol.integrator, sol.hamiltonian, sol.zs[k], ts[k], t, sol.steps, sol.args
-        )
-        return z
-
-    return jax.vmap(one)(k, t)
-
-
-def load(path, hamiltonian: Hamiltonian | None = None) -> Solution:
-    """Load a `Solution` saved with `Solution.save`.
-
-    **Arguments:**
-
-    - `path`: the `.npz` file (`.npz` may be left off, as `save` allows).
-    - `hamiltonian`: the Hamiltonian it was solved for; needed for `evaluate` (and for
-        warm starts onto another grid). Without it, the node states still serve as a
-        guess on the same grid.
-
-    **Returns:** the `Solution`, its arrays (and `args`, structure included) equal
-    bit for bit to those saved. The fixed-step integrators are restored; an adaptive
-    one is not, and such a Solution loads without its Hamiltonian (its nodes still
-    serve as a guess on the same grid).
-
-    **Raises:** `ValueError` for a file that is not a tdstar solution (another `.npz`
-    or `.npy`) or whose result code is not one of `tdstar.RESULTS`.
-    """
-    path = os.fspath(path)
-    if not os.path.exists(path) and os.path.exists(path + ".npz"):
-        path = path + ".npz"
-    not_ours = (
-        f"{path!r} is not a tdstar solution file (one written by `Solution.save`)"
-    )
-    try:
-        data = np.load(path, allow_pickle=False)
-    except ValueError as e:  # neither .npy nor .npz, or a pickled object array
-        raise ValueError(f"{not_ours}: {e}") from None
-    if not isinstance(data, np.lib.npyio.NpzFile):
-        raise ValueError(f"{not_ours}: it holds a single array (an .npy file).")
-    with data:
-        missing = [key for key in ("format",) + _SOLUTION_KEYS if key not in data.files]
-        if missing or str(data["format"]) != _FORMAT:
-            raise ValueError(
-                f"{not_ours}: "
-                + (f"it lacks {', '.join(missing)}." if missing
-                   else f"its format is {str(data['format'])!r}, not {_FORMAT!r}.")
-            )
-        code = data["result"]
-        if not np.issubdtype(code.dtype, np.integer) or not np.all(
-            (0 <= code) & (code < len(RESULTS))
-        ):
-            raise ValueError(
-                f"{path!r} holds the result code {code.tolist()!r}, which is not one "
-                f"of `tdstar.RESULTS` (0..{len(RESULTS) - 1}): the file was altered "
-                "or written by another version of tdstar."
-            )
-        args = _decode_args(json.loads(str(data["args_tree"])), data)
-        steps = int(data["steps"])
-        integrator = _integrator_from_name(str(data["integrator"]))
-        return Solution(
-            converged=jnp.asarray(data["converged"]),
-            result=result_from_value(code),
-            iterations=jnp.asarray(data["iterations"]),
-            residual=jnp.asarray(data["residual"]),
-            cost=jnp.asarray(data["cost"]),
-            ts=jnp.asarray(data["ts"]),
-            zs=jnp.asarray(data["zs"]),
-            hamiltonian=hamiltonian if integrator is not None else None,
-            args=args,
-            integrator=integrator,
-            steps=None if steps < 0 else steps,
-        )
-
-
-# ---------------------------------------------------------------------------------
-# Guesses and the entry point.
-# ---------------------------------------------------------------------------------
-
-
-def _default_guess(bvp: BVP, ts):
-    """Linear interpolation of the prescribed (q, y) between the ends; zero costates.
-
-    A component free at one end takes the other end's value (zero if free at both).
-    """
-    ham = bvp.hamiltonian
-    n = bvp.n
-
-    def end_data(end):
-        if end is None:
-            return np.zeros(n, bool), jnp.zeros(n)
-        return end._masks(ham.nq, ham.ny, "end"), end._values(ham.nq, ham.ny)
-
-    m0, v0 = end_data(bvp.start)
-    m1, v1 = end_data(bvp.end)
-    a = jnp.where(m0, v0, jnp.where(m1, v1, 0.0))
-    b = jnp.where(m1, v1, jnp.where(m0, v0, 0.0))
-    s = ((ts - bvp.t0) / (bvp.t1 - bvp.t0))[:, None]
-    states = (1 - s) * a[None, :] + s * b[None, :]
-    return jnp.concatenate([states, jnp.zeros_like(states)], axis=1)
-
-
-def prepare_guess(bvp: BVP, guess, segments):
-    """The node states of any kind of guess, shape `(segments + 1, 2 (nq + ny))`.
-
-    Evaluated here, outside the jitted solve (a callable path vmapped over the node
-    times, a Solution on another grid by its own jitted `states`), so that
-    `compiled_solve` always receives an array: a new lambda, `functools.partial` or
-    Solution as guess does not change the compiled program. Inside a user's `jit`
-    (traced times, guess or args) the same code is traced into the caller's program.
-
-    **Raises:** `ValueError` for a guess of the wrong kind, shape or state size.
-    """
-    return guess_nodes(bvp, _checked_guess(bvp, guess, segments),
-                       _node_times(bvp, segments))
-
-
-def _checked_guess(bvp: BVP, guess, segments):
-    """Check the guess in Python and reduce a Solution to node states where it can.
-
-    Returns `None`, a callable, an array of node states, or a Solution to evaluate.
-    """
-    n2 = 2 * bvp.n
-    if guess is None or (callable(guess) and not isinstance(guess, Solution)):
-        return guess
-    if isinstance(guess, Solution):
-        if jnp.ndim(guess.zs) == 3:
-            raise ValueError(
-                "`guess` is a batch of Solutions (from `tdstar.sweep`, node states of "
-                f"shape {jnp.shape(guess.zs)}): `tdstar.solve` takes one, e.g. "
-                "`jax.tree_util.tree_map(lambda x: x[i], sol)`."
-            )
-        if jnp.ndim(guess.zs) != 2 or jnp.shape(guess.zs)[1] != n2:
-            raise ValueError(
-                "`guess` is a Solution with node states of shape "
-                f"{jnp.shape(guess.zs)}, but this problem's states have size "
-                f"2 (nq + ny) = {n2} (nq={bvp.hamiltonian.nq}, "
-                f"ny={bvp.hamiltonian.ny}): it was solved for another system."
-            )
-        evaluable = guess.hamiltonian is not None and guess.integrator is not None
-        if guess.zs.shape == (segments + 1, n2):
-            try:
-                t0, t1 = float(bvp.t0), float(bvp.t1)
-                ts = t0 + (t1 - t0) * np.arange(segments + 1) / segments
-                same = np.array_equal(np.asarray(guess.ts), ts)
-            except (TypeError, jax.errors.ConcretizationTypeError):
-                same = True  # traced times (inside a user's jit): same segment count
-            if same or not evaluable:
-                return guess.zs
-        if evaluable:
-            return guess
-        raise ValueError(
-            f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments without a "
-            f"Hamiltonian, so it cannot be evaluated on {segments} segments: load it "
-            "with `tdstar.load(path, hamiltonian)`, or solve with the same `segments`."
-        )
-    shape = np.shape(guess)
-    if shape != (segments + 1, n2):
-        raise ValueError(
-            f"An array `guess` must hold the node states, shape (segments + 1, "
-            f"2 (nq + ny)) = ({segments + 1}, {n2}); got shape {shape}."
-        )
-    return check_float("guess", guess)
-
-
-def guess_nodes(bvp: BVP, guess, ts):
-    """The node states at times `ts` from a checked guess of any kind.
-
-    `guess` is `None` (the default guess), a callable path, a Solution or an array of
-    node states (returned as it is); `tdstar.solve` and `tdstar.sweep` call it
-    outside their jitted solves, through `prepare_guess`.
-    """
-    ham = bvp.hamiltonian
-    if guess is None:
-        return _default_guess(bvp, ts)
-    if isinstance(guess, Solution):
-        return guess.states(ts)
-    if callable(guess):
-        parts = jax.vmap(guess)(ts)
-        if not isinstance(parts, tuple) or len(parts) not in (2, 4):
-            raise ValueError(
-                "A callable `guess` must map t to `(q, y)` or `(q, y, pq, py)`; it "
-                f"returned {type(parts).__name__}"
-                + (f" of length {len(parts)}." if isinstance(parts, tuple) else ".")
-            )
-        shapes = [(ham.nq,), (ham.ny,), (ham.nq,), (ham.ny,)]
-        names = ["q", "y", "pq", "py"]
-        for name, part, shape in zip(names, parts, shapes):
-            if jnp.shape(part)[1:] != shape:
-                raise ValueError(
-                    f"`guess(t)` must return {name} of shape {shape}; got shape "
-                    f"{jnp.shape(part)[1:]}."
-                )
-        parts = [jnp.asarray(p, dtype=float) for p in parts]
-        if len(parts) == 2:
-            parts = parts + [jnp.zeros_like(parts[0]), jnp.zeros_like(parts[1])]
-        return jnp.concatenate(parts, axis=1)
-    return jnp.asarray(guess)
-
 
 def _cost_integrand(hamiltonian, args):
     return lambda t, z: hamiltonian.lagrangian(z, args)
@@ -841,9 +200,8 @@ def final_pass(shooting: Shooting, nodes, args):
     ham = shooting.bvp.hamiltonian
 
     def segment(z, a, b):
-        return flow_segment(
-            shooting.integrator, ham, z, a, b, shooting.steps, args,
-            _cost_integrand(ham, args),
+        return shooting.integrator.segment(
+            ham, z, a, b, args, shooting.steps, _cost_integrand(ham, args)
         )
 
     ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
@@ -851,16 +209,16 @@ def final_pass(shooting: Shooting, nodes, args):
     # `stage_solve_failed`; with a non-finite end state the cause is the vector field
     # (a singular Hamiltonian on the path), not the step size.
     seg_finite = jnp.all(jnp.isfinite(ends), axis=1) & jnp.isfinite(costs)
-    seg_results = result_from_value(jnp.where(
+    seg_results = result_where(
         (seg_results == RESULTS.stage_solve_failed) & ~seg_finite,
-        RESULTS.nonfinite_state._value, seg_results._value,
-    ))
+        RESULTS.nonfinite_state, seg_results,
+    )
     residual = shooting.assemble(nodes, ends, args)
     cost = jnp.sum(costs)
     seg_ok = jnp.all(seg_results == RESULTS.successful)
     first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
     result = RESULTS.where(
-        seg_ok, RESULTS.successful, result_from_value(seg_results._value[first_bad])
+        seg_ok, RESULTS.successful, result_at(seg_results, first_bad)
     )
     finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
     # A failing segment's own code is the cause; the non-finite numbers that usually
@@ -1020,11 +378,11 @@ def solve(
 
 
 def raise_if_failed(sol: Solution) -> Solution:
-    if isinstance(sol.converged, jax.core.Tracer):
-        # Inside a user's jit: no concrete numbers to report.
-        return sol.result.error_if(sol, ~sol.converged)
-    if not bool(jnp.all(sol.converged)):
-        raise ShootingError(
+    """`tdstar.ShootingError` with the residual reached and the iterations outside
+    `jit`; equinox's runtime error with the result's message inside."""
+    return throw_if_failed(
+        sol, sol.result, ~sol.converged,
+        lambda: ShootingError(
             f"tdstar.solve failed: {RESULTS[sol.result]}\n"
             f"Residual reached: {np.max(np.asarray(sol.residual)):.3e} after "
             f"{np.max(np.asarray(sol.iterations))} iterations.\n"
@@ -1033,7 +391,7 @@ def raise_if_failed(sol: Solution) -> Solution:
             "(`optimistix.LevenbergMarquardt(rtol=1e-10, atol=1e-10)` or "
             "`optimistix.Dogleg(...)` for a poor guess); a better `guess` (a path "
             "`t -> (q, y)` or a previous Solution); or continuation in a parameter "
-            "from an easier problem (`tdstar.sweep(..., mode='continuation')`). Pass "
-            "`throw=False` to get the Solution anyway."
-        )
-    return sol
+            "from an easier problem (`tdstar.sweep`). Pass `throw=False` to get the "
+            "Solution anyway."
+        ),
+    )

@@ -22,25 +22,20 @@ import jax.tree_util as jtu
 import numpy as np
 
 from ._batching import Independent, run_independent
+from ._bvp import BVP
 from ._continuation import Continuation, run_continuation
 from ._continuation_newton import ContinuationNewton
 from ._custom_types import Args
+from ._guess import guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import check_int, check_x64, is_traced
+from ._misc import check_int, check_x64, is_traced, throw_if_failed
 from ._point import Point
 from ._progress import AbstractProgressMeter, NoProgressMeter
-from ._results import RESULTS
-from ._shooting import (
-    BVP,
-    DEFAULT_SEGMENTS,
-    DEFAULT_STEPS,
-    guess_nodes,
-    prepare_guess,
-    Shooting,
-    ShootingError,
-    Solution,
-)
+from ._results import result_at, RESULTS, ShootingError
+from ._shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
+from ._solution import Solution
 from ._sweep_args import batched_guess, split_args
+
 
 # The string shorthands of `mode`, for code written before the mode objects.
 _MODE_SHORTHANDS = {
@@ -245,27 +240,28 @@ def _to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
 
 
 def _raise_if_any_failed(sol: Solution) -> Solution:
-    if is_traced(sol.converged):
-        return eqx.error_if(
-            sol, ~jnp.all(sol.converged),
-            "tdstar.sweep: some points failed (pass `throw=False` to get them).",
+    """`tdstar.ShootingError` naming the failed points outside `jit` (the partial
+    results attached), equinox's runtime error inside (`throw_if_failed`)."""
+
+    def error():
+        converged = np.asarray(sol.converged)
+        failed = np.flatnonzero(~converged)
+        first = int(failed[0])
+        shown = ", ".join(str(i) for i in failed[:10]) + (
+            ", ..." if failed.size > 10 else ""
         )
-    converged = np.asarray(sol.converged)
-    if converged.all():
-        return sol
-    failed = np.flatnonzero(~converged)
-    first = int(failed[0])
-    shown = ", ".join(str(i) for i in failed[:10]) + (
-        ", ..." if failed.size > 10 else ""
-    )
-    # The enumeration's own lookup of an item's message, on point `first`'s item.
-    message = RESULTS[jtu.tree_map(lambda x: x[first], sol.result)]
-    error = ShootingError(
-        f"tdstar.sweep: {failed.size} of {converged.size} points failed (indices "
-        f"{shown}). The first, point {first}: {message}\n"
-        "The partial results are attached as `error.solution`; pass `throw=False` "
-        "to get them returned. In continuation, try a finer sequence of values, "
-        "more `Continuation(max_halvings=...)`, or another `predictor`."
-    )
-    error.solution = sol
-    raise error
+        err = ShootingError(
+            f"tdstar.sweep: {failed.size} of {converged.size} points failed (indices "
+            f"{shown}). The first, point {first}: "
+            f"{RESULTS[result_at(sol.result, first)]}\n"
+            "The partial results are attached as `error.solution`; pass "
+            "`throw=False` to get them returned. In continuation, try a finer "
+            "sequence of values, more `Continuation(max_halvings=...)`, or another "
+            "`predictor`."
+        )
+        err.solution = sol
+        return err
+
+    # Inside jit, the first failing point's message (a batch of results has one
+    # message per point; equinox raises with the first failing one).
+    return throw_if_failed(sol, sol.result, ~sol.converged, error)

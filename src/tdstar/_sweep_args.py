@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 
 from ._misc import traced_args
-from ._shooting import Solution
+from ._solution import Solution
 
 
 def split_args(args, in_axes, interpolated: bool):

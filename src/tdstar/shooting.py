@@ -4,11 +4,7 @@ The implementation lives in the private module `tdstar._shooting`; everything pu
 is also exported from `tdstar` itself, which is the one API.
 """
 
-from ._shooting import (
-    BVP as BVP,
-    Fixed as Fixed,
-    load as load,
-    ShootingError as ShootingError,
-    solve as solve,
-    Solution as Solution,
-)
+from ._bvp import BVP as BVP, Fixed as Fixed
+from ._results import ShootingError as ShootingError
+from ._shooting import solve as solve
+from ._solution import load as load, Solution as Solution

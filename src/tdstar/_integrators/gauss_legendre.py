@@ -11,6 +11,7 @@ import numpy as np
 from .._misc import check_int
 from .implicit import AbstractSymplectic
 
+
 # ---------------------------------------------------------------------------------
 # Butcher tableaux of the Gauss-Legendre collocation methods. Source: E. Hairer,
 # C. Lubich, G. Wanner, "Geometric Numerical Integration", 2nd ed., Springer 2006,

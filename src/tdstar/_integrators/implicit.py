@@ -31,6 +31,7 @@ from .._implicit import dense_linear_solve, implicit_solve
 from .._results import RESULTS
 from .base import AbstractFixedStep
 
+
 # Iterations of the cheap (Neumann-preconditioned) attempt before factorising.
 CHEAP_ITERATIONS = 12
 

@@ -1,0 +1,260 @@
+"""Boundary-value problems on D: the ends (`Fixed`) and the problem (`BVP`).
+
+An end fixes the state `(q, y)` on D, or leaves components free with their
+transversality conditions; `BVP` holds the Hamiltonian, the interval and the two
+ends, checks that they give `2 (nq + ny)` conditions, and maps the shooting unknowns
+at the start to a state (`embed_start`) and the state at the end to its conditions
+(`end_residual`).
+"""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._hamiltonian import Hamiltonian
+from ._misc import (
+    check_float,
+    check_x64,
+    is_traced,
+)
+
+
+def _index_tuple(name, value):
+    """Indices given as ints (or an integer array): no silent truncation.
+
+    **Raises:** `ValueError` for a non-integer, a boolean or a repeated index.
+    """
+    array = np.atleast_1d(np.asarray(value))
+    if array.ndim != 1:
+        raise ValueError(f"`{name}` must be a 1-D sequence of indices; got {value!r}.")
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        raise ValueError(
+            f"`{name}` must hold integer indices; got {value!r} (dtype {array.dtype})."
+        )
+    indices = tuple(int(i) for i in array)
+    if len(set(indices)) != len(indices):
+        raise ValueError(f"`{name}` repeats an index: {value!r}.")
+    return indices
+
+
+def _as_index_tuple(name, value, n):
+    value = _index_tuple(name, value)
+    for i in value:
+        if not 0 <= i < n:
+            raise ValueError(f"`{name}` has index {i}, outside 0..{n - 1}.")
+    return value
+
+
+def _check_finite(name, x):
+    """Refuse inf and nan in a concrete array (traced ones are the solve's to check)."""
+    if not is_traced(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+        raise ValueError(f"`{name}` must be finite; got {np.asarray(x).tolist()}.")
+
+
+class Fixed(eqx.Module):
+    """An end of the trajectory prescribed on D: `q` and `y` given, or some left free.
+
+    A component left free gets the transversality condition instead: its momentum is
+    zero there (`pq_i = 0` for a free `q_i`, `py_A = 0` for a free `y_A`), the
+    first-order condition for a free end point. Either way an end gives exactly
+    `nq + ny` conditions.
+
+    **Arguments:**
+
+    - `q`: the configuration at this end, shape `(nq,)`; `None` leaves all of `q` free.
+    - `y`: the adapted velocities at this end, shape `(ny,)`; `None` leaves all free.
+    - `free_q`: indices of components of `q` left free (their values in `q` ignored).
+    - `free_y`: indices of components of `y` left free.
+
+    **Example:** `tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0], free_y=[1])` fixes the
+    position and heading and `y1 = 0`, and leaves `y2` free (so `p2 = 0` there).
+    """
+
+    q: Float[Array, " nq"] | None = None
+    y: Float[Array, " ny"] | None = None
+    free_q: tuple[int, ...] = eqx.field(static=True, default=())
+    free_y: tuple[int, ...] = eqx.field(static=True, default=())
+
+    def __init__(self, q=None, y=None, *, free_q=(), free_y=()):
+        check_x64("tdstar.Fixed")
+        self.q = None if q is None else check_float("q", q)
+        self.y = None if y is None else check_float("y", y)
+        self.free_q = _index_tuple("free_q", free_q)
+        self.free_y = _index_tuple("free_y", free_y)
+        for name, value, free in (("q", self.q, self.free_q),
+                                  ("y", self.y, self.free_y)):
+            if value is not None:
+                if value.ndim != 1:
+                    raise ValueError(f"`{name}` must be 1-D; got shape {value.shape}.")
+                _as_index_tuple(f"free_{name}", free, value.shape[0])
+                _check_finite(name, value)
+
+    def _masks(self, nq, ny, where):
+        """Boolean masks over (q, y) of the fixed components, checked against sizes."""
+        masks = []
+        for name, value, free, n in (("q", self.q, self.free_q, nq),
+                                     ("y", self.y, self.free_y, ny)):
+            if value is not None and value.shape != (n,):
+                raise ValueError(
+                    f"`{where}.{name}` must have shape ({n},) for nq={nq}, ny={ny}; "
+                    f"got shape {value.shape}."
+                )
+            free = _as_index_tuple(f"{where}.free_{name}", free, n)
+            mask = np.ones(n, bool) if value is not None else np.zeros(n, bool)
+            mask[list(free)] = False
+            masks.append(mask)
+        return np.concatenate(masks)
+
+    def _values(self, nq, ny):
+        q = jnp.zeros(nq) if self.q is None else self.q
+        y = jnp.zeros(ny) if self.y is None else self.y
+        return jnp.concatenate([q, y])
+
+
+class BVP(eqx.Module):
+    """A two-point boundary-value problem for Hamilton's equations on T*D.
+
+    **Arguments:**
+
+    - `hamiltonian`: a `tdstar.Hamiltonian`.
+    - `t0`, `t1`: the ends of the time interval.
+    - `start`, `end`: `tdstar.Fixed(...)` conditions at `t0` and `t1` (each gives
+        `nq + ny` conditions), or `None` for none.
+    - `bc`: optional escape hatch, `bc(z0, z1, args) -> residual` (a 1-D array), for any
+        other condition on the end states.
+
+    **Raises:** `ValueError` if the number of conditions is not `2 (nq + ny)` (the
+    count given and the count needed are both named; with `bc`, when the solve first
+    traces it), an end's arrays have the wrong shape, `bc` is not callable, or the
+    times are not finite scalars with `t1 > t0`. Traced times (a BVP built inside
+    `jax.jit`) are checked by the solve instead: `RESULTS.invalid_interval`.
+    """
+
+    hamiltonian: Hamiltonian
+    t0: Float[Array, ""]
+    t1: Float[Array, ""]
+    start: Fixed | None
+    end: Fixed | None
+    bc: Callable | None = None
+
+    def __init__(self, hamiltonian, t0, t1, start, end, *, bc=None):
+        check_x64("tdstar.BVP")
+        if not isinstance(hamiltonian, Hamiltonian):
+            raise ValueError(
+                "`hamiltonian` must be a `tdstar.Hamiltonian`; got "
+                f"{type(hamiltonian).__name__}."
+            )
+        for name, end_ in (("start", start), ("end", end)):
+            if end_ is not None and not isinstance(end_, Fixed):
+                raise ValueError(
+                    f"`{name}` must be a `tdstar.Fixed(q=..., y=...)` or None; got "
+                    f"{type(end_).__name__}."
+                )
+        if bc is not None and not callable(bc):
+            raise ValueError(
+                "`bc` must be a function `bc(z0, z1, args) -> residual` or None; got "
+                f"{type(bc).__name__}."
+            )
+        self.hamiltonian = hamiltonian
+        self.t0 = _check_time("t0", t0)
+        self.t1 = _check_time("t1", t1)
+        if not is_traced((self.t0, self.t1)) and not float(self.t1) > float(self.t0):
+            raise ValueError(
+                f"The interval must run forward: `t1 > t0`; got t0={float(self.t0)}, "
+                f"t1={float(self.t1)}."
+            )
+        self.start, self.end, self.bc = start, end, bc
+        n = hamiltonian.nq + hamiltonian.ny
+        for name, end_ in (("start", start), ("end", end)):
+            if end_ is not None:
+                end_._masks(hamiltonian.nq, hamiltonian.ny, name)
+        if bc is None:
+            counted = n * ((start is not None) + (end is not None))
+            if counted != 2 * n:
+                raise ValueError(
+                    f"The boundary conditions give {counted} conditions but "
+                    f"2 (nq + ny) = {2 * n} are needed: give both `start` and `end`, "
+                    "or the missing ones through `bc(z0, z1, args)`."
+                )
+
+    @property
+    def n(self) -> int:
+        return self.hamiltonian.nq + self.hamiltonian.ny
+
+    def valid_interval(self) -> Bool[Array, ""]:
+        """Whether `t0 < t1`, both finite (for traced times, checked in the solve)."""
+        return jnp.isfinite(self.t0) & jnp.isfinite(self.t1) & (self.t1 > self.t0)
+
+
+def _check_time(name, t):
+    if not is_traced(t) and np.issubdtype(np.asarray(t).dtype, np.integer):
+        t = np.asarray(t, dtype=float)  # an integer time is exact as a float
+    t = check_float(name, t)
+    if t.shape != ():
+        raise ValueError(f"`{name}` must be a scalar; got shape {t.shape}.")
+    _check_finite(name, t)
+    return t
+
+
+def _condition_counts(bvp: BVP):
+    """The conditions given by `start` and `end` (each `nq + ny` or none)."""
+    return bvp.n * (bvp.start is not None), bvp.n * (bvp.end is not None)
+
+
+def check_bc_count(bvp: BVP, bc_residual):
+    """Trace-time check that `bc` makes the shooting system square.
+
+    A non-square system would be solved in the least-squares sense (lineax picks QR)
+    and reported as converged at a point that is not a solution of the problem posed.
+    """
+    if jnp.ndim(bc_residual) > 1:
+        raise ValueError(
+            "`bc(z0, z1, args)` must return a scalar or a 1-D array of conditions; got "
+            f"shape {jnp.shape(bc_residual)}."
+        )
+    n_bc = int(jnp.size(bc_residual))
+    n_start, n_end = _condition_counts(bvp)
+    if n_start + n_end + n_bc != 2 * bvp.n:
+        raise ValueError(
+            f"The boundary conditions give {n_start + n_end + n_bc} conditions "
+            f"(start {n_start}, end {n_end}, bc {n_bc}) but 2 (nq + ny) = "
+            f"{2 * bvp.n} are needed: `bc(z0, z1, args)` must return "
+            f"{2 * bvp.n - n_start - n_end}."
+        )
+
+
+def embed_start(bvp: BVP, unknown):
+    """The state at t0 from the `n` unknowns, when `start` is `Fixed`.
+
+    For each component of (q, y): if fixed, the state value is known and its momentum
+    unknown; if free, the state is unknown and its momentum zero (transversality).
+    """
+    ham = bvp.hamiltonian
+    mask = bvp.start._masks(ham.nq, ham.ny, "start")
+    values = bvp.start._values(ham.nq, ham.ny)
+    state = jnp.where(mask, values, unknown)
+    momentum = jnp.where(mask, unknown, 0.0)
+    return jnp.concatenate([state, momentum])
+
+
+def start_unknowns(bvp: BVP, z0):
+    """The inverse of `embed_start` on a full state (for building guesses)."""
+    ham = bvp.hamiltonian
+    mask = bvp.start._masks(ham.nq, ham.ny, "start")
+    n = bvp.n
+    return jnp.where(mask, z0[n:], z0[:n])
+
+
+def end_residual(bvp: BVP, z1):
+    ham = bvp.hamiltonian
+    mask = bvp.end._masks(ham.nq, ham.ny, "end")
+    values = bvp.end._values(ham.nq, ham.ny)
+    n = bvp.n
+    return jnp.where(mask, z1[:n] - values, z1[n:])
+
+
+def node_times(bvp: BVP, segments: int):
+    return bvp.t0 + (bvp.t1 - bvp.t0) * (jnp.arange(segments + 1) / segments)

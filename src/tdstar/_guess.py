@@ -1,0 +1,139 @@
+"""Guesses for the shooting solver, all turned into node states outside `jax.jit`.
+
+Whatever the user gives (nothing, a path, a previous Solution, an array), the
+compiled solve only ever sees an array of node states, so that the kind of guess never
+changes the compiled program.
+"""
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._bvp import BVP, node_times
+from ._misc import (
+    check_float,
+)
+from ._solution import Solution
+
+
+def _default_guess(bvp: BVP, ts):
+    """Linear interpolation of the prescribed (q, y) between the ends; zero costates.
+
+    A component free at one end takes the other end's value (zero if free at both).
+    """
+    ham = bvp.hamiltonian
+    n = bvp.n
+
+    def end_data(end):
+        if end is None:
+            return np.zeros(n, bool), jnp.zeros(n)
+        return end._masks(ham.nq, ham.ny, "end"), end._values(ham.nq, ham.ny)
+
+    m0, v0 = end_data(bvp.start)
+    m1, v1 = end_data(bvp.end)
+    a = jnp.where(m0, v0, jnp.where(m1, v1, 0.0))
+    b = jnp.where(m1, v1, jnp.where(m0, v0, 0.0))
+    s = ((ts - bvp.t0) / (bvp.t1 - bvp.t0))[:, None]
+    states = (1 - s) * a[None, :] + s * b[None, :]
+    return jnp.concatenate([states, jnp.zeros_like(states)], axis=1)
+
+
+def prepare_guess(bvp: BVP, guess, segments):
+    """The node states of any kind of guess, shape `(segments + 1, 2 (nq + ny))`.
+
+    Evaluated here, outside the jitted solve (a callable path vmapped over the node
+    times, a Solution on another grid by its own jitted `states`), so that
+    `compiled_solve` always receives an array: a new lambda, `functools.partial` or
+    Solution as guess does not change the compiled program. Inside a user's `jit`
+    (traced times, guess or args) the same code is traced into the caller's program.
+
+    **Raises:** `ValueError` for a guess of the wrong kind, shape or state size.
+    """
+    return guess_nodes(bvp, _checked_guess(bvp, guess, segments),
+                       node_times(bvp, segments))
+
+
+def _checked_guess(bvp: BVP, guess, segments):
+    """Check the guess in Python and reduce a Solution to node states where it can.
+
+    Returns `None`, a callable, an array of node states, or a Solution to evaluate.
+    """
+    n2 = 2 * bvp.n
+    if guess is None or (callable(guess) and not isinstance(guess, Solution)):
+        return guess
+    if isinstance(guess, Solution):
+        if jnp.ndim(guess.zs) == 3:
+            raise ValueError(
+                "`guess` is a batch of Solutions (from `tdstar.sweep`, node states of "
+                f"shape {jnp.shape(guess.zs)}): `tdstar.solve` takes one, e.g. "
+                "`jax.tree_util.tree_map(lambda x: x[i], sol)`."
+            )
+        if jnp.ndim(guess.zs) != 2 or jnp.shape(guess.zs)[1] != n2:
+            raise ValueError(
+                "`guess` is a Solution with node states of shape "
+                f"{jnp.shape(guess.zs)}, but this problem's states have size "
+                f"2 (nq + ny) = {n2} (nq={bvp.hamiltonian.nq}, "
+                f"ny={bvp.hamiltonian.ny}): it was solved for another system."
+            )
+        evaluable = guess.hamiltonian is not None and guess.integrator is not None
+        if guess.zs.shape == (segments + 1, n2):
+            try:
+                t0, t1 = float(bvp.t0), float(bvp.t1)
+                ts = t0 + (t1 - t0) * np.arange(segments + 1) / segments
+                same = np.array_equal(np.asarray(guess.ts), ts)
+            except (TypeError, jax.errors.ConcretizationTypeError):
+                same = True  # traced times (inside a user's jit): same segment count
+            if same or not evaluable:
+                return guess.zs
+        if evaluable:
+            return guess
+        raise ValueError(
+            f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments without a "
+            f"Hamiltonian, so it cannot be evaluated on {segments} segments: load it "
+            "with `tdstar.load(path, hamiltonian)`, or solve with the same `segments`."
+        )
+    shape = np.shape(guess)
+    if shape != (segments + 1, n2):
+        raise ValueError(
+            f"An array `guess` must hold the node states, shape (segments + 1, "
+            f"2 (nq + ny)) = ({segments + 1}, {n2}); got shape {shape}."
+        )
+    return check_float("guess", guess)
+
+
+def guess_nodes(bvp: BVP, guess, ts):
+    """The node states at times `ts` from a checked guess of any kind.
+
+    `guess` is `None` (the default guess), a callable path, a Solution or an array of
+    node states (returned as it is); `tdstar.solve` and `tdstar.sweep` call it
+    outside their jitted solves, through `prepare_guess`.
+    """
+    ham = bvp.hamiltonian
+    if guess is None:
+        return _default_guess(bvp, ts)
+    if isinstance(guess, Solution):
+        return guess.states(ts)
+    if callable(guess):
+        parts = jax.vmap(guess)(ts)
+        if not isinstance(parts, tuple) or len(parts) not in (2, 4):
+            raise ValueError(
+                "A callable `guess` must map t to `(q, y)` or `(q, y, pq, py)`; it "
+                f"returned {type(parts).__name__}"
+                + (f" of length {len(parts)}." if isinstance(parts, tuple) else ".")
+            )
+        shapes = [(ham.nq,), (ham.ny,), (ham.nq,), (ham.ny,)]
+        names = ["q", "y", "pq", "py"]
+        for name, part, shape in zip(names, parts, shapes):
+            if jnp.shape(part)[1:] != shape:
+                raise ValueError(
+                    f"`guess(t)` must return {name} of shape {shape}; got shape "
+                    f"{jnp.shape(part)[1:]}."
+                )
+        parts = [jnp.asarray(p, dtype=float) for p in parts]
+        if len(parts) == 2:
+            parts = parts + [jnp.zeros_like(parts[0]), jnp.zeros_like(parts[1])]
+        return jnp.concatenate(parts, axis=1)
+    return jnp.asarray(guess)
+
+
