@@ -95,3 +95,64 @@ def obstacle_scipy(kappa, guess_t, guess_z, tol=1e-9, max_nodes=100000,
         0.0, 1.0, epsabs=1e-13, epsrel=1e-13, limit=500, points=list(sol.x[1:-1])[:400],
     )[0]
     return sol, cost
+
+
+# ---------------------------------------------------------------------------------
+# Counting compilations without reading JAX's or equinox's caches.
+# ---------------------------------------------------------------------------------
+
+
+class CountingH:
+    """A Hamiltonian function that counts how often it is called from Python.
+
+    JAX calls it while tracing a program; running an already compiled program does
+    not call it at all. So an unchanged count across a call means nothing was traced
+    or compiled anew.
+    """
+
+    def __init__(self, fn):
+        self.fn, self.calls = fn, 0
+
+    def __call__(self, *args):
+        self.calls += 1
+        return self.fn(*args)
+
+
+# ---------------------------------------------------------------------------------
+# The paper's obstacle problem (section 3.3) and a guess for it, for the tests. (The
+# example examples/chaplygin_obstacle.py has its own: the tests do not import it.)
+# ---------------------------------------------------------------------------------
+
+OBSTACLE_CENTRE = (0.5, 0.5)
+
+
+def obstacle_problem():
+    """The sleigh (m = J = 1, b = 0.1) from rest at the origin to rest at (1, 1, 0) in
+    unit time, with the obstacle at (0.5, 0.5); kappa in `args`."""
+    import tdstar
+
+    hamiltonian = tdstar.chaplygin_obstacle(m=1.0, J=1.0, b=0.1,
+                                            x_C=OBSTACLE_CENTRE[0],
+                                            y_C=OBSTACLE_CENTRE[1])
+    return tdstar.BVP(hamiltonian, 0.0, 1.0,
+                      tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),
+                      tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))
+
+
+def lower_right_path(t, offset=0.3):
+    """A path below and to the right of the obstacle with consistent kinematics:
+    position (t + d, t - d), d = offset sin(pi t), heading along the velocity,
+    y1 = J theta', y2 = m |velocity| (J = m = 1). (At rest, y = 0, the shooting
+    Jacobian of a nonholonomic system is singular.)"""
+
+    def position(t):
+        d = offset * jnp.sin(jnp.pi * t)
+        return jnp.array([t + d, t - d])
+
+    def heading(t):
+        v = jax.jacfwd(position)(t)
+        return jnp.arctan2(v[1], v[0])
+
+    p, v = position(t), jax.jacfwd(position)(t)
+    return (jnp.array([p[0], p[1], heading(t)]),
+            jnp.array([jax.grad(heading)(t), jnp.linalg.norm(v)]))

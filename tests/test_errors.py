@@ -19,18 +19,19 @@ import jax.tree_util as jtu
 import numpy as np
 import pytest
 import tdstar
+from helpers import CountingH
 from tdstar._integrate import check_integrator
 from tdstar._misc import traced_args
-from tdstar._shooting import compiled_solve
 
 # The double integrator with a control weight: H = pq v + kappa py^2 / 2, so that
 # u = v' = kappa py and the running cost is L = u^2 / (2 kappa). Rest at 0 to rest
 # at 1 in unit time: u = 6 - 12 t (x = 3 t^2 - 2 t^3), cost int (6 - 12 t)^2 / (2
 # kappa) = 6 / kappa, py = u / kappa (py(0) = 6 / kappa) and pq = -py' = 12 / kappa.
-WEIGHTED = tdstar.Hamiltonian(
-    lambda q, y, pq, py, args: jnp.sum(pq * y) + args["kappa"] * jnp.sum(py**2) / 2,
-    nq=1, ny=1,
+# Counts its calls from Python: only tracing calls it (compiled programs do not).
+WEIGHTED_H = CountingH(
+    lambda q, y, pq, py, args: jnp.sum(pq * y) + args["kappa"] * jnp.sum(py**2) / 2
 )
+WEIGHTED = tdstar.Hamiltonian(WEIGHTED_H, nq=1, ny=1)
 SEGMENTS = 2
 
 
@@ -50,7 +51,8 @@ def weighted():
     return bvp, sol
 
 
-SLEIGH = tdstar.chaplygin_sleigh()
+SLEIGH_H = CountingH(tdstar.chaplygin_sleigh().H)
+SLEIGH = tdstar.Hamiltonian(SLEIGH_H, nq=3, ny=2)
 
 
 def sleigh_rest_to_rest():
@@ -318,9 +320,9 @@ def test_at_rest_guess_gives_singular_jacobian(sleigh_from_rest):
 
 def test_guess_with_velocities_follows_the_advice(sleigh_from_rest):
     # The same compiled solve (the guess is an array by the time it is compiled).
-    size = compiled_solve._cached._cache_size()
+    calls = SLEIGH_H.calls
     sol = tdstar.solve(sleigh_rest_to_rest(), guess=sleigh_path, throw=False)
-    assert compiled_solve._cached._cache_size() == size
+    assert SLEIGH_H.calls == calls
     assert bool(sol.converged), tdstar.RESULTS[sol.result]
     # The optimum the issue quotes (Levenberg-Marquardt from the at-rest guess finds
     # the same extremal: measured 14.54860858 at its tolerance).
@@ -427,14 +429,14 @@ def test_new_lambdas_and_python_ints_do_not_recompile(weighted):
         guess = lambda t, k=kappa: (jnp.array([t]), jnp.ones(1) + 0 * k)  # noqa: E731
         sol = tdstar.solve(bvp, {"kappa": kappa}, guess=guess, segments=SEGMENTS)
         np.testing.assert_allclose(sol.cost, 6.0 / kappa, rtol=0, atol=1e-10)
-        sizes.append(compiled_solve._cached._cache_size())
+        sizes.append(WEIGHTED_H.calls)
     # The fixture compiled this configuration already (float kappa, default guess):
     # neither the guesses nor the ints added a compilation.
     assert sizes[0] == sizes[1] == sizes[2]
     # And Solutions and arrays as guesses reuse it too.
     tdstar.solve(bvp, {"kappa": 2}, guess=sol, segments=SEGMENTS)
     tdstar.solve(bvp, {"kappa": 2}, guess=np.asarray(sol.zs), segments=SEGMENTS)
-    assert compiled_solve._cached._cache_size() == sizes[0]
-    # The counter does count: a new static setting compiles once more.
+    assert WEIGHTED_H.calls == sizes[0]
+    # The counter does count: a new static setting traces (and compiles) once more.
     tdstar.solve(bvp, {"kappa": 2}, guess=sol, segments=SEGMENTS, max_steps=63)
-    assert compiled_solve._cached._cache_size() == sizes[0] + 1
+    assert WEIGHTED_H.calls > sizes[0]

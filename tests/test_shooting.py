@@ -1,10 +1,9 @@
 """Multiple shooting: closed forms, scipy's collocation solver, the sleigh's closed
 form, honesty of converged solutions, failure paths, guesses, save/load."""
 
-import os
-import sys
 
 import diffrax as dfx
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,10 +11,7 @@ import optimistix as optx
 import pytest
 import scipy.integrate
 import tdstar
-from helpers import obstacle_scipy
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "examples"))
-from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
+from helpers import CountingH, lower_right_path, obstacle_problem, obstacle_scipy
 
 DOUBLE_INTEGRATOR = tdstar.Hamiltonian(
     lambda q, y, pq, py, args: jnp.sum(pq * y) + jnp.sum(py**2) / 2, nq=1, ny=1
@@ -158,13 +154,13 @@ def test_cost_is_the_integral_of_the_running_cost(obstacle, fine):
 
 
 def test_new_kappa_reuses_the_compiled_solve(obstacle):
-    from tdstar._shooting import compiled_solve as _solve
-
     bvp, sol = obstacle
+    counting = CountingH(bvp.hamiltonian.H)
+    bvp = eqx.tree_at(lambda b: b.hamiltonian.H, bvp, counting)
     warm = tdstar.solve(bvp, {"kappa": 0.26}, guess=sol)
-    size = _solve._cached._cache_size()
+    calls = counting.calls  # the first solve traced (and compiled) once
     warm2 = tdstar.solve(bvp, {"kappa": 0.27}, guess=warm)
-    assert _solve._cached._cache_size() == size
+    assert counting.calls == calls > 0  # the second reused it: H not even called
     assert bool(warm2.converged) and int(warm2.iterations) <= 8
     assert float(warm2.cost) > float(warm.cost) > float(sol.cost)
 
@@ -297,16 +293,7 @@ def test_save_load_roundtrip(obstacle, tmp_path):
         bare.evaluate(0.5)
 
 
-def test_cost_derivative_in_kappa_by_implicit_differentiation(obstacle):
-    # optimistix's implicit adjoint through the shooting equations (whose custom JVP
-    # carries tangents in `args`) against a central difference of converged costs
-    # (step 1e-4: truncation ~1e-8 relative, residuals ~1e-14).
-    bvp, sol = obstacle
-
-    def cost(kappa):
-        return tdstar.solve(bvp, {"kappa": kappa}, guess=sol).cost
-
-    derivative = jax.jacfwd(cost)(jnp.asarray(0.25))
-    h = 1e-4
-    central = (cost(jnp.asarray(0.25 + h)) - cost(jnp.asarray(0.25 - h))) / (2 * h)
-    np.testing.assert_allclose(derivative, central, rtol=1e-6)
+# The derivative of the cost and the costates in kappa through `solve` (optimistix's
+# implicit adjoint) against central differences: tests/test_sweeps.py,
+# test_grad_and_jacfwd_through_solve and test_dcost_dkappa_against_finite_differences_
+# and_the_envelope.

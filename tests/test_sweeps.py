@@ -22,9 +22,9 @@ import pytest
 
 import tdstar
 
-EXAMPLES = os.path.join(os.path.dirname(__file__), "..", "examples")
-sys.path.insert(0, EXAMPLES)
-from chaplygin_obstacle import CENTRE, lower_right_path, obstacle_problem  # noqa: E402
+from helpers import OBSTACLE_CENTRE as CENTRE, lower_right_path, obstacle_problem
+
+TESTS = os.path.dirname(os.path.abspath(__file__))
 
 KAPPAS = np.linspace(1.0, 0.8, 12)
 # The two that cannot converge: kappa < 0 makes the potential attractive, the cost
@@ -307,9 +307,10 @@ SHARDED_SCRIPT = textwrap.dedent("""
     import json, os, sys
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
     import tdstar
-    sys.path.insert(0, {examples!r})
-    from chaplygin_obstacle import obstacle_problem
+    sys.path.insert(0, {tests!r})
+    from helpers import obstacle_problem
     data = np.load({inputs!r})
     bvp = obstacle_problem()
     guess = jnp.asarray(data["guess"])
@@ -351,7 +352,7 @@ def sharded_run(problem, tmp_path_factory):
     folder = tmp_path_factory.mktemp("sharded")
     inputs, outputs = folder / "in.npz", folder / "out.npz"
     np.savez(inputs, kappas=KAPPAS, guess=np.asarray(start.zs))
-    script = SHARDED_SCRIPT.format(examples=EXAMPLES, inputs=str(inputs),
+    script = SHARDED_SCRIPT.format(tests=TESTS, inputs=str(inputs),
                                    outputs=str(outputs))
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)

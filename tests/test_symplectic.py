@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 import tdstar
+from helpers import CountingH
 from scipy.stats import linregress
 
 OBSTACLE = tdstar.chaplygin_obstacle()  # m = J = 1, b = 0.1, centre (0.5, 0.5)
@@ -396,13 +397,13 @@ def test_grid_output_matches_piecewise_flows():
 
 
 def test_new_kappa_does_not_recompile():
-    from tdstar._integrate import _integrate
-
-    tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, {"kappa": 0.1}, steps=7)
-    size = _integrate._cached._cache_size()
-    tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, {"kappa": 0.2}, steps=7)
-    tdstar.flow(OBSTACLE, Z0, 0.0, 2.0, {"kappa": 0.3}, steps=7)
-    assert _integrate._cached._cache_size() == size
+    counting = CountingH(OBSTACLE.H)
+    H = tdstar.Hamiltonian(counting, nq=3, ny=2)
+    tdstar.flow(H, Z0, 0.0, 1.0, {"kappa": 0.1}, steps=7)
+    calls = counting.calls
+    tdstar.flow(H, Z0, 0.0, 1.0, {"kappa": 0.2}, steps=7)
+    tdstar.flow(H, Z0, 0.0, 2.0, {"kappa": 0.3}, steps=7)
+    assert counting.calls == calls > 0
 
 
 def test_bad_flow_input():
