@@ -2,12 +2,11 @@
 
 import diffrax as dfx
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
 from .._misc import check_int
 from .._results import RESULTS
-from .base import AbstractIntegrator, first_failure, mark_nonfinite
+from .base import AbstractIntegrator, mark_nonfinite, states_by_segments
 
 
 class Adaptive(AbstractIntegrator):
@@ -92,15 +91,4 @@ class Adaptive(AbstractIntegrator):
             )
             return zs, mark_nonfinite(result, zs), num_steps
         # `steps` constant steps on each output interval, as for fixed-step methods.
-        starts = jnp.concatenate([jnp.asarray(t0)[None], ts[:-1]])
-
-        def body(carry, interval):
-            z, result = carry
-            a, b = interval
-            z_next, interval_result, _ = self.segment(
-                hamiltonian, z, a, b, args, steps
-            )
-            return (z_next, first_failure(result, interval_result)), z_next
-
-        (_, result), zs = jax.lax.scan(body, (z0, RESULTS.successful), (starts, ts))
-        return zs, result, jnp.asarray(steps * ts.shape[0])
+        return states_by_segments(self, hamiltonian, z0, t0, ts, args, steps)

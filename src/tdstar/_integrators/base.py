@@ -115,18 +115,20 @@ class AbstractFixedStep(AbstractIntegrator):
         return z1, mark_nonfinite(result, z1, quad), quad
 
     def states(self, hamiltonian, z0, t0, ts, args, steps):
-        starts = jnp.concatenate([jnp.asarray(t0)[None], ts[:-1]])
+        return states_by_segments(self, hamiltonian, z0, t0, ts, args, steps)
 
-        def body(carry, interval):
-            z, result = carry
-            a, b = interval
-            z_next, interval_result, _ = self.segment(
-                hamiltonian, z, a, b, args, steps
-            )
-            result = first_failure(result, interval_result)
-            return (z_next, result), z_next
 
-        (_, result), zs = jax.lax.scan(
-            body, (z0, RESULTS.successful), (starts, ts)
+def states_by_segments(integrator, hamiltonian, z0, t0, ts, args, steps):
+    """`states` as one `segment` of `steps` steps per output interval."""
+    starts = jnp.concatenate([jnp.asarray(t0)[None], ts[:-1]])
+
+    def body(carry, interval):
+        z, result = carry
+        a, b = interval
+        z_next, interval_result, _ = integrator.segment(
+            hamiltonian, z, a, b, args, steps
         )
-        return zs, result, jnp.asarray(steps * ts.shape[0])
+        return (z_next, first_failure(result, interval_result)), z_next
+
+    (_, result), zs = jax.lax.scan(body, (z0, RESULTS.successful), (starts, ts))
+    return zs, result, jnp.asarray(steps * ts.shape[0])
