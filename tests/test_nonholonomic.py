@@ -958,6 +958,66 @@ def test_entry_form_is_the_matrix_form_generic(controls):
     close(evaluate(built), evaluate(matrix))
 
 
+class ScaledFrame(eqx.Module):
+    """A frame that depends on `args` too: `g * basis(q)`."""
+
+    basis: eqx.Module
+
+    def __call__(self, q, args):
+        return args["g"] * self.basis(q, args)
+
+
+@pytest.mark.parametrize("name", ["sleigh", "cvt", "generic"])
+def test_entry_derivatives_are_autodiff_of_the_entries(name):
+    """The built Hamiltonian takes the frame's and the metric's entries with their own
+    derivative rule (`_lean_entries`): it agrees with plain autodiff of the same
+    entries, to 1e-13, in value, in first, second and third derivatives in q in
+    every order of forward and reverse mode, and in derivatives in a parameter that
+    comes through `args` (closed over), at 20 random points."""
+    from tdstar._nonholonomic import _find_structure, _lean_entries
+
+    if name == "generic":
+        dense = random_system(seed=14, n=3, k=2)
+        system = NonholonomicSystem(dense.metric, ScaledFrame(ZeroEntry(dense.basis)),
+                                    nq=3, ny=2)
+    else:
+        system = (sleigh_system(**SLEIGH_P) if name == "sleigh"
+                  else tdstar.cvt_problem(**CVT_P).system)
+        system = NonholonomicSystem(system.metric, ScaledFrame(system.basis),
+                                    nq=3, ny=2)
+    S = _find_structure(OptimalControlProblem(system, _quadratic_cost,
+                                              quadratic=True), RANDOM_ARGS)
+    assert len(S.rho_partials) == len(S.rho) > 0
+    for user, pattern, partials in ((system.rho, S.rho, S.rho_partials),
+                                    (system.G, S.metric, S.metric_partials_of)):
+
+        def lean(q, g, user=user, pattern=pattern, partials=partials):
+            fn = lambda q_: user(q_, {"g": g})  # noqa: E731
+            return jnp.stack(list(_lean_entries(fn, q, pattern, partials).values()))
+
+        def plain(q, g, user=user, pattern=pattern):
+            v = user(q, {"g": g})
+            return jnp.stack([v[idx] for idx in pattern])
+
+        def derivatives(f):
+            jf, jr = jax.jacfwd, jax.jacrev
+            return eqx.filter_jit(jax.vmap(lambda q, g: dict(
+                value=f(q, g), fwd=jf(f)(q, g), rev=jr(f)(q, g),
+                fwd_rev=jf(jr(f))(q, g), rev_fwd=jr(jf(f))(q, g),
+                rev_rev=jr(jr(f))(q, g), fwd3=jf(jf(jf(f)))(q, g),
+                rev3=jr(jr(jr(f)))(q, g), g=jr(f, argnums=1)(q, g),
+                g_q=jf(jr(f), argnums=1)(q, g), q_g=jr(jf(f, argnums=1))(q, g),
+            ), in_axes=(0, None)))
+
+        rng = np.random.default_rng(23)
+        q = jnp.asarray(rng.uniform(0.05, 0.95, size=(20, 3)))
+        close(derivatives(lean)(q, 0.8), derivatives(plain)(q, 0.8), rtol=1e-13)
+
+
+def _quadratic_cost(q, y, u, args):
+    return 0.5 * jnp.sum(u**2)
+
+
 # ---------------------------------------------------------------------------------
 # Bad input: each check names itself.
 # ---------------------------------------------------------------------------------

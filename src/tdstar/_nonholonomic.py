@@ -62,6 +62,7 @@ The paper's three systems are `cvt_problem`, `chaplygin_sleigh_problem` and
 `tdstar.chaplygin_sleigh` and `tdstar.chaplygin_obstacle`.
 """
 
+import functools
 from collections.abc import Callable
 from typing import Literal, NamedTuple
 
@@ -71,6 +72,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Args, Scalar
@@ -598,6 +600,9 @@ class _Structure(NamedTuple):
     cost_hessian_value: tuple[float, ...] | None = None
     cost_gradient: tuple[int, ...] = ()
     cost_gradient_value: tuple[float, ...] | None = None
+    # For each entry of `rho` and `metric`, its partials (`_Partials`).
+    rho_partials: tuple["_Partials", ...] = ()
+    metric_partials_of: tuple["_Partials", ...] = ()
 
     def folds(self, nq: int, ny: int) -> bool:
         """Whether anything vanishes: for a dense frame and metric, a restricted
@@ -668,6 +673,8 @@ def _derivatives(problem, args, q, y) -> dict[str, Array]:
         G=system.G(q, args),
         drho=jax.jacfwd(system.rho)(q, args),  # [i, A, k] = d_k rho^i_A
         dG=jax.jacfwd(system.G)(q, args),  # [i, j, k] = d_k G_ij
+        ddrho=jax.jacfwd(jax.jacfwd(system.rho))(q, args),  # [i, A, k, l]
+        ddG=jax.jacfwd(jax.jacfwd(system.G))(q, args),  # [i, j, k, l]
         dV=jax.grad(system.V)(q, args),
     )
     if problem.quadratic:
@@ -735,6 +742,19 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
     potential_grad = tuple(i for i in range(nq)
                            if any(_nonzero(s["dV"][i]) for s in samples))
 
+    def partials(key, idx):
+        # The first and second partials of entry `idx` that are non-zero at some
+        # sample point; beyond the second, unknown (None).
+        d, dd = "d" + key, "dd" + key
+        return tuple(
+            (k, tuple((l, None) for l in range(nq)
+                      if any(_nonzero(s[dd][idx + (k, l)]) for s in samples)))
+            for k in range(nq) if any(_nonzero(s[d][idx + (k,)]) for s in samples)
+        )
+
+    lean = dict(rho_partials=tuple(partials("rho", idx) for idx in rho),
+                metric_partials_of=tuple(partials("G", idx) for idx in metric))
+
     def scale(s, *keys):
         return np.prod([1 + np.max(np.abs(s[k]), initial=0) for k in keys])
 
@@ -778,7 +798,8 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
         cost = dict(cost_hessian=W, cost_hessian_value=number("W", W),
                     cost_gradient=g, cost_gradient_value=number("g", g))
     return _Structure(rho, metric, restricted, restricted_at, spray, force,
-                      rho_dot, metric_dot, metric_partials, potential_grad, **cost)
+                      rho_dot, metric_dot, metric_partials, potential_grad, **cost,
+                      **lean)
 
 
 # Arithmetic on entries, `None` being an entry that is zero for every `q`.
@@ -825,21 +846,29 @@ def _dot(a, b):
 def _spd_solve_entries(A, b):
     """`A x = b` for symmetric positive definite `A` given as entries (lists, with
     `None` for zero), by the unrolled `L D L^T` factorisation of `_spd_solve`; the
-    zeros of a diagonal `A` leave one division per entry."""
+    zeros of a diagonal `A` leave one reciprocal per entry.
+
+    The pivots are inverted once and multiplied by: where `A` does not depend on
+    `q` (the restricted metric of a frame orthogonal for a constant metric), XLA
+    then hoists the reciprocals out of a loop and what remains, in the value and in
+    its derivatives, is multiplications, as in a hand-derived Hamiltonian with
+    `1 / m` written out; a division by a loop-invariant value stays a division."""
     k = len(b)
     L = [[None] * k for _ in range(k)]
     d = [None] * k
+    inv = [None] * k
     for j in range(k):
         d[j] = _sub(A[j][j], _sum(_prod(L[j][p], L[j][p], d[p]) for p in range(j)))
+        inv[j] = _div(1.0, d[j])
         for i in range(j + 1, k):
             s = _sub(A[i][j], _sum(_prod(L[i][p], L[j][p], d[p]) for p in range(j)))
-            L[i][j] = _div(s, d[j])
+            L[i][j] = _prod(s, inv[j])
     z = [None] * k
     for i in range(k):
         z[i] = _sub(b[i], _sum(_prod(L[i][p], z[p]) for p in range(i)))
     x = [None] * k
     for i in reversed(range(k)):
-        s = _div(z[i], d[i])
+        s = _prod(z[i], inv[i])
         x[i] = _sub(s, _sum(_prod(L[p][i], x[p]) for p in range(i + 1, k)))
     return x
 
@@ -860,6 +889,113 @@ def _entries(fn, pattern, shape) -> dict:
     return {idx: fn()[idx] for idx in pattern}
 
 
+# The partials of one entry of a user's function of `q`: `None` where they are not
+# known, else `((k, partials of d_k entry), ...)` over the `k` for which `d_k entry`
+# is not zero for every `q`.
+_Partials = tuple | None
+
+
+def _lean(values, q, entries: tuple[tuple[tuple, _Partials], ...]) -> tuple:
+    """`values(q)`, a tuple of entries of a user's function of `q`, ordered like
+    `entries` (pairs `(index, partials)`), with derivatives that go by the entries.
+
+    Differentiated as it is, taking entry `(i, j)` of the user's matrix transposes,
+    in reverse mode, into scattering its cotangent into a matrix of zeros, whose
+    zeros then multiply through the user's construction of every other entry
+    (`0 * cos theta`), which XLA cannot fold. Here the derivative of the entries is
+    instead the linear map `dq -> sum_k d_k entry * dq_k` over the partials known to
+    be non-zero, with each column `d_k entry` computed in forward mode along a
+    constant unit vector (where the other entries' tangents are dead code that XLA
+    removes and the unit vector's zeros and ones fold), as a function of `q` of the
+    same kind, so that second derivatives go by the entries too. Reverse mode
+    transposes only the multiplications by the columns. Where the partials are not
+    known, the user's code is differentiated as it is.
+    """
+    if any(partials is None for _, partials in entries):
+        return values(q)
+    converted, consts = jax.closure_convert(values, q)
+    return _lean_call(converted, entries, q, *consts)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _lean_call(values, entries, q, *consts):
+    return values(q, *consts)
+
+
+@functools.partial(_lean_call.defjvp, symbolic_zeros=True)
+def _lean_call_jvp(values, entries, primals, tangents):
+    q, *consts = primals
+    dq, *dconsts = tangents
+    out = _lean_call(values, entries, q, *consts)
+    tangent = [None] * len(out)
+    if not isinstance(dq, SymbolicZero):
+        for k in sorted({k for _, partials in entries for k, _ in partials}):
+            at = [n for n, (_, partials) in enumerate(entries) if k in dict(partials)]
+            sub = tuple((entries[n][0], dict(entries[n][1])[k]) for n in at)
+            unit = jnp.zeros_like(q).at[k].set(1)
+
+            def column(q_, at=at, unit=unit):
+                d = jax.jvp(lambda x: values(x, *consts), (q_,), (unit,))[1]
+                return tuple(d[n] for n in at)
+
+            for n, c in zip(at, _lean(column, q, sub)):
+                tangent[n] = _sum([tangent[n], c * dq[k]])
+    if not all(isinstance(d, SymbolicZero) for d in dconsts):
+        # Derivatives in parameters of the user's function (closed-over traced
+        # values, such as `args` when differentiating in them): as it is.
+        dconsts = [jnp.zeros_like(c) if isinstance(d, SymbolicZero) else d
+                   for c, d in zip(consts, dconsts)]
+        _, t = jax.jvp(lambda *c: values(q, *c), tuple(consts), tuple(dconsts))
+        tangent = [_sum([a, b]) for a, b in zip(tangent, t)]
+    return out, tuple(jnp.zeros_like(o) if t is None else t
+                      for o, t in zip(out, tangent))
+
+
+def _lean_entries(fn, q, pattern, partials) -> dict:
+    """The entries `fn(q)[idx]` for `idx` in `pattern`, by `_lean` with the
+    `partials` of each entry."""
+    pattern = tuple(pattern)
+    first = _outer_axis(fn, q)
+
+    def values(q_):
+        v = fn(q_)
+        return tuple(_take(v, idx, first) for idx in pattern)
+
+    if len(partials) != len(pattern):
+        partials = (None,) * len(pattern)
+    return dict(zip(pattern, _lean(values, q, tuple(zip(pattern, partials)))))
+
+
+def _outer_axis(fn, q) -> int | None:
+    """The axis along which `fn(q)` is assembled last, where it is a stack or a
+    concatenation (`jnp.stack` of the frame's columns: axis 1), else None.
+
+    XLA folds taking an element of a concatenation into the operand that holds it,
+    through the reshapes that `jnp.stack` inserts, only when the element is taken
+    along the concatenated axis first: `v[:, j][i]` of a stack of columns becomes
+    that column's own expression, whereas `v[i, j]` leaves the column assembled as
+    an array of its own, a separate kernel in a compiled loop.
+    """
+    closed = jax.make_jaxpr(fn)(q)
+    out = closed.jaxpr.outvars[0]
+    for eqn in reversed(closed.jaxpr.eqns):
+        if out in eqn.outvars:
+            if eqn.primitive.name == "stack":
+                return eqn.params["axis"]
+            if eqn.primitive.name == "concatenate":
+                return eqn.params["dimension"]
+            return None
+    return None
+
+
+def _take(v, idx, first):
+    """`v[idx]`, taken along axis `first` (if not None) before the others."""
+    if first is None or len(idx) < 2:
+        return v[idx]
+    along = v[(slice(None),) * first + (idx[first],)]
+    return along[idx[:first] + idx[first + 1:]]
+
+
 def _dense(entries, like) -> Array:
     return jnp.stack([jnp.zeros_like(like) if e is None else e for e in entries])
 
@@ -872,23 +1008,10 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
     pq, py = _check_vector("pq", pq, nq), _check_vector("py", py, ny)
     ys, pys, pqs = list(y), list(py), list(pq)
 
-    r = _entries(lambda: system.rho(q, args), S.rho, (nq, ny))
+    r = _lean_entries(lambda q_: system.rho(q_, args), q, S.rho, S.rho_partials)
     qdot = [_sum(_prod(r.get((i, a)), ys[a]) for a in range(ny)) for i in range(nq)]
 
-    # G^D_AB = rho^i_A G_ij rho^j_B. Where it does not depend on q, it is computed
-    # at a fixed point: no derivative of it is formed, and XLA computes the
-    # frame and metric there once, from the parameters only.
-    if S.restricted_at is not None:
-        q_GD = jnp.asarray(S.restricted_at, q.dtype)
-        r_GD = _entries(lambda: system.rho(q_GD, args), S.rho, (nq, ny))
-    else:
-        q_GD, r_GD = q, r
-    G_GD = _entries(lambda: system.G(q_GD, args), S.metric, (nq, nq))
-    GD = [[None] * ny for _ in range(ny)]
-    for a, b in S.restricted:
-        GD[a][b] = GD[b][a] = _sum(
-            _prod(r_GD.get((i, a)), G_GD[i, j], r_GD.get((j, b))) for i, j in S.metric
-        )
+    GD = _restricted_on_entries(system, S, q, r, args)
 
     # b_A = s_A + e_A(V): G^D ydot = u - b for force controls (`_drift`).
     spray = [None] * ny
@@ -922,6 +1045,33 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
     return _sum([max_term, _sub(pq_qdot, w_b)])
 
 
+def _restricted_on_entries(system, S, q, r, args):
+    """`G^D_AB = rho^i_A G_ij rho^j_B` over the entries in `S`, as a nested list."""
+    nq, ny = system.nq, system.ny
+    if S.restricted_at is None:
+        G = _lean_entries(lambda q_: system.G(q_, args), q, S.metric,
+                          S.metric_partials_of)
+        return _restricted_from(S, r, G, ny)
+    # Where G^D does not depend on q, it is computed at a fixed point: no derivative
+    # of it is formed, and where the problem's parameters are concrete it is
+    # computed now, so that XLA sees numbers and folds them into the products and
+    # reciprocals that use them, as in a hand-derived Hamiltonian.
+    with jax.ensure_compile_time_eval():
+        q_GD = jnp.asarray(S.restricted_at, q.dtype)
+        r_GD = _entries(lambda: system.rho(q_GD, args), S.rho, (nq, ny))
+        G_GD = _entries(lambda: system.G(q_GD, args), S.metric, (nq, nq))
+        return _restricted_from(S, r_GD, G_GD, ny)
+
+
+def _restricted_from(S, r, G, ny):
+    GD = [[None] * ny for _ in range(ny)]
+    for a, b in S.restricted:
+        GD[a][b] = GD[b][a] = _sum(
+            _prod(r.get((i, a)), G[i, j], r.get((j, b))) for i, j in S.metric
+        )
+    return GD
+
+
 def _quadratic_maximum(problem, S, q, y, w, args):
     """`max_u (w.u - C(q, y, u))` for `C = C0 + g.u + u.W u / 2`:
     `v.W^{-1} v / 2 - C0` with `v = w - g`, at the maximiser `u = W^{-1} v`."""
@@ -952,7 +1102,8 @@ def _spray_on_entries(system, S, q, ys, qdot, r, args):
     for the components `D` that do not vanish identically."""
     nq = system.nq
     Y = _dense(qdot, q[0])
-    G = _entries(lambda: system.G(q, args), S.metric, (nq, nq))
+    G = _lean_entries(lambda q_: system.G(q_, args), q, S.metric,
+                      S.metric_partials_of)
 
     def along(fn, v):
         return lambda: jax.jvp(lambda q_: fn(q_, args), (q,), (v,))[1]
