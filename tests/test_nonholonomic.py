@@ -987,9 +987,9 @@ def test_entry_derivatives_are_autodiff_of_the_entries(name):
                                     nq=3, ny=2)
     S = _find_structure(OptimalControlProblem(system, _quadratic_cost,
                                               quadratic=True), RANDOM_ARGS)
-    assert len(S.rho_partials) == len(S.rho) > 0
-    for user, pattern, partials in ((system.rho, S.rho, S.rho_partials),
-                                    (system.G, S.metric, S.metric_partials_of)):
+    assert len(S.rho_entry_partials) == len(S.rho) > 0
+    for user, pattern, partials in ((system.rho, S.rho, S.rho_entry_partials),
+                                    (system.G, S.metric, S.metric_entry_partials)):
 
         def lean(q, g, user=user, pattern=pattern, partials=partials):
             fn = lambda q_: user(q_, {"g": g})  # noqa: E731

@@ -601,8 +601,8 @@ class _Structure(NamedTuple):
     cost_gradient: tuple[int, ...] = ()
     cost_gradient_value: tuple[float, ...] | None = None
     # For each entry of `rho` and `metric`, its partials (`_Partials`).
-    rho_partials: tuple["_Partials", ...] = ()
-    metric_partials_of: tuple["_Partials", ...] = ()
+    rho_entry_partials: tuple["_Partials", ...] = ()
+    metric_entry_partials: tuple["_Partials", ...] = ()
 
     def folds(self, nq: int, ny: int) -> bool:
         """Whether anything vanishes: for a dense frame and metric, a restricted
@@ -747,13 +747,13 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
         # sample point; beyond the second, unknown (None).
         d, dd = "d" + key, "dd" + key
         return tuple(
-            (k, tuple((l, None) for l in range(nq)
-                      if any(_nonzero(s[dd][idx + (k, l)]) for s in samples)))
+            (k, tuple((j, None) for j in range(nq)
+                      if any(_nonzero(s[dd][idx + (k, j)]) for s in samples)))
             for k in range(nq) if any(_nonzero(s[d][idx + (k,)]) for s in samples)
         )
 
-    lean = dict(rho_partials=tuple(partials("rho", idx) for idx in rho),
-                metric_partials_of=tuple(partials("G", idx) for idx in metric))
+    lean = dict(rho_entry_partials=tuple(partials("rho", idx) for idx in rho),
+                metric_entry_partials=tuple(partials("G", idx) for idx in metric))
 
     def scale(s, *keys):
         return np.prod([1 + np.max(np.abs(s[k]), initial=0) for k in keys])
@@ -848,11 +848,10 @@ def _spd_solve_entries(A, b):
     `None` for zero), by the unrolled `L D L^T` factorisation of `_spd_solve`; the
     zeros of a diagonal `A` leave one reciprocal per entry.
 
-    The pivots are inverted once and multiplied by: where `A` does not depend on
-    `q` (the restricted metric of a frame orthogonal for a constant metric), XLA
-    then hoists the reciprocals out of a loop and what remains, in the value and in
-    its derivatives, is multiplications, as in a hand-derived Hamiltonian with
-    `1 / m` written out; a division by a loop-invariant value stays a division."""
+    The pivots are inverted once and multiplied by: where `A` is known while
+    tracing (a restricted metric that does not depend on `q`), the reciprocals are
+    numbers to XLA, and what remains in the value and in its derivatives is
+    multiplications, as in a hand-derived Hamiltonian with `1 / m` written out."""
     k = len(b)
     L = [[None] * k for _ in range(k)]
     d = [None] * k
@@ -906,8 +905,8 @@ def _lean(values, q, entries: tuple[tuple[tuple, _Partials], ...]) -> tuple:
     instead the linear map `dq -> sum_k d_k entry * dq_k` over the partials known to
     be non-zero, with each column `d_k entry` computed in forward mode along a
     constant unit vector (where the other entries' tangents are dead code that XLA
-    removes and the unit vector's zeros and ones fold), as a function of `q` of the
-    same kind, so that second derivatives go by the entries too. Reverse mode
+    removes), as a function of `q` of the same kind, so that second derivatives go
+    by the entries too. Reverse mode
     transposes only the multiplications by the columns. Where the partials are not
     known, the user's code is differentiated as it is.
     """
@@ -1008,7 +1007,7 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
     pq, py = _check_vector("pq", pq, nq), _check_vector("py", py, ny)
     ys, pys, pqs = list(y), list(py), list(pq)
 
-    r = _lean_entries(lambda q_: system.rho(q_, args), q, S.rho, S.rho_partials)
+    r = _lean_entries(lambda q_: system.rho(q_, args), q, S.rho, S.rho_entry_partials)
     qdot = [_sum(_prod(r.get((i, a)), ys[a]) for a in range(ny)) for i in range(nq)]
 
     GD = _restricted_on_entries(system, S, q, r, args)
@@ -1050,7 +1049,7 @@ def _restricted_on_entries(system, S, q, r, args):
     nq, ny = system.nq, system.ny
     if S.restricted_at is None:
         G = _lean_entries(lambda q_: system.G(q_, args), q, S.metric,
-                          S.metric_partials_of)
+                          S.metric_entry_partials)
         return _restricted_from(S, r, G, ny)
     # Where G^D does not depend on q, it is computed at a fixed point: no derivative
     # of it is formed, and where the problem's parameters are concrete it is
@@ -1103,7 +1102,7 @@ def _spray_on_entries(system, S, q, ys, qdot, r, args):
     nq = system.nq
     Y = _dense(qdot, q[0])
     G = _lean_entries(lambda q_: system.G(q_, args), q, S.metric,
-                      S.metric_partials_of)
+                      S.metric_entry_partials)
 
     def along(fn, v):
         return lambda: jax.jvp(lambda q_: fn(q_, args), (q,), (v,))[1]
