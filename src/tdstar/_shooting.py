@@ -24,6 +24,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._custom_types import Args
 from ._results import RESULTS
 from ._hamiltonian import Hamiltonian
+from ._nonholonomic import OptimalControlProblem
 from ._misc import check_float, check_int, check_x64, jvp_nonzero, traced_args
 from ._integrate import (
     AbstractIntegrator,
@@ -103,7 +104,9 @@ class BVP(eqx.Module):
 
     **Arguments:**
 
-    - `hamiltonian`: a `tdstar.Hamiltonian`.
+    - `hamiltonian`: a `tdstar.Hamiltonian`, or a `tdstar.OptimalControlProblem`
+        (kept as `problem`, for `tdstar.direct`; its Hamiltonian is
+        `problem.hamiltonian()`).
     - `t0`, `t1`: the ends of the time interval.
     - `start`, `end`: `tdstar.Fixed(...)` conditions at `t0` and `t1` (each gives
         `nq + ny` conditions), or `None` for none.
@@ -121,12 +124,17 @@ class BVP(eqx.Module):
     start: Fixed | None
     end: Fixed | None
     bc: Callable | None = None
+    problem: OptimalControlProblem | None = None
 
     def __init__(self, hamiltonian, t0, t1, start, end, *, bc=None):
         check_x64("tdstar.BVP")
+        self.problem = None
+        if isinstance(hamiltonian, OptimalControlProblem):
+            self.problem, hamiltonian = hamiltonian, hamiltonian.hamiltonian()
         if not isinstance(hamiltonian, Hamiltonian):
             raise ValueError(
-                "`hamiltonian` must be a `tdstar.Hamiltonian`; got "
+                "`hamiltonian` must be a `tdstar.Hamiltonian` or a "
+                "`tdstar.OptimalControlProblem`; got "
                 f"{type(hamiltonian).__name__}."
             )
         for name, end_ in (("start", start), ("end", end)):
