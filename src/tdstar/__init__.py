@@ -7,6 +7,7 @@ of your program (every entry point raises a `ValueError` saying so when it is of
 """
 
 from . import hamiltonians as hamiltonians, shooting as shooting, symplectic as symplectic
+from ._direct import direct as direct
 from ._hamiltonian import (
     chaplygin_obstacle as chaplygin_obstacle,
     chaplygin_sleigh as chaplygin_sleigh,

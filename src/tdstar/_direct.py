@@ -1,0 +1,679 @@
+"""The paper's discrete variational problem on D_d^(2) (section 6) as a direct solver.
+
+Nodes `t_k = t0 + k h`, `k = 0..N`, `h = (t1 - t0) / N`; unknowns `x_k = (q_k, y_k)`
+on D. The discrete second-order bundle D_d^(2) is cut out by the midpoint constraint
+
+    c_k = q_{k+1} - q_k - h rho(qbar_k) ybar_k = 0,   qbar_k = (q_k + q_{k+1}) / 2,
+                                                      ybar_k = (y_k + y_{k+1}) / 2
+
+(the paper prints `rho((q_0 + q_0) / 2)`: a misprint for the midpoint, see
+docs/errata.md), and the discrete Lagrangian is
+
+    L_d(x_k, x_{k+1}) = h L(qbar_k, ybar_k, (y_{k+1} - y_k) / h)
+
+with `L` the Lagrangian on D^(2) of equation (lagrangiancontrol). `direct` minimises
+`sum_k L_d` subject to the `c_k` and the boundary conditions of the BVP's
+`tdstar.Fixed` ends.
+
+The discrete costates (derivation; docs/direct.md has it at more length). With
+multipliers `mu_k` (one `nq`-vector per interval), the Lagrangian of the constrained
+problem is `sum_k l_k(x_k, x_{k+1}, mu_k)`, `l_k = L_d + mu_k . c_k`. Its stationarity
+in an interior `x_k` reads
+
+    D_2 l_{k-1}(x_{k-1}, x_k) + D_1 l_k(x_k, x_{k+1}) = 0,
+
+which says that the two discrete Legendre transforms of the augmented discrete
+Lagrangian agree at node k:
+
+    p_k := -D_1 l_k(x_k, x_{k+1}, mu_k) = D_2 l_{k-1}(x_{k-1}, x_k, mu_{k-1}).
+
+This `p_k = (pq_k, py_k)` is the costate at node k. Written out, with
+`f = rho(q) y`, `py_k = dL/dydot - (h/2) dL/dy + (h/2) rho^T mu_k` and
+`pq_k = mu_k - (h/2) dL/dq + (h/2) (df/dq)^T mu_k`: to O(h), `pq = mu` (the
+multiplier of `qdot - rho y` in the paper's extended Lagrangian, eqELmulti, which
+section 4.4 identifies with `pq`) and `py = dL/dydot` (the Legendre transform of
+section 4.3), the costates of `tdstar.solve`'s Hamiltonian `H = py ydot + pq rho y -
+L`. At the ends the same formulas hold with the one-sided transform (`p_0 = -D_1 l_0`,
+`p_N = D_2 l_{N-1}`); there the stationarity in a free component says that its
+costate is zero (the transversality condition of `tdstar.Fixed`), and a fixed
+component's costate is the multiplier of its boundary condition. The map
+`(x_k, p_k) -> (x_{k+1}, p_{k+1})` is the discrete Hamiltonian map of `L_d` with the
+constraint, symplectic and of order 2; for a Lagrangian quadratic in `(y, ydot)` with
+constant coefficients (the double integrator) it is exactly the implicit midpoint rule
+on Hamilton's equations.
+
+The solver (one documented solver, written here because no optimistix solver handles
+equality constraints): Newton's method on the KKT system (exact Hessian of the
+Lagrangian by autodiff), the Hessian's inertia corrected as in IPOPT (Wachter and
+Biegler 2006, section 3.1: add `delta I` to the primal block until the KKT matrix has
+exactly as many negative eigenvalues as constraints, so that the step is a descent
+direction on the tangent space of the constraints), globalised by backtracking on the
+augmented Lagrangian merit function `f + mu.c + (r/2) |c|^2` in the primal and dual
+variables together (smooth, so no Maratos effect; its penalty `r` is raised to make
+every step a descent direction). The KKT matrix is block tridiagonal in the node
+ordering `w_k = (mu_{k-1}, x_k)`: a block LDL^T elimination in a `lax.scan` solves it in
+`O(N m^3)` (`m = 2 nq + ny`) and gives the inertia for free (Sylvester's law on the
+block pivots).
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._integrate import GaussLegendre
+from ._misc import check_int, check_x64, traced_args
+from ._nonholonomic import OptimalControlProblem
+from ._results import RESULTS
+from ._shooting import BVP, ShootingError, Solution
+
+# ---------------------------------------------------------------------------------
+# The discrete problem.
+# ---------------------------------------------------------------------------------
+
+
+class _Discrete(eqx.Module):
+    """The midpoint transcription of one BVP on N intervals (fixed during a solve)."""
+
+    problem: OptimalControlProblem
+    t0: Float[Array, ""]
+    t1: Float[Array, ""]
+    values0: Float[Array, " n"]
+    values1: Float[Array, " n"]
+    fixed0: tuple[bool, ...] = eqx.field(static=True)
+    fixed1: tuple[bool, ...] = eqx.field(static=True)
+    N: int = eqx.field(static=True)
+
+    @property
+    def nq(self):
+        return self.problem.nq
+
+    @property
+    def ny(self):
+        return self.problem.ny
+
+    @property
+    def h(self):
+        return (self.t1 - self.t0) / self.N
+
+    def times(self):
+        return self.t0 + (self.t1 - self.t0) * (jnp.arange(self.N + 1) / self.N)
+
+    def lagrangian_d(self, xa, xb, args):
+        """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)`."""
+        nq, h = self.nq, self.h
+        qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
+        return h * self.problem.lagrangian(qbar, ybar, (xb[nq:] - xa[nq:]) / h, args)
+
+    def constraint(self, xa, xb, args):
+        """`c_k = q_{k+1} - q_k - h rho(qbar) ybar` (the paper's D_d^(2), midpoint)."""
+        nq, h = self.nq, self.h
+        qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
+        return xb[:nq] - xa[:nq] - h * self.problem.system.rho(qbar, args) @ ybar
+
+    def augmented(self, v, args):
+        """`l_k = L_d + mu_k . c_k` of `v = (x_k, mu_k, x_{k+1})`."""
+        n, nq = self.nq + self.ny, self.nq
+        xa, mu, xb = v[:n], v[n : n + nq], v[n + nq :]
+        return self.lagrangian_d(xa, xb, args) + mu @ self.constraint(xa, xb, args)
+
+    def free(self):
+        """1.0 on the free components of each node's `x`, 0.0 on the fixed ends."""
+        n = self.nq + self.ny
+        mask = np.ones((self.N + 1, n))
+        mask[0] = ~np.asarray(self.fixed0)
+        mask[-1] = ~np.asarray(self.fixed1)
+        return jnp.asarray(mask)
+
+
+def _stack(X, M):
+    """The interval variables `v_k = (x_k, mu_k, x_{k+1})`, shape `(N, 2 n + nq)`."""
+    return jnp.concatenate([X[:-1], M, X[1:]], axis=1)
+
+
+def _objective_and_constraints(disc: _Discrete, X, args):
+    f = jnp.sum(jax.vmap(lambda a, b: disc.lagrangian_d(a, b, args))(X[:-1], X[1:]))
+    c = jax.vmap(lambda a, b: disc.constraint(a, b, args))(X[:-1], X[1:])
+    return f, c
+
+
+def _kkt_gradient(disc: _Discrete, X, M, args):
+    """The gradient of the Lagrangian in `(X, M)`, in node blocks `(N + 1, m)`.
+
+    Node block `k` is `w_k = (mu_{k-1}, x_k)` (`m = nq + n`; `mu_{-1}` a dummy), so
+    that its first `nq` entries are the constraint `c_{k-1}` and the rest the
+    gradient in `x_k`. Also returns the per-interval gradients `g_k = dl_k / dv_k`,
+    from which the costates are read (module docstring).
+    """
+    n, nq = disc.nq + disc.ny, disc.nq
+    g = jax.vmap(jax.grad(lambda v: disc.augmented(v, args)))(_stack(X, M))
+    gx = jnp.zeros_like(X).at[:-1].add(g[:, :n]).at[1:].add(g[:, n + nq :])
+    gx = gx * disc.free()  # the fixed components are not unknowns
+    gm = jnp.concatenate([jnp.zeros((1, nq)), g[:, n : n + nq]])  # dummy mu_{-1}
+    return jnp.concatenate([gm, gx], axis=1), g
+
+
+def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
+    """The KKT matrix (the Hessian of the Lagrangian in `(X, M)`) as block tridiagonal.
+
+    Ordering `w_k = (mu_{k-1}, x_k)`: interval k's `l_k(x_k, mu_k, x_{k+1})` then
+    couples the `x` part of block k with all of block k+1. (The other order,
+    `(x_k, mu_k)`, has a singular first pivot when `x_0` is fixed: `mu_0` would meet
+    only zeros.) The dummy `mu_{-1}` has diagonal `-1`, so that the block sizes agree
+    and the inertia count stays simple. Returns the diagonal blocks `D`, shape
+    `(N + 1, m, m)`, and the couplings `B`, `B[k]` the block of rows `w_{k-1}`,
+    columns `w_k` (`B[0] = 0`). The rows and columns of the fixed end components are
+    replaced by the identity (their step is zero).
+
+    With `least_squares=True` the Hessian of the Lagrangian is replaced by the
+    identity, keeping the constraint Jacobian: the matrix of the least-squares
+    multiplier estimate `min |grad f + J^T mu|` (IPOPT's initial multipliers).
+    """
+    n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
+    m = n + nq
+    if least_squares:
+        # The Hessian of `mu . c` in (x_k, mu, x_{k+1}) holds the Jacobian of `c`
+        # in its mu rows and columns; the identity goes on the x diagonal (half per
+        # interval, so that an interior x_k collects one).
+        Jk = jax.vmap(jax.jacfwd(lambda a, b: disc.constraint(a, b, args), (0, 1)))(
+            X[:-1], X[1:]
+        )
+        J = jnp.concatenate(Jk, axis=2)  # (N, nq, 2 n)
+        Hk = jnp.zeros((N, 2 * n + nq, 2 * n + nq))
+        Hk = Hk.at[:, n : n + nq, :n].set(J[:, :, :n]).at[:, n : n + nq, n + nq :].set(
+            J[:, :, n:]
+        )
+        Hk = Hk + jnp.swapaxes(Hk, 1, 2)
+        half = np.concatenate([np.full(n, 0.5), np.zeros(nq), np.full(n, 0.5)])
+        Hk = Hk + np.diag(half)
+        Hk = Hk.at[0, :n, :n].add(0.5 * jnp.eye(n)).at[-1, n + nq :, n + nq :].add(
+            0.5 * jnp.eye(n)
+        )
+    else:
+        Hk = jax.vmap(jax.hessian(lambda v: disc.augmented(v, args)))(_stack(X, M))
+    D = jnp.zeros((N + 1, m, m))
+    D = D.at[:-1, nq:, nq:].add(Hk[:, :n, :n])
+    D = D.at[1:].add(Hk[:, n:, n:])
+    D = D.at[0, :nq, :nq].set(-jnp.eye(nq))
+    B = jnp.zeros((N + 1, m, m)).at[1:, nq:, :].set(Hk[:, :n, n:])
+    free = jnp.concatenate([jnp.ones((N + 1, nq)), disc.free()], axis=1)  # (N+1, m)
+    # Fixed components: zero row and column, one on the diagonal.
+    D = D * free[:, :, None] * free[:, None, :]
+    D = D + jax.vmap(jnp.diag)(1.0 - free)
+    B = B * jnp.concatenate([jnp.ones((1, m)), free[:-1]])[:, :, None]
+    B = B * free[:, None, :]
+    return D, B
+
+
+def _factor(D, B, shift, r):
+    """Block LDL^T of the block-tridiagonal matrix `D + shift, B` and the forward solve.
+
+    `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
+    law of inertia the matrix has as many negative eigenvalues as the `S_k` together.
+    Each `S_k` is symmetric and small: inverted through its eigendecomposition, which
+    also counts its negative and (near-)zero eigenvalues.
+
+    Returns the pivot inverses, the forward-eliminated right-hand side, the number of
+    negative eigenvalues, and whether any pivot is numerically singular.
+    """
+    m = D.shape[-1]
+    scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
+
+    def step(carry, inp):
+        Sinv_prev, rt_prev = carry
+        Dk, Bk, sk, rk = inp
+        S = Dk + jnp.diag(sk) - Bk.T @ Sinv_prev @ Bk
+        lam, V = jnp.linalg.eigh((S + S.T) / 2)
+        small = jnp.abs(lam) <= 1e-13 * scale
+        Sinv = (V / jnp.where(small, 1.0, lam)) @ V.T
+        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
+        return (Sinv, rt), (Sinv, rt, jnp.sum(lam < 0), jnp.any(small))
+
+    init = (jnp.zeros((m, m)), jnp.zeros(m))
+    _, (Sinv, rt, neg, small) = jax.lax.scan(step, init, (D, B, shift, r))
+    return Sinv, rt, jnp.sum(neg), jnp.any(small)
+
+
+def _back_substitute(Sinv, rt, B):
+    """`w_N = S_N^{-1} rt_N`, `w_k = S_k^{-1} (rt_k - B_{k+1} w_{k+1})`."""
+    Bnext = jnp.concatenate([B[1:], jnp.zeros_like(B[:1])])
+
+    def step(w_next, inp):
+        Sinv_k, rt_k, B_k = inp
+        w = Sinv_k @ (rt_k - B_k @ w_next)
+        return w, w
+
+    _, w = jax.lax.scan(step, jnp.zeros(rt.shape[1]), (Sinv, rt, Bnext), reverse=True)
+    return w
+
+
+# IPOPT's inertia correction constants (Wachter and Biegler 2006, Algorithm IC).
+_DELTA_FIRST = 1e-4
+_DELTA_MIN = 1e-20
+_DELTA_MAX = 1e40
+_GROW_FIRST, _GROW, _SHRINK = 100.0, 8.0, 1.0 / 3.0
+_DELTA_C = 1e-10
+
+
+def _newton_step(disc: _Discrete, X, M, F, delta_last, args):
+    """The inertia-corrected Newton step on the KKT system.
+
+    Returns the step `(dX, dM)`, the shift used, and whether a correct inertia was
+    found (exactly `(N + 1) nq` negative eigenvalues, none zero).
+    """
+    n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
+    D, B = _kkt_blocks(disc, X, M, args)
+    primal = jnp.concatenate([jnp.zeros((N + 1, nq)), disc.free()], axis=1)
+    dual = jnp.concatenate([jnp.ones((N + 1, nq)), jnp.zeros((N + 1, n))], axis=1)
+    want = (N + 1) * nq
+
+    def attempt(delta, delta_c):
+        Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F)
+        return Sinv, rt, (neg == want) & ~small, small
+
+    Sinv, rt, ok, small = attempt(0.0, 0.0)
+    # A singular pivot (rank-deficient constraints, or a degenerate block) is not
+    # cured by the primal shift alone: then also shift the dual block, as IPOPT does.
+    delta_c = jnp.where(small, _DELTA_C * jnp.max(jnp.abs(D)), 0.0)
+
+    def cond(state):
+        delta, _, _, ok, tries = state
+        return ~ok & (delta < _DELTA_MAX)
+
+    def body(state):
+        delta, _, _, _, tries = state
+        delta = jnp.where(
+            delta == 0,
+            jnp.where(delta_last == 0, _DELTA_FIRST,
+                      jnp.maximum(_DELTA_MIN, _SHRINK * delta_last)),
+            jnp.where(delta_last == 0, _GROW_FIRST, _GROW) * delta,
+        )
+        Sinv, rt, ok, _ = attempt(delta, delta_c)
+        return delta, Sinv, rt, ok, tries + 1
+
+    delta, Sinv, rt, ok, _ = jax.lax.while_loop(
+        cond, body, (jnp.zeros(()), Sinv, rt, ok, 0)
+    )
+    w = _back_substitute(Sinv, rt, B)
+    return w[:, nq:], w[1:, :nq], delta, ok
+
+
+_PROJECTION_STEPS = 20
+
+
+def _project(disc: _Discrete, X0, args):
+    """The nearest point of D_d^(2) to the guess: `min |X - X0|^2` s.t. `c(X) = 0`.
+
+    A configuration path with made-up velocities violates the constraints (a
+    heading that does not follow the path); the optimisation started there takes
+    large first steps that may leave the guess's branch. Projecting first keeps
+    the path where the user put it. Gauss-Newton steps (the constraint's curvature
+    neglected), each one solve with the least-squares matrix, until `|c| < 1e-12`.
+    """
+    nq = disc.nq
+    M0 = jnp.zeros((disc.N, nq))
+
+    def cond(carry):
+        X, k, cnorm = carry
+        return (cnorm > 1e-12) & (k < _PROJECTION_STEPS)
+
+    def body(carry):
+        X, k, _ = carry
+        _, c = _objective_and_constraints(disc, X, args)
+        D, B = _kkt_blocks(disc, X, M0, args, least_squares=True)
+        rhs = jnp.concatenate(
+            [jnp.concatenate([jnp.zeros((1, nq)), -c]), -(X - X0) * disc.free()],
+            axis=1,
+        )
+        Sinv, rt, _, _ = _factor(D, B, jnp.zeros_like(rhs), rhs)
+        w = _back_substitute(Sinv, rt, B)
+        X = X + w[:, nq:]
+        _, c = _objective_and_constraints(disc, X, args)
+        return X, k + 1, jnp.max(jnp.abs(c))
+
+    X, _, _ = jax.lax.while_loop(cond, body, (X0, 0, jnp.inf))
+    return jnp.where(jnp.all(jnp.isfinite(X)), X, X0)
+
+
+def _least_squares_multipliers(disc: _Discrete, X, M0, F0, args):
+    """`mu` minimising `|grad f + J^T mu|` at the guess (`F0` the KKT gradient at
+    `mu = 0`): the x part of `[[I, J^T], [J, 0]] [w; mu] = [-grad f; 0]`."""
+    nq = disc.nq
+    D, B = _kkt_blocks(disc, X, M0, args, least_squares=True)
+    rhs = -F0.at[:, :nq].set(0.0)
+    Sinv, rt, _, _ = _factor(D, B, jnp.zeros_like(F0), rhs)
+    w = _back_substitute(Sinv, rt, B)
+    return w[1:, :nq]
+
+
+class _State(eqx.Module):
+    X: Array
+    M: Array
+    F: Array
+    penalty: Array
+    delta: Array
+    step: Array
+    result: RESULTS
+
+
+_ARMIJO = 1e-4
+_MAX_BACKTRACKS = 40
+# Below this KKT residual the full Newton step is taken without the line search: the
+# merit function's decrease is then at round-off (|dphi| ~ |F|^2) and cannot be
+# measured, while Newton's local quadratic convergence needs no globalisation.
+_LOCAL = 1e-7
+
+
+def _merit(disc, X, M, penalty, args):
+    f, c = _objective_and_constraints(disc, X, args)
+    return f + jnp.sum(M * c) + 0.5 * penalty * jnp.sum(c**2), c
+
+
+def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
+    def norm(F):
+        return jnp.max(jnp.abs(F))
+
+    def cond(s: _State):
+        return (norm(s.F) > tol) & (s.step < max_steps) & (
+            s.result == RESULTS.successful
+        )
+
+    def body(s: _State):
+        dX, dM, delta, ok = _newton_step(disc, s.X, s.M, s.F, s.delta, args)
+        phi, c = _merit(disc, s.X, s.M, s.penalty, args)
+        # Directional derivative of the merit function along (dX, dM): with
+        # W dX + J^T dM = -grad_x Lagrangian and J dX = -c (the Newton equations),
+        # dphi = -dX^T W dX + 2 c.dM - r |c|^2, and dX^T W dX = -Fx.dX + c.dM.
+        Fx = s.F[:, disc.nq :]
+        cdm = jnp.sum(c * dM)
+        dWd = -jnp.sum(Fx * dX) + cdm
+        c2 = jnp.sum(c**2)
+        need = jnp.where(c2 > 0, 2 * (2 * cdm - dWd) / jnp.where(c2 > 0, c2, 1.0), 0.0)
+        penalty = jnp.maximum(s.penalty, need + 1.0)
+        dphi = -dWd + 2 * cdm - penalty * c2
+        phi = phi + (penalty - s.penalty) * 0.5 * c2
+        local = norm(s.F) < _LOCAL
+
+        def ls_cond(carry):
+            alpha, accepted, k = carry
+            return ~accepted & (k < _MAX_BACKTRACKS)
+
+        def ls_body(carry):
+            alpha, _, k = carry
+            alpha = jnp.where(k == 0, 1.0, alpha / 2)
+            trial, _ = _merit(disc, s.X + alpha * dX, s.M + alpha * dM, penalty, args)
+            accepted = jnp.isfinite(trial) & (
+                local | (trial <= phi + _ARMIJO * alpha * dphi)
+            )
+            return alpha, accepted, k + 1
+
+        alpha, accepted, _ = jax.lax.while_loop(
+            ls_cond, ls_body, (jnp.ones(()), jnp.asarray(False), 0)
+        )
+        X = s.X + alpha * dX
+        M = s.M + alpha * dM
+        F, _ = _kkt_gradient(disc, X, M, args)
+        result = RESULTS.where(ok, RESULTS.successful, RESULTS.singular)
+        result = RESULTS.where(accepted, result, RESULTS.nonlinear_divergence)
+        result = RESULTS.where(jnp.all(jnp.isfinite(F)), result,
+                               RESULTS.nonfinite_state)
+        keep = result == RESULTS.successful
+        return _State(
+            X=jnp.where(keep, X, s.X), M=jnp.where(keep, M, s.M),
+            F=jnp.where(keep, F, s.F), penalty=penalty, delta=delta,
+            step=s.step + 1, result=result,
+        )
+
+    X = _project(disc, X, args)
+    F, _ = _kkt_gradient(disc, X, M, args)
+    M = _least_squares_multipliers(disc, X, M, F, args)
+    F, _ = _kkt_gradient(disc, X, M, args)
+    init = _State(X=X, M=M, F=F, penalty=jnp.ones(()), delta=jnp.zeros(()),
+                  step=jnp.zeros((), int), result=RESULTS.successful)
+    init = eqx.tree_at(
+        lambda s: s.result, init,
+        RESULTS.where(jnp.all(jnp.isfinite(F)), RESULTS.successful,
+                      RESULTS.nonfinite_state),
+    )
+    s = jax.lax.while_loop(cond, body, init)
+    result = RESULTS.where(
+        (s.result == RESULTS.successful) & (norm(s.F) > tol),
+        RESULTS.nonlinear_max_steps_reached, s.result,
+    )
+    return s, result
+
+
+# ---------------------------------------------------------------------------------
+# The guess: configurations at the nodes, velocities by least squares.
+# ---------------------------------------------------------------------------------
+
+
+def _initial_states(disc: _Discrete, q, qdot, y, has_y, args):
+    """Node states from a configuration path: `y_k` minimises `|rho(q_k) y - qdot_k|`
+    where no `y` is given; the fixed end components are set to their values."""
+    rho = jax.vmap(lambda q_: disc.problem.system.rho(q_, args))(q)
+    rtr = jnp.einsum("kia,kib->kab", rho, rho)
+    y_ls = jnp.linalg.solve(rtr, jnp.einsum("kia,ki->ka", rho, qdot)[..., None])[..., 0]
+    X = jnp.concatenate([q, jnp.where(has_y, y, y_ls)], axis=1)
+    X = X.at[0].set(jnp.where(np.asarray(disc.fixed0), disc.values0, X[0]))
+    X = X.at[-1].set(jnp.where(np.asarray(disc.fixed1), disc.values1, X[-1]))
+    return X
+
+
+@eqx.filter_jit
+def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
+    X = _initial_states(disc, q, qdot, y, has_y, args)
+    M = jnp.zeros((disc.N, disc.nq))
+    s, result = _iterate(disc, X, M, args, max_steps, tol)
+    _, g = _kkt_gradient(disc, s.X, s.M, args)
+    n, nq = disc.nq + disc.ny, disc.nq
+    # The discrete Legendre transforms (module docstring): p_k = -D_1 l_k, and at the
+    # last node p_N = D_2 l_{N-1}.
+    P = jnp.concatenate([-g[:, :n], g[-1:, n + nq :]])
+    f, _ = _objective_and_constraints(disc, s.X, args)
+    return s, result, P, f
+
+
+def _path_arrays(disc: _Discrete, guess, ts, args):
+    """`(q, qdot, y, has_y)` at the nodes from `guess` (checked here, before `jit`)."""
+    nq, ny = disc.nq, disc.ny
+    if guess is None:
+        # A component free at one end takes the other end's value (zero if free at
+        # both), as shooting's default guess does.
+        f0, f1 = np.asarray(disc.fixed0[:nq]), np.asarray(disc.fixed1[:nq])
+        v0, v1 = disc.values0[:nq], disc.values1[:nq]
+        q0 = jnp.where(f0, v0, jnp.where(f1, v1, 0.0))
+        q1 = jnp.where(f1, v1, jnp.where(f0, v0, 0.0))
+        s = ((ts - ts[0]) / (ts[-1] - ts[0]))[:, None]
+        q = (1 - s) * q0 + s * q1
+        qdot = jnp.broadcast_to((q1 - q0) / (ts[-1] - ts[0]), q.shape)
+        return q, qdot, jnp.zeros((ts.shape[0], ny)), np.asarray(False)
+    if isinstance(guess, Solution):
+        z = guess.states(ts)
+        return z[:, :nq], jnp.zeros((ts.shape[0], nq)), z[:, nq : nq + ny], np.asarray(
+            True
+        )
+    if not callable(guess):
+        raise ValueError(
+            "`guess` must be None, a callable `t -> q` or `t -> (q, y)`, or a "
+            f"`tdstar.Solution`; got {type(guess).__name__}."
+        )
+    out = jax.eval_shape(guess, ts[0])
+    if isinstance(out, tuple) and len(out) == 2:
+        shapes = [(nq,), (ny,)]
+        for name, part, shape in zip(("q", "y"), out, shapes):
+            if part.shape != shape:
+                raise ValueError(
+                    f"`guess(t)` must return {name} of shape {shape} (nq={nq}, "
+                    f"ny={ny}); got shape {part.shape}."
+                )
+        q, y = jax.vmap(guess)(ts)
+        q, y = jnp.asarray(q, float), jnp.asarray(y, float)
+        return q, jnp.zeros_like(q), y, np.asarray(True)
+    if isinstance(out, tuple) or not hasattr(out, "shape") or out.shape != (nq,):
+        got = (f"a tuple of length {len(out)}" if isinstance(out, tuple) else
+               f"shape {getattr(out, 'shape', type(out).__name__)}")
+        raise ValueError(
+            f"`guess(t)` must return a configuration q of shape ({nq},), or a pair "
+            f"(q, y) with y of shape ({ny},); got {got}."
+        )
+    q, qdot = jax.vmap(lambda t: jax.jvp(guess, (t,), (jnp.ones_like(t),)))(ts)
+    return (jnp.asarray(q, float), jnp.asarray(qdot, float),
+            jnp.zeros((ts.shape[0], ny)), np.asarray(False))
+
+
+@eqx.filter_jit
+def _legendre_hessian(problem, q, y, ydot, args):
+    return jax.hessian(problem.lagrangian, argnums=2)(q, y, ydot, args)
+
+
+def _check_regular(disc: _Discrete, X, args):
+    """The paper's regularity condition (section 4.3) at the guess's first midpoint:
+    the Hessian of L in ydot must be non-singular, else the Legendre map cannot be
+    inverted and no costate `py` gives a Hamiltonian (nor does the discrete problem
+    have an isolated solution)."""
+    nq, h = disc.nq, disc.h
+    qbar, ybar = (X[0, :nq] + X[1, :nq]) / 2, (X[0, nq:] + X[1, nq:]) / 2
+    hess = np.asarray(_legendre_hessian(disc.problem, qbar, ybar,
+                                        (X[1, nq:] - X[0, nq:]) / h, args))
+    sv = np.linalg.svd(hess, compute_uv=False)
+    if not (np.all(np.isfinite(sv)) and sv[-1] > 1e3 * len(sv) * 2.2e-16 * sv[0]):
+        raise ValueError(
+            "The problem is not regular: the Hessian d^2L/dydot^2 of its Lagrangian is "
+            f"singular (singular values {np.array2string(sv, precision=3)}) at the "
+            "guess, so the Legendre map pA = dL/dydot^A cannot be inverted (paper, "
+            "section 4.3): neither the Hamiltonian nor the discrete problem's "
+            "costates are defined. Every control must enter the cost with a "
+            "non-singular Hessian."
+        )
+
+
+# ---------------------------------------------------------------------------------
+# The entry point.
+# ---------------------------------------------------------------------------------
+
+DEFAULT_NODES = 64
+
+
+def direct(
+    bvp: BVP,
+    args: Any = None,
+    *,
+    nodes: int = DEFAULT_NODES,
+    guess: Callable | Solution | None = None,
+    max_steps: int = 100,
+    tol: float = 1e-11,
+    throw: bool = True,
+) -> Solution:
+    """Solve the paper's discrete variational problem on D_d^(2) (section 6).
+
+    Minimises `sum_k h L((q_k + q_{k+1})/2, (y_k + y_{k+1})/2, (y_{k+1} - y_k)/h)`
+    over the node states `(q_k, y_k)`, `k = 0..N`, subject to the midpoint constraint
+    `(q_{k+1} - q_k)/h = rho((q_k + q_{k+1})/2) (y_k + y_{k+1})/2` (the paper prints
+    `rho((q_0 + q_0)/2)`, a misprint for the midpoint; docs/errata.md) and the BVP's
+    boundary conditions, by Newton's method on the KKT system with inertia
+    correction and an augmented-Lagrangian line search (module docstring). The
+    costates at the nodes are the discrete Legendre transforms of the augmented
+    discrete Lagrangian (docs/direct.md), so that the result is a guess for
+    `tdstar.solve` (and `tdstar.sweep`).
+
+    **Arguments:**
+
+    - `bvp`: a `tdstar.BVP` built from a `tdstar.OptimalControlProblem` (direct
+        needs the Lagrangian), with `tdstar.Fixed` ends and no `bc`.
+    - `args`: passed to the problem's callables; traced.
+    - `nodes`: the number `N` of intervals (the solution has `N + 1` nodes,
+        `h = (t1 - t0) / N`); at least 4.
+    - `guess`: `None` (the straight line between the prescribed configurations); a
+        callable `t -> q` (a configuration path: the velocities `y` at the nodes are
+        the least-squares solution of `rho(q) y = dq/dt`, `dq/dt` by forward-mode
+        autodiff of the path); a callable `t -> (q, y)`; or a `tdstar.Solution`.
+        Multipliers start at zero, and the prescribed end components replace the
+        path's.
+    - `max_steps`: the most Newton iterations.
+    - `tol`: the solve stops when the KKT residual's max norm is below `tol`.
+    - `throw`: raise `tdstar.ShootingError` if the solve fails; if `False`, return the
+        Solution with `converged=False` and its `result`.
+
+    **Returns:** a `tdstar.Solution` on the `N + 1` nodes: `zs` the states and
+    discrete costates `(q, y, pq, py)`, `cost` the discrete action `sum_k L_d`,
+    `residual` the KKT residual, `iterations` the Newton iterations. Its `evaluate`
+    re-integrates Hamilton's equations from the nearest node with the implicit
+    midpoint rule (one step), the Hamiltonian counterpart of the transcription.
+
+    **Raises:**
+
+    - `ValueError` for a BVP built from a bare Hamiltonian, with `bc` or a missing
+        end, too few `nodes`, a guess of the wrong shape, or a problem whose Legendre
+        map is singular at the guess.
+    - `tdstar.ShootingError` with `throw=True` if the solve fails.
+    """
+    check_x64("tdstar.direct")
+    if not isinstance(bvp, BVP):
+        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    problem = getattr(bvp, "problem", None)
+    if problem is None:
+        raise ValueError(
+            "tdstar.direct needs the Lagrangian: build the BVP from a "
+            "`tdstar.OptimalControlProblem` (`tdstar.BVP(problem, t0, t1, start, "
+            "end)`), not from a bare Hamiltonian, which has no Lagrangian on D^(2) "
+            "to discretise."
+        )
+    if bvp.bc is not None or bvp.start is None or bvp.end is None:
+        raise ValueError(
+            "tdstar.direct needs both ends as `tdstar.Fixed` and no `bc`; got "
+            f"start={type(bvp.start).__name__}, end={type(bvp.end).__name__}, "
+            f"bc={'given' if bvp.bc is not None else None}."
+        )
+    nodes = check_int("nodes", nodes, minimum=4)
+    max_steps = check_int("max_steps", max_steps)
+    nq, ny = problem.nq, problem.ny
+    args = traced_args(args)
+    disc = _Discrete(
+        problem=problem,
+        t0=bvp.t0,
+        t1=bvp.t1,
+        values0=bvp.start._values(nq, ny),
+        values1=bvp.end._values(nq, ny),
+        fixed0=tuple(bool(b) for b in bvp.start._masks(nq, ny, "start")),
+        fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
+        N=nodes,
+    )
+    ts = disc.times()
+    q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
+    X0 = np.asarray(_initial_states_jit(disc, q, qdot, y, has_y, args))
+    _check_regular(disc, X0, args)
+    s, result, P, cost = _compiled_direct(
+        disc, q, qdot, y, has_y, args, max_steps, jnp.asarray(tol, float)
+    )
+    sol = Solution(
+        converged=result == RESULTS.successful,
+        result=result,
+        iterations=s.step,
+        residual=jnp.max(jnp.abs(s.F)),
+        cost=cost,
+        ts=ts,
+        zs=jnp.concatenate([s.X, P], axis=1),
+        hamiltonian=bvp.hamiltonian,
+        args=args,
+        integrator=GaussLegendre(1),
+        steps=1,
+    )
+    if throw and not bool(sol.converged):
+        raise ShootingError(
+            f"tdstar.direct failed: {RESULTS[sol.result]}\n"
+            f"KKT residual reached: {float(sol.residual):.3e} after "
+            f"{int(sol.iterations)} iterations.\n"
+            "What to try: a guess path closer to the expected motion (a configuration "
+            "path `t -> q` is enough), more `nodes`, more `max_steps`, or "
+            "continuation from an easier problem. Pass `throw=False` to get the "
+            "Solution anyway."
+        )
+    return sol
+
+
+_initial_states_jit = eqx.filter_jit(_initial_states)

@@ -1,0 +1,242 @@
+"""`tdstar.direct`: the paper's discrete variational problem on D_d^(2) (section 6).
+
+Expected values come from closed forms derived in the comments (the double
+integrator's continuous and discrete solutions), from the README's table (shooting on
+8 segments x 16 GL3 steps), or from independent computations (shooting from the
+example's hand-made guess), never from `direct` itself. Float64 (conftest.py).
+Compilation dominates: each configuration (problem, node count) is solved once, in a
+module-scoped fixture, and shared.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+import tdstar
+from tdstar import NonholonomicSystem, OptimalControlProblem
+
+NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------------
+# Problems, built here from their mechanics (as tests/test_nonholonomic.py does).
+# ---------------------------------------------------------------------------------
+
+
+class Diagonal(eqx.Module):
+    entries: jax.Array
+
+    def __call__(self, q, args):
+        return jnp.diag(self.entries)
+
+
+class SleighBasis(eqx.Module):
+    """Section 3.2: X1 = (1/J) d/dtheta, X2 = (cos/m) d/dx + (sin/m) d/dy."""
+
+    m: jax.Array
+    J: jax.Array
+
+    def __call__(self, q, args):
+        th = q[2]
+        zero = jnp.zeros_like(th)
+        X1 = jnp.stack([zero, zero, 1 / self.J + zero])
+        X2 = jnp.stack([jnp.cos(th) / self.m, jnp.sin(th) / self.m, zero])
+        return jnp.stack([X1, X2], axis=1)
+
+
+class CVTBasis(eqx.Module):
+    """Section 3.1: X1 = (1/m) d/dx, X2 = (1 - x) d/dtheta1 + x d/dtheta2."""
+
+    m: jax.Array
+
+    def __call__(self, q, args):
+        x = q[2]
+        zero = jnp.zeros_like(x)
+        return jnp.stack([jnp.stack([zero, zero, 1 / self.m + zero]),
+                          jnp.stack([1 - x, x, zero])], axis=1)
+
+
+class ObstacleCost(eqx.Module):
+    """Section 3.3: (u1^2 + u2^2) / 2 + kappa / (2 r^2)."""
+
+    centre: jax.Array
+
+    def __call__(self, q, y, u, args):
+        r2 = (q[0] - self.centre[0]) ** 2 + (q[1] - self.centre[1]) ** 2
+        return 0.5 * jnp.sum(u**2) + args["kappa"] / (2 * r2)
+
+
+def quadratic_cost(q, y, u, args):
+    return 0.5 * jnp.sum(u**2)
+
+
+def double_integrator():
+    # q in R, D = TQ with rho = 1 (y = qdot), metric 1: the force control is u = ydot.
+    system = NonholonomicSystem(lambda q, a: jnp.eye(1), lambda q, a: jnp.eye(1),
+                                nq=1, ny=1)
+    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+
+
+def obstacle_problem(m=1.0, J=1.0, b=0.1, centre=(0.5, 0.5)):
+    # The sleigh metric diag(m, m, b J) (the reading of tests/test_nonholonomic.py).
+    system = NonholonomicSystem(Diagonal(jnp.array([m, m, b * J])),
+                                SleighBasis(jnp.asarray(m), jnp.asarray(J)),
+                                nq=3, ny=2)
+    return OptimalControlProblem(system, ObstacleCost(jnp.array(centre)),
+                                 quadratic=True)
+
+
+def cvt_problem(J1=1.0, J2=1.0, m=1.0):
+    system = NonholonomicSystem(Diagonal(jnp.array([J1, J2, m])),
+                                CVTBasis(jnp.asarray(m)), nq=3, ny=2)
+    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+
+
+def rolling_disk_problem():
+    """examples/rolling_disk.py: a disk rolling on an incline, q = (x, y, theta, phi)."""
+
+    def metric(q, args):
+        return jnp.diag(jnp.stack([args["m"], args["m"], args["I"], args["K"]]))
+
+    def basis(q, args):
+        phi, R = q[3], args["R"]
+        roll = jnp.stack([R * jnp.cos(phi), R * jnp.sin(phi), jnp.ones_like(phi),
+                          jnp.zeros_like(phi)])
+        return jnp.stack([roll, jnp.array([0.0, 0.0, 0.0, 1.0])], axis=1)
+
+    def potential(q, args):
+        return args["m"] * args["g"] * jnp.sin(args["alpha"]) * q[0]
+
+    system = NonholonomicSystem(metric, basis, potential, nq=4, ny=2)
+    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+
+
+DISK_ARGS = dict(m=1.0, R=0.5, I=0.125, K=0.0625, g=9.81, alpha=0.1)
+
+
+def rest_to_rest(problem, q0, q1, T=1.0, **end):
+    ny = problem.ny
+    return tdstar.BVP(problem, 0.0, T, tdstar.Fixed(q=q0, y=np.zeros(ny)),
+                      tdstar.Fixed(q=q1, y=np.zeros(ny), **end))
+
+
+def slope(hs, errors):
+    """The least-squares slope of log(error) against log(h)."""
+    return float(np.polyfit(np.log(hs), np.log(errors), 1)[0])
+
+
+# ---------------------------------------------------------------------------------
+# The double integrator: closed forms of the continuous and the discrete problem.
+# ---------------------------------------------------------------------------------
+#
+# Continuous: minimise int_0^1 u^2/2 with qdot = y, ydot = u, from rest at 0 to rest
+# at 1. H = pq y + py u - u^2/2, so u = py, pqdot = 0, pydot = -pq: u is linear,
+# u = a - pq t. Rest to rest (int_0^1 u = 0) gives a = pq/2, so y = pq (t - t^2)/2 and
+# q(1) = pq (1/2 - 1/3)/2 = pq/12 = 1: pq = 12, u = py = 6 - 12 t, py(0) = 6, cost
+# int_0^1 (6 - 12 t)^2 / 2 dt = 18 int_0^1 (1 - 2t)^2 dt = 6.
+#
+# Discrete (the midpoint transcription, h = 1/N): l_k = h u_k^2/2 + mu_k (q_{k+1} -
+# q_k - h (y_k + y_{k+1})/2) with u_k = (y_{k+1} - y_k)/h. Stationarity in an interior
+#   q_k:  mu_{k-1} - mu_k = 0                       (mu constant),
+#   y_k:  u_{k-1} - u_k - h mu = 0                  (u_k = a - h mu k).
+# The costates (discrete Legendre transforms p_k = -D_1 l_k): pq_k = mu, py_k = u_k +
+# h mu / 2 (= u_{k-1} - h mu / 2 by the y-condition). Solving: u_k = mu (1/2 -
+# t_{k+1/2}) (rest to rest: sum_k u_k = 0); y_k = h sum_{j<k} u_j = mu (t_k - t_k^2)/2
+# exactly (the midpoint rule is exact on linear u); q_N = the trapezoidal rule on y =
+# mu (1/12 - h^2/12) (its error (h^2/12)(y'(1) - y'(0)) = -mu h^2 / 12) = 1, so
+# mu = 12 / (1 - h^2); the cost is the midpoint rule on mu^2 (1/2 - t)^2 / 2, i.e.
+# (mu^2/2)(1/12 - h^2/12) = 6 / (1 - h^2). So py_0 = u_0 + h mu/2 = mu/2 = 6/(1 - h^2),
+# and the cost converges to 6 at order 2 (error 6 h^2 + O(h^4)).
+
+DI_NODES = (8, 16, 32, 64)
+
+
+@pytest.fixture(scope="module")
+def di_solutions():
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    return {N: tdstar.direct(bvp, nodes=N) for N in DI_NODES}
+
+
+@pytest.mark.parametrize("N", DI_NODES)
+def test_double_integrator_discrete_conditions(di_solutions, N):
+    sol = di_solutions[N]
+    h = 1.0 / N
+    q, y, pq, py = (np.asarray(sol.zs[:, i]) for i in range(4))
+    u = np.diff(y) / h
+    mu = 12 / (1 - h**2)
+    tol = 1e-10
+    assert bool(sol.converged)
+    # Boundary conditions and the midpoint constraint.
+    np.testing.assert_allclose([q[0], y[0], q[-1], y[-1]], [0, 0, 1, 0], atol=tol)
+    np.testing.assert_allclose(np.diff(q), h * (y[:-1] + y[1:]) / 2, atol=tol)
+    # Stationarity: pq constant (= mu), u_k - u_{k-1} = -h mu.
+    np.testing.assert_allclose(pq, mu, atol=tol * mu)
+    np.testing.assert_allclose(np.diff(u), -h * pq[1:-1], atol=tol * mu)
+    # The costate map: py_k = u_k + h mu/2 and, at the last node, u_{N-1} - h mu/2.
+    np.testing.assert_allclose(py[:-1], u + h * pq[:-1] / 2, atol=tol * mu)
+    np.testing.assert_allclose(py[-1], u[-1] - h * pq[-1] / 2, atol=tol * mu)
+    # The discrete closed form.
+    np.testing.assert_allclose(float(sol.cost), 6 / (1 - h**2), rtol=tol)
+    np.testing.assert_allclose(py[0], 6 / (1 - h**2), rtol=tol)
+
+
+def test_double_integrator_cost_order_two(di_solutions):
+    hs = np.array([1.0 / N for N in DI_NODES])
+    errors = np.array([abs(float(di_solutions[N].cost) - 6.0) for N in DI_NODES])
+    assert abs(slope(hs, errors) - 2) < 0.2, errors
+
+
+def test_double_integrator_seeds_shooting(di_solutions):
+    """The nodal costates tend to the closed form (12, 6), and seed shooting."""
+    sol = di_solutions[64]
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    shot = tdstar.solve(bvp, guess=sol, root_finder=NEWTON)
+    np.testing.assert_allclose(np.asarray(shot.zs[0, 2:]), [12.0, 6.0], rtol=1e-10)
+    np.testing.assert_allclose(float(shot.cost), 6.0, rtol=1e-10)
+    assert int(shot.iterations) <= 2  # linear problem: the guess is O(h^2) off
+
+
+# ---------------------------------------------------------------------------------
+# Bad input.
+# ---------------------------------------------------------------------------------
+
+
+def test_bare_hamiltonian_refused():
+    H = tdstar.chaplygin_obstacle(m=1.0, J=1.0, b=0.1, x_C=0.5, y_C=0.5)
+    bvp = tdstar.BVP(H, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0, 0], y=[0.0, 0]),
+                     tdstar.Fixed(q=[1.0, 1, 0], y=[0.0, 0]))
+    with pytest.raises(ValueError, match="direct needs the Lagrangian"):
+        tdstar.direct(bvp, {"kappa": 0.25})
+
+
+def test_too_few_nodes():
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    with pytest.raises(ValueError, match="`nodes` must be an int >= 4"):
+        tdstar.direct(bvp, nodes=2)
+
+
+@pytest.mark.parametrize(
+    "guess, match",
+    [
+        (lambda t: jnp.stack([t, t]), r"configuration q of shape \(3,\)"),
+        (lambda t: (jnp.stack([t, t, t]), jnp.stack([t])), r"y of shape \(2,\)"),
+        (np.zeros((65, 3)), "must be None, a callable"),
+    ],
+)
+def test_guess_of_the_wrong_shape(guess, match):
+    bvp = rest_to_rest(obstacle_problem(), [0.0, 0, 0], [1.0, 1, 0])
+    with pytest.raises(ValueError, match=match):
+        tdstar.direct(bvp, {"kappa": 0.25}, guess=guess)
+
+
+def test_singular_legendre_map():
+    # The cost ignores u2: d^2C/du^2 = diag(1, 0) is singular, and so is d^2L/dydot^2.
+    problem = OptimalControlProblem(obstacle_problem().system,
+                                    lambda q, y, u, a: 0.5 * u[0] ** 2,
+                                    quadratic=True)
+    bvp = rest_to_rest(problem, [0.0, 0, 0], [1.0, 1, 0])
+    with pytest.raises(ValueError, match="Legendre map"):
+        tdstar.direct(bvp, nodes=8)
