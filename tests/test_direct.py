@@ -240,3 +240,121 @@ def test_singular_legendre_map():
     bvp = rest_to_rest(problem, [0.0, 0, 0], [1.0, 1, 0])
     with pytest.raises(ValueError, match="Legendre map"):
         tdstar.direct(bvp, nodes=8)
+
+
+# ---------------------------------------------------------------------------------
+# The paper's obstacle problem (b = 0.1, m = J = 1, obstacle at (0.5, 0.5)).
+# ---------------------------------------------------------------------------------
+
+# README.md, "The paper's experiment, reproduced": shooting on 8 segments x 16 GL3
+# steps, from the example's hand-made path and continuation in kappa.
+README_COSTS = {0.01: 14.831830, 0.1: 15.865700, 0.25: 16.979868, 0.5: 18.418186}
+OBSTACLE_START, OBSTACLE_END = [0.0, 0.0, 0.0], [1.0, 1.0, 0.0]
+
+
+def bent_path(t):
+    """A configuration path only, bent below-right of the obstacle; heading 0."""
+    d = 0.2 * jnp.sin(jnp.pi * t)
+    return jnp.stack([t + d, t - d, 0.0 * t])
+
+
+def lower_right_path(t, offset=0.3):
+    """examples/chaplygin_obstacle.py's hand-made guess (heading and velocities
+    consistent with the constraint), for the independent reference."""
+
+    def position(t):
+        d = offset * jnp.sin(jnp.pi * t)
+        return jnp.array([t + d, t - d])
+
+    def heading(t):
+        v = jax.jacfwd(position)(t)
+        return jnp.arctan2(v[1], v[0])
+
+    v = jax.jacfwd(position)(t)
+    q = jnp.array([*position(t), heading(t)])
+    return q, jnp.array([jax.grad(heading)(t), jnp.linalg.norm(v)])
+
+
+@pytest.fixture(scope="module")
+def obstacle_bvp():
+    return rest_to_rest(obstacle_problem(), OBSTACLE_START, OBSTACLE_END)
+
+
+@pytest.fixture(scope="module")
+def obstacle_direct(obstacle_bvp):
+    """`direct` (64 intervals) from the bent configuration path, and shooting seeded
+    by it with plain Newton, for each kappa."""
+    out = {}
+    for kappa in README_COSTS:
+        args = {"kappa": kappa}
+        sol = tdstar.direct(obstacle_bvp, args, guess=bent_path, throw=False)
+        shot = tdstar.solve(obstacle_bvp, args, guess=sol, steps=16,
+                            root_finder=NEWTON, throw=False)
+        out[kappa] = sol, shot
+    return out
+
+
+@pytest.fixture(scope="module")
+def obstacle_reference(obstacle_bvp):
+    """The README's procedure, independent of `direct`: Dogleg from the hand-made
+    path at kappa = 0.5, then Newton continuation down in halving steps."""
+    out, previous = {}, None
+    for kappa in (0.5, 0.25, 0.1, 0.05, 0.025, 0.01):
+        if previous is None:
+            sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=lower_right_path,
+                               steps=16, root_finder=optx.Dogleg(rtol=1e-10, atol=1e-10))
+        else:
+            sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=previous,
+                               steps=16, root_finder=NEWTON)
+        out[kappa] = previous = sol
+    return out
+
+
+@pytest.mark.parametrize("kappa", list(README_COSTS))
+def test_obstacle_direct_seeds_newton(obstacle_direct, kappa):
+    sol, shot = obstacle_direct[kappa]
+    assert bool(sol.converged), tdstar.RESULTS[sol.result]
+    assert float(sol.residual) < 1e-10
+    assert bool(shot.converged), tdstar.RESULTS[shot.result]
+    assert int(shot.iterations) <= 6
+    assert abs(float(shot.cost) - README_COSTS[kappa]) < 1e-6  # the table's digits
+    # the direct cost is the O(h^2) discretisation of the same optimum
+    assert abs(float(sol.cost) - float(shot.cost)) < 0.05
+
+
+@pytest.mark.parametrize(
+    "kappa",
+    [pytest.param(0.01, marks=pytest.mark.xfail(
+        strict=True, reason="at 64 intervals direct lands on the mirror optimum "
+        "(equal cost, p_theta(0) = 3.64 against 2.80); 32, 128 and 256 intervals land "
+        "on the README's branch")), 0.1, 0.25, 0.5],
+)
+def test_obstacle_branch_is_the_readme_one(obstacle_direct, obstacle_reference, kappa):
+    """The kappa > 0 optima come in pairs of equal cost: the seeded solve must be
+    the README's (the same costates as the independent continuation), and its cost
+    equal to the reference's to 1e-8."""
+    _, shot = obstacle_direct[kappa]
+    ref = obstacle_reference[kappa]
+    assert abs(float(shot.cost) - float(ref.cost)) < 1e-8
+    np.testing.assert_allclose(np.asarray(shot.zs[0, 5:]), np.asarray(ref.zs[0, 5:]),
+                               atol=1e-6)
+
+
+CONVERGENCE_NODES = (16, 32, 64, 128)
+
+
+@pytest.mark.slow
+def test_obstacle_direct_converges_at_order_two(obstacle_bvp, obstacle_direct):
+    """kappa = 0.25: the direct cost and initial costates tend to the shooting ones
+    at order 2 in h."""
+    kappa = 0.25
+    _, shot = obstacle_direct[kappa]
+    errors_cost, errors_p = [], []
+    for N in CONVERGENCE_NODES:
+        sol = (obstacle_direct[kappa][0] if N == 64 else
+               tdstar.direct(obstacle_bvp, {"kappa": kappa}, nodes=N, guess=bent_path))
+        errors_cost.append(abs(float(sol.cost) - float(shot.cost)))
+        errors_p.append(float(jnp.max(jnp.abs(sol.zs[0, 5:] - shot.zs[0, 5:]))))
+    hs = 1.0 / np.array(CONVERGENCE_NODES)
+    assert abs(slope(hs, errors_cost) - 2) < 0.2, errors_cost
+    assert abs(slope(hs, errors_p) - 2) < 0.2, errors_p
