@@ -358,3 +358,41 @@ def test_obstacle_direct_converges_at_order_two(obstacle_bvp, obstacle_direct):
     hs = 1.0 / np.array(CONVERGENCE_NODES)
     assert abs(slope(hs, errors_cost) - 2) < 0.2, errors_cost
     assert abs(slope(hs, errors_p) - 2) < 0.2, errors_p
+
+
+# ---------------------------------------------------------------------------------
+# The CVT and the rolling disk from nothing (guess=None: the straight line).
+# ---------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_cvt_from_nothing():
+    """examples/cvt.py's transfer: rest at (0, 0, 0.3) to rest at (1, 0.5, 0.6)."""
+    bvp = rest_to_rest(cvt_problem(), [0.0, 0.0, 0.3], [1.0, 0.5, 0.6])
+    sol = tdstar.direct(bvp)
+    assert bool(sol.converged) and float(sol.residual) < 1e-10
+    shot = tdstar.solve(bvp, guess=sol, root_finder=NEWTON)
+    assert bool(shot.converged) and float(shot.residual) < 1e-10
+    assert int(shot.iterations) <= 6
+    assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
+    # p_theta1, p_theta2 are constant along the extremal (theta1, theta2 cyclic):
+    # at the direct nodes, exactly (the q-stationarity of a cyclic coordinate).
+    pq = np.asarray(sol.zs[:, 5:7])
+    np.testing.assert_allclose(pq, np.broadcast_to(pq[0], pq.shape),
+                               atol=1e-10 * np.abs(pq).max())
+
+
+@pytest.mark.slow
+def test_rolling_disk_from_nothing():
+    """examples/rolling_disk.py: rest at the origin to rest at (2, 1) facing uphill,
+    the rolling angle free at the end (p_theta = 0 there), T = 3."""
+    bvp = tdstar.BVP(rolling_disk_problem(), 0.0, 3.0,
+                     tdstar.Fixed(q=np.zeros(4), y=np.zeros(2)),
+                     tdstar.Fixed(q=[2.0, 1.0, 0.0, 0.0], y=[0.0, 0.0], free_q=[2]))
+    args = {k: jnp.asarray(v) for k, v in DISK_ARGS.items()}
+    sol = tdstar.direct(bvp, args)
+    assert bool(sol.converged) and float(sol.residual) < 1e-10
+    assert abs(float(sol.zs[-1, 6 + 2])) < 1e-10  # transversality at the free end
+    shot = tdstar.solve(bvp, args, guess=sol, segments=6, steps=10, root_finder=NEWTON)
+    assert bool(shot.converged) and float(shot.residual) < 1e-10
+    assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
