@@ -1,0 +1,199 @@
+"""`tdstar.direct` against CasADi + IPOPT on the same midpoint transcription.
+
+The paper's obstacle problem (b = 0.1, m = J = 1, kappa = 0.25), from the same
+configuration path `t -> (t + 0.2 sin(pi t), t - 0.2 sin(pi t), 0)` (velocities by
+least squares from the constraint, the prescribed ends imposed) at N = 64, 128, 256
+intervals: time to converge (median of `--repeats` runs after compilation; the
+compile time, or CasADi's construction of the NLP, separately), iterations, time per
+iteration, and the cost against IPOPT's (the same discrete problem) and against the
+converged shooting cost (8 segments x 16 GL3 steps). Then the pipeline from nothing
+but the path: `direct` (64 intervals) + `solve` (plain Newton), after compilation,
+its cost against shooting on 8 x 48 steps. CasADi (`pip install casadi`) is a
+benchmark-only dependency.
+
+Run: `python benchmarks/bench_direct.py [--benchmarks-md]`.
+"""
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+import tdstar
+from tdstar import _direct
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(HERE, "..", "examples"))
+from _common import machine, write_section  # noqa: E402
+from direct_convergence import bent_path, obstacle_problem  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+M, J, B, KAPPA = 1.0, 1.0, 0.1, 0.25
+NODES = (64, 128, 256)
+NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
+
+
+def timed(fn, repeats):
+    start = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return out, first, statistics.median(times)
+
+
+def starting_point(bvp, N):
+    """The guess both solvers start from: tdstar's own (before its projection)."""
+    problem = bvp.problem
+    disc = _direct._Discrete(
+        problem=problem, t0=bvp.t0, t1=bvp.t1,
+        values0=bvp.start._values(3, 2), values1=bvp.end._values(3, 2),
+        fixed0=(True,) * 5, fixed1=(True,) * 5, N=N)
+    ts = disc.times()
+    q, qdot, y, has_y = _direct._path_arrays(disc, bent_path, ts, None)
+    return np.asarray(_direct._initial_states(disc, q, qdot, y, has_y, None))
+
+
+def ipopt_solver(N):
+    """The midpoint transcription in CasADi, the Lagrangian written out by hand.
+
+    The sleigh's frame X1 = (1/J) d/dtheta, X2 = (cos/m, sin/m, 0) is orthonormal
+    up to the constant restricted metric G^D = diag(b/J, 1/m), and the bracket
+    [X1, X2] is G-orthogonal to D, so the Christoffel symbols of the nonholonomic
+    connection vanish: the forces are u1 = (b/J) ydot1, u2 = ydot2/m, and
+    L = (u1^2 + u2^2)/2 + kappa/(2 r^2) (checked below against tdstar at a point).
+    """
+    import casadi as ca
+
+    h = 1.0 / N
+    X = ca.SX.sym("X", 5, N + 1)
+    f, g = 0, []
+    for k in range(N):
+        a, b = X[:, k], X[:, k + 1]
+        qb, yb, yd = (a[:3] + b[:3]) / 2, (a[3:] + b[3:]) / 2, (b[3:] - a[3:]) / h
+        u1, u2 = B / J * yd[0], yd[1] / M
+        r2 = (qb[0] - 0.5) ** 2 + (qb[1] - 0.5) ** 2
+        f += h * (0.5 * (u1**2 + u2**2) + KAPPA / (2 * r2))
+        rho_y = ca.vertcat(ca.cos(qb[2]) / M * yb[1], ca.sin(qb[2]) / M * yb[1],
+                           yb[0] / J)
+        g.append(b[:3] - a[:3] - h * rho_y)
+    x = ca.reshape(X, -1, 1)  # column-major: node by node
+    nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.tol": 1e-10,
+            "ipopt.sb": "yes"}
+    solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
+    lbx = -np.inf * np.ones((5, N + 1))
+    ubx = np.inf * np.ones((5, N + 1))
+    for k, v in ((0, [0, 0, 0, 0, 0]), (N, [1, 1, 0, 0, 0])):
+        lbx[:, k] = ubx[:, k] = v
+    bounds = dict(lbx=lbx.T.reshape(-1), ubx=ubx.T.reshape(-1), lbg=0, ubg=0)
+    lagrangian = ca.Function("L", [X], [f])
+    return solver, bounds, lagrangian
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--benchmarks-md", action="store_true")
+    options = parser.parse_args()
+
+    bvp = tdstar.BVP(obstacle_problem(M, J, B), 0.0, 1.0,
+                     tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),
+                     tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))
+    args = {"kappa": KAPPA}
+
+    # Check the hand-written Lagrangian of the CasADi model against tdstar's.
+    rng = np.random.default_rng(0)
+    q, y, yd = rng.normal(size=3), rng.normal(size=2), rng.normal(size=2)
+    r2 = (q[0] - 0.5) ** 2 + (q[1] - 0.5) ** 2
+    hand = 0.5 * ((B / J * yd[0]) ** 2 + (yd[1] / M) ** 2) + KAPPA / (2 * r2)
+    assert abs(float(bvp.problem.lagrangian(q, y, yd, args)) - hand) < 1e-12
+
+    rows, shots = [], {}
+    for N in NODES:
+        sol, first, median = timed(
+            lambda: jax.block_until_ready(
+                tdstar.direct(bvp, args, nodes=N, guess=bent_path)), options.repeats)
+        if N == NODES[0]:
+            shooting = tdstar.solve(bvp, args, guess=sol, steps=16, root_finder=NEWTON)
+        x0 = starting_point(bvp, N).reshape(-1)
+        start = time.perf_counter()
+        solver, bounds, _ = ipopt_solver(N)
+        build = time.perf_counter() - start
+        (res, stats), _, ipopt_median = timed(
+            lambda: (lambda r: (r, solver.stats()))(solver(x0=x0, **bounds)),
+            options.repeats)
+        assert stats["success"], stats["return_status"]
+        j_ipopt = float(res["f"])
+        rows.append(dict(
+            N=N, first=first, median=median, its=int(sol.iterations),
+            cost=float(sol.cost), build=build, ipopt=ipopt_median,
+            ipopt_its=int(stats["iter_count"]), j_ipopt=j_ipopt,
+            conv=bool(sol.converged),
+        ))
+        print(rows[-1], flush=True)
+    j_shoot = float(shooting.cost)
+
+    # The pipeline from nothing but the path: direct (64) + shooting (Newton).
+    def pipeline():
+        d = tdstar.direct(bvp, args, nodes=64, guess=bent_path)
+        return jax.block_until_ready(
+            tdstar.solve(bvp, args, guess=d, steps=16, root_finder=NEWTON))
+
+    pipe, pipe_first, pipe_median = timed(pipeline, options.repeats)
+    fine = tdstar.solve(bvp, args, guess=pipe, steps=48, root_finder=NEWTON)
+
+    lines = [
+        "## From nothing to an extremal: `tdstar.direct` against CasADi + IPOPT "
+        "(`benchmarks/bench_direct.py`)",
+        "",
+        f"Machine: {machine()}, casadi {__import__('casadi').__version__} (IPOPT, "
+        "MUMPS, exact Hessian, tol 1e-10). Command: `python benchmarks/bench_direct.py "
+        "--benchmarks-md`. The obstacle problem (b = 0.1, m = J = 1, kappa = 0.25) "
+        "from the configuration path `t -> (t + 0.2 sin(pi t), t - 0.2 sin(pi t), 0)` "
+        "(velocities by least squares, the same start for both), the same midpoint "
+        "transcription; medians of "
+        f"{options.repeats} runs after compilation (tdstar) or construction (CasADi). "
+        "J_shoot: shooting seeded by the N = 64 solution, 8 x 16 GL3 steps, "
+        f"J = {j_shoot:.10f}.",
+        "",
+        "| N | tdstar direct | its | per iteration | compile | IPOPT | its | per "
+        "iteration | NLP build | J_direct - J_IPOPT | J_direct - J_shoot |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['N']} | {1e3 * r['median']:.1f} ms | {r['its']} | "
+            f"{1e3 * r['median'] / max(r['its'], 1):.2f} ms | {r['first']:.1f} s | "
+            f"{1e3 * r['ipopt']:.1f} ms | {r['ipopt_its']} | "
+            f"{1e3 * r['ipopt'] / max(r['ipopt_its'], 1):.2f} ms | {r['build']:.2f} s | "
+            f"{r['cost'] - r['j_ipopt']:.1e} | {r['cost'] - j_shoot:.2e} |"
+        )
+    lines += [
+        "",
+        f"Pipeline from the path alone, `direct(nodes=64)` + `solve(steps=16, "
+        f"Newton)`: {1e3 * pipe_median:.0f} ms after compilation (first call "
+        f"{pipe_first:.1f} s), {int(pipe.iterations)} Newton iterations, residual "
+        f"{float(pipe.residual):.1e}, J = {float(pipe.cost):.12f}; against 8 x 48 GL3 "
+        f"steps {float(pipe.cost) - float(fine.cost):.1e} (the shooting root is exact "
+        "to round-off on its grid; what remains is the 8 x 16 steps' quadrature).",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    if options.benchmarks_md:
+        write_section("bench_direct", text)
+
+
+if __name__ == "__main__":
+    main()
