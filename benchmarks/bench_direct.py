@@ -41,6 +41,21 @@ NODES = (64, 128, 256)
 NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
 
 
+class HandLagrangianObstacle(tdstar.OptimalControlProblem):
+    """The same problem with its Lagrangian written out (the formula of
+    `ipopt_solver`): what `direct` costs when the Lagrangian's Hessian is cheap.
+
+    tdstar's `OptimalControlProblem.lagrangian` builds the forces from the metric
+    and frame by autodiff at every call; its Hessian (what each Newton iteration
+    evaluates at every interval) measured ~50x that of the written-out formula.
+    """
+
+    def lagrangian(self, q, y, ydot, args=None):
+        r2 = (q[0] - 0.5) ** 2 + (q[1] - 0.5) ** 2
+        u1, u2 = B / J * ydot[0], ydot[1] / M
+        return 0.5 * (u1**2 + u2**2) + args["kappa"] / (2 * r2)
+
+
 def timed(fn, repeats):
     start = time.perf_counter()
     out = fn()
@@ -120,11 +135,21 @@ def main():
     hand = 0.5 * ((B / J * yd[0]) ** 2 + (yd[1] / M) ** 2) + KAPPA / (2 * r2)
     assert abs(float(bvp.problem.lagrangian(q, y, yd, args)) - hand) < 1e-12
 
-    rows, shots = [], {}
+    base = bvp.problem
+    hand_bvp = tdstar.BVP(
+        HandLagrangianObstacle(base.system, base.cost, quadratic=True),
+        0.0, 1.0, bvp.start, bvp.end)
+    assert abs(float(hand_bvp.problem.lagrangian(q, y, yd, args)) - hand) < 1e-12
+
+    rows = []
     for N in NODES:
         sol, first, median = timed(
             lambda: jax.block_until_ready(
                 tdstar.direct(bvp, args, nodes=N, guess=bent_path)), options.repeats)
+        hand_sol, _, hand_median = timed(
+            lambda: jax.block_until_ready(
+                tdstar.direct(hand_bvp, args, nodes=N, guess=bent_path)),
+            options.repeats)
         if N == NODES[0]:
             shooting = tdstar.solve(bvp, args, guess=sol, steps=16, root_finder=NEWTON)
         x0 = starting_point(bvp, N).reshape(-1)
@@ -140,7 +165,8 @@ def main():
             N=N, first=first, median=median, its=int(sol.iterations),
             cost=float(sol.cost), build=build, ipopt=ipopt_median,
             ipopt_its=int(stats["iter_count"]), j_ipopt=j_ipopt,
-            conv=bool(sol.converged),
+            conv=bool(sol.converged), hand=hand_median,
+            hand_its=int(hand_sol.iterations),
         ))
         print(rows[-1], flush=True)
     j_shoot = float(shooting.cost)
@@ -168,14 +194,16 @@ def main():
         "J_shoot: shooting seeded by the N = 64 solution, 8 x 16 GL3 steps, "
         f"J = {j_shoot:.10f}.",
         "",
-        "| N | tdstar direct | its | per iteration | compile | IPOPT | its | per "
-        "iteration | NLP build | J_direct - J_IPOPT | J_direct - J_shoot |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| N | tdstar direct | its | per iteration | compile | direct, written-out L "
+        "| IPOPT | its | per iteration | NLP build | J_direct - J_IPOPT | "
+        "J_direct - J_shoot |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
             f"| {r['N']} | {1e3 * r['median']:.1f} ms | {r['its']} | "
             f"{1e3 * r['median'] / max(r['its'], 1):.2f} ms | {r['first']:.1f} s | "
+            f"{1e3 * r['hand']:.1f} ms ({r['hand_its']} its) | "
             f"{1e3 * r['ipopt']:.1f} ms | {r['ipopt_its']} | "
             f"{1e3 * r['ipopt'] / max(r['ipopt_its'], 1):.2f} ms | {r['build']:.2f} s | "
             f"{r['cost'] - r['j_ipopt']:.1e} | {r['cost'] - j_shoot:.2e} |"
@@ -188,6 +216,17 @@ def main():
         f"{float(pipe.residual):.1e}, J = {float(pipe.cost):.12f}; against 8 x 48 GL3 "
         f"steps {float(pipe.cost) - float(fine.cost):.1e} (the shooting root is exact "
         "to round-off on its grid; what remains is the 8 x 16 steps' quadrature).",
+    ]
+    lines += [
+        "",
+        "Per iteration `direct` evaluates the Hessian of every `l_k` (autodiff, "
+        "vmapped), factors the block-tridiagonal KKT matrix (N + 1 pivots of size "
+        "8, in a scan; again on an inertia correction) and evaluates the merit "
+        "function in the line search: linear in N. The column 'written-out L' is "
+        "the same solve with the Lagrangian written out by hand "
+        "(`HandLagrangianObstacle`, identical values): the difference is the cost "
+        "of the Hessian of `OptimalControlProblem.lagrangian`, whose forces are "
+        "rebuilt from the metric and frame by autodiff inside every evaluation.",
     ]
     text = "\n".join(lines)
     print(text)

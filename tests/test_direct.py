@@ -396,3 +396,46 @@ def test_rolling_disk_from_nothing():
     shot = tdstar.solve(bvp, args, guess=sol, segments=6, steps=10, root_finder=NEWTON)
     assert bool(shot.converged) and float(shot.residual) < 1e-10
     assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
+
+
+# ---------------------------------------------------------------------------------
+# Item 5: discretise-then-optimise against optimise-then-discretise.
+# ---------------------------------------------------------------------------------
+#
+# The transcription is the implicit midpoint rule applied to the control system
+# (q, y)' = (rho(q) y, v) with v = ydot constant on each interval, the cost by the
+# midpoint quadrature. The midpoint rule is a symplectic Runge-Kutta method, so
+# (Hager 2000; Sanz-Serna 2016) the KKT conditions of the discrete problem, with the
+# multipliers read as the discrete costates of tdstar._direct, are the same midpoint
+# rule on Hamilton's equations: direct and shooting with GaussLegendre(1), one step
+# per segment and one segment per interval, must agree to round-off. The double
+# integrator shows it by hand: from py_k = u_k + h mu/2, py_{k+1} = u_k - h mu/2
+# (test above), u_k = (py_k + py_{k+1})/2, so y_{k+1} - y_k = h (py_k + py_{k+1})/2 and
+# py_{k+1} - py_k = -h pq, with q_{k+1} - q_k = h (y_k + y_{k+1})/2: the midpoint step
+# of H = pq y + py^2/2; GL1's quadrature of L = u^2/2 at the midpoint stage is
+# h u_k^2/2, the discrete action.
+
+
+def test_direct_equals_midpoint_shooting_on_the_double_integrator(di_solutions):
+    N = 16
+    sol = di_solutions[N]
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    shot = tdstar.solve(bvp, guess=sol, segments=N, steps=1,
+                        integrator=tdstar.GaussLegendre(1), root_finder=NEWTON)
+    np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs), atol=1e-10)
+    assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
+
+
+@pytest.mark.slow
+def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp):
+    """Obstacle, kappa = 0.25, 16 and 32 intervals: the same extremal to 1e-10 in
+    cost and in the states and costates at every node."""
+    args = {"kappa": 0.25}
+    for N in (16, 32):
+        sol = tdstar.direct(obstacle_bvp, args, nodes=N, guess=bent_path)
+        shot = tdstar.solve(obstacle_bvp, args, guess=sol, segments=N, steps=1,
+                            integrator=tdstar.GaussLegendre(1), root_finder=NEWTON)
+        assert bool(shot.converged)
+        assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
+        np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs),
+                                   atol=1e-10)

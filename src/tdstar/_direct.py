@@ -38,9 +38,12 @@ L`. At the ends the same formulas hold with the one-sided transform (`p_0 = -D_1
 costate is zero (the transversality condition of `tdstar.Fixed`), and a fixed
 component's costate is the multiplier of its boundary condition. The map
 `(x_k, p_k) -> (x_{k+1}, p_{k+1})` is the discrete Hamiltonian map of `L_d` with the
-constraint, symplectic and of order 2; for a Lagrangian quadratic in `(y, ydot)` with
-constant coefficients (the double integrator) it is exactly the implicit midpoint rule
-on Hamilton's equations.
+constraint. The transcription is the implicit midpoint rule on the control system
+`(q, y)' = (rho(q) y, v)` with `v = ydot` constant per interval and midpoint
+quadrature of the cost; the midpoint rule being a symplectic Runge-Kutta method
+(Hager 2000; Sanz-Serna 2016), these optimality conditions are the implicit midpoint
+rule (`tdstar.GaussLegendre(1)`) on Hamilton's equations: direct and midpoint shooting
+on the same grid give the same extremal (tests/test_direct.py, to 1e-10).
 
 The solver (one documented solver, written here because no optimistix solver handles
 equality constraints): Newton's method on the KKT system (exact Hessian of the
@@ -312,7 +315,10 @@ def _project(disc: _Discrete, X0, args):
     heading that does not follow the path); the optimisation started there takes
     large first steps that may leave the guess's branch. Projecting first keeps
     the path where the user put it. Gauss-Newton steps (the constraint's curvature
-    neglected), each one solve with the least-squares matrix, until `|c| < 1e-12`.
+    neglected, so linear convergence), each one solve with the least-squares matrix,
+    until `|c| < 1e-12`. (Minimum-norm Newton steps instead, quadratic and 4x
+    cheaper at N = 256, were tried: from the bent path they land on the obstacle's
+    mirror optimum more often.)
     """
     nq = disc.nq
     M0 = jnp.zeros((disc.N, nq))
@@ -467,6 +473,11 @@ def _initial_states(disc: _Discrete, q, qdot, y, has_y, args):
 @eqx.filter_jit
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     X = _initial_states(disc, q, qdot, y, has_y, args)
+    nq_, h = disc.nq, disc.h
+    legendre = jax.hessian(disc.problem.lagrangian, argnums=2)(
+        (X[0, :nq_] + X[1, :nq_]) / 2, (X[0, nq_:] + X[1, nq_:]) / 2,
+        (X[1, nq_:] - X[0, nq_:]) / h, args)
+    singular_values = jnp.linalg.svd(legendre, compute_uv=False)
     M = jnp.zeros((disc.N, disc.nq))
     s, result = _iterate(disc, X, M, args, max_steps, tol)
     _, g = _kkt_gradient(disc, s.X, s.M, args)
@@ -475,7 +486,7 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     # last node p_N = D_2 l_{N-1}.
     P = jnp.concatenate([-g[:, :n], g[-1:, n + nq :]])
     f, _ = _objective_and_constraints(disc, s.X, args)
-    return s, result, P, f
+    return s, result, P, f, singular_values
 
 
 def _path_arrays(disc: _Discrete, guess, ts, args):
@@ -511,8 +522,7 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
                     f"`guess(t)` must return {name} of shape {shape} (nq={nq}, "
                     f"ny={ny}); got shape {part.shape}."
                 )
-        q, y = jax.vmap(guess)(ts)
-        q, y = jnp.asarray(q, float), jnp.asarray(y, float)
+        q, y = _path_and_velocities(guess, ts)
         return q, jnp.zeros_like(q), y, np.asarray(True)
     if isinstance(out, tuple) or not hasattr(out, "shape") or out.shape != (nq,):
         got = (f"a tuple of length {len(out)}" if isinstance(out, tuple) else
@@ -521,26 +531,30 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
             f"`guess(t)` must return a configuration q of shape ({nq},), or a pair "
             f"(q, y) with y of shape ({ny},); got {got}."
         )
-    q, qdot = jax.vmap(lambda t: jax.jvp(guess, (t,), (jnp.ones_like(t),)))(ts)
-    return (jnp.asarray(q, float), jnp.asarray(qdot, float),
-            jnp.zeros((ts.shape[0], ny)), np.asarray(False))
+    q, qdot = _path_and_derivative(guess, ts)
+    return q, qdot, jnp.zeros((ts.shape[0], ny)), np.asarray(False)
+
+
+# Compiled once per path function (a static argument), not dispatched op by op.
+@eqx.filter_jit
+def _path_and_velocities(guess, ts):
+    q, y = jax.vmap(guess)(ts)
+    return jnp.asarray(q, float), jnp.asarray(y, float)
 
 
 @eqx.filter_jit
-def _legendre_hessian(problem, q, y, ydot, args):
-    return jax.hessian(problem.lagrangian, argnums=2)(q, y, ydot, args)
+def _path_and_derivative(guess, ts):
+    q, qdot = jax.vmap(lambda t: jax.jvp(guess, (t,), (jnp.ones_like(t),)))(ts)
+    return jnp.asarray(q, float), jnp.asarray(qdot, float)
 
 
-def _check_regular(disc: _Discrete, X, args):
+def _check_regular(singular_values):
     """The paper's regularity condition (section 4.3) at the guess's first midpoint:
     the Hessian of L in ydot must be non-singular, else the Legendre map cannot be
     inverted and no costate `py` gives a Hamiltonian (nor does the discrete problem
-    have an isolated solution)."""
-    nq, h = disc.nq, disc.h
-    qbar, ybar = (X[0, :nq] + X[1, :nq]) / 2, (X[0, nq:] + X[1, nq:]) / 2
-    hess = np.asarray(_legendre_hessian(disc.problem, qbar, ybar,
-                                        (X[1, nq:] - X[0, nq:]) / h, args))
-    sv = np.linalg.svd(hess, compute_uv=False)
+    have an isolated solution). Checked on the singular values computed in the
+    compiled solve (one dispatch less than a separate check)."""
+    sv = np.asarray(singular_values)
     if not (np.all(np.isfinite(sv)) and sv[-1] > 1e3 * len(sv) * 2.2e-16 * sv[0]):
         raise ValueError(
             "The problem is not regular: the Hessian d^2L/dydot^2 of its Lagrangian is "
@@ -645,11 +659,10 @@ def direct(
     )
     ts = disc.times()
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
-    X0 = np.asarray(_initial_states_jit(disc, q, qdot, y, has_y, args))
-    _check_regular(disc, X0, args)
-    s, result, P, cost = _compiled_direct(
-        disc, q, qdot, y, has_y, args, max_steps, jnp.asarray(tol, float)
+    s, result, P, cost, singular_values = _compiled_direct(
+        disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float)
     )
+    _check_regular(singular_values)
     sol = Solution(
         converged=result == RESULTS.successful,
         result=result,
@@ -675,5 +688,3 @@ def direct(
         )
     return sol
 
-
-_initial_states_jit = eqx.filter_jit(_initial_states)
