@@ -228,6 +228,22 @@ def main():
         "of the Hessian of `OptimalControlProblem.lagrangian`, whose forces are "
         "rebuilt from the metric and frame by autodiff inside every evaluation.",
     ]
+    ratios = ", ".join(f"{r['median'] / r['ipopt']:.1f}x at N = {r['N']}" for r in rows)
+    lines += [
+        "",
+        f"Goals: `direct` at least as fast as IPOPT at equal N: missed ({ratios} "
+        "IPOPT's time, with fewer iterations). What holds it back: the Gauss-Newton "
+        "projection of the guess onto the constraints (up to 20 linearly convergent "
+        "steps, one factorisation each, about a third of the time at N = 256; the "
+        "quadratic minimum-norm variant lands on the mirror optimum more often); the "
+        "sequential block factorisation (a scan of N + 1 8 x 8 eigendecompositions, "
+        "~10 us per block on this CPU, against MUMPS's compiled sparse LDL^T); the "
+        "Hessian of the autodiff-built Lagrangian (the 'written-out L' column). "
+        f"Direct + shooting from nothing under 1 s after compilation, to 1e-10 in "
+        f"cost: met ({1e3 * pipe_median:.0f} ms; the shooting residual "
+        f"{float(pipe.residual):.0e}, the cost "
+        f"{abs(float(pipe.cost) - float(fine.cost)):.0e} from 8 x 48 steps).",
+    ]
     text = "\n".join(lines)
     print(text)
     if options.benchmarks_md:
