@@ -21,7 +21,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
@@ -205,7 +204,8 @@ def main():
             f"{1e3 * r['median'] / max(r['its'], 1):.2f} ms | {r['first']:.1f} s | "
             f"{1e3 * r['hand']:.1f} ms ({r['hand_its']} its) | "
             f"{1e3 * r['ipopt']:.1f} ms | {r['ipopt_its']} | "
-            f"{1e3 * r['ipopt'] / max(r['ipopt_its'], 1):.2f} ms | {r['build']:.2f} s | "
+            f"{1e3 * r['ipopt'] / max(r['ipopt_its'], 1):.2f} ms | "
+            f"{r['build']:.2f} s | "
             f"{r['cost'] - r['j_ipopt']:.1e} | {r['cost'] - j_shoot:.2e} |"
         )
     lines += [

@@ -12,7 +12,8 @@ panel. (Seeding shooting from the coarsest grids can fail at kappa = 0.01, where
 path passes 0.037 from the singular centre: the O(h^2) costates then drive a GL3
 segment into the singularity.)
 
-Run: `python examples/direct_convergence.py` (writes docs/figures/direct_convergence.png).
+Run: `python examples/direct_convergence.py` (writes
+docs/figures/direct_convergence.png).
 """
 
 import pathlib

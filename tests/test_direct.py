@@ -96,7 +96,8 @@ def cvt_problem(J1=1.0, J2=1.0, m=1.0):
 
 
 def rolling_disk_problem():
-    """examples/rolling_disk.py: a disk rolling on an incline, q = (x, y, theta, phi)."""
+    """examples/rolling_disk.py: a disk rolling on an incline, q = (x, y, theta,
+    phi)."""
 
     def metric(q, args):
         return jnp.diag(jnp.stack([args["m"], args["m"], args["I"], args["K"]]))
@@ -301,8 +302,9 @@ def obstacle_reference(obstacle_bvp):
     out, previous = {}, None
     for kappa in (0.5, 0.25, 0.1, 0.05, 0.025, 0.01):
         if previous is None:
+            dogleg = optx.Dogleg(rtol=1e-10, atol=1e-10)
             sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=lower_right_path,
-                               steps=16, root_finder=optx.Dogleg(rtol=1e-10, atol=1e-10))
+                               steps=16, root_finder=dogleg)
         else:
             sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=previous,
                                steps=16, root_finder=NEWTON)

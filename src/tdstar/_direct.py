@@ -66,7 +66,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Float
 
 from ._integrate import GaussLegendre
 from ._misc import check_int, check_x64, traced_args
