@@ -15,6 +15,7 @@ from ._batching import Independent as Independent
 from ._bvp import BVP as BVP, Fixed as Fixed
 from ._continuation import Continuation as Continuation
 from ._continuation_newton import ContinuationNewton as ContinuationNewton
+from ._direct import direct as direct
 from ._hamiltonian import (
     chaplygin_obstacle as chaplygin_obstacle,
     chaplygin_sleigh as chaplygin_sleigh,

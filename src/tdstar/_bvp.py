@@ -20,6 +20,7 @@ from ._misc import (
     check_x64,
     is_traced,
 )
+from ._nonholonomic import OptimalControlProblem
 
 
 def _index_tuple(name, value):
@@ -119,7 +120,9 @@ class BVP(eqx.Module):
 
     **Arguments:**
 
-    - `hamiltonian`: a `tdstar.Hamiltonian`.
+    - `hamiltonian`: a `tdstar.Hamiltonian`, or a `tdstar.OptimalControlProblem`
+        (kept as `problem`, for `tdstar.direct`; its Hamiltonian is
+        `problem.hamiltonian()`).
     - `t0`, `t1`: the ends of the time interval.
     - `start`, `end`: `tdstar.Fixed(...)` conditions at `t0` and `t1` (each gives
         `nq + ny` conditions), or `None` for none.
@@ -139,12 +142,17 @@ class BVP(eqx.Module):
     start: Fixed | None
     end: Fixed | None
     bc: Callable | None = None
+    problem: OptimalControlProblem | None = None
 
     def __init__(self, hamiltonian, t0, t1, start, end, *, bc=None):
         check_x64("tdstar.BVP")
+        self.problem = None
+        if isinstance(hamiltonian, OptimalControlProblem):
+            self.problem, hamiltonian = hamiltonian, hamiltonian.hamiltonian()
         if not isinstance(hamiltonian, Hamiltonian):
             raise ValueError(
-                "`hamiltonian` must be a `tdstar.Hamiltonian`; got "
+                "`hamiltonian` must be a `tdstar.Hamiltonian` or a "
+                "`tdstar.OptimalControlProblem`; got "
                 f"{type(hamiltonian).__name__}."
             )
         for name, end_ in (("start", start), ("end", end)):

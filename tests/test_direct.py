@@ -1,0 +1,443 @@
+"""`tdstar.direct`: the paper's discrete variational problem on D_d^(2) (section 6).
+
+Expected values come from closed forms derived in the comments (the double
+integrator's continuous and discrete solutions), from the README's table (shooting on
+8 segments x 16 GL3 steps), or from independent computations (shooting from the
+example's hand-made guess), never from `direct` itself. Float64 (conftest.py).
+Compilation dominates: each configuration (problem, node count) is solved once, in a
+module-scoped fixture, and shared.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+import tdstar
+from tdstar import NonholonomicSystem, OptimalControlProblem
+
+NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------------
+# Problems, built here from their mechanics (as tests/test_nonholonomic.py does).
+# ---------------------------------------------------------------------------------
+
+
+class Diagonal(eqx.Module):
+    entries: jax.Array
+
+    def __call__(self, q, args):
+        return jnp.diag(self.entries)
+
+
+class SleighBasis(eqx.Module):
+    """Section 3.2: X1 = (1/J) d/dtheta, X2 = (cos/m) d/dx + (sin/m) d/dy."""
+
+    m: jax.Array
+    J: jax.Array
+
+    def __call__(self, q, args):
+        th = q[2]
+        zero = jnp.zeros_like(th)
+        X1 = jnp.stack([zero, zero, 1 / self.J + zero])
+        X2 = jnp.stack([jnp.cos(th) / self.m, jnp.sin(th) / self.m, zero])
+        return jnp.stack([X1, X2], axis=1)
+
+
+class CVTBasis(eqx.Module):
+    """Section 3.1: X1 = (1/m) d/dx, X2 = (1 - x) d/dtheta1 + x d/dtheta2."""
+
+    m: jax.Array
+
+    def __call__(self, q, args):
+        x = q[2]
+        zero = jnp.zeros_like(x)
+        return jnp.stack([jnp.stack([zero, zero, 1 / self.m + zero]),
+                          jnp.stack([1 - x, x, zero])], axis=1)
+
+
+class ObstacleCost(eqx.Module):
+    """Section 3.3: (u1^2 + u2^2) / 2 + kappa / (2 r^2)."""
+
+    centre: jax.Array
+
+    def __call__(self, q, y, u, args):
+        r2 = (q[0] - self.centre[0]) ** 2 + (q[1] - self.centre[1]) ** 2
+        return 0.5 * jnp.sum(u**2) + args["kappa"] / (2 * r2)
+
+
+def quadratic_cost(q, y, u, args):
+    return 0.5 * jnp.sum(u**2)
+
+
+def double_integrator():
+    # q in R, D = TQ with rho = 1 (y = qdot), metric 1: the force control is u = ydot.
+    system = NonholonomicSystem(lambda q, a: jnp.eye(1), lambda q, a: jnp.eye(1),
+                                nq=1, ny=1)
+    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+
+
+def obstacle_problem(m=1.0, J=1.0, b=0.1, centre=(0.5, 0.5)):
+    # The sleigh metric diag(m, m, b J) (the reading of tests/test_nonholonomic.py).
+    system = NonholonomicSystem(Diagonal(jnp.array([m, m, b * J])),
+                                SleighBasis(jnp.asarray(m), jnp.asarray(J)),
+                                nq=3, ny=2)
+    return OptimalControlProblem(system, ObstacleCost(jnp.array(centre)),
+                                 quadratic=True)
+
+
+def cvt_problem(J1=1.0, J2=1.0, m=1.0):
+    system = NonholonomicSystem(Diagonal(jnp.array([J1, J2, m])),
+                                CVTBasis(jnp.asarray(m)), nq=3, ny=2)
+    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+
+
+def rolling_disk_problem():
+    """examples/rolling_disk.py: a disk rolling on an incline, q = (x, y, theta,
+    phi)."""
+
+    def metric(q, args):
+        return jnp.diag(jnp.stack([args["m"], args["m"], args["I"], args["K"]]))
+
+    def basis(q, args):
+        phi, R = q[3], args["R"]
+        roll = jnp.stack([R * jnp.cos(phi), R * jnp.sin(phi), jnp.ones_like(phi),
+                          jnp.zeros_like(phi)])
+        return jnp.stack([roll, jnp.array([0.0, 0.0, 0.0, 1.0])], axis=1)
+
+    def potential(q, args):
+        return args["m"] * args["g"] * jnp.sin(args["alpha"]) * q[0]
+
+    system = NonholonomicSystem(metric, basis, potential, nq=4, ny=2)
+    return OptimalControlProblem(system, quadratic_cost, quadratic=True)
+
+
+DISK_ARGS = dict(m=1.0, R=0.5, I=0.125, K=0.0625, g=9.81, alpha=0.1)
+
+
+def rest_to_rest(problem, q0, q1, T=1.0, **end):
+    ny = problem.ny
+    return tdstar.BVP(problem, 0.0, T, tdstar.Fixed(q=q0, y=np.zeros(ny)),
+                      tdstar.Fixed(q=q1, y=np.zeros(ny), **end))
+
+
+def slope(hs, errors):
+    """The least-squares slope of log(error) against log(h)."""
+    return float(np.polyfit(np.log(hs), np.log(errors), 1)[0])
+
+
+# ---------------------------------------------------------------------------------
+# The double integrator: closed forms of the continuous and the discrete problem.
+# ---------------------------------------------------------------------------------
+#
+# Continuous: minimise int_0^1 u^2/2 with qdot = y, ydot = u, from rest at 0 to rest
+# at 1. H = pq y + py u - u^2/2, so u = py, pqdot = 0, pydot = -pq: u is linear,
+# u = a - pq t. Rest to rest (int_0^1 u = 0) gives a = pq/2, so y = pq (t - t^2)/2 and
+# q(1) = pq (1/2 - 1/3)/2 = pq/12 = 1: pq = 12, u = py = 6 - 12 t, py(0) = 6, cost
+# int_0^1 (6 - 12 t)^2 / 2 dt = 18 int_0^1 (1 - 2t)^2 dt = 6.
+#
+# Discrete (the midpoint transcription, h = 1/N): l_k = h u_k^2/2 + mu_k (q_{k+1} -
+# q_k - h (y_k + y_{k+1})/2) with u_k = (y_{k+1} - y_k)/h. Stationarity in an interior
+#   q_k:  mu_{k-1} - mu_k = 0                       (mu constant),
+#   y_k:  u_{k-1} - u_k - h mu = 0                  (u_k = a - h mu k).
+# The costates (discrete Legendre transforms p_k = -D_1 l_k): pq_k = mu, py_k = u_k +
+# h mu / 2 (= u_{k-1} - h mu / 2 by the y-condition). Solving: u_k = mu (1/2 -
+# t_{k+1/2}) (rest to rest: sum_k u_k = 0); y_k = h sum_{j<k} u_j = mu (t_k - t_k^2)/2
+# exactly (the midpoint rule is exact on linear u); q_N = the trapezoidal rule on y =
+# mu (1/12 - h^2/12) (its error (h^2/12)(y'(1) - y'(0)) = -mu h^2 / 12) = 1, so
+# mu = 12 / (1 - h^2); the cost is the midpoint rule on mu^2 (1/2 - t)^2 / 2, i.e.
+# (mu^2/2)(1/12 - h^2/12) = 6 / (1 - h^2). So py_0 = u_0 + h mu/2 = mu/2 = 6/(1 - h^2),
+# and the cost converges to 6 at order 2 (error 6 h^2 + O(h^4)).
+
+DI_NODES = (8, 16, 32, 64)
+
+
+@pytest.fixture(scope="module")
+def di_solutions():
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    return {N: tdstar.direct(bvp, nodes=N) for N in DI_NODES}
+
+
+@pytest.mark.parametrize("N", DI_NODES)
+def test_double_integrator_discrete_conditions(di_solutions, N):
+    sol = di_solutions[N]
+    h = 1.0 / N
+    q, y, pq, py = (np.asarray(sol.zs[:, i]) for i in range(4))
+    u = np.diff(y) / h
+    mu = 12 / (1 - h**2)
+    tol = 1e-10
+    assert bool(sol.converged)
+    # Boundary conditions and the midpoint constraint.
+    np.testing.assert_allclose([q[0], y[0], q[-1], y[-1]], [0, 0, 1, 0], atol=tol)
+    np.testing.assert_allclose(np.diff(q), h * (y[:-1] + y[1:]) / 2, atol=tol)
+    # Stationarity: pq constant (= mu), u_k - u_{k-1} = -h mu.
+    np.testing.assert_allclose(pq, mu, atol=tol * mu)
+    np.testing.assert_allclose(np.diff(u), -h * pq[1:-1], atol=tol * mu)
+    # The costate map: py_k = u_k + h mu/2 and, at the last node, u_{N-1} - h mu/2.
+    np.testing.assert_allclose(py[:-1], u + h * pq[:-1] / 2, atol=tol * mu)
+    np.testing.assert_allclose(py[-1], u[-1] - h * pq[-1] / 2, atol=tol * mu)
+    # The discrete closed form.
+    np.testing.assert_allclose(float(sol.cost), 6 / (1 - h**2), rtol=tol)
+    np.testing.assert_allclose(py[0], 6 / (1 - h**2), rtol=tol)
+
+
+def test_double_integrator_cost_order_two(di_solutions):
+    hs = np.array([1.0 / N for N in DI_NODES])
+    errors = np.array([abs(float(di_solutions[N].cost) - 6.0) for N in DI_NODES])
+    assert abs(slope(hs, errors) - 2) < 0.2, errors
+
+
+def test_double_integrator_seeds_shooting(di_solutions):
+    """The nodal costates tend to the closed form (12, 6), and seed shooting."""
+    sol = di_solutions[64]
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    shot = tdstar.solve(bvp, guess=sol, root_finder=NEWTON)
+    np.testing.assert_allclose(np.asarray(shot.zs[0, 2:]), [12.0, 6.0], rtol=1e-10)
+    np.testing.assert_allclose(float(shot.cost), 6.0, rtol=1e-10)
+    assert int(shot.iterations) <= 2  # linear problem: the guess is O(h^2) off
+
+
+# ---------------------------------------------------------------------------------
+# Bad input.
+# ---------------------------------------------------------------------------------
+
+
+def test_bare_hamiltonian_refused():
+    H = tdstar.chaplygin_obstacle(m=1.0, J=1.0, b=0.1, x_C=0.5, y_C=0.5)
+    bvp = tdstar.BVP(H, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0, 0], y=[0.0, 0]),
+                     tdstar.Fixed(q=[1.0, 1, 0], y=[0.0, 0]))
+    with pytest.raises(ValueError, match="direct needs the Lagrangian"):
+        tdstar.direct(bvp, {"kappa": 0.25})
+
+
+def test_too_few_nodes():
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    with pytest.raises(ValueError, match="`nodes` must be an int >= 4"):
+        tdstar.direct(bvp, nodes=2)
+
+
+@pytest.mark.parametrize(
+    "guess, match",
+    [
+        (lambda t: jnp.stack([t, t]), r"configuration q of shape \(3,\)"),
+        (lambda t: (jnp.stack([t, t, t]), jnp.stack([t])), r"y of shape \(2,\)"),
+        (np.zeros((65, 3)), "must be None, a callable"),
+    ],
+)
+def test_guess_of_the_wrong_shape(guess, match):
+    bvp = rest_to_rest(obstacle_problem(), [0.0, 0, 0], [1.0, 1, 0])
+    with pytest.raises(ValueError, match=match):
+        tdstar.direct(bvp, {"kappa": 0.25}, guess=guess)
+
+
+def test_singular_legendre_map():
+    # The cost ignores u2: d^2C/du^2 = diag(1, 0) is singular, and so is d^2L/dydot^2.
+    problem = OptimalControlProblem(obstacle_problem().system,
+                                    lambda q, y, u, a: 0.5 * u[0] ** 2,
+                                    quadratic=True)
+    bvp = rest_to_rest(problem, [0.0, 0, 0], [1.0, 1, 0])
+    with pytest.raises(ValueError, match="Legendre map"):
+        tdstar.direct(bvp, nodes=8)
+
+
+# ---------------------------------------------------------------------------------
+# The paper's obstacle problem (b = 0.1, m = J = 1, obstacle at (0.5, 0.5)).
+# ---------------------------------------------------------------------------------
+
+# README.md, "The paper's experiment, reproduced": shooting on 8 segments x 16 GL3
+# steps, from the example's hand-made path and continuation in kappa.
+README_COSTS = {0.01: 14.831830, 0.1: 15.865700, 0.25: 16.979868, 0.5: 18.418186}
+OBSTACLE_START, OBSTACLE_END = [0.0, 0.0, 0.0], [1.0, 1.0, 0.0]
+
+
+def bent_path(t):
+    """A configuration path only, bent below-right of the obstacle; heading 0."""
+    d = 0.2 * jnp.sin(jnp.pi * t)
+    return jnp.stack([t + d, t - d, 0.0 * t])
+
+
+def lower_right_path(t, offset=0.3):
+    """examples/chaplygin_obstacle.py's hand-made guess (heading and velocities
+    consistent with the constraint), for the independent reference."""
+
+    def position(t):
+        d = offset * jnp.sin(jnp.pi * t)
+        return jnp.array([t + d, t - d])
+
+    def heading(t):
+        v = jax.jacfwd(position)(t)
+        return jnp.arctan2(v[1], v[0])
+
+    v = jax.jacfwd(position)(t)
+    q = jnp.array([*position(t), heading(t)])
+    return q, jnp.array([jax.grad(heading)(t), jnp.linalg.norm(v)])
+
+
+@pytest.fixture(scope="module")
+def obstacle_bvp():
+    return rest_to_rest(obstacle_problem(), OBSTACLE_START, OBSTACLE_END)
+
+
+@pytest.fixture(scope="module")
+def obstacle_direct(obstacle_bvp):
+    """`direct` (64 intervals) from the bent configuration path, and shooting seeded
+    by it with plain Newton, for each kappa."""
+    out = {}
+    for kappa in README_COSTS:
+        args = {"kappa": kappa}
+        sol = tdstar.direct(obstacle_bvp, args, guess=bent_path, throw=False)
+        shot = tdstar.solve(obstacle_bvp, args, guess=sol, steps=16,
+                            root_finder=NEWTON, throw=False)
+        out[kappa] = sol, shot
+    return out
+
+
+@pytest.fixture(scope="module")
+def obstacle_reference(obstacle_bvp):
+    """The README's procedure, independent of `direct`: Dogleg from the hand-made
+    path at kappa = 0.5, then Newton continuation down in halving steps."""
+    out, previous = {}, None
+    for kappa in (0.5, 0.25, 0.1, 0.05, 0.025, 0.01):
+        if previous is None:
+            dogleg = optx.Dogleg(rtol=1e-10, atol=1e-10)
+            sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=lower_right_path,
+                               steps=16, root_finder=dogleg)
+        else:
+            sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=previous,
+                               steps=16, root_finder=NEWTON)
+        out[kappa] = previous = sol
+    return out
+
+
+@pytest.mark.parametrize("kappa", list(README_COSTS))
+def test_obstacle_direct_seeds_newton(obstacle_direct, kappa):
+    sol, shot = obstacle_direct[kappa]
+    assert bool(sol.converged), tdstar.RESULTS[sol.result]
+    assert float(sol.residual) < 1e-10
+    assert bool(shot.converged), tdstar.RESULTS[shot.result]
+    assert int(shot.iterations) <= 6
+    assert abs(float(shot.cost) - README_COSTS[kappa]) < 1e-6  # the table's digits
+    # the direct cost is the O(h^2) discretisation of the same optimum
+    assert abs(float(sol.cost) - float(shot.cost)) < 0.05
+
+
+@pytest.mark.parametrize(
+    "kappa",
+    [pytest.param(0.01, marks=pytest.mark.xfail(
+        strict=True, reason="at 64 intervals direct lands on the mirror optimum "
+        "(equal cost, p_theta(0) = 3.64 against 2.80); 32, 128 and 256 intervals land "
+        "on the README's branch")), 0.1, 0.25, 0.5],
+)
+def test_obstacle_branch_is_the_readme_one(obstacle_direct, obstacle_reference, kappa):
+    """The kappa > 0 optima come in pairs of equal cost: the seeded solve must be
+    the README's (the same costates as the independent continuation), and its cost
+    equal to the reference's to 1e-8."""
+    _, shot = obstacle_direct[kappa]
+    ref = obstacle_reference[kappa]
+    assert abs(float(shot.cost) - float(ref.cost)) < 1e-8
+    np.testing.assert_allclose(np.asarray(shot.zs[0, 5:]), np.asarray(ref.zs[0, 5:]),
+                               atol=1e-6)
+
+
+CONVERGENCE_NODES = (16, 32, 64, 128)
+
+
+@pytest.mark.slow
+def test_obstacle_direct_converges_at_order_two(obstacle_bvp, obstacle_direct):
+    """kappa = 0.25: the direct cost and initial costates tend to the shooting ones
+    at order 2 in h."""
+    kappa = 0.25
+    _, shot = obstacle_direct[kappa]
+    errors_cost, errors_p = [], []
+    for N in CONVERGENCE_NODES:
+        sol = (obstacle_direct[kappa][0] if N == 64 else
+               tdstar.direct(obstacle_bvp, {"kappa": kappa}, nodes=N, guess=bent_path))
+        errors_cost.append(abs(float(sol.cost) - float(shot.cost)))
+        errors_p.append(float(jnp.max(jnp.abs(sol.zs[0, 5:] - shot.zs[0, 5:]))))
+    hs = 1.0 / np.array(CONVERGENCE_NODES)
+    assert abs(slope(hs, errors_cost) - 2) < 0.2, errors_cost
+    assert abs(slope(hs, errors_p) - 2) < 0.2, errors_p
+
+
+# ---------------------------------------------------------------------------------
+# The CVT and the rolling disk from nothing (guess=None: the straight line).
+# ---------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_cvt_from_nothing():
+    """examples/cvt.py's transfer: rest at (0, 0, 0.3) to rest at (1, 0.5, 0.6)."""
+    bvp = rest_to_rest(cvt_problem(), [0.0, 0.0, 0.3], [1.0, 0.5, 0.6])
+    sol = tdstar.direct(bvp)
+    assert bool(sol.converged) and float(sol.residual) < 1e-10
+    shot = tdstar.solve(bvp, guess=sol, root_finder=NEWTON)
+    assert bool(shot.converged) and float(shot.residual) < 1e-10
+    assert int(shot.iterations) <= 6
+    assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
+    # p_theta1, p_theta2 are constant along the extremal (theta1, theta2 cyclic):
+    # at the direct nodes, exactly (the q-stationarity of a cyclic coordinate).
+    pq = np.asarray(sol.zs[:, 5:7])
+    np.testing.assert_allclose(pq, np.broadcast_to(pq[0], pq.shape),
+                               atol=1e-10 * np.abs(pq).max())
+
+
+@pytest.mark.slow
+def test_rolling_disk_from_nothing():
+    """examples/rolling_disk.py: rest at the origin to rest at (2, 1) facing uphill,
+    the rolling angle free at the end (p_theta = 0 there), T = 3."""
+    bvp = tdstar.BVP(rolling_disk_problem(), 0.0, 3.0,
+                     tdstar.Fixed(q=np.zeros(4), y=np.zeros(2)),
+                     tdstar.Fixed(q=[2.0, 1.0, 0.0, 0.0], y=[0.0, 0.0], free_q=[2]))
+    args = {k: jnp.asarray(v) for k, v in DISK_ARGS.items()}
+    sol = tdstar.direct(bvp, args)
+    assert bool(sol.converged) and float(sol.residual) < 1e-10
+    assert abs(float(sol.zs[-1, 6 + 2])) < 1e-10  # transversality at the free end
+    shot = tdstar.solve(bvp, args, guess=sol, segments=6, steps=10, root_finder=NEWTON)
+    assert bool(shot.converged) and float(shot.residual) < 1e-10
+    assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
+
+
+# ---------------------------------------------------------------------------------
+# Item 5: discretise-then-optimise against optimise-then-discretise.
+# ---------------------------------------------------------------------------------
+#
+# The transcription is the implicit midpoint rule applied to the control system
+# (q, y)' = (rho(q) y, v) with v = ydot constant on each interval, the cost by the
+# midpoint quadrature. The midpoint rule is a symplectic Runge-Kutta method, so
+# (Hager 2000; Sanz-Serna 2016) the KKT conditions of the discrete problem, with the
+# multipliers read as the discrete costates of tdstar._direct, are the same midpoint
+# rule on Hamilton's equations: direct and shooting with GaussLegendre(1), one step
+# per segment and one segment per interval, must agree to round-off. The double
+# integrator shows it by hand: from py_k = u_k + h mu/2, py_{k+1} = u_k - h mu/2
+# (test above), u_k = (py_k + py_{k+1})/2, so y_{k+1} - y_k = h (py_k + py_{k+1})/2 and
+# py_{k+1} - py_k = -h pq, with q_{k+1} - q_k = h (y_k + y_{k+1})/2: the midpoint step
+# of H = pq y + py^2/2; GL1's quadrature of L = u^2/2 at the midpoint stage is
+# h u_k^2/2, the discrete action.
+
+
+def test_direct_equals_midpoint_shooting_on_the_double_integrator(di_solutions):
+    N = 16
+    sol = di_solutions[N]
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    shot = tdstar.solve(bvp, guess=sol, segments=N, steps=1,
+                        integrator=tdstar.GaussLegendre(1), root_finder=NEWTON)
+    np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs), atol=1e-10)
+    assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
+
+
+@pytest.mark.slow
+def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp):
+    """Obstacle, kappa = 0.25, 16 and 32 intervals: the same extremal to 1e-10 in
+    cost and in the states and costates at every node."""
+    args = {"kappa": 0.25}
+    for N in (16, 32):
+        sol = tdstar.direct(obstacle_bvp, args, nodes=N, guess=bent_path)
+        shot = tdstar.solve(obstacle_bvp, args, guess=sol, segments=N, steps=1,
+                            integrator=tdstar.GaussLegendre(1), root_finder=NEWTON)
+        assert bool(shot.converged)
+        assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
+        np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs),
+                                   atol=1e-10)
