@@ -200,6 +200,31 @@ def test_double_integrator_seeds_shooting(di_solutions):
     assert int(shot.iterations) <= 2  # linear problem: the guess is O(h^2) off
 
 
+def test_solve_without_guess_seeds_itself_with_direct():
+    """Issue 12, item 4: on a problem-built BVP, `solve` without a guess starts from
+    `direct`. The Chaplygin sleigh rest to rest: its linear guess is at rest, where
+    the shooting Jacobian is singular (RESULTS.singular_jacobian, tests/test_errors.py),
+    while the direct seed converges to the extremal that a guess with consistent
+    velocities reaches (an independent start, same 8 segments x 8 steps)."""
+    bvp = rest_to_rest(tdstar.chaplygin_sleigh_problem(m=1.0, J=1.0, b=0.1),
+                       [0.0, 0.0, 0.0], [1.0, 1.0, 0.0])
+
+    def diagonal(t):  # heading pi/4, speed along the diagonal 6 t (1 - t) sqrt(2)
+        s = 3 * t**2 - 2 * t**3
+        return (jnp.array([s, s, jnp.pi / 4]),
+                jnp.array([0.0, 6 * t * (1 - t) * jnp.sqrt(2.0)]))
+
+    seeded = tdstar.solve(bvp, root_finder=NEWTON)
+    reference = tdstar.solve(bvp, guess=diagonal, root_finder=NEWTON)
+    np.testing.assert_allclose(float(seeded.cost), float(reference.cost), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(seeded.zs), np.asarray(reference.zs),
+                               rtol=0, atol=1e-8)
+    linear = tdstar.solve(bvp, guess="linear", root_finder=NEWTON, throw=False)
+    assert linear.result == tdstar.RESULTS.singular_jacobian
+    with pytest.raises(ValueError, match="must be 'linear'"):
+        tdstar.solve(bvp, guess="straight")
+
+
 # ---------------------------------------------------------------------------------
 # Bad input.
 # ---------------------------------------------------------------------------------

@@ -194,7 +194,7 @@ def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
         )
         Hk = Hk + jnp.swapaxes(Hk, 1, 2)
         half = np.concatenate([np.full(n, 0.5), np.zeros(nq), np.full(n, 0.5)])
-        Hk = Hk + np.diag(half)
+        Hk = Hk + np.diag(half)[None, :, :]
         Hk = Hk.at[0, :n, :n].add(0.5 * jnp.eye(n)).at[-1, n + nq :, n + nq :].add(
             0.5 * jnp.eye(n)
         )
@@ -234,7 +234,7 @@ def _factor(D, B, shift, r):
         S = Dk + jnp.diag(sk) - Bk.T @ Sinv_prev @ Bk
         lam, V = jnp.linalg.eigh((S + S.T) / 2)
         small = jnp.abs(lam) <= 1e-13 * scale
-        Sinv = (V / jnp.where(small, 1.0, lam)) @ V.T
+        Sinv = (V / jnp.where(small, 1.0, lam)[None, :]) @ V.T
         rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
         return (Sinv, rt), (Sinv, rt, jnp.sum(lam < 0), jnp.any(small))
 
@@ -502,7 +502,7 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
         q0 = jnp.where(f0, v0, jnp.where(f1, v1, 0.0))
         q1 = jnp.where(f1, v1, jnp.where(f0, v0, 0.0))
         s = ((ts - ts[0]) / (ts[-1] - ts[0]))[:, None]
-        q = (1 - s) * q0 + s * q1
+        q = (1 - s) * q0[None, :] + s * q1[None, :]
         qdot = jnp.broadcast_to((q1 - q0) / (ts[-1] - ts[0]), q.shape)
         return q, qdot, jnp.zeros((ts.shape[0], ny)), np.asarray(False)
     if isinstance(guess, Solution):

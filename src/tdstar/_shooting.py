@@ -29,7 +29,14 @@ from ._bvp import (
 from ._custom_types import Args
 from ._guess import guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import check_int, check_x64, jvp_nonzero, throw_if_failed, traced_args
+from ._misc import (
+    check_int,
+    check_x64,
+    is_traced,
+    jvp_nonzero,
+    throw_if_failed,
+    traced_args,
+)
 from ._results import result_at, result_where, RESULTS, ShootingError
 from ._solution import Solution
 
@@ -333,7 +340,11 @@ def solve(
         A previous `tdstar.Solution` (a warm start; evaluated on this solve's nodes, so
         it may have another segment count or interval). An array of node states,
         shape `(segments + 1, 2 (nq + ny))`. Every kind is evaluated on the node
-        times before the compiled solve, so a new guess never recompiles it.
+        times before the compiled solve, so a new guess never recompiles it. For a
+        BVP built from a `tdstar.OptimalControlProblem`, `None` means the solution of
+        `tdstar.direct(bvp, args)` (at least 64 nodes), the discrete variational
+        problem of the paper's section 6, which needs no guess at all; `"linear"`
+        asks for the linear guess instead.
     - `segments`: the number of shooting segments (1 is single shooting). More
         segments tame the exponential sensitivity of the costates.
     - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
@@ -369,12 +380,40 @@ def solve(
     if root_finder is None:
         root_finder = DEFAULT_ROOT_FINDER
     args = traced_args(args)
+    guess = _default_seed(bvp, guess, args, segments)
     shooting = Shooting(bvp, integrator, steps, int(segments))
     nodes = prepare_guess(bvp, guess, int(segments))
     sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
     if throw:
         sol = raise_if_failed(sol)
     return sol
+
+
+# The direct solve that seeds a problem-built BVP without a guess: at least this many
+# nodes (a multiple of the segments, so that the seed's nodes include the shooting
+# nodes). Coarser seeds near a singular cost (the obstacle's centre) were seen to
+# start the flows too far off.
+DIRECT_SEED_NODES = 64
+
+
+def _default_seed(bvp: BVP, guess, args, segments: int):
+    """`guess`, or for `None` on a BVP built from an `OptimalControlProblem` (ends
+    fixed or free, no `bc`, concrete `args`), the solution of `tdstar.direct`: the
+    linear default guess is at rest, where a nonholonomic system's shooting Jacobian
+    is singular. `"linear"` asks for the linear guess explicitly."""
+    if isinstance(guess, str):
+        if guess != "linear":
+            raise ValueError(
+                f"`guess` given as a string must be 'linear'; got {guess!r}."
+            )
+        return None
+    if (guess is not None or bvp.problem is None or bvp.bc is not None
+            or bvp.start is None or bvp.end is None or is_traced(args)):
+        return guess
+    from ._direct import direct  # direct builds on this module
+
+    nodes = segments * -(-DIRECT_SEED_NODES // segments)
+    return direct(bvp, args, nodes=nodes, throw=False)
 
 
 def raise_if_failed(sol: Solution) -> Solution:
