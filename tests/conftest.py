@@ -6,7 +6,20 @@ without saying so) is an error in the tests, so that no broadcast in tdstar happ
 accident.
 """
 
+import os
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# One persistent compilation cache for the test run, inside the checkout: the two
+# pytest-xdist workers (and a later run) reuse each other's compiled programs where
+# their files solve the same configuration. Entries are keyed by the program and the
+# JAX version, so a hit is the same executable a fresh compile would give.
+jax.config.update(
+    "jax_compilation_cache_dir",
+    os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                 ".pytest_cache", "jax"),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
