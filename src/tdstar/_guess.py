@@ -6,6 +6,8 @@ changes the compiled program.
 """
 
 
+import functools as ft
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -102,6 +104,24 @@ def _checked_guess(bvp: BVP, guess, segments):
     return check_float("guess", guess)
 
 
+@ft.partial(jax.jit, static_argnums=0)
+def _jitted_path(path, ts):
+    return jax.vmap(path)(ts)
+
+
+def _path_on_nodes(path, ts):
+    """A path evaluated on the node times, as one small compiled program cached per
+    path function: evaluated op by op, a path written with `jax.jacfwd` or
+    `jax.grad` costs tens of milliseconds of dispatch on every solve (and compiles
+    each of its primitives on the first). A new function compiles only this small
+    program, never the solve. Paths that cannot be hashed are evaluated op by op."""
+    try:
+        hash(path)
+    except TypeError:
+        return jax.vmap(path)(ts)
+    return _jitted_path(path, ts)
+
+
 def guess_nodes(bvp: BVP, guess, ts):
     """The node states at times `ts` from a checked guess of any kind.
 
@@ -115,7 +135,7 @@ def guess_nodes(bvp: BVP, guess, ts):
     if isinstance(guess, Solution):
         return guess.states(ts)
     if callable(guess):
-        parts = jax.vmap(guess)(ts)
+        parts = _path_on_nodes(guess, ts)
         if not isinstance(parts, tuple) or len(parts) not in (2, 4):
             raise ValueError(
                 "A callable `guess` must map t to `(q, y)` or `(q, y, pq, py)`; it "
