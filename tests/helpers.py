@@ -156,3 +156,34 @@ def lower_right_path(t, offset=0.3):
     p, v = position(t), jax.jacfwd(position)(t)
     return (jnp.array([p[0], p[1], heading(t)]),
             jnp.array([jax.grad(heading)(t), jnp.linalg.norm(v)]))
+
+
+def sleigh_closed_form_bvp():
+    """The sleigh's extremals in closed form (section 3.2): with p_x = p_y = 0, theta
+    is a cubic in t and the end state follows by quadrature. Returns the BVP between
+    the closed form's end states and the costates (0, 0, a, p10, p2) that generated
+    it, which `solve` must recover."""
+    import scipy.integrate
+    import tdstar
+
+    m, J, b = 1.2, 0.8, 0.5
+    a, p10, p2 = 0.7, -0.3, 0.6
+    start = np.array([0.1, -0.2, 0.3, 0.4, 0.5])
+    c3, c4, c5, c6 = -J * a / b**2, J**2 * p10 / b**2, start[3], J * start[2]
+    c7, c8 = m**2 * p2, start[4]
+
+    def theta(t):
+        return c3 * t**3 / (6 * J) + c4 * t**2 / (2 * J) + (c5 * t + c6) / J
+
+    def quad(f):
+        return scipy.integrate.quad(f, 0, 1, epsabs=1e-14, epsrel=1e-14)[0]
+
+    end = np.array([
+        start[0] + quad(lambda s: np.cos(theta(s)) * (c7 * s + c8)) / m,
+        start[1] + quad(lambda s: np.sin(theta(s)) * (c7 * s + c8)) / m,
+        theta(1.0), c3 / 2 + c4 + c5, c7 + c8,
+    ])
+    bvp = tdstar.BVP(tdstar.chaplygin_sleigh(m, J, b), 0.0, 1.0,
+                     tdstar.Fixed(q=start[:3], y=start[3:]),
+                     tdstar.Fixed(q=end[:3], y=end[3:]))
+    return bvp, np.array([0.0, 0.0, a, p10, p2])

@@ -19,7 +19,7 @@ import jax.tree_util as jtu
 import numpy as np
 import pytest
 import tdstar
-from helpers import CountingH
+from helpers import CountingH, sleigh_closed_form_bvp
 from tdstar._integrate import check_integrator
 from tdstar._misc import traced_args
 
@@ -104,32 +104,8 @@ def test_bare_diffrax_solver_means_adaptive():
 
 @pytest.fixture(scope="module")
 def sleigh_closed_form():
-    # The closed form of section 3.2 (as in test_shooting.py): with p_x = p_y = 0,
-    # theta is a cubic in t and the end state follows by quadrature; `solve` must
-    # return the costates (0, 0, a, p10, p2) that generated it.
-    import scipy.integrate
-
-    m, J, b = 1.2, 0.8, 0.5
-    a, p10, p2 = 0.7, -0.3, 0.6
-    start = np.array([0.1, -0.2, 0.3, 0.4, 0.5])
-    c3, c4, c5, c6 = -J * a / b**2, J**2 * p10 / b**2, start[3], J * start[2]
-    c7, c8 = m**2 * p2, start[4]
-
-    def theta(t):
-        return c3 * t**3 / (6 * J) + c4 * t**2 / (2 * J) + (c5 * t + c6) / J
-
-    def quad(f):
-        return scipy.integrate.quad(f, 0, 1, epsabs=1e-14, epsrel=1e-14)[0]
-
-    end = np.array([
-        start[0] + quad(lambda s: np.cos(theta(s)) * (c7 * s + c8)) / m,
-        start[1] + quad(lambda s: np.sin(theta(s)) * (c7 * s + c8)) / m,
-        theta(1.0), c3 / 2 + c4 + c5, c7 + c8,
-    ])
-    bvp = tdstar.BVP(tdstar.chaplygin_sleigh(m, J, b), 0.0, 1.0,
-                     tdstar.Fixed(q=start[:3], y=start[3:]),
-                     tdstar.Fixed(q=end[:3], y=end[3:]))
-    return bvp, np.array([0.0, 0.0, a, p10, p2])
+    # The closed form of section 3.2, shared with test_shooting.py.
+    return sleigh_closed_form_bvp()
 
 
 def test_bare_solver_solve_equals_adaptive_and_adapts(sleigh_closed_form):

@@ -9,9 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-import scipy.integrate
 import tdstar
-from helpers import CountingH, lower_right_path, obstacle_problem, obstacle_scipy
+from helpers import (
+    CountingH,
+    lower_right_path,
+    obstacle_problem,
+    obstacle_scipy,
+    sleigh_closed_form_bvp,
+)
 
 DOUBLE_INTEGRATOR = tdstar.Hamiltonian(
     lambda q, y, pq, py, args: jnp.sum(pq * y) + jnp.sum(py**2) / 2, nq=1, ny=1
@@ -184,29 +189,9 @@ def test_sleigh_closed_form_costates_are_recovered():
     # With p_x = p_y = 0 the sleigh's extremals are known in closed form (section
     # 3.2; see test_symplectic.py): take the end state from it, and `solve` must
     # return the costates that generated it.
-    m, J, b = 1.2, 0.8, 0.5
-    a, p10, p2 = 0.7, -0.3, 0.6
-    start = np.array([0.1, -0.2, 0.3, 0.4, 0.5])
-    c3, c4, c5, c6 = -J * a / b**2, J**2 * p10 / b**2, start[3], J * start[2]
-    c7, c8 = m**2 * p2, start[4]
-
-    def theta(t):
-        return c3 * t**3 / (6 * J) + c4 * t**2 / (2 * J) + (c5 * t + c6) / J
-
-    quad = lambda f: scipy.integrate.quad(f, 0, 1, epsabs=1e-14, epsrel=1e-14)[0]  # noqa: E731
-    end = np.array([
-        start[0] + quad(lambda s: np.cos(theta(s)) * (c7 * s + c8)) / m,
-        start[1] + quad(lambda s: np.sin(theta(s)) * (c7 * s + c8)) / m,
-        theta(1.0),
-        c3 / 2 + c4 + c5,
-        c7 + c8,
-    ])
-    H = tdstar.chaplygin_sleigh(m, J, b)
-    bvp = tdstar.BVP(H, 0.0, 1.0, tdstar.Fixed(q=start[:3], y=start[3:]),
-                     tdstar.Fixed(q=end[:3], y=end[3:]))
+    bvp, costates = sleigh_closed_form_bvp()
     sol = tdstar.solve(bvp)
-    np.testing.assert_allclose(sol.zs[0, 5:], [0.0, 0.0, a, p10, p2], rtol=0,
-                               atol=1e-9)
+    np.testing.assert_allclose(sol.zs[0, 5:], costates, rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------

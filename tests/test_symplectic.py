@@ -300,9 +300,9 @@ def test_exact_newton_fallback_on_a_step_too_long_for_the_cheap_iteration(stages
     # the cheap iteration's error obeys e <- (I - P M) e = K^3 e, with
     # K = h A (x) J and P = I + K + K^2 (tdstar/_integrators/implicit.py); here
     # rho(K)^3 > 1, so it diverges, and only the factorised simplified Newton (exact
-    # for a linear system) can solve the stages. Closed form: Gauss-Legendre with s stages applied to
-    # z' = L z is the (s, s) Pade approximant of exp(h L) (Hairer, Wanner, "Solving
-    # ODEs II", section IV.3): (I - hL/2)^-1 (I + hL/2) for s = 1, and
+    # for a linear system) can solve the stages. Closed form: Gauss-Legendre with s
+    # stages applied to z' = L z is the (s, s) Pade approximant of exp(h L) (Hairer,
+    # Wanner, "Solving ODEs II", section IV.3): (I - hL/2)^-1 (I + hL/2) for s = 1, and
     # (I - hL/2 + (hL)^2/12)^-1 (I + hL/2 + (hL)^2/12) for s = 2.
     from tdstar._integrators.gauss_legendre import tableau
 
