@@ -90,11 +90,6 @@ def result_from_code(code) -> RESULTS:
     return jtu.tree_map(lambda _: jnp.asarray(code), RESULTS.successful)
 
 
-def result_where(pred, a: RESULTS, b: RESULTS) -> RESULTS:
-    """`RESULTS.where` for a batched predicate (elementwise; `a`, `b` broadcast)."""
-    return jtu.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
-
-
 def result_at(result: RESULTS, index) -> RESULTS:
     """Entry `index` of a batch of `RESULTS` items."""
     return jtu.tree_map(lambda code: code[index], result)

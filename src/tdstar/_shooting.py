@@ -37,7 +37,7 @@ from ._misc import (
     throw_if_failed,
     traced_args,
 )
-from ._results import result_at, result_where, RESULTS, ShootingError
+from ._results import result_at, RESULTS, ShootingError
 from ._solution import Solution
 
 
@@ -212,14 +212,6 @@ def final_pass(shooting: Shooting, nodes, args):
         )
 
     ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
-    # The stage Newton iteration stops at the first non-finite iterate and reports
-    # `stage_solve_failed`; with a non-finite end state the cause is the vector field
-    # (a singular Hamiltonian on the path), not the step size.
-    seg_finite = jnp.all(jnp.isfinite(ends), axis=1) & jnp.isfinite(costs)
-    seg_results = result_where(
-        (seg_results == RESULTS.stage_solve_failed) & ~seg_finite,
-        RESULTS.nonfinite_state, seg_results,
-    )
     residual = shooting.assemble(nodes, ends, args)
     cost = jnp.sum(costs)
     seg_ok = jnp.all(seg_results == RESULTS.successful)
