@@ -11,6 +11,7 @@ from . import (
     shooting as shooting,
     symplectic as symplectic,
 )
+from ._arclength import Arclength as Arclength, Branch as Branch
 from ._batching import Independent as Independent
 from ._bvp import BVP as BVP, Fixed as Fixed
 from ._continuation import Continuation as Continuation

@@ -63,6 +63,18 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "values, raise `max_halvings`, try another `predictor`, or raise "
         "`ContinuationNewton(max_contraction=...)`."
     )
+    arclength_step_failed = (
+        "An arclength continuation step failed at every step size down to "
+        "`Arclength(ds_min=...)`: even from a short predictor along the tangent, the "
+        "corrector's Newton iteration contracted too slowly. The branch ends here "
+        "(a sharp turn, or a singular point the tangent cannot pass): lower `ds_min` "
+        "or `ds_max`, or raise `ContinuationNewton(max_contraction=...)`."
+    )
+    branch_ended = (
+        "Not a point of the branch: the arclength continuation had ended before it "
+        "(the parameter left [p_min, p_max], or a step failed down to `ds_min`). "
+        "Outside `jax.jit`, `tdstar.sweep` returns only the branch's points."
+    )
 
 
 class IntegrationError(RuntimeError):

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
+from ._arclength import Arclength, Branch, run_arclength
 from ._batching import Independent, run_independent
 from ._bvp import BVP
 from ._continuation import Continuation, run_continuation
@@ -50,7 +51,7 @@ def sweep(
     args: Args,
     *,
     guess=None,
-    mode: Continuation | Independent | str = Continuation(),
+    mode: Continuation | Independent | Arclength | str = Continuation(),
     in_axes: Any = 0,
     segments: int = DEFAULT_SEGMENTS,
     integrator: AbstractIntegrator = GaussLegendre(3),
@@ -60,14 +61,16 @@ def sweep(
     chunk_size: int | None = None,
     progress_meter: AbstractProgressMeter = NoProgressMeter(),
     throw: bool = False,
-) -> Solution:
+) -> Solution | Branch:
     """Solve a boundary-value problem for many values of a parameter in `args`.
 
     **Arguments:**
 
     - `bvp`: a `tdstar.BVP`.
     - `args`: the parameter values: a pytree (e.g. `{"kappa": jnp.linspace(0.5, 0.01,
-        1000)}`) whose swept leaves share a leading axis, one entry per point.
+        1000)}`) whose swept leaves share a leading axis, one entry per point. With
+        `mode=tdstar.Arclength(...)`, the starting value of the followed parameter
+        instead (a scalar, e.g. `{"lam": 1.0}`): the branch chooses the values.
     - `guess`: as for `tdstar.solve` (`None`, a path `t -> (q, y[, pq, py])`, a
         `Solution`, or an array of node states), for the first point in continuation
         and for every point in independent solves. For independent solves it may
@@ -78,7 +81,9 @@ def sweep(
         ones, failed steps halved) or `tdstar.Independent(vmap=..., devices=...)`
         (independent solves, sharded over devices). The strings `"continuation"`,
         `"map"` and `"vmap"` are shorthands for `Continuation()`, `Independent()`
-        and `Independent(vmap=True)`.
+        and `Independent(vmap=True)`. `tdstar.Arclength(parameter, ds, max_steps,
+        ...)`: pseudo-arclength continuation in one scalar parameter, through folds,
+        locating folds and branch points (docs/arclength.md).
     - `in_axes`: which leaves of `args` are swept, as for `jax.vmap`: `0` (default,
         all) or a pytree prefix of `args` with `0` (swept) and `None` (fixed) leaves.
     - `segments`, `integrator`, `steps`, `max_steps`: as for `tdstar.solve`.
@@ -107,7 +112,10 @@ def sweep(
     all points: `eqx.filter_vmap(lambda s: s.evaluate(ts))(sol)`. For independent
     solves on several devices the arrays are sharded over them. Derivatives along
     the sweep: `tdstar.sensitivity(bvp, sol)`. A continuation step that could not
-    be completed has the result `RESULTS.continuation_step_rejected`.
+    be completed has the result `RESULTS.continuation_step_rejected`. With
+    `tdstar.Arclength`, a `tdstar.Branch` instead: that Solution over the branch's
+    points (`branch.solution`) with the parameter values, arclengths and tangents
+    along it, and the folds and branch points located.
 
     **Raises:**
 
@@ -116,7 +124,10 @@ def sweep(
         batch of guesses in continuation, `predictor="tangent"` with an optimistix
         `root_finder`, an optimistix `root_finder` on several devices (lineax
         cannot yet run inside `jax.shard_map`), or a `progress_meter` inside
-        `jax.jit` or with several processes (`jax.distributed`); and as
+        `jax.jit` or with several processes (`jax.distributed`); for
+        `tdstar.Arclength`, a parameter that is not in `args` (named) or not a real
+        scalar, a starting value outside `[p_min, p_max]`, `in_axes` other than 0, or
+        a `root_finder` other than `tdstar.ContinuationNewton`; and as
         `tdstar.solve` for a malformed problem or guess.
     - `tdstar.ShootingError` with `throw=True` if any point failed.
     """
@@ -130,6 +141,10 @@ def sweep(
     integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
     if root_finder is None:
         root_finder = ContinuationNewton()
+    if isinstance(mode, Arclength):
+        return _sweep_arclength(bvp, args, mode, guess, in_axes, segments, integrator,
+                                steps, root_finder, max_steps, chunk_size,
+                                progress_meter, throw)
     continuation = isinstance(mode, Continuation)
     if continuation and mode.predictor == "tangent" and not isinstance(
         root_finder, ContinuationNewton
@@ -156,15 +171,42 @@ def sweep(
     return sol
 
 
-def _as_mode(mode) -> Continuation | Independent:
-    if isinstance(mode, (Continuation, Independent)):
+def _as_mode(mode) -> Continuation | Independent | Arclength:
+    if isinstance(mode, (Continuation, Independent, Arclength)):
         return mode
     if isinstance(mode, str) and mode in _MODE_SHORTHANDS:
         return _MODE_SHORTHANDS[mode]
     raise ValueError(
-        "`mode` must be `tdstar.Continuation(...)`, `tdstar.Independent(...)` or one "
-        f"of the shorthands {tuple(_MODE_SHORTHANDS)}; got {mode!r}."
+        "`mode` must be `tdstar.Continuation(...)`, `tdstar.Independent(...)`, "
+        "`tdstar.Arclength(...)` or one of the shorthands "
+        f"{tuple(_MODE_SHORTHANDS)}; got {mode!r}."
     )
+
+
+def _sweep_arclength(bvp, args, mode, guess, in_axes, segments, integrator, steps,
+                     root_finder, max_steps, chunk_size, progress_meter,
+                     throw) -> Branch:
+    if not (isinstance(in_axes, int) and in_axes == 0):
+        raise ValueError(
+            "`in_axes` does not apply to `tdstar.Arclength`: `args` holds the "
+            f"parameter's starting value and the rest is fixed; got {in_axes!r}."
+        )
+    _check_progress_meter(progress_meter, is_traced(args))
+    shooting = Shooting(bvp, integrator, steps, segments)
+    u0 = _initial_unknowns(shooting, guess, 1, True)
+    batch = mode.max_steps
+    chunk_size = progress_meter.chunk_size(batch) if chunk_size is None else chunk_size
+    chunk_size = min(chunk_size, batch)
+    branch = run_arclength(mode, shooting, root_finder, args, u0, chunk_size,
+                           progress_meter, max_steps)
+    if throw:
+        sol = branch.solution
+        # Inside jit the arrays keep `max_steps` entries: those past the branch's
+        # end are not failures.
+        past_end = jnp.arange(sol.converged.shape[0]) >= branch.size
+        _raise_if_any_failed(eqx.tree_at(lambda s: s.converged, sol,
+                                         sol.converged | past_end))
+    return branch
 
 
 def _check_progress_meter(progress_meter, traced: bool) -> None:
