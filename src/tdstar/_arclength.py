@@ -30,7 +30,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batching import in_chunks, slice_tree
+from ._batching import slice_tree
 from ._continuation_newton import ContinuationNewton
 from ._misc import check_int, is_traced, traced_args
 from ._point import Point, tree_select
@@ -38,11 +38,6 @@ from ._results import RESULTS
 from ._shooting import _over_segments, final_pass
 
 
-# Chord corrections within which a converged step counts as fast (the step then
-# grows by `grow`). A chord iteration with the previous point's Jacobian contracts
-# by about ds * curvature per correction; from a predictor off by ~ds^2 it reaches
-# the default 1e-12 tolerance in 4 corrections when the step is comfortably small.
-_FAST_ITERATIONS = 4
 # The most secant (Illinois) evaluations spent locating one event.
 _MAX_LOCATE = 40
 # The events located on a step, in this order: the end of the parameter range first
@@ -87,8 +82,10 @@ class Arclength(eqx.Module):
     [t^T W]]`) and corrects by Newton's method on the shooting equations plus the
     pseudo-arclength condition `<t, x - x_k> = ds` (a chord iteration with the last
     point's exact bordered Jacobian, refreshed when it contracts slowly, as
-    `tdstar.ContinuationNewton`). A step that fails is halved; one that converged
-    in at most 4 corrections lets the next grow by `grow`. Between two points, a
+    `tdstar.ContinuationNewton`). A step that fails is halved; one whose chord
+    iteration converged without a refreshed Jacobian (it contracted by at least
+    `ContinuationNewton.refresh` at every correction: the step is well inside the
+    corrector's reach) lets the next grow by `grow`. Between two points, a
     fold is detected where the parameter's component of the tangent changes sign
     and a branch point where the sign of the determinant of the bordered Jacobian
     changes; each is located by the Illinois (secant) method on that quantity along
@@ -305,7 +302,7 @@ class _Context(eqx.Module):
     args: Any  # with the parameter's starting value (replaced at each evaluation)
     path: tuple = eqx.field(static=True)
     weights: Float[Array, " nu1"]  # the diagonal of W
-    max_steps: int = eqx.field(static=True)
+    max_steps: Int[Array, ""]  # corrections per solve (an array: no recompile)
 
     def at(self, lam):
         return _with(self.args, self.path, lam)
@@ -831,7 +828,7 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
     theta = jnp.asarray(mode.theta, dtype=float)
     weights = jnp.concatenate([jnp.full(nu, theta / nu), (1 - theta)[None]])
     ctx = _Context(shooting=shooting, method=root_finder, args=args, path=path,
-                   weights=weights, max_steps=max_steps)
+                   weights=weights, max_steps=jnp.asarray(max_steps))
     cfg = _Config(
         ds_min=ds / 1024 if mode.ds_min is None else jnp.asarray(mode.ds_min, float),
         ds_max=16 * ds if mode.ds_max is None else jnp.asarray(mode.ds_max, float),
@@ -845,20 +842,36 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
         logdet=jnp.asarray(0.0), s=jnp.asarray(0.0), ds=ds, count=jnp.asarray(0),
         ended=jnp.asarray(False),
     )
+    # Strongly typed, as the carry each chunk returns: the next chunk is then the
+    # same compiled program (a weakly typed scalar would recompile it once).
+    carry = jtu.tree_map(lambda x: x if is_traced(x) else jnp.asarray(np.asarray(x)),
+                         carry)
     enabled = (True, bool(mode.detect_folds), bool(mode.detect_branch_points))
     batch = mode.max_steps
     records = []
-
-    def run(start, stop):
-        nonlocal carry
+    traced = is_traced((ctx, cfg, carry))
+    meter = None if traced else progress_meter.init(batch, "tdstar.sweep")
+    for start in range(0, batch, chunk_size):
+        stop = min(start + chunk_size, batch)
+        # Every chunk is the same compiled program (the last one runs past `batch`
+        # and its extra records are dropped); the branch goes on from the carry.
         carry, rec = _arclength_chunk(ctx, cfg, carry, length=chunk_size,
                                       enabled=enabled)
         records.append(rec)
-        return rec.point
-
-    in_chunks(run, batch, chunk_size, progress_meter)
+        if traced:
+            continue
+        ended = bool(carry.ended)
+        failed = int(np.sum(np.asarray(rec.on_branch & (rec.point.result
+                                                        != RESULTS.successful))))
+        meter = progress_meter.update(meter, (batch if ended else stop) - start,
+                                      failed)
+        if ended:
+            break  # the rest would be `branch_ended` records
+    if not traced:
+        progress_meter.close(meter)
     rec = records[0] if len(records) == 1 else jtu.tree_map(
         lambda *xs: jnp.concatenate(xs), *records)
+    batch = min(batch, rec.lam.shape[0])
     rec = slice_tree(rec, 0, batch)
     return _to_branch(shooting, rec, args, path, batch, _to_solution)
 
