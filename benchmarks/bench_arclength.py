@@ -4,7 +4,7 @@ per point against natural-parameter continuation (`tdstar.Continuation`).
 The problem is the one of tests/test_arclength.py: `q'' + lam e^q = 0, q(0) = q(1) =
 0` as a tdstar BVP (`H = pq y - py lam e^q`, costates identically zero), 8 segments x
 8 GL3 steps, the default `ContinuationNewton` tolerances (1e-12). Three sweeps, each
-timed as the median of `--repeats` calls after a first (compiling) call:
+timed as the median of `--repeats` rounds after a first (compiling) call:
 
 - arclength, 200 points at a constant step (`ds_max = ds`, `grow = 1`) chosen so that
   they run from lam = 1 on the lower branch around the fold (located on the way) and
@@ -13,6 +13,9 @@ timed as the median of `--repeats` calls after a first (compiling) call:
   over 200 values of lam in [1, 3.5] on the lower branch (it cannot pass the fold);
 - for scale, the adaptive arclength branch of the tests (ds = 0.1 growing to 0.4,
   ending on `p_min = 1`): the whole loop in a few points.
+
+The three are interleaved in each round of timings, so that a load that comes and
+goes on a shared machine weighs on their ratio as little as possible.
 
 Run: `python benchmarks/bench_arclength.py [--points 200] [--repeats 5]
 [--benchmarks-md]` (the last writes its section of BENCHMARKS.md).
@@ -57,17 +60,24 @@ def lam_star():
     return th**2 / (2 * np.cosh(th / 4) ** 2)
 
 
-def timed(fn, repeats):
-    """`(first call, median of later calls, output)`, each call synchronised."""
+def first_call(fn):
+    """`(seconds, output)` of the first (compiling) call, synchronised."""
     start = time.perf_counter()
     out = jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    times = []
+    return time.perf_counter() - start, out
+
+
+def interleaved_medians(fns, repeats):
+    """The median time of each function over `repeats` rounds, the functions
+    interleaved within each round (a load that comes and goes on a shared machine
+    then weighs on all of them alike)."""
+    times = [[] for _ in fns]
     for _ in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return first, statistics.median(times), out
+        for i, fn in enumerate(fns):
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[i].append(time.perf_counter() - start)
+    return [statistics.median(t) for t in times]
 
 
 def main(argv=None):
@@ -83,18 +93,28 @@ def main(argv=None):
     # The adaptive branch (also gives the loop's pseudo-arclength, for the constant
     # step of the 200-point run).
     adaptive_mode = tdstar.Arclength("lam", 0.1, 64, ds_max=0.4, p_min=1.0)
-    first_a, med_a, adaptive = timed(
-        lambda: tdstar.sweep(bvp, args, guess=rest, mode=adaptive_mode), opts.repeats)
+
+    def run_adaptive():
+        return tdstar.sweep(bvp, args, guess=rest, mode=adaptive_mode)
+
+    first_a, adaptive = first_call(run_adaptive)
     loop_length = float(adaptive.arclength[-1])
     ds = loop_length / (n - 1)
     mode = tdstar.Arclength("lam", ds, n, ds_max=ds, grow=1.0)
-    first_arc, med_arc, branch = timed(
-        lambda: tdstar.sweep(bvp, args, guess=rest, mode=mode), opts.repeats)
+
+    def run_arclength():
+        return tdstar.sweep(bvp, args, guess=rest, mode=mode)
+
     lams = np.linspace(1.0, 3.5, n)
     nat_args = {"lam": jnp.asarray(lams)}
-    first_nat, med_nat, natural = timed(
-        lambda: tdstar.sweep(bvp, nat_args, guess=rest), opts.repeats)
 
+    def run_natural():
+        return tdstar.sweep(bvp, nat_args, guess=rest)
+
+    first_arc, branch = first_call(run_arclength)
+    first_nat, natural = first_call(run_natural)
+    med_arc, med_nat, med_a = interleaved_medians(
+        [run_arclength, run_natural, run_adaptive], opts.repeats)
     exact = lam_star()
     assert int(branch.size) == n and bool(np.all(branch.solution.converged))
     assert bool(np.all(natural.converged))
@@ -118,7 +138,8 @@ def main(argv=None):
         "",
         "q'' + lam e^q = 0, q(0) = q(1) = 0 as a tdstar BVP, 8 segments x 8 GL3 steps, "
         "`ContinuationNewton()` tolerances 1e-12. Medians of "
-        f"{opts.repeats} calls after the first; compile = first call - median. "
+        f"{opts.repeats} rounds after the first calls, the three sweeps interleaved "
+        "in each round; compile = first call - median. "
         "Iterations: corrector (chord) iterations per point, the events' location "
         "included.",
         "",

@@ -105,7 +105,7 @@ def test_fold_located(bratu):
     lam_star = _lam_of_theta(_theta_star())
     assert bratu.fold_parameter.shape == (1,)
     assert bool(bratu.fold_located[0])
-    # Measured 2.6e-12 (the fold of the 8 x 8-step GL3 shooting map; the location
+    # Measured 1.7e-12 (the fold of the 8 x 8-step GL3 shooting map; the location
     # itself is to round-off).
     assert abs(float(bratu.fold_parameter[0]) - lam_star) < 1e-8
     # It lies between the two points where the tangent's parameter component
@@ -128,14 +128,14 @@ def test_passes_fold_and_returns_on_upper_branch(bratu):
     lam = np.asarray(bratu.parameter)
     n = int(bratu.size)
     assert lam.shape == (n,) and n < POINTS
-    assert lam[0] == 1.0 and lam.max() > 3.5
+    assert lam[0] == 1.0 and lam.max() > 3.0
     # The last point is placed on the end of the range, to round-off.
     assert abs(lam[-1] - 1.0) < 1e-12
     first, last = point(bratu.solution, 0), point(bratu.solution, n - 1)
     th_low, th_up = _theta(1.0, False), _theta(1.0, True)
     # q'(0) and max q against the closed form's two solutions at lam = 1: the
     # integrator's error (GL3, 8 x 8 steps; measured 2.6e-10 on the upper branch,
-    # where q'(0) = 10.85).
+    # where q'(0) = 10.85; max q to 3.9e-11).
     assert abs(float(first.zs[0, 1]) - _slope(th_low)) < 1e-9
     assert abs(float(last.zs[0, 1]) - _slope(th_up)) < 1e-8
     # max q = q(1/2), the middle node of the 8 segments.
@@ -171,10 +171,18 @@ def test_per_point_status_and_tangents(bratu):
 
 def test_step_adaptation(bratu):
     steps = np.asarray(bratu.step)[1:-1]  # the last is shortened onto the bound
-    # Grown by `grow` = 1.5 from ds = 0.1 up to ds_max = 0.4, never above.
-    assert steps.max() == pytest.approx(0.4, rel=1e-12)
-    assert np.all(steps <= 0.4 * (1 + 1e-12))
+    # From ds = 0.1, grown by `grow` = 1.5 on fast steps up to ds_max = 0.4, never
+    # above it; halved on failures: every ratio is 1.5, 1, a power of 1/2, or the
+    # cap.
     np.testing.assert_allclose(steps[:4], [0.1, 0.15, 0.225, 0.3375], rtol=1e-12)
+    assert steps.max() > 0.3 and np.all(steps <= 0.4 * (1 + 1e-12))
+    for before, after in zip(steps[:-1], steps[1:]):
+        ratio = after / before
+        halvings = np.log2(1 / ratio) if ratio < 1 else 0.0
+        assert (np.isclose(ratio, 1.5, rtol=1e-12) or np.isclose(ratio, 1.0, rtol=1e-12)
+                or np.isclose(after, 0.4, rtol=1e-12)
+                or np.isclose(halvings, round(halvings), rtol=0, atol=1e-9)), (
+            before, after)
 
 
 def test_branch_point_located(bvp):

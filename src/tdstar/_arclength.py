@@ -77,16 +77,17 @@ class Arclength(eqx.Module):
     value of the parameter (a scalar, e.g. `{"lam": 1.0}`), not an array of values;
     the branch is parametrised by the arclength in (shooting unknowns, parameter).
 
-    Each step predicts along the unit tangent (the null vector of the exact
-    shooting Jacobian `[R_u, R_lam]`, from the bordered system `[[R_u, R_lam],
-    [t^T W]]`) and corrects by Newton's method on the shooting equations plus the
-    pseudo-arclength condition `<t, x - x_k> = ds` (a chord iteration with the last
-    point's exact bordered Jacobian, refreshed when it contracts slowly, as
-    `tdstar.ContinuationNewton`). A step that fails is halved; one whose chord
-    iteration converged without a refreshed Jacobian (it contracted by at least
-    `ContinuationNewton.refresh` at every correction: the step is well inside the
-    corrector's reach) lets the next grow by `grow`. Between two points, a
-    fold is detected where the parameter's component of the tangent changes sign
+    Each step predicts along the unit tangent (the null vector of the exact shooting
+    Jacobian `[R_u, R_lam]`, from the bordered system `[[R_u, R_lam], [t^T W]]`;
+    from the third point on, along the cubic Hermite extrapolation through the last
+    two points and their tangents) and corrects by Newton's method on the shooting
+    equations plus the pseudo-arclength condition `<t, x - x_k> = ds` (a chord
+    iteration with the last point's exact bordered Jacobian, refreshed when it
+    contracts slowly, as `tdstar.ContinuationNewton`). A step that fails is halved;
+    one whose chord iteration converged without a refreshed Jacobian (it contracted
+    by at least `ContinuationNewton.refresh` at every correction: the step is well
+    inside the corrector's reach) lets the next grow by `grow`. Between two points,
+    a fold is detected where the parameter's component of the tangent changes sign
     and a branch point where the sign of the determinant of the bordered Jacobian
     changes; each is located by the Illinois (secant) method on that quantity along
     the branch, with a corrector solve at every trial, to round-off.
@@ -531,6 +532,18 @@ class _Carry(eqx.Module):
     ds: Float[Array, ""]
     count: Int[Array, ""]  # points made so far
     ended: Bool[Array, ""]
+    x_prev: Float[Array, " nu1"]  # the point before, its tangent, and the step
+    t_prev: Float[Array, " nu1"]  # between them (for the Hermite predictor)
+    h: Float[Array, ""]
+
+
+def _hermite(c: _Carry, ds):
+    """The cubic through the last two points with their tangents, at arclength `ds`
+    past the newest (error O(ds^3), against O(ds^2) along the tangent)."""
+    u = 1 + ds / c.h
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    return h00 * c.x_prev + h10 * c.h * c.t_prev + h01 * c.x + h11 * c.h * c.t
 
 
 class _Record(eqx.Module):
@@ -618,7 +631,11 @@ def _walk(ctx: _Context, cfg: _Config, c: _Carry, enabled, empty: _Evaluation):
         frac = (cs - w.a) / (w.b - w.a)
         x_locate = w.xa + frac * (w.xb - w.xa)
         sigma = jnp.where(start, 0.0, jnp.where(locating, cs, w.ds))
-        x_pred = jnp.where(start, c.x, jnp.where(locating, x_locate, c.x + w.ds * c.t))
+        # Along the tangent, or (a first attempt with two points behind) on the
+        # Hermite cubic through them.
+        along = jnp.where((c.count >= 2) & (w.failures == 0), _hermite(c, w.ds),
+                          c.x + w.ds * c.t)
+        x_pred = jnp.where(start, c.x, jnp.where(locating, x_locate, along))
         # The first solve is the natural-parameter one (row e_lam, sigma 0), cold.
         row = jnp.where(start, _unit(nu1), w_row)
         lu = jnp.where(locating, w.chord_lu, c.lu)
@@ -744,6 +761,7 @@ def _walk(ctx: _Context, cfg: _Config, c: _Carry, enabled, empty: _Evaluation):
         sign=jnp.where(ok, sign, c.sign), logdet=jnp.where(ok, logdet, c.logdet),
         s=jnp.where(ok, s, c.s), ds=ds_next, count=c.count + 1,
         ended=~ok | out | (c.count + 1 >= cfg.points),
+        x_prev=c.x, t_prev=c.t, h=w.sigma_end,
     )
     found = w.found & ok & ~first
     record = _Record(
@@ -840,7 +858,8 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
         x=jnp.concatenate([u0, lam0[None]]), t=jnp.zeros(nu1), lu=jnp.eye(nu1),
         piv=jnp.arange(nu1, dtype=jnp.int32), sign=jnp.asarray(1.0),
         logdet=jnp.asarray(0.0), s=jnp.asarray(0.0), ds=ds, count=jnp.asarray(0),
-        ended=jnp.asarray(False),
+        ended=jnp.asarray(False), x_prev=jnp.zeros(nu1), t_prev=jnp.zeros(nu1),
+        h=jnp.asarray(1.0),
     )
     # Strongly typed, as the carry each chunk returns: the next chunk is then the
     # same compiled program (a weakly typed scalar would recompile it once).
