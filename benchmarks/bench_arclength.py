@@ -87,6 +87,7 @@ def main(argv=None):
     parser.add_argument("--benchmarks-md", action="store_true")
     opts = parser.parse_args(argv)
     n = opts.points
+    load_before = os.getloadavg()[0]
     bvp = bratu_bvp()
     args = {"lam": 1.0}
 
@@ -134,7 +135,9 @@ def main(argv=None):
         "(`benchmarks/bench_arclength.py`)",
         "",
         f"Machine: {machine()}. Command: `python benchmarks/bench_arclength.py "
-        f"--points {n} --repeats {opts.repeats}`.",
+        f"--points {n} --repeats {opts.repeats}`. Load average over the run: "
+        f"{load_before:.1f} -> {os.getloadavg()[0]:.1f} (other processes on the "
+        "machine: the ratio is the figure to read).",
         "",
         "q'' + lam e^q = 0, q(0) = q(1) = 0 as a tdstar BVP, 8 segments x 8 GL3 steps, "
         "`ContinuationNewton()` tolerances 1e-12. Medians of "
@@ -161,7 +164,7 @@ def main(argv=None):
     lines += [
         "",
         f"Per point, arclength / natural continuation: {ratio:.2f}x. Each arclength "
-        "point pays a chord corrector from the tangent predictor and the exact "
+        "point pays a chord corrector from the Hermite predictor and the exact "
         "bordered Jacobian at its solution (for the next tangent and the "
         "determinant's sign); natural continuation extrapolates a quartic through "
         "the last five points and refreshes its Jacobian only when the chord "
