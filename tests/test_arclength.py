@@ -241,6 +241,9 @@ def test_bad_input(bvp):
     mode = tdstar.Arclength("kappa", 0.1, POINTS)
     with pytest.raises(ValueError, match="'kappa'"):
         tdstar.sweep(bvp, _args(1.0), guess=_rest, mode=mode)
+    nested = tdstar.Arclength(("p", "lam"), 0.1, POINTS)
+    with pytest.raises(ValueError, match=r"`args\['p'\]` has no 'lam'"):
+        tdstar.sweep(bvp, {"p": {"mu": 1.0}}, guess=_rest, mode=nested)
     with pytest.raises(ValueError, match="args` is None"):
         tdstar.sweep(bvp, None, guess=_rest, mode=mode)
     for ds in (0.0, -0.1, np.nan):

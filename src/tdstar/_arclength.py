@@ -691,16 +691,23 @@ def _walk(ctx: _Context, cfg: _Config, c: _Carry, enabled, empty: _Evaluation):
                 lambda v: (v.a, v.ga, v.xa, v.b, v.gb, v.xb, v.side, v.tries,
                            v.chord_lu, v.chord_piv),
                 w,
-                (new_a, new_ga, new_xa, new_b, new_gb, new_xb, side, tries,
+                # (A failed trial leaves the bracket as it was.)
+                tree_select(ev.ok, (new_a, new_ga, new_xa, new_b, new_gb, new_xb, side),
+                            (w.a, w.ga, w.xa, w.b, w.gb, w.xb, w.side)) + (tries,
                  jnp.where(ev.ok, ev.lu, w.chord_lu),
                  jnp.where(ev.ok, ev.piv, w.chord_piv)),
             )
 
             def record(w):
+                # A failed trial leaves the bracket's end nearer the root (by its
+                # function value) as the estimate.
+                nearer_a = jnp.abs(w.ga) < jnp.abs(w.gb)
+                best_s = jnp.where(ev.ok, cs, jnp.where(nearer_a, w.a, w.b))
+                best_x = jnp.where(ev.ok, ev.x, jnp.where(nearer_a, w.xa, w.xb))
                 w = eqx.tree_at(
                     lambda v: (v.located, v.event_s, v.event_x, v.event_points), w,
                     (w.located.at[k].set(ev.ok & converged),
-                     w.event_s.at[k].set(cs), w.event_x.at[k].set(ev.x),
+                     w.event_s.at[k].set(best_s), w.event_x.at[k].set(best_x),
                      jtu.tree_map(lambda arr, p: arr.at[k].set(p), w.event_points,
                                   ev.point)))
                 # The end of the range becomes the step's end: the folds and
