@@ -12,7 +12,7 @@ from . import (
     symplectic as symplectic,
 )
 from ._batching import Independent as Independent
-from ._bvp import BVP as BVP, Fixed as Fixed
+from ._bvp import BVP as BVP, Fixed as Fixed, FreeTime as FreeTime
 from ._continuation import Continuation as Continuation
 from ._continuation_newton import ContinuationNewton as ContinuationNewton
 from ._direct import direct as direct

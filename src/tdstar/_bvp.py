@@ -1,10 +1,11 @@
-"""Boundary-value problems on D: the ends (`Fixed`) and the problem (`BVP`).
+"""Boundary-value problems on D: the ends (`Fixed`), a free horizon (`FreeTime`) and
+the problem (`BVP`).
 
 An end fixes the state `(q, y)` on D, or leaves components free with their
-transversality conditions; `BVP` holds the Hamiltonian, the interval and the two
-ends, checks that they give `2 (nq + ny)` conditions, and maps the shooting unknowns
-at the start to a state (`embed_start`) and the state at the end to its conditions
-(`end_residual`).
+transversality conditions; `BVP` holds the Hamiltonian, the interval (or a free final
+time) and the two ends, checks that they give `2 (nq + ny)` conditions, and maps the
+shooting unknowns at the start to a state (`embed_start`) and the state at the end to
+its conditions (`end_residual`).
 """
 
 from collections.abc import Callable
@@ -115,6 +116,46 @@ class Fixed(eqx.Module):
         return jnp.concatenate([q, y])
 
 
+class FreeTime(eqx.Module):
+    """A free final time: `tdstar.BVP(h, t0, tdstar.FreeTime(guess), start, end)`.
+
+    The horizon `T = t1 - t0` becomes an unknown of the shooting problem, with one
+    more condition, the maximum principle's `H(z(t1)) = 0` (for the free final time
+    of a problem with an autonomous Hamiltonian, time-independent ends and no terminal
+    cost; docs/free_time.md). The shooting nodes sit at `t0 + s_k T` for fixed
+    fractions `s_k` of the interval, so every segment is the flow of `T H` over
+    `ds = 1 / segments` in the rescaled time `s = (t - t0) / T`: the solved `t1`, the
+    node times and `Solution.evaluate` are all in physical time.
+
+    A minimum-time problem needs a running cost that does not vanish, `L = 1 + ...`:
+    with tdstar's convention `H = pA ydot^A + pq_i rho^i_A y^A - L`, a constant `c`
+    added to the cost is `- c` added to `H` (docs/free_time.md).
+
+    **Arguments:**
+
+    - `guess`: a positive, finite guess of the horizon `T = t1 - t0`, the starting
+        point of the shooting Newton iteration for `T` (a `tdstar.Solution` given as
+        `guess` to `tdstar.solve` brings its own horizon instead). For a BVP built
+        from a `tdstar.OptimalControlProblem` without a guess, `tdstar.solve` seeds
+        the shooting with `tdstar.direct` on the fixed horizon `guess`.
+
+    **Raises:** `ValueError` naming `guess` if it is not a finite scalar `> 0` (a
+    traced guess, inside `jax.jit`, is not checked).
+    """
+
+    guess: Float[Array, ""]
+
+    def __init__(self, guess):
+        check_x64("tdstar.FreeTime")
+        guess = _check_time("guess", guess)
+        if not is_traced(guess) and not float(guess) > 0:
+            raise ValueError(
+                "`guess`, the horizon T = t1 - t0 to start from, must be > 0; got "
+                f"{float(guess)}."
+            )
+        self.guess = guess
+
+
 class BVP(eqx.Module):
     """A two-point boundary-value problem for Hamilton's equations on T*D.
 
@@ -123,11 +164,15 @@ class BVP(eqx.Module):
     - `hamiltonian`: a `tdstar.Hamiltonian`, or a `tdstar.OptimalControlProblem`
         (kept as `problem`, for `tdstar.direct`; its Hamiltonian is
         `problem.hamiltonian()`).
-    - `t0`, `t1`: the ends of the time interval.
+    - `t0`, `t1`: the ends of the time interval; `t1` may be
+        `tdstar.FreeTime(guess)`, a free final time (solved for, with the condition
+        `H(z(t1)) = 0`; docs/free_time.md).
     - `start`, `end`: `tdstar.Fixed(...)` conditions at `t0` and `t1` (each gives
         `nq + ny` conditions), or `None` for none.
     - `bc`: optional escape hatch, `bc(z0, z1, args) -> residual` (a 1-D array), for any
-        other condition on the end states.
+        other condition on the end states. With a free final time it gives the same
+        conditions as for a fixed one (they may not depend on time: a `bc` cannot
+        see `t1`); `H(z(t1)) = 0` is added for the extra unknown.
 
     **Raises:** `ValueError` if the number of conditions is not `2 (nq + ny)` (the
     count given and the count needed are both named; with `bc`, when the solve first
@@ -138,7 +183,7 @@ class BVP(eqx.Module):
 
     hamiltonian: Hamiltonian
     t0: Float[Array, ""]
-    t1: Float[Array, ""]
+    t1: Float[Array, ""] | FreeTime
     start: Fixed | None
     end: Fixed | None
     bc: Callable | None = None
@@ -168,8 +213,9 @@ class BVP(eqx.Module):
             )
         self.hamiltonian = hamiltonian
         self.t0 = _check_time("t0", t0)
-        self.t1 = _check_time("t1", t1)
-        if not is_traced((self.t0, self.t1)) and not float(self.t1) > float(self.t0):
+        self.t1 = t1 if isinstance(t1, FreeTime) else _check_time("t1", t1)
+        if (not isinstance(t1, FreeTime) and not is_traced((self.t0, self.t1))
+                and not float(self.t1) > float(self.t0)):
             raise ValueError(
                 f"The interval must run forward: `t1 > t0`; got t0={float(self.t0)}, "
                 f"t1={float(self.t1)}."
@@ -192,9 +238,20 @@ class BVP(eqx.Module):
     def n(self) -> int:
         return self.hamiltonian.nq + self.hamiltonian.ny
 
-    def valid_interval(self) -> Bool[Array, ""]:
-        """Whether `t0 < t1`, both finite (for traced times, checked in the solve)."""
-        return jnp.isfinite(self.t0) & jnp.isfinite(self.t1) & (self.t1 > self.t0)
+    @property
+    def free_time(self) -> bool:
+        """Whether the final time is free (`t1` is a `tdstar.FreeTime`)."""
+        return isinstance(self.t1, FreeTime)
+
+    def horizon(self) -> Float[Array, ""]:
+        """`t1 - t0`; for a free final time, the guess of it."""
+        return self.t1.guess if self.free_time else self.t1 - self.t0
+
+    def valid_interval(self, horizon=None) -> Bool[Array, ""]:
+        """Whether `t0` and the horizon are finite and the horizon `> 0` (for traced
+        times, and for a solved free horizon, checked in the solve)."""
+        horizon = self.horizon() if horizon is None else horizon
+        return jnp.isfinite(self.t0) & jnp.isfinite(horizon) & (horizon > 0)
 
 
 def _check_time(name, t):
@@ -264,5 +321,22 @@ def end_residual(bvp: BVP, z1):
     return jnp.where(mask, z1[:n] - values, z1[n:])
 
 
-def node_times(bvp: BVP, segments: int):
-    return bvp.t0 + (bvp.t1 - bvp.t0) * (jnp.arange(segments + 1) / segments)
+def node_times(bvp: BVP, segments: int, horizon=None):
+    """The node times `t0 + s_k T`, `s_k = k / segments`, for the horizon `T`
+    (default `bvp.horizon()`: `t1 - t0`, or a free final time's guess)."""
+    horizon = bvp.horizon() if horizon is None else horizon
+    return bvp.t0 + horizon * (jnp.arange(segments + 1) / segments)
+
+
+def with_horizon(bvp: BVP, horizon) -> BVP:
+    """For a free final time, the same BVP with `horizon` as the guess of `T` (what
+    the compiled solve starts from, a traced leaf: a new value does not recompile);
+    a fixed-time BVP unchanged."""
+    if not bvp.free_time:
+        return bvp
+    return eqx.tree_at(lambda b: b.t1.guess, bvp, jnp.asarray(horizon, dtype=float))
+
+
+def fixed_horizon(bvp: BVP, horizon) -> BVP:
+    """The fixed-time BVP on `[t0, t0 + horizon]` (for a free final time's seed)."""
+    return eqx.tree_at(lambda b: b.t1, bvp, bvp.t0 + jnp.asarray(horizon, dtype=float))

@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._point import Point, point_from_solution, solve_from
 from ._results import RESULTS
-from ._shooting import final_pass, Shooting, shooting_residual
+from ._shooting import final_pass, horizon_result, Shooting, shooting_residual
 
 
 class _NewtonState(eqx.Module):
@@ -198,7 +198,7 @@ def identity_lu(nu):
 
 
 def _residual_and_outcome(u, args, shooting: Shooting):
-    R, cost, ends, result = final_pass(shooting, shooting.nodes(u), args)
+    R, cost, ends, result = final_pass(shooting, u, args)
     # A failing flow (stage solve, non-finite state) stops the iteration at once: the
     # root finder sees a non-finite residual, and the flows' own result rides along.
     ok = result == RESULTS.successful
@@ -233,6 +233,7 @@ def continuation_newton(shooting, method: ContinuationNewton, u0, args, carried,
         ),
     )
     result = RESULTS.where(flows_result == RESULTS.successful, result, flows_result)
+    result = horizon_result(shooting, state.evaluated, result)
     point = Point(u=state.evaluated, result=result, iterations=state.iterations,
                   residual=residual, cost=cost, end=end)
     return point, (state.lu, state.piv, state.have_lu), state.polished

@@ -645,6 +645,14 @@ def direct(
             f"start={type(bvp.start).__name__}, end={type(bvp.end).__name__}, "
             f"bc={'given' if bvp.bc is not None else None}."
         )
+    if bvp.free_time:
+        raise ValueError(
+            "tdstar.direct solves on a fixed horizon; `t1` is a `tdstar.FreeTime`. "
+            "Solve the fixed-horizon problem `tdstar.BVP(problem, t0, t0 + T, start, "
+            "end)` for a guess of T (as `tdstar.solve` does by itself for a free "
+            "final time without a guess), and give its Solution to `tdstar.solve` as "
+            "`guess`."
+        )
     nodes = check_int("nodes", nodes, minimum=4)
     max_steps = check_int("max_steps", max_steps)
     nq, ny = problem.nq, problem.ny

@@ -36,9 +36,18 @@ def _default_guess(bvp: BVP, ts):
     m1, v1 = end_data(bvp.end)
     a = jnp.where(m0, v0, jnp.where(m1, v1, 0.0))
     b = jnp.where(m1, v1, jnp.where(m0, v0, 0.0))
-    s = ((ts - bvp.t0) / (bvp.t1 - bvp.t0))[:, None]
+    s = ((ts - bvp.t0) / bvp.horizon())[:, None]
     states = (1 - s) * a[None, :] + s * b[None, :]
     return jnp.concatenate([states, jnp.zeros_like(states)], axis=1)
+
+
+def guess_horizon(bvp: BVP, guess):
+    """The horizon a free final time's solve starts from: a (single) Solution's own,
+    `ts[-1] - ts[0]` (a warm start carries `T`), else the `FreeTime` guess. For a
+    fixed time, `t1 - t0`."""
+    if bvp.free_time and isinstance(guess, Solution) and jnp.ndim(guess.ts) == 1:
+        return guess.ts[-1] - guess.ts[0]
+    return bvp.horizon()
 
 
 def prepare_guess(bvp: BVP, guess, segments):
@@ -79,10 +88,24 @@ def _checked_guess(bvp: BVP, guess, segments):
                 f"ny={bvp.hamiltonian.ny}): it was solved for another system."
             )
         evaluable = guess.hamiltonian is not None and guess.integrator is not None
+        if bvp.free_time:
+            # The Solution on its own horizon (`guess_horizon`), from its own start:
+            # its nodes as they are, or evaluated at the same fractions of it.
+            if guess.zs.shape == (segments + 1, n2) or not evaluable:
+                if guess.zs.shape != (segments + 1, n2):
+                    raise ValueError(
+                        f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments "
+                        "without a Hamiltonian, so it cannot be evaluated on "
+                        f"{segments} segments: load it with `tdstar.load(path, "
+                        "hamiltonian)`, or solve with the same `segments`."
+                    )
+                return guess.zs
+            s = jnp.arange(segments + 1) / segments
+            return guess.states(guess.ts[0] + (guess.ts[-1] - guess.ts[0]) * s)
         if guess.zs.shape == (segments + 1, n2):
             try:
-                t0, t1 = float(bvp.t0), float(bvp.t1)
-                ts = t0 + (t1 - t0) * np.arange(segments + 1) / segments
+                t0, horizon = float(bvp.t0), float(bvp.horizon())
+                ts = t0 + horizon * np.arange(segments + 1) / segments
                 same = np.array_equal(np.asarray(guess.ts), ts)
             except (TypeError, jax.errors.ConcretizationTypeError):
                 same = True  # traced times (inside a user's jit): same segment count

@@ -33,6 +33,8 @@ def empty_point(shooting: Shooting, nu: int) -> Point:
 def solve_from(shooting: Shooting, u0, args, root_finder, max_steps) -> Solution:
     """`tdstar.solve`'s compiled solve, started from the shooting unknowns `u0`."""
     nodes = shooting.nodes(u0)
+    # A free final time's solve starts from the FreeTime guess: `u0`'s horizon.
+    shooting = shooting.with_horizon(shooting.horizon(u0))
     # `compiled_solve` takes node states (the last row, the end state, is not an
     # unknown).
     return compiled_solve(shooting, jnp.concatenate([nodes, nodes[-1:]]), args,
@@ -41,7 +43,7 @@ def solve_from(shooting: Shooting, u0, args, root_finder, max_steps) -> Solution
 
 def point_from_solution(shooting: Shooting, sol: Solution) -> Point:
     return Point(
-        u=shooting.unknowns(sol.zs[:-1]),
+        u=shooting.unknowns(sol.zs[:-1], sol.ts[-1] - sol.ts[0]),
         result=sol.result,
         iterations=sol.iterations,
         residual=sol.residual,

@@ -53,6 +53,14 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "(This is checked when the problem is built with concrete times; this code "
         "appears when they were traced, inside `jax.jit`.)"
     )
+    nonpositive_horizon = (
+        "The free final time converged to a horizon T = t1 - t0 that is not positive "
+        "(or not finite): the shooting equations have a root there, but it is no "
+        "trajectory forward in time. Start from another `tdstar.FreeTime(guess)` (or "
+        "a guess Solution closer to the expected motion), check that the running "
+        "cost does not vanish (a minimum-time problem needs `L = 1 + ...`), or "
+        "continue in a parameter from a problem whose optimal horizon is known."
+    )
 
     continuation_step_rejected = (
         "A continuation step was rejected: even with a Jacobian fresh from the "

@@ -27,11 +27,17 @@ class Sensitivity(eqx.Module):
     - `cost`: `d cost / d args`; for a scalar leaf such as `kappa`, shape `()` per
         point.
     - `zs`: `d zs / d args`, shape `(segments + 1, 2 (nq + ny)) + leaf shape` per
-        point. The initial costates' derivatives are `zs[..., 0, nq + ny:]`.
+        point. The initial costates' derivatives are `zs[..., 0, nq + ny:]`. (For a
+        free final time the nodes move with `t1`: these are the total derivatives of
+        the states at the moving nodes `t0 + s_k T`.)
+    - `t1`: `d t1 / d args`, the derivative of the final time: for a free final
+        time (`tdstar.FreeTime`) `dT/d args` by implicit differentiation; zero for a
+        fixed one.
     """
 
     cost: PyTree
     zs: PyTree
+    t1: PyTree
 
 
 @eqx.filter_jit
@@ -46,12 +52,13 @@ def _sensitivity(shooting, u, args, converged, root_finder, max_steps, batched):
             # derivatives follow by the chain rule.
             sol = solve_from(shooting, u, eqx.combine(d, rest), root_finder,
                               max_steps)
-            return sol.cost, sol.zs
+            return sol.cost, sol.zs, sol.ts[-1]
 
-        d_cost, d_zs = jax.jacfwd(outputs)(diff)
+        d_cost, d_zs, d_t1 = jax.jacfwd(outputs)(diff)
         # A point that did not converge has no derivative.
         nan = lambda x: jnp.where(converged, x, jnp.nan)  # noqa: E731
-        return Sensitivity(cost=jtu.tree_map(nan, d_cost), zs=jtu.tree_map(nan, d_zs))
+        return Sensitivity(cost=jtu.tree_map(nan, d_cost), zs=jtu.tree_map(nan, d_zs),
+                           t1=jtu.tree_map(nan, d_t1))
 
     if batched:
         return jax.lax.map(lambda x: one(*x), (u, args, converged))
@@ -65,7 +72,8 @@ def sensitivity(
     root_finder=None,
     max_steps: int = 64,
 ) -> Sensitivity:
-    """The derivatives of the cost and node states with respect to `args`.
+    """The derivatives of the cost, node states and final time with respect to
+    `args`.
 
     By implicit differentiation of the shooting equations `R(u, args) = 0` at the
     solution: `du/dargs = -(dR/du)^{-1} dR/dargs` (optimistix's `ImplicitAdjoint`
@@ -81,7 +89,8 @@ def sensitivity(
     - `root_finder`, `max_steps`: for the restarted root find; default
         `tdstar.solve`'s default (`optimistix.Newton`).
 
-    **Returns:** a `tdstar.Sensitivity` with `cost` and `zs`, pytrees like `args`.
+    **Returns:** a `tdstar.Sensitivity` with `cost`, `zs` and `t1` (for a free final
+    time, `dT/d args`), pytrees like `args`.
     Points that did not converge get `nan`.
 
     **Raises:** `ValueError` if `sol` has no Hamiltonian or integrator (loaded
@@ -111,6 +120,6 @@ def sensitivity(
         root_finder = DEFAULT_ROOT_FINDER
     shooting = Shooting(bvp, sol.integrator, sol.steps, int(segments))
     unknowns = jax.vmap(shooting.unknowns) if batched else shooting.unknowns
-    u = unknowns(sol.zs[..., :-1, :])
+    u = unknowns(sol.zs[..., :-1, :], sol.ts[..., -1] - sol.ts[..., 0])
     return _sensitivity(shooting, u, sol.args, sol.converged, root_finder,
                         int(max_steps), batched)

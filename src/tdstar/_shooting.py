@@ -8,6 +8,14 @@ costates at `t0` and the full states at the interior nodes, and Newton's method
 (optimistix) drives the continuity and boundary residuals to zero. The Jacobian is
 exact: forward-mode autodiff through the integrator, one `2n x 2n` block per segment,
 vmapped over segments, assembled into the block-bidiagonal shooting matrix.
+
+With a free final time (`tdstar.FreeTime`) the horizon `T` is one more unknown, last
+in the vector, and `H(z(t1)) = 0` one more condition, last in the residual. The nodes
+sit at `t0 + s_k T`: for an autonomous `H` the flow of `H` over `[t0 + s_k T,
+t0 + s_{k+1} T]` is the flow of `T H` over `[s_k, s_{k+1}]` in the rescaled time
+(exactly so for the discrete flows too, whose steps scale with `T`), and the
+Jacobian's column for `T` is the exact derivative of every segment's discrete flow
+map with respect to its end times, one more tangent in the same forward pass.
 """
 
 
@@ -23,11 +31,13 @@ from ._bvp import (
     check_bc_count,
     embed_start,
     end_residual,
+    fixed_horizon,
     node_times,
     start_unknowns,
+    with_horizon,
 )
 from ._custom_types import Args
-from ._guess import guess_nodes, prepare_guess
+from ._guess import guess_horizon, guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import (
     check_int,
@@ -47,19 +57,42 @@ from ._solution import Solution
 
 
 class Shooting(eqx.Module):
-    """Everything the residual needs that is fixed during one solve."""
+    """Everything the residual needs that is fixed during one solve.
+
+    The unknowns `u` are the start's unknowns (or its full state, with `bc`), the
+    interior node states and, for a free final time, the horizon `T` last.
+    """
 
     bvp: BVP
     integrator: AbstractIntegrator = eqx.field(static=True)
     steps: int | None = eqx.field(static=True)
     segments: int = eqx.field(static=True)
 
-    def node_times(self):
-        return node_times(self.bvp, self.segments)
+    @property
+    def free_time(self) -> bool:
+        return self.bvp.free_time
+
+    def horizon(self, u):
+        """`T = t1 - t0`: the last unknown for a free final time, else fixed."""
+        return u[-1] if self.free_time else self.bvp.t1 - self.bvp.t0
+
+    def node_times(self, u):
+        """The node times for the unknowns `u` (which give `T` when it is free)."""
+        return node_times(self.bvp, self.segments, self.horizon(u))
+
+    def fractions(self):
+        """The nodes' fractions `s_k = k / segments` of the interval."""
+        return jnp.arange(self.segments + 1) / self.segments
+
+    def with_horizon(self, horizon) -> "Shooting":
+        """The same, starting a free final time's solve from `horizon`."""
+        return eqx.tree_at(lambda s: s.bvp, self, with_horizon(self.bvp, horizon))
 
     def nodes(self, u):
         """The states at the `segments` left nodes from the unknowns `u`."""
         n2 = 2 * self.bvp.n
+        if self.free_time:
+            u = u[:-1]
         if self.bvp.start is not None and self.bvp.bc is None:
             first = embed_start(self.bvp, u[: self.bvp.n])
             rest = u[self.bvp.n :].reshape(self.segments - 1, n2)
@@ -68,13 +101,18 @@ class Shooting(eqx.Module):
             rest = u[n2:].reshape(self.segments - 1, n2)
         return jnp.concatenate([first[None], rest])
 
-    def unknowns(self, nodes):
-        """The inverse of `nodes`, for guesses."""
+    def unknowns(self, nodes, horizon=None):
+        """The inverse of `nodes`, for guesses; for a free final time with the
+        horizon `horizon` (default: the `FreeTime` guess) appended."""
         if self.bvp.start is not None and self.bvp.bc is None:
             first = start_unknowns(self.bvp, nodes[0])
         else:
             first = nodes[0]
-        return jnp.concatenate([first, nodes[1:].reshape(-1)])
+        parts = [first, nodes[1:].reshape(-1)]
+        if self.free_time:
+            horizon = self.bvp.horizon() if horizon is None else horizon
+            parts.append(jnp.reshape(jnp.asarray(horizon, dtype=float), (1,)))
+        return jnp.concatenate(parts)
 
     def segment(self, z, a, b, args):
         z1, result, _ = self.integrator.segment(
@@ -107,6 +145,21 @@ class Shooting(eqx.Module):
             parts.append(jnp.ravel(bc_residual))
         return jnp.concatenate(parts)
 
+    def free_time_condition(self, end, args):
+        """The free final time's condition `H(z(t1)) = 0`, shape `(1,)` (empty for a
+        fixed time): the maximum principle's transversality condition for a free
+        `t1` with an autonomous `H`, time-independent ends and no terminal cost."""
+        if not self.free_time:
+            return jnp.zeros((0,), end.dtype)
+        return self.bvp.hamiltonian(end, args)[None]
+
+    def residual(self, nodes, ends, args):
+        """All the conditions: `assemble`'s, then the free final time's."""
+        return jnp.concatenate(
+            [self.assemble(nodes, ends, args),
+             self.free_time_condition(ends[-1], args)]
+        )
+
 
 def _over_segments(fn, *xs):
     """Map `fn` over the segments.
@@ -122,11 +175,11 @@ def _over_segments(fn, *xs):
 def plain_residual(u, args, shooting):
     """The shooting residual, differentiated by plain autodiff through the flows."""
     nodes = shooting.nodes(u)
-    ts = shooting.node_times()
+    ts = shooting.node_times(u)
     ends, _ = _over_segments(
         lambda z, a, b: shooting.segment(z, a, b, args), nodes, ts[:-1], ts[1:]
     )
-    return shooting.assemble(nodes, ends, args)
+    return shooting.residual(nodes, ends, args)
 
 
 # The same, with the exact block Jacobian as its JVP (below).
@@ -143,10 +196,28 @@ def _residual_jvp(primals, tangents):
             "are not supported; pass parameters through `args`."
         )
     nodes = shooting.nodes(u)
-    ts = shooting.node_times()
+    ts = shooting.node_times(u)
+    free = shooting.free_time
+    n2 = 2 * shooting.bvp.n
 
-    def one(z, a, b):
-        # Value and the 2n x 2n Jacobian of one segment's flow map, in one pass.
+    def one(z, a, b, sa, sb):
+        # Value and the 2n x 2n Jacobian of one segment's flow map, in one pass; for a
+        # free final time one more column, the derivative with respect to T of the
+        # segment from t0 + sa T to t0 + sb T (its end times' tangents sa, sb): the
+        # exact derivative of the discrete flow map, whose step h = (sb - sa) T /
+        # steps is differentiated with the stage solves, implicitly.
+        if free:
+            T = shooting.horizon(u)
+
+            def f(w):
+                T_ = w[n2]
+                z1, _ = shooting.segment(w[:n2], a + sa * (T_ - T), b + sb * (T_ - T),
+                                         args)
+                return z1, z1
+
+            jac, z1 = jax.jacfwd(f, has_aux=True)(jnp.concatenate([z, T[None]]))
+            return z1, jac
+
         def f(z):
             z1, _ = shooting.segment(z, a, b, args)
             return z1, z1
@@ -154,14 +225,17 @@ def _residual_jvp(primals, tangents):
         jac, z1 = jax.jacfwd(f, has_aux=True)(z)
         return z1, jac
 
-    ends, blocks = _over_segments(one, nodes, ts[:-1], ts[1:])
-    out = shooting.assemble(nodes, ends, args)
-    # The tangent: d ends = blocks @ d nodes (+ d ends / d args . t_args), then the same
-    # linear assembly.
+    s = shooting.fractions()
+    ends, blocks = _over_segments(one, nodes, ts[:-1], ts[1:], s[:-1], s[1:])
+    out = shooting.residual(nodes, ends, args)
+    # The tangent: d ends = blocks @ d nodes (+ d ends / dT . dT + d ends / d args .
+    # t_args), then the same linear assembly.
     t_u = jnp.zeros_like(u) if t_u is None else t_u
     # `nodes` is affine in `u`: its tangent is the linear part.
     t_nodes = shooting.nodes(t_u) - shooting.nodes(jnp.zeros_like(u))
-    t_ends = jnp.einsum("kij,kj->ki", blocks, t_nodes)
+    t_ends = jnp.einsum("kij,kj->ki", blocks[:, :, :n2], t_nodes)
+    if free:
+        t_ends = t_ends + blocks[:, :, n2] * t_u[-1]
     if t_args is not None:
         def ends_of_args(a_):
             e, _ = _over_segments(
@@ -185,6 +259,15 @@ def _residual_jvp(primals, tangents):
             t_out = t_out + jvp_nonzero(
                 lambda a: shooting.assemble(nodes, ends, a), args, t_args
             )
+    if free:
+        # `H(z(t1)) = 0`, through the last end state and directly through `args`.
+        _, t_h = jax.jvp(lambda e: shooting.free_time_condition(e, args),
+                         (ends[-1],), (t_ends[-1],))
+        if t_args is not None:
+            t_h = t_h + jvp_nonzero(
+                lambda a: shooting.free_time_condition(ends[-1], a), args, t_args
+            )
+        t_out = jnp.concatenate([t_out, t_h])
     return out, t_out
 
 
@@ -193,8 +276,9 @@ def _cost_integrand(hamiltonian, args):
     return lambda t, z: hamiltonian.lagrangian(z, args)
 
 
-def final_pass(shooting: Shooting, nodes, args):
-    """Every segment flowed from `nodes` with the cost riding along.
+def final_pass(shooting: Shooting, u, args):
+    """Every segment flowed from the nodes of the unknowns `u` with the cost riding
+    along.
 
     Returns the residual vector, the cost (the integrator's own quadrature of the
     running cost), the segments' end states, and what the flows alone say: the first
@@ -203,7 +287,8 @@ def final_pass(shooting: Shooting, nodes, args):
     `tdstar.solve` and `tdstar.sweep`, so that both report a point's residual and cost
     alike.
     """
-    ts = shooting.node_times()
+    nodes = shooting.nodes(u)
+    ts = shooting.node_times(u)
     ham = shooting.bvp.hamiltonian
 
     def segment(z, a, b):
@@ -212,7 +297,7 @@ def final_pass(shooting: Shooting, nodes, args):
         )
 
     ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
-    residual = shooting.assemble(nodes, ends, args)
+    residual = shooting.residual(nodes, ends, args)
     cost = jnp.sum(costs)
     seg_ok = jnp.all(seg_results == RESULTS.successful)
     first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
@@ -235,7 +320,9 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
     (Other kinds of guess are accepted for compatibility, but a callable or Solution
     here becomes part of the compiled program: `tdstar.solve` never passes one.)
     """
-    nodes = guess_nodes(shooting.bvp, guess, shooting.node_times())
+    bvp = shooting.bvp
+    nodes = guess_nodes(bvp, guess, node_times(bvp, shooting.segments))
+    # For a free final time, the horizon to start from is the `FreeTime` guess.
     u0 = shooting.unknowns(nodes[:-1])
     # The auxiliary output is the point of the last evaluation: when a linear solve
     # fails (a singular Jacobian, a non-finite residual), the root finder ends on a
@@ -249,16 +336,16 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
         jnp.all(jnp.isfinite(root.value)), root.value, jax.lax.stop_gradient(root.aux)
     )
     nodes = shooting.nodes(u)
-    R, cost, ends, flows_result = final_pass(shooting, nodes, args)
+    R, cost, ends, flows_result = final_pass(shooting, u, args)
     residual = jnp.max(jnp.abs(R))
-    result = _first_cause(shooting.bvp, flows_result, RESULTS.promote(root.result))
+    result = _first_cause(shooting, u, flows_result, RESULTS.promote(root.result))
     return Solution(
         converged=result == RESULTS.successful,
         result=result,
         iterations=root.stats["num_steps"],
         residual=residual,
         cost=cost,
-        ts=shooting.node_times(),
+        ts=shooting.node_times(u),
         zs=jnp.concatenate([nodes, ends[-1:]]),
         hamiltonian=shooting.bvp.hamiltonian,
         args=args,
@@ -267,10 +354,12 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
     )
 
 
-def _first_cause(bvp: BVP, flows_result: RESULTS, root_result: RESULTS) -> RESULTS:
+def _first_cause(shooting: Shooting, u, flows_result: RESULTS,
+                 root_result: RESULTS) -> RESULTS:
     """One result code for a solve: the first cause wins, not its symptoms.
 
-    In order: an invalid (traced) interval; a failing segment's own code (an adaptive
+    In order: an invalid (traced) interval, or a free final time solved to `T <= 0`
+    (`horizon_result`); a failing segment's own code (an adaptive
     integrator's max steps, a stage solve failure); a singular shooting Jacobian
     (lineax's `singular`: a finite residual but a non-finite Newton step); non-finite
     numbers (in the final flows, or a non-finite residual met by the root finder);
@@ -295,7 +384,18 @@ def _first_cause(bvp: BVP, flows_result: RESULTS, root_result: RESULTS) -> RESUL
         root_result == RESULTS.singular, RESULTS.singular_jacobian, result
     )
     result = RESULTS.where(segment_failed, flows_result, result)
-    return RESULTS.where(bvp.valid_interval(), result, RESULTS.invalid_interval)
+    return horizon_result(shooting, u, result)
+
+
+def horizon_result(shooting: Shooting, u, result: RESULTS) -> RESULTS:
+    """`result`, unless the interval is invalid: traced times with `t1 <= t0`
+    (`invalid_interval`), or a free final time whose solved horizon `T` is not
+    finite and positive (`nonpositive_horizon`: a root of the equations, but no
+    trajectory forward in time)."""
+    bvp = shooting.bvp
+    bad = RESULTS.nonpositive_horizon if bvp.free_time else RESULTS.invalid_interval
+    valid = bvp.valid_interval(shooting.horizon(u))
+    return RESULTS.where(valid, result, bad)
 
 
 DEFAULT_SEGMENTS = 8
@@ -327,7 +427,9 @@ def solve(
     - `args`: passed to the Hamiltonian; traced (Python floats inside are made
         arrays), so a new value (a new `kappa`) reuses the compiled solve.
     - `guess`: the starting point. `None` (default): the prescribed `(q, y)`
-        interpolated linearly between the ends, zero costates. A callable
+        interpolated linearly between the ends, zero costates. (For a free final
+        time, every guess but a Solution is taken on the `FreeTime` guess's horizon;
+        a Solution brings its own horizon, `ts[-1] - ts[0]`.) A callable
         `t -> (q, y)` or `t -> (q, y, pq, py)`: a path (costates zero if not given).
         A previous `tdstar.Solution` (a warm start; evaluated on this solve's nodes, so
         it may have another segment count or interval). An array of node states,
@@ -335,8 +437,9 @@ def solve(
         times before the compiled solve, so a new guess never recompiles it. For a
         BVP built from a `tdstar.OptimalControlProblem`, `None` means the solution of
         `tdstar.direct(bvp, args)` (at least 64 nodes), the discrete variational
-        problem of the paper's section 6, which needs no guess at all; `"linear"`
-        asks for the linear guess instead.
+        problem of the paper's section 6, which needs no guess at all (for a free
+        final time, on the fixed horizon of the `FreeTime` guess); `"linear"` asks
+        for the linear guess instead.
     - `segments`: the number of shooting segments (1 is single shooting). More
         segments tame the exponential sensitivity of the costates.
     - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
@@ -355,7 +458,8 @@ def solve(
         error) if the solve fails; if `False`, return the Solution with
         `converged=False` and its `result`.
 
-    **Returns:** a `tdstar.Solution`.
+    **Returns:** a `tdstar.Solution` (for a free final time, its `t1` and node times
+    `ts` those solved for).
 
     **Raises:**
 
@@ -373,6 +477,8 @@ def solve(
         root_finder = DEFAULT_ROOT_FINDER
     args = traced_args(args)
     guess = _default_seed(bvp, guess, args, segments)
+    # A free final time starts from the FreeTime guess, or a Solution's own horizon.
+    bvp = with_horizon(bvp, guess_horizon(bvp, guess))
     shooting = Shooting(bvp, integrator, steps, int(segments))
     nodes = prepare_guess(bvp, guess, int(segments))
     sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
@@ -405,6 +511,10 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
     from ._direct import direct  # direct builds on this module
 
     nodes = segments * -(-DIRECT_SEED_NODES // segments)
+    if bvp.free_time:
+        # The discrete problem has a fixed horizon: the FreeTime guess's. Its
+        # Solution then brings that horizon to the shooting as the guess of T.
+        bvp = fixed_horizon(bvp, bvp.horizon())
     return direct(bvp, args, nodes=nodes, throw=False)
 
 

@@ -28,7 +28,8 @@ class Solution(eqx.Module):
         conditions).
     - `cost`: the integral of `hamiltonian.lagrangian` along the extremal, integrated
         with the same integrator and steps as the trajectory.
-    - `ts`: the node times, shape `(segments + 1,)`.
+    - `ts`: the node times, shape `(segments + 1,)`; for a free final time
+        (`tdstar.FreeTime`), `t0 + s_k T` with the solved horizon `T`.
     - `zs`: the states at the nodes, shape `(segments + 1, 2 (nq + ny))`; the last is
         the end of the last segment's flow. (When the root finder ends on a
         non-finite step, these and `residual`, `cost` are at its last finite point,
@@ -48,6 +49,12 @@ class Solution(eqx.Module):
     args: Any = None
     integrator: AbstractIntegrator | None = eqx.field(static=True, default=None)
     steps: int | None = eqx.field(static=True, default=None)
+
+    @property
+    def t1(self) -> Float[Array, ""]:
+        """The final time `ts[-1]` (for a free final time, the one solved for; per
+        point for a sweep)."""
+        return self.ts[..., -1]
 
     def evaluate(self, t):
         """The extremal `(q, y, pq, py)` at time(s) `t` (scalar or 1-D array).

@@ -22,11 +22,11 @@ import jax.tree_util as jtu
 import numpy as np
 
 from ._batching import Independent, run_independent
-from ._bvp import BVP
+from ._bvp import BVP, node_times, with_horizon
 from ._continuation import Continuation, run_continuation
 from ._continuation_newton import ContinuationNewton
 from ._custom_types import Args
-from ._guess import guess_nodes, prepare_guess
+from ._guess import guess_horizon, guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import check_int, check_x64, is_traced, throw_if_failed
 from ._point import Point
@@ -102,7 +102,9 @@ def sweep(
     **Returns:** a `tdstar.Solution` in which every array has a leading batch axis, one
     entry per parameter value: per-point `converged`, `result`, `iterations` (in
     continuation, the total over the point's sub-steps and rejected attempts),
-    `residual`, `cost`, node states `zs`, and `args` (that point's values). Point `i`
+    `residual`, `cost`, node times `ts` (for a free final time, each point's own:
+    `sol.t1` is the solved final time per point), node states `zs`, and `args`
+    (that point's values). Point `i`
     as a Solution of its own: `jax.tree.map(lambda x: x[i], sol)`; dense output of
     all points: `eqx.filter_vmap(lambda s: s.evaluate(ts))(sol)`. For independent
     solves on several devices the arrays are sharded over them. Derivatives along
@@ -142,6 +144,8 @@ def sweep(
     dyn, fixed, batch = split_args(args, in_axes, continuation)
     _check_progress_meter(progress_meter, is_traced((dyn, fixed)))
 
+    # A free final time starts from the FreeTime guess, or a Solution's own horizon.
+    bvp = with_horizon(bvp, guess_horizon(bvp, guess))
     shooting = Shooting(bvp, integrator, steps, segments)
     u0 = _initial_unknowns(shooting, guess, batch, continuation)
     if chunk_size is None:
@@ -193,7 +197,7 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool)
     """The shooting unknowns to start from: one vector in continuation, a batch of
     them (one guess broadcast, or a batch of guesses) for independent solves."""
     bvp, segments = shooting.bvp, shooting.segments
-    ts = shooting.node_times()
+    ts = node_times(bvp, segments)
     guesses = batched_guess(bvp, guess, ts, segments, batch)
     if guesses is not None:
         if continuation:
@@ -201,7 +205,12 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool)
                 "Continuation starts from one `guess` (for its first value); a batch "
                 "of guesses is for independent solves (`tdstar.Independent()`)."
             )
-        return jax.vmap(shooting.unknowns)(guesses[:, :-1])
+        # For a free final time, a batch of Solutions brings each its own horizon.
+        if isinstance(guess, Solution):
+            horizons = guess.ts[:, -1] - guess.ts[:, 0]
+        else:
+            horizons = jnp.broadcast_to(bvp.horizon(), (batch,))
+        return jax.vmap(shooting.unknowns)(guesses[:, :-1], horizons)
     nodes = guess_nodes(bvp, prepare_guess(bvp, guess, segments), ts)
     u0 = shooting.unknowns(nodes[:-1])
     if continuation:
@@ -212,7 +221,8 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool)
 def _to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     nodes = jax.vmap(shooting.nodes)(points.u)
     zs = jnp.concatenate([nodes, points.end[:, None]], axis=1)
-    ts = shooting.node_times()
+    # Per point: for a free final time each has its own horizon.
+    ts = jax.vmap(shooting.node_times)(points.u)
 
     def broadcast(x):
         if not eqx.is_array_like(x):
@@ -230,7 +240,7 @@ def _to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
         iterations=points.iterations,
         residual=points.residual,
         cost=points.cost,
-        ts=broadcast(ts),
+        ts=ts,
         zs=zs,
         hamiltonian=ham,
         args=eqx.combine(dyn, fixed_b),

@@ -81,9 +81,10 @@ def batched_guess(bvp, guess, ts, segments, batch):
     n2 = 2 * bvp.n
     if isinstance(guess, Solution) and jnp.ndim(guess.zs) == 3:
         zs = guess.zs
-        if zs.shape[1:] != (segments + 1, n2) or not bool(
+        # A free final time's batch brings its own horizons: only the segments count.
+        if zs.shape[1:] != (segments + 1, n2) or not (bvp.free_time or bool(
             jnp.all(guess.ts == ts[None])
-        ):
+        )):
             raise ValueError(
                 f"A batched `guess` Solution must be on this sweep's {segments} "
                 f"segments; got node states of shape {zs.shape[1:]}."
