@@ -97,6 +97,27 @@ def obstacle_scipy(kappa, guess_t, guess_z, tol=1e-9, max_nodes=100000,
     return sol, cost
 
 
+# The sleigh without obstacle, for scipy: Hamilton's equations and H by hand.
+
+
+def sleigh_rhs(z, m=1.0, J=1.0, b=0.1):
+    """Hamilton's equations of the sleigh (section 4.6, kappa = 0), written out by
+    hand in numpy (as `obstacle_rhs`, without its 1/r^2, undefined at the centre).
+    A constant -c in H (a free final time's cost of time) changes none of them."""
+    x, y, th, y1, y2, px, py, pth, p1, p2 = z
+    c, s = np.cos(th), np.sin(th)
+    return np.vstack([c * y2 / m, s * y2 / m, y1 / J, J**2 * p1 / b**2, m**2 * p2,
+                      0 * x, 0 * x, (px * s - py * c) * y2 / m, -pth / J,
+                      -(px * c + py * s) / m])
+
+
+def sleigh_H(z, m=1.0, J=1.0, b=0.1):
+    """The printed H of section 4.6 (kappa = 0), without the -c."""
+    x, y, th, y1, y2, px, py, pth, p1, p2 = z
+    return (J**2 * p1**2 / (2 * b**2) + m**2 * p2**2 / 2 + px * np.cos(th) * y2 / m
+            + py * np.sin(th) * y2 / m + pth * y1 / J)
+
+
 # ---------------------------------------------------------------------------------
 # Counting compilations without reading JAX's or equinox's caches.
 # ---------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
-from helpers import lower_right_path
+from helpers import lower_right_path, sleigh_H, sleigh_rhs
 
 import tdstar
 from tdstar._guess import prepare_guess
@@ -200,23 +200,6 @@ def test_sweep_over_the_cost_of_time(di, mode):
 SLEIGH_C = 10.0
 SLEIGH_START = np.zeros(5)
 SLEIGH_END = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
-
-
-def sleigh_rhs(z, m=1.0, J=1.0, b=0.1):
-    """Hamilton's equations of the sleigh (section 4.6, kappa = 0), written out by
-    hand in numpy (as in helpers.obstacle_rhs); -c in H changes none of them."""
-    x, y, th, y1, y2, px, py, pth, p1, p2 = z
-    c, s = np.cos(th), np.sin(th)
-    return np.vstack([c * y2 / m, s * y2 / m, y1 / J, J**2 * p1 / b**2, m**2 * p2,
-                      0 * x, 0 * x, (px * s - py * c) * y2 / m, -pth / J,
-                      -(px * c + py * s) / m])
-
-
-def sleigh_H(z, m=1.0, J=1.0, b=0.1):
-    """The printed H of section 4.6 (kappa = 0), without the -c."""
-    x, y, th, y1, y2, px, py, pth, p1, p2 = z
-    return (J**2 * p1**2 / (2 * b**2) + m**2 * p2**2 / 2 + px * np.cos(th) * y2 / m
-            + py * np.sin(th) * y2 / m + pth * y1 / J)
 
 
 def sleigh_time_cost(q, y, u, args):

@@ -1,0 +1,174 @@
+"""The free-final-time sleigh (`tdstar.FreeTime`) against scipy's `solve_bvp` with
+the horizon as unknown parameter.
+
+The Chaplygin sleigh (m = J = 1, b = 0.1) from rest at the origin to rest at
+(1, 1, 0), cost int_0^T (c + |u|^2/2) dt with c = 10, T free (T* = 1.44539). In one
+run, after compilation: the median time of
+
+- tdstar from nothing (`tdstar.solve` with no guess: `tdstar.direct` on the
+  FreeTime guess's horizon 1, then shooting), 8 segments x 8 GL3 steps;
+- tdstar warm from the c = 9.5 solution (a Solution as guess carries its T);
+- scipy `solve_bvp` in the rescaled time s in [0, 1], z' = p f(z), with
+  H(z(1)) = c, from the bent path (consistent velocities, zero costates) on 41 nodes:
+  first the fixed horizon 1 (tol 1e-3, the cheapest tolerance from which its free
+  solve converges), then the free one at the tolerance that reaches tdstar's
+  accuracy;
+
+each checked to give T and the cost within 1e-8 (relative) of a tight reference
+(tdstar on 8 x 32 GL3 steps, which agrees with scipy at tol 1e-10 to 3e-13).
+Compile times separately. Writes its section of BENCHMARKS.md.
+
+Run: `python benchmarks/bench_free_time.py`.
+"""
+
+import os
+import statistics
+import sys
+import time
+
+import jax
+
+
+jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.integrate  # noqa: E402
+
+import tdstar  # noqa: E402
+
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+from _common import machine, write_section  # noqa: E402
+from helpers import lower_right_path, sleigh_H, sleigh_rhs  # noqa: E402
+
+
+C = 10.0
+ACCURACY = 1e-8
+START = np.zeros(5)
+END = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
+
+
+def cost(q, y, u, args):
+    return args["c"] + jnp.sum(u**2) / 2
+
+
+def free_time_bvp():
+    problem = tdstar.OptimalControlProblem(tdstar.chaplygin_sleigh_problem().system,
+                                           cost, quadratic=True)
+    return tdstar.BVP(problem, 0.0, tdstar.FreeTime(1.0),
+                      tdstar.Fixed(q=START[:3], y=START[3:]),
+                      tdstar.Fixed(q=END[:3], y=END[3:]))
+
+
+def timed(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        jax.block_until_ready(getattr(out, "cost", out))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), out
+
+
+def scipy_guess():
+    s = np.linspace(0.0, 1.0, 41)
+    q, y = jax.vmap(lower_right_path)(jnp.asarray(s))
+    return s, np.concatenate([np.asarray(q), np.asarray(y), np.zeros((41, 5))],
+                             axis=1).T
+
+
+def ends(za, zb):
+    return np.concatenate([za[:5] - START, zb[:5] - END])
+
+
+def scipy_free_time(tol, fixed_tol=1e-3):
+    """(T, the solve's result, nodes); the cost quadrature is not timed."""
+    s, z = scipy_guess()
+    fixed = scipy.integrate.solve_bvp(lambda s, z: sleigh_rhs(z), ends, s, z,
+                                      tol=fixed_tol)
+    ref = scipy.integrate.solve_bvp(
+        lambda s, z, p: p[0] * sleigh_rhs(z),
+        lambda za, zb, p: np.concatenate([ends(za, zb), [sleigh_H(zb) - C]]),
+        fixed.x, fixed.y, p=[1.0], tol=tol, max_nodes=100000,
+    )
+    return ref
+
+
+def scipy_cost(ref):
+    T = float(ref.p[0])
+    return T * scipy.integrate.quad(
+        lambda s: (ref.sol(s)[9] ** 2 + (ref.sol(s)[8] / 0.1) ** 2) / 2 + C, 0.0, 1.0,
+        epsabs=1e-13, epsrel=1e-13, limit=500)[0]
+
+
+def main():
+    bvp = free_time_bvp()
+    args = {"c": C}
+    reference = tdstar.solve(bvp, args, steps=32)
+    T_ref, J_ref = float(reference.t1), float(reference.cost)
+
+    def error(T, J):
+        return max(abs(T - T_ref) / T_ref, abs(J - J_ref) / J_ref)
+
+    rows = []
+    cold = lambda: tdstar.solve(bvp, args)  # noqa: E731
+    start = time.perf_counter()
+    jax.block_until_ready(cold().cost)
+    compile_cold = time.perf_counter() - start
+    t_cold, sol = timed(cold, 10)
+    err = error(float(sol.t1), float(sol.cost))
+    assert err < ACCURACY, err
+    rows.append(("tdstar from nothing (direct seed on T = 1, then Newton), 8 x 8 GL3",
+                 t_cold, int(sol.iterations), err, f"{compile_cold:.1f} s"))
+
+    previous = tdstar.solve(bvp, {"c": 9.5})
+    warm = lambda: tdstar.solve(bvp, args, guess=previous)  # noqa: E731
+    start = time.perf_counter()
+    jax.block_until_ready(warm().cost)
+    compile_warm = time.perf_counter() - start
+    t_warm, sol = timed(warm, 20)
+    err = error(float(sol.t1), float(sol.cost))
+    assert err < ACCURACY, err
+    rows.append(("tdstar warm from c = 9.5 (Newton), 8 x 8 GL3", t_warm,
+                 int(sol.iterations), err, f"{compile_warm:.1f} s"))
+
+    # scipy: the loosest tolerance (halving decades) whose T and cost are within
+    # ACCURACY of the reference, then timed at it.
+    for tol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
+        ref = scipy_free_time(tol)
+        if ref.status == 0 and error(float(ref.p[0]), scipy_cost(ref)) < ACCURACY:
+            break
+    t_scipy, ref = timed(lambda: scipy_free_time(tol), 3)
+    err = error(float(ref.p[0]), scipy_cost(ref))
+    rows.append((f"scipy solve_bvp(tol={tol:g}) with p = T, {ref.x.size} final nodes "
+                 "(after a fixed-T solve at tol 1e-3)", t_scipy, int(ref.niter), err,
+                 "-"))
+
+    lines = [
+        "## Free final time: the sleigh, T free (`benchmarks/bench_free_time.py`)",
+        "",
+        f"Machine: {machine()}. Command: `python benchmarks/bench_free_time.py`.",
+        "",
+        f"Sleigh from rest at 0 to rest at (1, 1, 0), cost int (c + |u|^2/2) dt, "
+        f"c = {C:g}: reference T* = {T_ref:.12f}, J* = {J_ref:.12f} (tdstar, 8 x 32 "
+        "GL3 steps). Every solver reaches T and J to 1e-8 (relative). Medians: "
+        "tdstar cold of 10 runs, warm of 20, scipy of 3 (its time excludes the "
+        "cost quadrature).",
+        "",
+        "| solver | median time | iterations | T, J rel. error | compile |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, t, it, err, comp in rows:
+        lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | {comp} |")
+    lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.0f}x from nothing, "
+              f"{t_scipy / t_warm:.0f}x warm."]
+    text = "\n".join(lines)
+    print(text)
+    write_section("bench_free_time", text)
+
+
+if __name__ == "__main__":
+    main()
