@@ -7,6 +7,7 @@ run, after compilation: the median time of
 
 - tdstar from nothing (`tdstar.solve` with no guess: `tdstar.direct` on the
   FreeTime guess's horizon 1, then shooting), 8 segments x 8 GL3 steps;
+- tdstar from scipy's guess (below), Dogleg;
 - tdstar warm from the c = 9.5 solution (a Solution as guess carries its T);
 - scipy `solve_bvp` in the rescaled time s in [0, 1], z' = p f(z), with
   H(z(1)) = c, from the bent path (consistent velocities, zero costates) on 41 nodes:
@@ -33,6 +34,7 @@ jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import optimistix as optx  # noqa: E402
 import scipy.integrate  # noqa: E402
 
 import tdstar  # noqa: E402
@@ -47,6 +49,7 @@ from helpers import lower_right_path, sleigh_H, sleigh_rhs  # noqa: E402
 
 C = 10.0
 ACCURACY = 1e-8
+DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
 START = np.zeros(5)
 END = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
 
@@ -124,16 +127,27 @@ def main():
     rows.append(("tdstar from nothing (direct seed on T = 1, then Newton), 8 x 8 GL3",
                  t_cold, int(sol.iterations), err, f"{compile_cold:.1f} s"))
 
+    # From scipy's guess: the bent path, zero costates, on the FreeTime guess's
+    # horizon (Dogleg: plain Newton from zero costates overshoots T).
+    bent = lambda: tdstar.solve(bvp, args, guess=lower_right_path,  # noqa: E731
+                                root_finder=DOGLEG)
+    start = time.perf_counter()
+    jax.block_until_ready(bent().cost)
+    compile_bent = time.perf_counter() - start
+    t_bent, sol = timed(bent, 10)
+    err = error(float(sol.t1), float(sol.cost))
+    assert err < ACCURACY, err
+    rows.append(("tdstar from the bent path, zero costates (Dogleg), 8 x 8 GL3",
+                 t_bent, int(sol.iterations), err, f"{compile_bent:.1f} s"))
+
     previous = tdstar.solve(bvp, {"c": 9.5})
     warm = lambda: tdstar.solve(bvp, args, guess=previous)  # noqa: E731
-    start = time.perf_counter()
-    jax.block_until_ready(warm().cost)
-    compile_warm = time.perf_counter() - start
     t_warm, sol = timed(warm, 20)
     err = error(float(sol.t1), float(sol.cost))
     assert err < ACCURACY, err
+    # The same compiled program as the solve from nothing's shooting.
     rows.append(("tdstar warm from c = 9.5 (Newton), 8 x 8 GL3", t_warm,
-                 int(sol.iterations), err, f"{compile_warm:.1f} s"))
+                 int(sol.iterations), err, "shared"))
 
     # scipy: the loosest tolerance (halving decades) whose T and cost are within
     # ACCURACY of the reference, then timed at it.
@@ -163,8 +177,12 @@ def main():
     ]
     for name, t, it, err, comp in rows:
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | {comp} |")
-    lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.0f}x from nothing, "
-              f"{t_scipy / t_warm:.0f}x warm."]
+    lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
+              f"direct seed included), {t_scipy / t_bent:.1f}x from the same guess, "
+              f"{t_scipy / t_warm:.1f}x warm. scipy cannot start its free-time solve "
+              "from zero costates (a singular collocation Jacobian: the row of "
+              "H(z(1)) = c vanishes there), hence its fixed-T solve first, timed "
+              "with it."]
     text = "\n".join(lines)
     print(text)
     write_section("bench_free_time", text)
