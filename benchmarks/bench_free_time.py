@@ -10,10 +10,8 @@ run, after compilation: the median time of
 - tdstar from scipy's guess (below), Dogleg;
 - tdstar warm from the c = 9.5 solution (a Solution as guess carries its T);
 - scipy `solve_bvp` in the rescaled time s in [0, 1], z' = p f(z), with
-  H(z(1)) = c, from the bent path (consistent velocities, zero costates) on 41 nodes:
-  first the fixed horizon 1 (tol 1e-3, the cheapest tolerance from which its free
-  solve converges), then the free one at the tolerance that reaches tdstar's
-  accuracy;
+  H(z(1)) = c, p = 1 and the bent path (consistent velocities, zero costates) on 41
+  nodes, at the loosest tolerance (in decades) that reaches the accuracy below;
 
 each checked to give T and the cost within 1e-8 (relative) of a tight reference
 (tdstar on 8 x 32 GL3 steps, which agrees with scipy at tol 1e-10 to 3e-13).
@@ -87,17 +85,14 @@ def ends(za, zb):
     return np.concatenate([za[:5] - START, zb[:5] - END])
 
 
-def scipy_free_time(tol, fixed_tol=1e-3):
-    """(T, the solve's result, nodes); the cost quadrature is not timed."""
+def scipy_free_time(tol):
+    """scipy's solution (the cost quadrature is not part of the timed solve)."""
     s, z = scipy_guess()
-    fixed = scipy.integrate.solve_bvp(lambda s, z: sleigh_rhs(z), ends, s, z,
-                                      tol=fixed_tol)
-    ref = scipy.integrate.solve_bvp(
+    return scipy.integrate.solve_bvp(
         lambda s, z, p: p[0] * sleigh_rhs(z),
         lambda za, zb, p: np.concatenate([ends(za, zb), [sleigh_H(zb) - C]]),
-        fixed.x, fixed.y, p=[1.0], tol=tol, max_nodes=100000,
+        s, z, p=[1.0], tol=tol, max_nodes=100000,
     )
-    return ref
 
 
 def scipy_cost(ref):
@@ -157,9 +152,8 @@ def main():
             break
     t_scipy, ref = timed(lambda: scipy_free_time(tol), 3)
     err = error(float(ref.p[0]), scipy_cost(ref))
-    rows.append((f"scipy solve_bvp(tol={tol:g}) with p = T, {ref.x.size} final nodes "
-                 "(after a fixed-T solve at tol 1e-3)", t_scipy, int(ref.niter), err,
-                 "-"))
+    rows.append((f"scipy solve_bvp(tol={tol:g}) with p = T from the bent path, "
+                 f"{ref.x.size} final nodes", t_scipy, int(ref.niter), err, "-"))
 
     lines = [
         "## Free final time: the sleigh, T free (`benchmarks/bench_free_time.py`)",
@@ -179,10 +173,7 @@ def main():
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | {comp} |")
     lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
               f"direct seed included), {t_scipy / t_bent:.1f}x from the same guess, "
-              f"{t_scipy / t_warm:.1f}x warm. scipy cannot start its free-time solve "
-              "from zero costates (a singular collocation Jacobian: the row of "
-              "H(z(1)) = c vanishes there), hence its fixed-T solve first, timed "
-              "with it."]
+              f"{t_scipy / t_warm:.1f}x warm."]
     text = "\n".join(lines)
     print(text)
     write_section("bench_free_time", text)

@@ -209,22 +209,18 @@ def sleigh_time_cost(q, y, u, args):
 @pytest.fixture(scope="module")
 def sleigh_scipy():
     """scipy's collocation solver in the rescaled time s in [0, 1], z' = p f(z), the
-    horizon the unknown parameter p, with the condition H(z(1)) - c = 0: first the
-    fixed horizon 1 from the bent path (zero costates), then the free one from it."""
+    horizon the unknown parameter p (from 1), with the condition H(z(1)) - c = 0,
+    from the bent path (zero costates) on 41 nodes."""
     s = np.linspace(0.0, 1.0, 41)
     q, y = jax.vmap(lower_right_path)(jnp.asarray(s))
     z = np.concatenate([np.asarray(q), np.asarray(y), np.zeros((41, 5))], axis=1).T
 
-    def ends(za, zb):
-        return np.concatenate([za[:5] - SLEIGH_START, zb[:5] - SLEIGH_END])
+    def conditions(za, zb, p):
+        return np.concatenate([za[:5] - SLEIGH_START, zb[:5] - SLEIGH_END,
+                               [sleigh_H(zb) - SLEIGH_C]])
 
-    fixed = scipy.integrate.solve_bvp(lambda s, z: sleigh_rhs(z), ends, s, z, tol=1e-6)
-    assert fixed.status == 0, fixed.message
-    ref = scipy.integrate.solve_bvp(
-        lambda s, z, p: p[0] * sleigh_rhs(z),
-        lambda za, zb, p: np.concatenate([ends(za, zb), [sleigh_H(zb) - SLEIGH_C]]),
-        fixed.x, fixed.y, p=[1.0], tol=1e-10, max_nodes=100000,
-    )
+    ref = scipy.integrate.solve_bvp(lambda s, z, p: p[0] * sleigh_rhs(z), conditions,
+                                    s, z, p=[1.0], tol=1e-10, max_nodes=100000)
     assert ref.status == 0, ref.message
     T = float(ref.p[0])
 
