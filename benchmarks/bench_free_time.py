@@ -158,7 +158,9 @@ def main():
     lines = [
         "## Free final time: the sleigh, T free (`benchmarks/bench_free_time.py`)",
         "",
-        f"Machine: {machine()}. Command: `python benchmarks/bench_free_time.py`.",
+        f"Machine: {machine()}; 1-minute load average {os.getloadavg()[0]:.1f} at "
+        "the end of the run (above the core count, other jobs shared the cores and "
+        "the times are noisy). Command: `python benchmarks/bench_free_time.py`.",
         "",
         f"Sleigh from rest at 0 to rest at (1, 1, 0), cost int (c + |u|^2/2) dt, "
         f"c = {C:g}: reference T* = {T_ref:.12f}, J* = {J_ref:.12f} (tdstar, 8 x 32 "
