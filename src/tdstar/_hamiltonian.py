@@ -39,6 +39,9 @@ class Hamiltonian(eqx.Module):
     - `optimal_controls_fn`: optional, `optimal_controls_fn(q, y, pq, py, args) -> u`,
         the optimal controls recovered from state and costate (the maximum condition
         of Pontryagin's principle), for `Hamiltonian.optimal_controls`.
+    - `switching_fn`: optional, `switching_fn(q, y, pq, py, args) -> sigma`, the
+        switching function of a problem with bounded controls (the multiplier of the
+        box: zero where no bound is active), for `Hamiltonian.switching`.
 
     **Raises:**
 
@@ -51,6 +54,7 @@ class Hamiltonian(eqx.Module):
     nq: int = eqx.field(static=True)
     ny: int = eqx.field(static=True)
     optimal_controls_fn: Callable[..., ArrayLike] | None = None
+    switching_fn: Callable[..., ArrayLike] | None = None
 
     def __check_init__(self):
         check_x64("tdstar.Hamiltonian")
@@ -169,6 +173,20 @@ class Hamiltonian(eqx.Module):
                 "`optimal_controls_fn=lambda q, y, pq, py, args: u` when building it."
             )
         return jnp.asarray(self.optimal_controls_fn(*self.split(z), args))
+
+    def switching(self, z: State, args: Args = None) -> Array:
+        """The switching function `sigma` of bounded controls at `z` (see
+        `OptimalControlProblem.switching_function`).
+
+        **Raises:** `ValueError` if this Hamiltonian was built without
+        `switching_fn` (a problem without `bounds`).
+        """
+        if self.switching_fn is None:
+            raise ValueError(
+                "This Hamiltonian has no `switching_fn`: it comes with the Hamiltonian "
+                "of a `tdstar.OptimalControlProblem` built with `bounds=`."
+            )
+        return jnp.asarray(self.switching_fn(*self.split(z), args))
 
 
 # ---------------------------------------------------------------------------------

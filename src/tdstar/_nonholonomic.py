@@ -75,10 +75,20 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
+from ._bounds import (
+    affine_barrier_maximiser,
+    bang,
+    BarrierCost,
+    check_bounds,
+    convert_bounds,
+    epsilon_from,
+    interior_point,
+    SATURATIONS,
+)
 from ._custom_types import Args, Scalar
 from ._hamiltonian import Hamiltonian
 from ._implicit import implicit_solve
-from ._misc import check_float, check_int
+from ._misc import check_float, check_int, is_traced
 
 
 _CONVENTIONS = ("force", "acceleration")
@@ -1035,12 +1045,19 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
         w = pys
         w_b = _dot(_spd_solve_entries(GD, pys), b) if any(
             x is not None for x in b) else None
-    if problem.quadratic:
+    if problem.quadratic and problem.bounds is None:
         max_term = _quadratic_maximum(problem, S, q, y, w, args)
     else:
-        # max_u (w.u - C(q, y, u)) at the Newton solution u.
+        if problem._saturation == "clip" and any(a != b for a, b in S.cost_hessian):
+            raise ValueError(
+                "`saturation='clip'` is exact only for a cost whose Hessian in u is "
+                "diagonal (a separable cost); this cost couples controls "
+                f"{[(a, b) for a, b in S.cost_hessian if a != b]}. Use "
+                "`saturation='barrier'`."
+            )
+        # max_u (w.u - C(q, y, u)) at the maximiser u (Newton, or clipped).
         u = problem._controls_from_w(q, y, _dense(w, py[0]), args)
-        max_term = _dot(w, list(u)) - problem.C(q, y, u, args)
+        max_term = _dot(w, list(u)) - problem._maximised_cost()(q, y, u, args)
     return _sum([max_term, _sub(pq_qdot, w_b)])
 
 
@@ -1193,7 +1210,10 @@ def _legendre_damped_newton(params, *, cost_static, max_steps):
         finite = jnp.all(jnp.isfinite(u_new))
         return u_new, k + 1, converged | ~finite, converged & finite
 
-    init = (jnp.zeros_like(w), 0, False, False)
+    # The barrier's cost is finite only inside the box: start there.
+    u_init = (interior_point(*cost.bounds(args)) if isinstance(cost, BarrierCost)
+              else jnp.zeros_like(w))
+    init = (jnp.broadcast_to(u_init, w.shape).astype(w.dtype), 0, False, False)
     u, _, _, ok = jax.lax.while_loop(
         lambda c: (~c[2]) & (c[1] < max_steps), body, init
     )
@@ -1243,9 +1263,27 @@ class OptimalControlProblem(eqx.Module):
         costs, with implicit derivatives. Declaring a non-quadratic cost quadratic
         gives a wrong Hamiltonian; `check_regularity` detects it at a point.
     - `max_newton`: the most Newton iterations for a non-quadratic cost.
+    - `bounds`: `None` (default, unconstrained controls), or the box
+        `(u_min, u_max)` of the controls, arrays of shape `(ny,)` (or scalars) with
+        `-inf`/`inf` allowed, numbered like `u`; or a function
+        `bounds(args) -> (u_min, u_max)` for bounds that a sweep varies through
+        `args`. The maximum condition is then solved on the box (module
+        `tdstar._bounds`), as `saturation` says.
+    - `saturation`: how a bounded maximum condition is solved. `"clip"` (the
+        default for `quadratic=True`): exact saturation, the unconstrained maximiser
+        clipped to the box, exact for a cost whose Hessian in `u` is diagonal (checked
+        when the Hamiltonian is traced). `"barrier"` (the default otherwise): the
+        smoothing homotopy, the cost plus `epsilon` times the box's logarithmic
+        barrier with `epsilon = args["epsilon"]`, maximised by damped Newton inside
+        the box; for any convex cost, including one without `u` (minimum time, whose
+        limit `epsilon -> 0` is bang-bang). Follow it to small `epsilon` with
+        `tdstar.sweep` over `args["epsilon"]`. The reported cost then includes the
+        barrier term.
 
-    **Raises:** `ValueError` for an unknown `controls`, a non-callable `cost`, or a
-        `system` that is not a `tdstar.NonholonomicSystem`.
+    **Raises:** `ValueError` for an unknown `controls` or `saturation`, a
+        non-callable `cost`, a `system` that is not a `tdstar.NonholonomicSystem`,
+        `bounds` of the wrong shape or with `u_min > u_max` (`>=` for the barrier), or
+        `saturation="clip"` with a cost not declared quadratic.
     """
 
     system: NonholonomicSystem
@@ -1255,6 +1293,12 @@ class OptimalControlProblem(eqx.Module):
     )
     quadratic: bool = eqx.field(static=True, default=False, kw_only=True)
     max_newton: int = eqx.field(static=True, default=100, kw_only=True)
+    bounds: tuple[Array, Array] | Callable | None = eqx.field(
+        default=None, kw_only=True, converter=convert_bounds
+    )
+    saturation: Literal["clip", "barrier"] | None = eqx.field(
+        static=True, default=None, kw_only=True
+    )
 
     def __check_init__(self):
         if not isinstance(self.system, NonholonomicSystem):
@@ -1268,6 +1312,66 @@ class OptimalControlProblem(eqx.Module):
         if not isinstance(self.quadratic, bool):
             raise ValueError(f"`quadratic` must be a bool, got {self.quadratic!r}.")
         check_int("max_newton", self.max_newton)
+        if self.saturation is not None and self.saturation not in SATURATIONS:
+            raise ValueError(
+                f"`saturation` must be 'clip' or 'barrier'; got {self.saturation!r}."
+            )
+        if self.bounds is None and self.saturation is not None:
+            raise ValueError("`saturation` was given without `bounds`.")
+        if self._saturation == "clip" and not self.quadratic:
+            raise ValueError(
+                "`saturation='clip'` (exact saturation) needs a cost quadratic in u, "
+                "declared with `quadratic=True`; for other costs use "
+                "`saturation='barrier'`."
+            )
+        if self.bounds is not None and not callable(self.bounds):
+            check_bounds(*self.bounds, self.ny, self._saturation)
+
+    @property
+    def _saturation(self) -> str | None:
+        if self.bounds is None:
+            return None
+        if self.saturation is not None:
+            return self.saturation
+        return "clip" if self.quadratic else "barrier"
+
+    def control_bounds(self, args: Args = None):
+        """The box `(u_min, u_max)`, each of shape `(ny,)`, at these `args`
+        (`(-inf, inf)` for an unbounded problem).
+
+        **Raises:** `ValueError` for bounds of the wrong shape or order.
+        """
+        if self.bounds is None:
+            inf = jnp.full((self.ny,), jnp.inf)
+            return -inf, inf
+        bounds = self.bounds(args) if callable(self.bounds) else self.bounds
+        if not isinstance(bounds, tuple | list) or len(bounds) != 2:
+            raise ValueError(
+                "`bounds(args)` must return a pair `(u_min, u_max)`; got "
+                f"{type(bounds).__name__}."
+            )
+        u_min, u_max = (jnp.asarray(b, dtype=float) for b in bounds)
+        return check_bounds(u_min, u_max, self.ny, self._saturation)
+
+    def _maximised_cost(self) -> Callable:
+        """The cost the maximum condition maximises `w.u - C` against: `C`, or `C`
+        plus the barrier for `saturation="barrier"`."""
+        if self._saturation == "barrier":
+            return BarrierCost(self.C, self.control_bounds)
+        return self.C
+
+    def switching_function(self, q, y, py, args: Args = None) -> Float[Array, " ny"]:
+        """`sigma = w - dC/du (q, y, u*)`, the multiplier of the box at the optimal
+        control `u*` (`tdstar._bounds`): zero where no bound is active, `> 0` where
+        `u_max` is, `< 0` where `u_min` is; for a cost without `u`, `sigma = w`, the
+        classical switching function of bang-bang control. With the barrier it is
+        `epsilon db/du`, which tends to the bounded problem's multiplier."""
+        q, y = self.system._q(q), self.system._y(y)
+        py = _check_vector("py", py, self.ny)
+        _, GD, _ = self.system._drift(q, y, args)
+        w = self._w(GD, py)
+        u = self._controls_from_w(q, y, w, args)
+        return w - jax.grad(self.C, argnums=2)(q, y, u, args)
 
     @property
     def nq(self) -> int:
@@ -1377,6 +1481,8 @@ class OptimalControlProblem(eqx.Module):
         return _spd_solve(GD, py) if self.controls == "force" else py
 
     def _controls_from_w(self, q, y, w, args):
+        if self.bounds is not None:
+            return self._bounded_controls(q, y, w, args)
         if self.quadratic:
             # Exact for a quadratic cost: one Newton step from u = 0,
             # u = W^{-1} (w - dC/du(0)), W = d^2 C / du^2.
@@ -1384,13 +1490,45 @@ class OptimalControlProblem(eqx.Module):
             g0 = jax.grad(self.C, argnums=2)(q, y, u0, args)
             W = jax.hessian(self.C, argnums=2)(q, y, u0, args)
             return _spd_solve(W, w - g0)
-        cost_dynamic, cost_static = eqx.partition(self.C, eqx.is_array)
+        return self._newton_controls(q, y, w, args)
+
+    def _newton_controls(self, q, y, w, args):
+        cost_dynamic, cost_static = eqx.partition(self._maximised_cost(), eqx.is_array)
         u, _ = _legendre_newton(
             (q, y, w, args, cost_dynamic),
             cost_static=cost_static,
             max_steps=self.max_newton,
         )
         return u
+
+    def _bounded_controls(self, q, y, w, args):
+        """The maximiser of `w.u - C(q, y, u)` (plus the barrier) on the box."""
+        u_min, u_max = self.control_bounds(args)
+        if not self.quadratic:  # the barrier (clipping needs a quadratic cost)
+            return self._newton_controls(q, y, w, args)
+        u0 = jnp.zeros_like(w)
+        v = w - jax.grad(self.C, argnums=2)(q, y, u0, args)
+        if _cost_is_affine(self, args):
+            if not is_traced((u_min, u_max)) and not (
+                np.all(np.isfinite(u_min)) and np.all(np.isfinite(u_max))
+            ):
+                raise ValueError(
+                    "A cost without a quadratic part in u (minimum time, C = 1) "
+                    "needs finite `bounds` for every control: the maximum of a "
+                    "linear function on an unbounded box is infinite."
+                )
+            # C = C0 + g.u (minimum time: C = 1): the maximiser of v.u on the box is
+            # bang-bang, and with the barrier it has a closed form (`_bounds`).
+            if self._saturation == "clip":
+                return bang(v, u_min, u_max)
+            return affine_barrier_maximiser(v, u_min, u_max, epsilon_from(args))
+        if self._saturation == "clip":
+            # Exact for a diagonal W (checked where the Hamiltonian is traced): a
+            # separable concave quadratic is maximised on a box one component at a
+            # time, by its unconstrained maximiser clipped.
+            W = jax.hessian(self.C, argnums=2)(q, y, u0, args)
+            return jnp.clip(_spd_solve(W, v), u_min, u_max)
+        return self._newton_controls(q, y, w, args)
 
     def inverse_legendre(self, q, y, py, args: Args = None) -> Float[Array, " ny"]:
         """`ydot(q, y, py)`, the inverse of `pA = dL/dydot^A` (section 4.4)."""
@@ -1428,7 +1566,7 @@ class OptimalControlProblem(eqx.Module):
             # ydot = u - (G^D)^{-1} b, w = py.
             u = self._controls_from_w(q, y, py, args)
             py_ydot = _vdot(py, u) - _vdot(_spd_solve(GD, py), b)
-        return py_ydot + _vdot(pq, qdot) - self.C(q, y, u, args)
+        return py_ydot + _vdot(pq, qdot) - self._maximised_cost()(q, y, u, args)
 
     def hamiltonian(self) -> Hamiltonian:
         """The Hamiltonian on T*D as a `tdstar.Hamiltonian` (section 4.4).
@@ -1447,7 +1585,25 @@ class OptimalControlProblem(eqx.Module):
             nq=self.nq,
             ny=self.ny,
             optimal_controls_fn=_BuiltControls(self),
+            switching_fn=None if self.bounds is None else _BuiltSwitching(self),
         )
+
+
+def _cost_is_affine(problem, args) -> bool:
+    """Whether a cost declared quadratic has no quadratic part (`C = C0 + g.u`, as
+    minimum time's `C = 1`): its Hessian in `u` is exactly zero at random points
+    (the test of `_find_structure`), decided at trace time."""
+    rng = np.random.default_rng(0)
+    with jax.ensure_compile_time_eval():
+        p = _stand_in(problem, rng, keep_concrete=True)
+        a = _stand_in(args, rng, keep_concrete=False)
+        for _ in range(2):
+            q, y, u = (jnp.asarray(rng.uniform(0.5, 1.5, n))
+                       for n in (problem.nq, problem.ny, problem.ny))
+            W = jax.hessian(p.C, argnums=2)(q, y, u, a)
+            if np.any(np.asarray(W) != 0):
+                return False
+    return True
 
 
 @eqx.filter_jit
@@ -1474,6 +1630,14 @@ class _BuiltControls(eqx.Module):
     def __call__(self, q, y, pq, py, args):
         del pq
         return self.problem.optimal_controls(q, y, py, args)
+
+
+class _BuiltSwitching(eqx.Module):
+    problem: OptimalControlProblem
+
+    def __call__(self, q, y, pq, py, args):
+        del pq
+        return self.problem.switching_function(q, y, py, args)
 
 
 # ---------------------------------------------------------------------------------

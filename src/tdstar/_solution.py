@@ -80,6 +80,29 @@ class Solution(eqx.Module):
         z = _evaluate(self, jnp.atleast_1d(t))
         return z[0] if t.ndim == 0 else z
 
+    def controls(self, t) -> Float[Array, "... ny"]:
+        """The optimal controls `u(t)` along the extremal (scalar or 1-D `t`), from
+        the Hamiltonian's `optimal_controls`.
+
+        **Raises:** `ValueError` if the Hamiltonian has no `optimal_controls_fn`.
+        """
+        return self._along("optimal_controls", t)
+
+    def switching(self, t) -> Float[Array, "... ny"]:
+        """The switching function `sigma(t)` of bounded controls along the extremal:
+        zero where no bound is active, `> 0` where `u_max` is and `< 0` where `u_min`
+        is (`tdstar.OptimalControlProblem(..., bounds=...)`).
+
+        **Raises:** `ValueError` if the Hamiltonian has no `switching_fn`.
+        """
+        return self._along("switching", t)
+
+    def _along(self, method, t):
+        t = jnp.asarray(t, dtype=float)
+        z = self.states(t)
+        fn = lambda z_: getattr(self.hamiltonian, method)(z_, self.args)  # noqa: E731
+        return fn(z) if t.ndim == 0 else jax.vmap(fn)(z)
+
     def save(self, path) -> None:
         """Save to an `.npz` file (`.npz` is appended if `path` lacks it); every array
         round-trips bit for bit.

@@ -1,0 +1,204 @@
+"""Bounded controls (issue 13, item 2): exact saturation and the barrier homotopy.
+
+The test problem is the double integrator `x' = v`, `v' = u` (a `NonholonomicSystem`
+with `nq = ny = 1`, unit metric and frame, so that the force control is `u = v'`),
+from rest at 0 to rest at 1 in time 1, cost `int u^2 / 2 dt`, with `|u| <= 5`. The
+unconstrained optimum `u = 6 - 12 t` exceeds the bound, so the bound is active at both
+ends.
+
+Closed form (derived here): by Pontryagin, `u` is the unconstrained maximiser `-p_v`
+clipped, and `p_v` is affine in `t`; by the symmetry `t -> 1 - t, u -> -u` of the
+problem, `u = clip(b (1/2 - t), -U, U)` with `U = 5`, linear on
+`|t - 1/2| <= tau = U / b`. Then `v(1) = 0` for every `b`, and with `s = t - 1/2`,
+`x(1) = int (1 - t) u dt = -int s u ds = 2 b tau^3 / 3 + U (1/4 - tau^2)
+= U / 4 - U tau^2 / 3`, so `x(1) = 1` gives `tau^2 = 3 (U / 4 - 1) / U` (0.15), and the
+cost is `int u^2 / 2 dt = b^2 tau^3 / 3 + (1/2 - tau) U^2 = U^2 (1/2 - 2 tau / 3)`
+(6.0450277563...).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tdstar
+
+
+U_MAX = 5.0
+
+
+def _u_closed(b, t):
+    return np.clip(b * (0.5 - np.asarray(t)), -U_MAX, U_MAX)
+
+
+@pytest.fixture(scope="module")
+def closed_form():
+    tau = np.sqrt(3 * (U_MAX / 4 - 1) / U_MAX)
+    return U_MAX / tau, U_MAX**2 * (0.5 - 2 * tau / 3)
+
+
+def _system():
+    return tdstar.NonholonomicSystem(
+        lambda q, args: jnp.eye(1), lambda q, args: jnp.eye(1), nq=1, ny=1
+    )
+
+
+def _effort(q, y, u, args):
+    return 0.5 * jnp.sum(u**2)
+
+
+ENDS = (tdstar.Fixed([0.0], [0.0]), tdstar.Fixed([1.0], [0.0]))
+
+
+@pytest.fixture(scope="module")
+def clipped():
+    problem = tdstar.OptimalControlProblem(
+        _system(), _effort, quadratic=True, bounds=(-U_MAX, U_MAX)
+    )
+    bvp = tdstar.BVP(problem, 0.0, 1.0, *ENDS)
+    return problem, tdstar.solve(bvp, guess="linear", steps=128)
+
+
+def test_saturation_closed_form(clipped, closed_form):
+    # The kinks of u (where the bound becomes active) fall inside steps, where the
+    # integrator's order drops: measured with 8 segments of 32, 64, 128 steps, cost
+    # errors 7.3e-9, 8.7e-10, 2.5e-10 and control errors 1.6e-6, 2.7e-6, 9.4e-8
+    # (not monotone: it depends on where in a step the kink falls). The exact
+    # junctions are `tdstar.multi_arc`'s.
+    _, sol = clipped
+    b, cost = closed_form
+    assert abs(float(sol.cost) - cost) < 1e-9
+    ts = np.linspace(0.0, 1.0, 101)
+    u = np.asarray(sol.controls(ts))[:, 0]
+    assert np.max(np.abs(u - _u_closed(b, ts))) < 3e-7
+    # The bound is active on [0, t_a] and [1 - t_a, 1], t_a = 1/2 - 5/b ~ 0.113.
+    assert np.all(np.abs(u) <= U_MAX)
+    assert np.sum(np.abs(u) == U_MAX) >= 2 * int(100 * (0.5 - U_MAX / b))
+
+
+def test_saturation_maximum_principle(clipped):
+    # At 100 points of the path, the control maximises the pre-Hamiltonian
+    # h(u) = pq.qdot + py.ydot(u) - C(u) = px v + pv u - u^2 / 2 over the box,
+    # checked against 2001 samples of the box; and the switching function has the
+    # sign of the active bound (zero inside).
+    problem, sol = clipped
+    ts = np.linspace(0.0, 1.0, 100)
+    q, y, pq, py = (np.asarray(a)[:, 0] for a in sol.evaluate(ts))
+    u = np.asarray(sol.controls(ts))[:, 0]
+    samples = np.linspace(-U_MAX, U_MAX, 2001)
+
+    def h(u_):
+        return pq[:, None] * y[:, None] + py[:, None] * u_ - 0.5 * u_**2
+
+    best = np.max(h(samples[None, :]), axis=1)
+    assert np.all(h(u[:, None])[:, 0] >= best - 1e-12)
+    sigma = np.asarray(sol.switching(ts))[:, 0]
+    at_max, at_min = u == U_MAX, u == -U_MAX
+    assert np.all(sigma[at_max] > 0) and np.all(sigma[at_min] < 0)
+    assert np.all(sigma[~(at_max | at_min)] == 0)
+
+
+@pytest.mark.parametrize("quadratic", [False, True])
+def test_barrier_maximiser_by_newton(quadratic):
+    # The barrier route for a cost with a quadratic part: the maximiser of
+    # w u - u^2 / 2 - eps b(u), b(u) = -log(1 - u^2) on [-1, 1], by the library's
+    # damped Newton with implicit derivatives (also when the cost is declared
+    # quadratic). Checked against scipy's brentq on the optimality condition
+    # w - u - 2 eps u / (1 - u^2) = 0; H is the maximised function at that root, and
+    # no larger than it at 20001 samples of the box; H's gradient (the vector field)
+    # against central differences.
+    from scipy.optimize import brentq
+
+    problem = tdstar.OptimalControlProblem(_system(), _effort, bounds=(-1.0, 1.0),
+                                           quadratic=quadratic, saturation="barrier")
+    h = problem.hamiltonian()
+    eps = 0.01
+    args = {"epsilon": eps}
+    value = eqx.filter_jit(h)
+    grad = eqx.filter_jit(lambda z, a: jax.grad(h)(z, a))
+    samples = np.linspace(-1, 1, 20003)[1:-1]
+    for w in (-30.0, -0.7, 0.0, 0.4, 3.0, 200.0):
+        z = jnp.array([0.3, 0.2, 0.5, w])  # (x, v, px, pv): here w = pv
+        u = float(h.optimal_controls(z, args)[0])
+        root = brentq(lambda u_: w - u_ - 2 * eps * u_ / (1 - u_**2),
+                      -1 + 1e-15, 1 - 1e-15, xtol=1e-15)
+        assert abs(u - root) < 1e-12
+        def pre(u_):  # px v + pv u - C(u) - eps b(u)
+            return 0.5 * 0.2 + w * u_ - 0.5 * u_**2 + eps * np.log(1 - u_**2)
+
+        H = float(value(z, args))
+        assert abs(H - pre(root)) < 1e-12 * (1 + abs(H))
+        assert H >= np.max(pre(samples)) - 1e-12
+        fd = [(float(value(z + d, args)) - float(value(z - d, args))) / 2e-6
+              for d in 1e-6 * np.eye(4)]
+        assert np.max(np.abs(np.asarray(grad(z, args)) - fd)) < 1e-7 * (1 + abs(w))
+
+
+def test_affine_cost_closed_forms():
+    # A cost without u (minimum time, C = 1): clipping gives bang-bang u = U sign(w);
+    # the barrier its closed form, which solves w - 2 eps u / (1 - u^2) = 0 (U = 1).
+    one = lambda q, y, u, args: jnp.ones(())  # noqa: E731
+    ws = jnp.array([-2.0, -1e-3, 1e-3, 0.5, 40.0])
+    zs = jnp.stack([jnp.array([0.1, 0.2, 0.3, w]) for w in ws])
+    bang = tdstar.OptimalControlProblem(_system(), one, quadratic=True,
+                                        bounds=(-1.0, 1.0)).hamiltonian()
+    u = jax.vmap(lambda z: bang.optimal_controls(z, None))(zs)[:, 0]
+    assert np.array_equal(np.asarray(u), np.sign(np.asarray(ws)))
+    barrier = tdstar.OptimalControlProblem(_system(), one, quadratic=True,
+                                           bounds=(-1.0, 1.0),
+                                           saturation="barrier").hamiltonian()
+    for eps in (1.0, 1e-3, 1e-8):
+        u = np.asarray(jax.vmap(
+            lambda z: barrier.optimal_controls(z, {"epsilon": eps}))(zs))[:, 0]
+        w = np.asarray(ws)
+        assert np.all(np.abs(u) < 1)
+        gap = np.abs(w * (1 - u**2) - 2 * eps * u)
+        assert np.max(gap) < 1e-15 * (1 + np.abs(w)).max()
+    with pytest.raises(ValueError, match="finite `bounds`"):
+        tdstar.OptimalControlProblem(_system(), one, quadratic=True,
+                                     bounds=(-1.0, np.inf)).hamiltonian()(zs[0], None)
+
+
+def test_bad_bounds():
+    system = _system()
+    with pytest.raises(ValueError, match="u_min <= u_max.*control 0"):
+        tdstar.OptimalControlProblem(system, _effort, quadratic=True,
+                                     bounds=(1.0, -1.0))
+    with pytest.raises(ValueError, match="u_min < u_max"):
+        tdstar.OptimalControlProblem(system, _effort, bounds=(1.0, 1.0))
+    with pytest.raises(ValueError, match=r"shape \(1,\)"):
+        tdstar.OptimalControlProblem(system, _effort, quadratic=True,
+                                     bounds=(jnp.zeros(2), jnp.ones(2)))
+    with pytest.raises(ValueError, match="pair"):
+        tdstar.OptimalControlProblem(system, _effort, bounds=1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        tdstar.OptimalControlProblem(system, _effort, bounds=(np.nan, 1.0))
+    with pytest.raises(ValueError, match="quadratic=True"):
+        tdstar.OptimalControlProblem(system, _effort, bounds=(-1.0, 1.0),
+                                     saturation="clip")
+    with pytest.raises(ValueError, match="'clip' or 'barrier'"):
+        tdstar.OptimalControlProblem(system, _effort, bounds=(-1.0, 1.0),
+                                     saturation="smooth")
+    with pytest.raises(ValueError, match="without `bounds`"):
+        tdstar.OptimalControlProblem(system, _effort, saturation="barrier")
+
+
+def test_trace_time_errors():
+    # The barrier needs its weight in args; clipping needs a separable cost.
+    barrier = tdstar.OptimalControlProblem(_system(), _effort, bounds=(-1.0, 1.0))
+    h = barrier.hamiltonian()
+    z = jnp.array([0.0, 0.0, 0.1, 0.2])
+    with pytest.raises(ValueError, match="epsilon"):
+        h(z, None)
+    assert np.isfinite(float(h(z, {"epsilon": 0.1})))
+
+    plane = tdstar.NonholonomicSystem(
+        lambda q, args: jnp.eye(2), lambda q, args: jnp.eye(2), nq=2, ny=2
+    )
+    coupled = tdstar.OptimalControlProblem(
+        plane, lambda q, y, u, args: 0.5 * (u[0] ** 2 + u[0] * u[1] + u[1] ** 2),
+        quadratic=True, bounds=(-1.0, 1.0),
+    )
+    with pytest.raises(ValueError, match="diagonal"):
+        coupled.hamiltonian()(jnp.zeros(8) + 0.3, None)
