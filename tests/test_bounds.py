@@ -20,6 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 import tdstar
@@ -202,3 +203,47 @@ def test_trace_time_errors():
     )
     with pytest.raises(ValueError, match="diagonal"):
         coupled.hamiltonian()(jnp.zeros(8) + 0.3, None)
+
+
+def test_minimum_time_homotopy_and_multi_arc():
+    # Minimum time for the double integrator from rest at 0 to rest at d with
+    # |u| <= 1: T = 2 sqrt(d), bang-bang with one switch at T/2 (u = 1 then -1;
+    # closed form: each half covers d/2 = (T/2)^2 / 2). Cost C = 1 (declared
+    # quadratic: no u at all), the barrier weight epsilon through args, free T.
+    d = 2.0
+    T = 2 * np.sqrt(d)
+    one = lambda q, y, u, args: jnp.ones(())  # noqa: E731
+    problem = tdstar.OptimalControlProblem(_system(), one, quadratic=True,
+                                           bounds=(-1.0, 1.0), saturation="barrier")
+    bvp = tdstar.BVP(problem, 0.0, tdstar.FreeTime(3.5),
+                     tdstar.Fixed([0.0], [0.0]), tdstar.Fixed([d], [0.0]))
+
+    def path(t):  # a smooth rest-to-rest path over the guessed horizon, no costates
+        s = t / 3.5
+        return jnp.array([d * (3 * s**2 - 2 * s**3)]), jnp.array(
+            [d * (6 * s - 6 * s**2) / 3.5])
+
+    first = tdstar.solve(bvp, {"epsilon": 1.0}, guess=path, steps=16,
+                         root_finder=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
+    eps = jnp.geomspace(1.0, 1e-6, 13)
+    sweep = tdstar.sweep(bvp, {"epsilon": eps}, guess=first, steps=16)
+    assert bool(jnp.all(sweep.converged))
+    gap = np.asarray(sweep.t1) - T
+    # T(epsilon) decreases to T at rate O(epsilon): measured (T(eps) - T) / eps =
+    # 2.8 at eps = 1e-3 and 2.83 at 1e-6 (d = 2).
+    assert np.all(np.diff(gap) < 0) and np.all(gap > 0)
+    rate = gap[4:] / np.asarray(eps[4:])
+    assert np.all((rate > 1) & (rate < 4)), rate
+
+    last = jax.tree_util.tree_map(
+        lambda x: x[-1] if hasattr(x, "shape") and x.ndim and x.shape[0] == 13 else x,
+        sweep,
+    )
+    structure, _ = tdstar.structure_of(problem, last)
+    assert structure == ((1,), (-1,))
+    arcs = tdstar.multi_arc(bvp, last)
+    assert abs(float(arcs.t1) - T) < 1e-10
+    assert abs(float(arcs.switching_times[0]) - T / 2) < 1e-10
+    assert abs(float(arcs.cost) - T) < 1e-10
+    u = np.asarray(arcs.controls(jnp.array([0.1, T / 2 - 1e-6, T / 2 + 1e-6, T])))
+    assert np.array_equal(u[:, 0], [1.0, 1.0, -1.0, -1.0])

@@ -34,6 +34,11 @@ from ._integrate import (
     SymplecticEuler as SymplecticEuler,
     Trajectory as Trajectory,
 )
+from ._multi_arc import (
+    Arcs as Arcs,
+    multi_arc as multi_arc,
+    structure_of as structure_of,
+)
 from ._nonholonomic import (
     chaplygin_obstacle_problem as chaplygin_obstacle_problem,
     chaplygin_sleigh_problem as chaplygin_sleigh_problem,

@@ -1360,6 +1360,20 @@ class OptimalControlProblem(eqx.Module):
             return BarrierCost(self.C, self.control_bounds)
         return self.C
 
+    def pre_hamiltonian(self, q, y, pq, py, u, args: Args = None) -> Scalar:
+        """`py.ydot(u) + pq.qdot - C(q, y, u)` at given controls `u` (the function the
+        maximum condition maximises; `hamiltonian_value` is its maximum)."""
+        q, y = self.system._q(q), self.system._y(y)
+        qdot, GD, b = self.system._drift(q, y, args)
+        return (_vdot(py, self._ydot(GD, b, u)) + _vdot(pq, qdot)
+                - self.C(q, y, u, args))
+
+    def switching_at(self, q, y, py, u, args: Args = None) -> Float[Array, " ny"]:
+        """`w - dC/du (q, y, u)` at given controls (`switching_function` at the
+        optimal ones)."""
+        _, GD, _ = self.system._drift(q, y, args)
+        return self._w(GD, py) - jax.grad(self.C, argnums=2)(q, y, u, args)
+
     def switching_function(self, q, y, py, args: Args = None) -> Float[Array, " ny"]:
         """`sigma = w - dC/du (q, y, u*)`, the multiplier of the box at the optimal
         control `u*` (`tdstar._bounds`): zero where no bound is active, `> 0` where
@@ -1369,9 +1383,8 @@ class OptimalControlProblem(eqx.Module):
         q, y = self.system._q(q), self.system._y(y)
         py = _check_vector("py", py, self.ny)
         _, GD, _ = self.system._drift(q, y, args)
-        w = self._w(GD, py)
-        u = self._controls_from_w(q, y, w, args)
-        return w - jax.grad(self.C, argnums=2)(q, y, u, args)
+        u = self._controls_from_w(q, y, self._w(GD, py), args)
+        return self.switching_at(q, y, py, u, args)
 
     @property
     def nq(self) -> int:

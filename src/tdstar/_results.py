@@ -53,6 +53,13 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "(This is checked when the problem is built with concrete times; this code "
         "appears when they were traced, inside `jax.jit`.)"
     )
+    arc_order_lost = (
+        "Multi-arc shooting converged to arcs of which one has a duration that is not "
+        "positive: the junctions changed order, so the structure given (or read off "
+        "the guess) is not that of this extremal. Start from a guess closer to the "
+        "bounded problem (a smaller `epsilon` of the homotopy) or give another "
+        "`structure`."
+    )
     nonpositive_horizon = (
         "The free final time converged to a horizon T = t1 - t0 that is not positive "
         "(or not finite): the shooting equations have a root there, but it is no "

@@ -1,0 +1,393 @@
+"""Multi-arc shooting: the exact extremal of a bounded-control problem, once its
+structure (the sequence of arcs) is known.
+
+The barrier homotopy (`tdstar._bounds`) gives, for each `epsilon > 0`, a smooth
+extremal; its limit is the bounded problem's, but at any `epsilon` it is an
+approximation, and the fixed-step integrators lose their order at a switch. As
+HamPath does, `multi_arc` takes the structure read off such a solution (on each arc,
+each control at `u_max`, at `u_min`, or interior) and solves the exact problem:
+Hamilton's equations of the arc's own Hamiltonian (the control fixed at its bound,
+or the unconstrained maximiser for an interior control) on each arc, the state and
+costate continuous at the junctions, and the junction times unknowns fixed by the
+switching conditions `sigma_c = 0` for the control `c` that changes there. Each arc
+is smooth, so the integrator keeps its order: the switching times come out to
+round-off.
+
+Unknowns: the `n` shooting unknowns at `t0` (as `tdstar.solve`), the full state at
+each of the `K - 1` junctions, and the `K` durations of the arcs. Conditions:
+continuity at the junctions, one switching condition per junction, the end
+conditions, and `sum of durations = t1 - t0` for a fixed horizon, or the maximum
+principle's `H = 0` at the end for a free one (`tdstar.FreeTime`).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from ._bvp import BVP, embed_start, end_residual, start_unknowns
+from ._custom_types import Args
+from ._hamiltonian import Hamiltonian
+from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from ._misc import check_int, check_x64, throw_if_failed, traced_args
+from ._nonholonomic import _cost_is_affine, OptimalControlProblem
+from ._results import RESULTS, ShootingError
+from ._solution import Solution
+
+
+# The fraction of the box's width within which a control of the guess counts as at
+# its bound, when the structure is read off a barrier solution.
+_AT_BOUND = 1e-3
+_GRID = 4001
+
+
+def _arc_controls(problem: OptimalControlProblem, pattern, q, y, py, args):
+    """The controls on an arc: each at its bound (`+1` max, `-1` min) or interior
+    (`0`: the unconstrained maximiser of a cost quadratic in `u`)."""
+    u_min, u_max = problem.control_bounds(args)
+    _, GD, _ = problem.system._drift(q, y, args)
+    w = problem._w(GD, py)
+    u0 = jnp.zeros_like(w)
+    pattern = np.asarray(pattern)
+    if np.any(pattern == 0):
+        v = w - jax.grad(problem.C, argnums=2)(q, y, u0, args)
+        W = jax.hessian(problem.C, argnums=2)(q, y, u0, args)
+        free = v / jnp.diagonal(W)  # separable: the clip route's maximiser
+    else:
+        free = u0
+    return jnp.where(pattern > 0, u_max, jnp.where(pattern < 0, u_min, free))
+
+
+class _ArcH(eqx.Module):
+    """The pre-Hamiltonian `py.ydot(u) + pq.qdot - C(q, y, u)` at the arc's controls."""
+
+    problem: OptimalControlProblem
+    pattern: tuple[int, ...] = eqx.field(static=True)
+
+    def __call__(self, q, y, pq, py, args):
+        u = _arc_controls(self.problem, self.pattern, q, y, py, args)
+        return self.problem.pre_hamiltonian(q, y, pq, py, u, args)
+
+
+class _ArcControls(eqx.Module):
+    problem: OptimalControlProblem
+    pattern: tuple[int, ...] = eqx.field(static=True)
+
+    def __call__(self, q, y, pq, py, args):
+        return _arc_controls(self.problem, self.pattern, q, y, py, args)
+
+
+def _arc_hamiltonian(problem, pattern) -> Hamiltonian:
+    return Hamiltonian(_ArcH(problem, pattern), nq=problem.nq, ny=problem.ny,
+                       optimal_controls_fn=_ArcControls(problem, pattern))
+
+
+class Arcs(eqx.Module):
+    """The result of `tdstar.multi_arc`: an extremal made of arcs.
+
+    **Fields:**
+
+    - `converged`, `result`, `iterations`, `residual`, `cost`: as for
+        `tdstar.Solution` (`cost` integrates the cost without any barrier).
+    - `t0`, `t1`: the ends (`t1` solved for a free final time).
+    - `switching_times`: the `K - 1` junctions, in increasing order.
+    - `structure`: for each of the `K` arcs, one entry per control: `+1` at `u_max`,
+        `-1` at `u_min`, `0` interior.
+    - `arcs`: one `tdstar.Solution` per arc, with the arc's own Hamiltonian.
+
+    **Methods:** `evaluate(t)`, `states(t)`, `controls(t)` along the whole extremal,
+    as for `tdstar.Solution`.
+    """
+
+    converged: Bool[Array, ""]
+    result: RESULTS
+    iterations: Int[Array, ""]
+    residual: Float[Array, ""]
+    cost: Float[Array, ""]
+    t0: Float[Array, ""]
+    t1: Float[Array, ""]
+    switching_times: Float[Array, " K1"]
+    arcs: tuple[Solution, ...]
+    structure: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+
+    def _arc_index(self, t):
+        return jnp.searchsorted(self.switching_times, t, side="right")
+
+    def states(self, t) -> Float[Array, "... n2"]:
+        """The flat states `z(t)` (scalar or 1-D `t`), each from its own arc."""
+        t = jnp.asarray(t, dtype=float)
+        ts = jnp.atleast_1d(t)
+        k = self._arc_index(ts)
+        zs = jnp.stack([arc.states(ts) for arc in self.arcs])  # (K, m, n2)
+        z = jnp.take_along_axis(zs, k[None, :, None], axis=0)[0]
+        return z[0] if t.ndim == 0 else z
+
+    def evaluate(self, t):
+        """`(q, y, pq, py)` at `t` (scalar or 1-D), split as `tdstar.Solution` does."""
+        h = self.arcs[0].hamiltonian
+        z = self.states(t)
+        if jnp.ndim(t) == 0:
+            return h.split(z)
+        return tuple(jax.vmap(h.split)(z))
+
+    def controls(self, t) -> Float[Array, "... ny"]:
+        """The controls `u(t)`, at their bounds or interior as the structure says."""
+        t = jnp.asarray(t, dtype=float)
+        ts = jnp.atleast_1d(t)
+        k = self._arc_index(ts)
+        us = jnp.stack([arc.controls(ts) for arc in self.arcs])
+        u = jnp.take_along_axis(us, k[None, :, None], axis=0)[0]
+        return u[0] if t.ndim == 0 else u
+
+
+def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
+                 *, grid: int = _GRID) -> tuple[tuple[tuple[int, ...], ...], Array]:
+    """Read the arcs off a solution of the bounded (typically barrier) problem.
+
+    On a grid of `grid` times, each control is classified at `u_max` (`+1`), at
+    `u_min` (`-1`) or interior (`0`): for a cost without a quadratic part in `u`, by
+    the sign of the switching function (such a problem is bang-bang off singular
+    arcs); otherwise by whether it lies within `1e-3` of the box's width of a bound.
+    Runs of equal classes are the arcs.
+
+    **Returns:** `(structure, junctions)`, the junction times estimated as the
+    midpoints between the grid points where the class changes.
+    """
+    args = sol.args if args is None else args
+    ts = np.linspace(float(sol.ts[0]), float(sol.ts[-1]), grid)
+    u = np.asarray(sol.controls(ts))
+    u_min, u_max = (np.asarray(b) for b in problem.control_bounds(args))
+    if problem.quadratic and _cost_is_affine(problem, args):
+        sigma = np.asarray(sol.switching(ts))
+        cls = np.where(sigma >= 0, 1, -1)
+    else:
+        width = np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
+        cls = np.where(u_max - u <= _AT_BOUND * width, 1,
+                       np.where(u - u_min <= _AT_BOUND * width, -1, 0))
+    change = np.nonzero(np.any(cls[1:] != cls[:-1], axis=1))[0]
+    structure = tuple(tuple(int(c) for c in cls[i]) for i in np.r_[0, change + 1])
+    junctions = 0.5 * (ts[change] + ts[change + 1])
+    return structure, jnp.asarray(junctions)
+
+
+def multi_arc(
+    bvp: BVP,
+    guess: Solution,
+    args: Args = None,
+    *,
+    structure=None,
+    integrator: AbstractIntegrator = GaussLegendre(3),
+    steps: int = 16,
+    root_finder=None,
+    max_steps: int = 64,
+    throw: bool = True,
+) -> Arcs:
+    """The exact extremal of a bounded-control problem by multi-arc shooting.
+
+    **Arguments:**
+
+    - `bvp`: a `tdstar.BVP` built from a `tdstar.OptimalControlProblem` with
+        `bounds`, with `start` and `end` given (no `bc`); its `t1` fixed or a
+        `tdstar.FreeTime`.
+    - `guess`: a `tdstar.Solution` of the same problem (typically the last point of
+        a barrier homotopy, `tdstar.sweep` in `args["epsilon"]`), from which the
+        structure (unless given), the junction times and the initial states and
+        costates are taken.
+    - `args`: as for `tdstar.solve` (default: the guess's `args`). The arcs'
+        Hamiltonians do not use `args["epsilon"]`.
+    - `structure`: optional, the arcs: a sequence of `K` arcs, each a sequence of
+        one entry per control, `+1` (at `u_max`), `-1` (at `u_min`) or `0`
+        (interior, for a cost quadratic in `u` with a diagonal Hessian). Default:
+        read off `guess` (`tdstar.structure_of`). Consecutive arcs must differ in
+        exactly one control.
+    - `integrator`, `steps`: the fixed-step integrator and its steps per arc.
+    - `root_finder`: default `optimistix.Newton(rtol=1e-10, atol=1e-10)`.
+    - `max_steps`, `throw`: as for `tdstar.solve`.
+
+    **Returns:** a `tdstar.Arcs`.
+
+    **Raises:** `ValueError` for a BVP not built from a bounded problem, a guess
+    that is not a `tdstar.Solution`, or a malformed structure;
+    `tdstar.ShootingError` with `throw=True` when the solve fails.
+    """
+    check_x64("tdstar.multi_arc")
+    if not isinstance(bvp, BVP):
+        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    problem = bvp.problem
+    if problem is None or problem.bounds is None:
+        raise ValueError(
+            "`tdstar.multi_arc` needs a BVP built from a "
+            "`tdstar.OptimalControlProblem` with `bounds`."
+        )
+    if bvp.start is None or bvp.end is None or bvp.bc is not None:
+        raise ValueError("`tdstar.multi_arc` needs `start` and `end`, and no `bc`.")
+    if not problem.quadratic:
+        raise ValueError(
+            "`tdstar.multi_arc` needs a cost declared `quadratic=True` (a cost "
+            "without u, as minimum time's C = 1, counts): the controls of an "
+            "interior arc are then the unconstrained maximiser in closed form."
+        )
+    if not isinstance(guess, Solution):
+        raise ValueError(
+            f"`guess` must be a `tdstar.Solution`; got {type(guess).__name__}."
+        )
+    integrator, steps = check_integrator(integrator, steps, 16)
+    steps = check_int("steps", steps)
+    max_steps = check_int("max_steps", max_steps)
+    args = traced_args(guess.args if args is None else args)
+    found, junctions = structure_of(problem, guess, args)
+    if structure is None:
+        structure = found
+    else:
+        structure = _check_structure(structure, problem.ny)
+        if len(structure) != len(found):
+            raise ValueError(
+                f"`structure` has {len(structure)} arcs but the guess shows "
+                f"{len(found)} ({found}): give a guess with that structure."
+            )
+    for k in range(len(structure) - 1):
+        if sum(a != b for a, b in zip(structure[k], structure[k + 1])) != 1:
+            raise ValueError(
+                f"Arcs {k} and {k + 1} of `structure` ({structure[k]} -> "
+                f"{structure[k + 1]}) must differ in exactly one control: one "
+                "switching condition fixes one junction time."
+            )
+    t0 = bvp.t0
+    t1 = guess.ts[-1]
+    taus = jnp.concatenate([jnp.atleast_1d(t0), junctions, jnp.atleast_1d(t1)])
+    z_nodes = guess.states(taus[:-1])
+    if root_finder is None:
+        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
+    return _multi_arc_solve(bvp, structure, integrator, steps, z_nodes, taus, args,
+                            root_finder, max_steps, throw)
+
+
+def _check_structure(structure, ny):
+    try:
+        structure = tuple(tuple(int(c) for c in arc) for arc in structure)
+    except TypeError as e:
+        raise ValueError(
+            "`structure` must be a sequence of arcs, each a sequence of +1, -1 or 0 "
+            f"per control; got {structure!r}."
+        ) from e
+    for arc in structure:
+        if len(arc) != ny or any(c not in (-1, 0, 1) for c in arc):
+            raise ValueError(
+                f"Each arc of `structure` must have {ny} entries in (+1, -1, 0); got "
+                f"{arc}."
+            )
+    return structure
+
+
+class _MultiArc(eqx.Module):
+    """The multi-arc shooting residual for one structure (a pytree: a new `args` or
+    new boundary values reuse the compiled solve)."""
+
+    bvp: BVP
+    structure: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    integrator: AbstractIntegrator = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+
+    @property
+    def K(self) -> int:
+        return len(self.structure)
+
+    def hams(self):
+        return [_arc_hamiltonian(self.bvp.problem, arc) for arc in self.structure]
+
+    def unpack(self, x):
+        n, K = self.bvp.n, self.K
+        first = embed_start(self.bvp, x[:n])
+        rest = x[n:n + 2 * n * (K - 1)].reshape(K - 1, 2 * n)
+        return jnp.concatenate([first[None], rest]), x[n + 2 * n * (K - 1):]
+
+    def pack(self, z_nodes, durations):
+        return jnp.concatenate([start_unknowns(self.bvp, z_nodes[0]),
+                                z_nodes[1:].reshape(-1), durations])
+
+    def flows(self, x, args, integrand=False):
+        nodes, durations = self.unpack(x)
+        ends, results, costs = [], [], []
+        for k, ham in enumerate(self.hams()):
+            cost = (lambda t, z, h=ham: h.lagrangian(z, args)) if integrand else None
+            z1, res, c = self.integrator.segment(ham, nodes[k], 0.0, durations[k],
+                                                 args, self.steps, cost)
+            ends.append(z1)
+            results.append(res)
+            costs.append(c)
+        return nodes, durations, jnp.stack(ends), results, sum(costs)
+
+    def residual(self, x, args):
+        bvp, problem, structure = self.bvp, self.bvp.problem, self.structure
+        nodes, durations, ends, _, _ = self.flows(x, args)
+        hams = self.hams()
+        parts = [(ends[:-1] - nodes[1:]).reshape(-1)]
+        for k in range(self.K - 1):
+            # The switching condition of the one control that changes here.
+            c = int(np.nonzero(np.asarray(structure[k])
+                               != np.asarray(structure[k + 1]))[0][0])
+            q, y, _, py = hams[k].split(ends[k])
+            u = _arc_controls(problem, structure[k], q, y, py, args)
+            parts.append(problem.switching_at(q, y, py, u, args)[c][None])
+        parts.append(end_residual(bvp, ends[-1]))
+        if bvp.free_time:
+            parts.append(hams[-1](ends[-1], args)[None])
+        else:
+            parts.append((jnp.sum(durations) - (bvp.t1 - bvp.t0))[None])
+        return jnp.concatenate(parts)
+
+
+@eqx.filter_jit
+def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
+    root = optx.root_find(shooting.residual, root_finder, x0, args,
+                          max_steps=max_steps, throw=False)
+    x = root.value
+    nodes, durations, ends, results, cost = shooting.flows(x, args, integrand=True)
+    res = jnp.max(jnp.abs(shooting.residual(x, args)))
+    seg_ok = jnp.all(jnp.stack([r == RESULTS.successful for r in results]))
+    root_result = RESULTS.promote(root.result)
+    result = RESULTS.where(root_result == RESULTS.nonlinear_max_steps_reached,
+                           RESULTS.shooting_max_steps, root_result)
+    result = RESULTS.where(result == RESULTS.nonlinear_divergence,
+                           RESULTS.shooting_diverged, result)
+    result = RESULTS.where(result == RESULTS.singular,
+                           RESULTS.singular_jacobian, result)
+    result = RESULTS.where(jnp.isfinite(res), result, RESULTS.nonfinite_state)
+    result = RESULTS.where(seg_ok, result, RESULTS.stage_solve_failed)
+    result = RESULTS.where(jnp.all(durations > 0), result, RESULTS.arc_order_lost)
+    return nodes, durations, ends, cost, res, result, root.stats["num_steps"]
+
+
+def _multi_arc_solve(bvp, structure, integrator, steps, z_nodes, taus, args,
+                     root_finder, max_steps, throw):
+    shooting = _MultiArc(bvp, structure, integrator, steps)
+    x0 = shooting.pack(z_nodes, jnp.diff(taus))
+    nodes, durations, ends, cost, res, result, iterations = _compiled(
+        shooting, x0, args, root_finder, max_steps
+    )
+    taus = bvp.t0 + jnp.concatenate([jnp.zeros(1), jnp.cumsum(durations)])
+    converged = result == RESULTS.successful
+    arcs = tuple(
+        Solution(
+            converged=converged, result=result, iterations=iterations, residual=res,
+            cost=cost, ts=taus[k:k + 2], zs=jnp.stack([nodes[k], ends[k]]),
+            hamiltonian=ham, args=args, integrator=integrator, steps=steps,
+        )
+        for k, ham in enumerate(shooting.hams())
+    )
+    out = Arcs(converged=converged, result=result, iterations=iterations,
+               residual=res, cost=cost, t0=taus[0], t1=taus[-1],
+               switching_times=taus[1:-1], arcs=arcs, structure=structure)
+    if throw:
+        out = throw_if_failed(
+            out, out.result, ~out.converged,
+            lambda: ShootingError(
+                f"tdstar.multi_arc failed: {RESULTS[out.result]}\nResidual reached: "
+                f"{float(out.residual):.3e} after {int(out.iterations)} iterations. "
+                "What to try: a guess closer to the bounded problem (a smaller "
+                "`epsilon` of the homotopy), more `steps`, or another `structure`."
+            ),
+        )
+    return out
