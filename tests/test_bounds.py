@@ -229,8 +229,8 @@ def test_minimum_time_homotopy_and_multi_arc():
     sweep = tdstar.sweep(bvp, {"epsilon": eps}, guess=first, steps=16)
     assert bool(jnp.all(sweep.converged))
     gap = np.asarray(sweep.t1) - T
-    # T(epsilon) decreases to T at rate O(epsilon): measured (T(eps) - T) / eps =
-    # 2.8 at eps = 1e-3 and 2.83 at 1e-6 (d = 2).
+    # T(epsilon) decreases to T at rate O(epsilon) (measured with d = 1:
+    # (T(eps) - T) / eps = 1.98 at eps = 1e-3, 2.00 at 1e-7).
     assert np.all(np.diff(gap) < 0) and np.all(gap > 0)
     rate = gap[4:] / np.asarray(eps[4:])
     assert np.all((rate > 1) & (rate < 4)), rate
