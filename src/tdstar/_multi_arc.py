@@ -61,27 +61,42 @@ def _arc_controls(problem: OptimalControlProblem, pattern, q, y, py, args):
 
 
 class _ArcH(eqx.Module):
-    """The pre-Hamiltonian `py.ydot(u) + pq.qdot - C(q, y, u)` at the arc's controls."""
+    """The pre-Hamiltonian `py.ydot(u) + pq.qdot - C(q, y, u)` at the controls of
+    one of `patterns`, chosen by the index that rides in `args = (args, k)`: one
+    Hamiltonian for every arc, so that the arcs share one compiled flow."""
 
     problem: OptimalControlProblem
-    pattern: tuple[int, ...] = eqx.field(static=True)
+    patterns: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
-    def __call__(self, q, y, pq, py, args):
-        u = _arc_controls(self.problem, self.pattern, q, y, py, args)
-        return self.problem.pre_hamiltonian(q, y, pq, py, u, args)
+    def __call__(self, q, y, pq, py, args_k):
+        args, k = args_k
+
+        def branch(pattern):
+            def value(q, y, pq, py, args):
+                u = _arc_controls(self.problem, pattern, q, y, py, args)
+                return self.problem.pre_hamiltonian(q, y, pq, py, u, args)
+            return value
+
+        if len(self.patterns) == 1:
+            return branch(self.patterns[0])(q, y, pq, py, args)
+        return jax.lax.switch(k, [branch(p) for p in self.patterns],
+                              q, y, pq, py, args)
 
 
 class _ArcControls(eqx.Module):
     problem: OptimalControlProblem
-    pattern: tuple[int, ...] = eqx.field(static=True)
+    patterns: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
-    def __call__(self, q, y, pq, py, args):
-        return _arc_controls(self.problem, self.pattern, q, y, py, args)
+    def __call__(self, q, y, pq, py, args_k):
+        args, k = args_k
+        us = jnp.stack([_arc_controls(self.problem, p, q, y, py, args)
+                        for p in self.patterns])
+        return us[k]
 
 
-def _arc_hamiltonian(problem, pattern) -> Hamiltonian:
-    return Hamiltonian(_ArcH(problem, pattern), nq=problem.nq, ny=problem.ny,
-                       optimal_controls_fn=_ArcControls(problem, pattern))
+def _arc_hamiltonian(problem, patterns) -> Hamiltonian:
+    return Hamiltonian(_ArcH(problem, patterns), nq=problem.nq, ny=problem.ny,
+                       optimal_controls_fn=_ArcControls(problem, patterns))
 
 
 class Arcs(eqx.Module):
@@ -294,8 +309,16 @@ class _MultiArc(eqx.Module):
     def K(self) -> int:
         return len(self.structure)
 
-    def hams(self):
-        return [_arc_hamiltonian(self.bvp.problem, arc) for arc in self.structure]
+    @property
+    def patterns(self) -> tuple[tuple[int, ...], ...]:
+        return tuple(dict.fromkeys(self.structure))
+
+    def ham(self) -> Hamiltonian:
+        return _arc_hamiltonian(self.bvp.problem, self.patterns)
+
+    def kinds(self):
+        """Each arc's index into `patterns`."""
+        return jnp.array([self.patterns.index(arc) for arc in self.structure])
 
     def unpack(self, x):
         n, K = self.bvp.n, self.K
@@ -308,32 +331,34 @@ class _MultiArc(eqx.Module):
                                 z_nodes[1:].reshape(-1), durations])
 
     def flows(self, x, args, integrand=False):
+        """Every arc flowed over its duration, in one `lax.map` (one compiled flow)."""
         nodes, durations = self.unpack(x)
-        ends, results, costs = [], [], []
-        for k, ham in enumerate(self.hams()):
-            cost = (lambda t, z, h=ham: h.lagrangian(z, args)) if integrand else None
-            z1, res, c = self.integrator.segment(ham, nodes[k], 0.0, durations[k],
-                                                 args, self.steps, cost)
-            ends.append(z1)
-            results.append(res)
-            costs.append(c)
-        return nodes, durations, jnp.stack(ends), results, sum(costs)
+        ham = self.ham()
+
+        def one(z, duration, k):
+            a = (args, k)
+            cost = (lambda t, z_: ham.lagrangian(z_, a)) if integrand else None
+            return self.integrator.segment(ham, z, 0.0, duration, a, self.steps, cost)
+
+        ends, results, costs = jax.lax.map(lambda c: one(*c),
+                                           (nodes, durations, self.kinds()))
+        return nodes, durations, ends, results, jnp.sum(costs)
 
     def residual(self, x, args):
         bvp, problem, structure = self.bvp, self.bvp.problem, self.structure
         nodes, durations, ends, _, _ = self.flows(x, args)
-        hams = self.hams()
+        ham = self.ham()
         parts = [(ends[:-1] - nodes[1:]).reshape(-1)]
         for k in range(self.K - 1):
             # The switching condition of the one control that changes here.
             c = int(np.nonzero(np.asarray(structure[k])
                                != np.asarray(structure[k + 1]))[0][0])
-            q, y, _, py = hams[k].split(ends[k])
+            q, y, _, py = ham.split(ends[k])
             u = _arc_controls(problem, structure[k], q, y, py, args)
             parts.append(problem.switching_at(q, y, py, u, args)[c][None])
         parts.append(end_residual(bvp, ends[-1]))
         if bvp.free_time:
-            parts.append(hams[-1](ends[-1], args)[None])
+            parts.append(ham(ends[-1], (args, self.kinds()[-1]))[None])
         else:
             parts.append((jnp.sum(durations) - (bvp.t1 - bvp.t0))[None])
         return jnp.concatenate(parts)
@@ -346,7 +371,7 @@ def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
     x = root.value
     nodes, durations, ends, results, cost = shooting.flows(x, args, integrand=True)
     res = jnp.max(jnp.abs(shooting.residual(x, args)))
-    seg_ok = jnp.all(jnp.stack([r == RESULTS.successful for r in results]))
+    seg_ok = jnp.all(results == RESULTS.successful)
     root_result = RESULTS.promote(root.result)
     result = RESULTS.where(root_result == RESULTS.nonlinear_max_steps_reached,
                            RESULTS.shooting_max_steps, root_result)
@@ -369,13 +394,15 @@ def _multi_arc_solve(bvp, structure, integrator, steps, z_nodes, taus, args,
     )
     taus = bvp.t0 + jnp.concatenate([jnp.zeros(1), jnp.cumsum(durations)])
     converged = result == RESULTS.successful
+    ham = shooting.ham()
     arcs = tuple(
         Solution(
             converged=converged, result=result, iterations=iterations, residual=res,
             cost=cost, ts=taus[k:k + 2], zs=jnp.stack([nodes[k], ends[k]]),
-            hamiltonian=ham, args=args, integrator=integrator, steps=steps,
+            hamiltonian=ham, args=(args, jnp.asarray(kind)), integrator=integrator,
+            steps=steps,
         )
-        for k, ham in enumerate(shooting.hams())
+        for k, kind in enumerate(np.asarray(shooting.kinds()))
     )
     out = Arcs(converged=converged, result=result, iterations=iterations,
                residual=res, cost=cost, t0=taus[0], t1=taus[-1],
