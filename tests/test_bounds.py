@@ -235,10 +235,7 @@ def test_minimum_time_homotopy_and_multi_arc():
     rate = gap[4:] / np.asarray(eps[4:])
     assert np.all((rate > 1) & (rate < 4)), rate
 
-    last = jax.tree_util.tree_map(
-        lambda x: x[-1] if hasattr(x, "shape") and x.ndim and x.shape[0] == 13 else x,
-        sweep,
-    )
+    last = sweep[-1]
     structure, _ = tdstar.structure_of(problem, last)
     assert structure == ((1,), (-1,))
     arcs = tdstar.multi_arc(bvp, last)

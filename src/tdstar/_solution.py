@@ -87,6 +87,16 @@ class Solution(eqx.Module):
         z = _evaluate(self, jnp.atleast_1d(t))
         return z[0] if t.ndim == 0 else z
 
+    def __getitem__(self, i) -> "Solution":
+        """Point `i` (an int, a slice or an index array) of a batch of solutions
+        (from `tdstar.sweep`): every array of the batch carries its leading axis.
+
+        **Raises:** `ValueError` for a single (unbatched) Solution.
+        """
+        if jnp.ndim(self.converged) == 0:
+            raise ValueError("This Solution is not a batch (from `tdstar.sweep`).")
+        return jax.tree_util.tree_map(lambda x: x[i] if eqx.is_array(x) else x, self)
+
     def controls(self, t) -> Float[Array, "... ny"]:
         """The optimal controls `u(t)` along the extremal (scalar or 1-D `t`), from
         the Hamiltonian's `optimal_controls`.
