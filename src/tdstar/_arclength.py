@@ -316,7 +316,7 @@ class _Context(eqx.Module):
 
 
 def _ends(nodes, lam, ctx: _Context):
-    ts = ctx.shooting.node_times()
+    ts = ctx.shooting.node_times(None)  # fixed horizon (refused when free)
     args = ctx.at(lam)
     ends, _ = _over_segments(
         lambda z, a, b: ctx.shooting.segment(z, a, b, args), nodes, ts[:-1], ts[1:])
@@ -333,7 +333,7 @@ _ends = eqx.filter_custom_jvp(_ends)
 def _ends_jvp(primals, tangents):
     nodes, lam, ctx = primals
     t_nodes, t_lam, _ = tangents
-    ts = ctx.shooting.node_times()
+    ts = ctx.shooting.node_times(None)  # fixed horizon (refused when free)
 
     def one(z, a, b):
         def f(zl):
@@ -421,7 +421,7 @@ def _evaluate(ctx: _Context, x_pred, x_base, row, sigma, lu, piv, have_lu, guard
 
     def residual_step(st: _Newton) -> _Newton:
         x = st.x
-        R, cost, ends, result = final_pass(shooting, shooting.nodes(x[:-1]),
+        R, cost, ends, result = final_pass(shooting, x[:-1],
                                            ctx.at(x[-1]))
         flows_ok = result == RESULTS.successful
         G = jnp.concatenate([jnp.where(flows_ok, R, jnp.nan),
@@ -835,6 +835,12 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
             "the bordered system (its tolerances, `refresh`, `max_contraction`); got "
             f"`root_finder` {type(root_finder).__name__}: pass "
             "`tdstar.ContinuationNewton(...)` or None."
+        )
+    if shooting.free_time:
+        raise ValueError(
+            "`tdstar.Arclength` does not follow a free final time yet "
+            "(`tdstar.FreeTime`): the horizon would be one more unknown on the "
+            "branch. Use `tdstar.Continuation()` or a fixed `t1`."
         )
     path = _as_path(mode.parameter)
     lam0 = parameter_start(args, mode.parameter)
