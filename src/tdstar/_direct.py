@@ -653,6 +653,15 @@ def direct(
             "final time without a guess), and give its Solution to `tdstar.solve` as "
             "`guess`."
         )
+    if problem.bounds is not None:
+        # The discrete problem has no inequality constraints: it would return the
+        # unbounded optimum as if it were the bounded one.
+        raise ValueError(
+            "tdstar.direct does not handle control `bounds` (the discrete problem has "
+            "no inequality constraints). Solve the problem without bounds for a "
+            "guess and give it to `tdstar.solve` (as `tdstar.solve` does by itself "
+            "for a bounded problem without a guess)."
+        )
     nodes = check_int("nodes", nodes, minimum=4)
     max_steps = check_int("max_steps", max_steps)
     nq, ny = problem.nq, problem.ny

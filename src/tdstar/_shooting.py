@@ -515,6 +515,13 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
         # The discrete problem has a fixed horizon: the FreeTime guess's. Its
         # Solution then brings that horizon to the shooting as the guess of T.
         bvp = fixed_horizon(bvp, bvp.horizon())
+    if bvp.problem.bounds is not None:
+        # Bounded controls: the seed is the unbounded problem's optimum (a guess
+        # only; the shooting then solves the maximum condition on the box). A cost
+        # without u has no unbounded optimum: there a guess is needed.
+        unbounded = eqx.tree_at(lambda p: (p.bounds, p.saturation), bvp.problem,
+                                (None, None), is_leaf=lambda x: x is None)
+        bvp = eqx.tree_at(lambda b: b.problem, bvp, unbounded)
     return direct(bvp, args, nodes=nodes, throw=False)
 
 
