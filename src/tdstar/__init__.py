@@ -13,6 +13,10 @@ from . import (
 )
 from ._batching import Independent as Independent
 from ._bvp import BVP as BVP, Fixed as Fixed
+from ._conjugate import (
+    conjugate_points as conjugate_points,
+    ConjugatePoints as ConjugatePoints,
+)
 from ._continuation import Continuation as Continuation
 from ._continuation_newton import ContinuationNewton as ContinuationNewton
 from ._direct import direct as direct

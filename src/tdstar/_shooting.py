@@ -26,6 +26,7 @@ from ._bvp import (
     node_times,
     start_unknowns,
 )
+from ._conjugate import conjugate_points
 from ._custom_types import Args
 from ._guess import guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
@@ -318,6 +319,7 @@ def solve(
     root_finder=None,
     max_steps: int = 64,
     throw: bool = True,
+    check_second_order: bool = False,
 ) -> Solution:
     """Solve a boundary-value problem on D by multiple-shooting Newton.
 
@@ -362,8 +364,14 @@ def solve(
     - `ValueError` for a malformed problem or guess (wrong shapes, counts, kinds).
     - `tdstar.ShootingError` with `throw=True` when the solve fails; its message
         gives the result, the residual reached, the iterations, and what to try.
+    - `ValueError` for `check_second_order=True` under `jax.jit` or with a `bvp`
+        whose start is not a `tdstar.Fixed`.
     """
     check_x64("tdstar.solve")
+    if not isinstance(check_second_order, bool):
+        raise ValueError(
+            f"`check_second_order` must be a bool; got {check_second_order!r}."
+        )
     if not isinstance(bvp, BVP):
         raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
     segments = check_int("segments", segments)
@@ -378,7 +386,23 @@ def solve(
     sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
     if throw:
         sol = raise_if_failed(sol)
+    if check_second_order:
+        sol = _with_conjugate_times(bvp, sol)
     return sol
+
+
+def _with_conjugate_times(bvp: BVP, sol: Solution) -> Solution:
+    if is_traced(sol):
+        raise ValueError(
+            "`check_second_order=True` needs concrete values (the number of conjugate "
+            "times is known only from them): solve outside `jax.jit`, or call "
+            "`tdstar.conjugate_points(bvp, sol)` afterwards."
+        )
+    if not bool(np.asarray(sol.converged)):
+        return sol
+    times = conjugate_points(bvp, sol).conjugate_times
+    return eqx.tree_at(lambda s: s.conjugate_times, sol, times,
+                       is_leaf=lambda x: x is None)
 
 
 # The direct solve that seeds a problem-built BVP without a guess: at least this many

@@ -35,6 +35,10 @@ class Solution(eqx.Module):
         where `result` found the cause.)
     - `hamiltonian`, `args`, `integrator`, `steps`: what produced it, so that
         `evaluate` can re-integrate (absent after `tdstar.load` without a Hamiltonian).
+    - `conjugate_times`: with `tdstar.solve(..., check_second_order=True)`, the
+        conjugate times on `(t0, t1]` found by `tdstar.conjugate_points` (empty when
+        the extremal is locally optimal); `None` when not checked (and after
+        `tdstar.load`: it is not saved).
     """
 
     converged: Bool[Array, ""]
@@ -48,6 +52,7 @@ class Solution(eqx.Module):
     args: Any = None
     integrator: AbstractIntegrator | None = eqx.field(static=True, default=None)
     steps: int | None = eqx.field(static=True, default=None)
+    conjugate_times: Float[Array, " m"] | None = None
 
     def evaluate(self, t):
         """The extremal `(q, y, pq, py)` at time(s) `t` (scalar or 1-D array).

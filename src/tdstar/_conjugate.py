@@ -1,0 +1,529 @@
+"""Second-order conditions along an extremal: Jacobi fields and conjugate points.
+
+An extremal found by `tdstar.solve` satisfies the first-order (Pontryagin) conditions
+only. For a regular problem (the strong Legendre condition: the cost's Hessian in the
+controls positive definite along the path) it is a strict local minimum, in the C^0
+topology on the states, if no point on `(t0, t1]` is conjugate to `t0`: if no
+non-zero Jacobi field leaving the start's manifold returns to zero in `(q, y)`. The
+Jacobi fields are the derivatives of the flow with respect to the start's unknowns
+(the initial costates, and for components of the start left free, those states with
+their costate zero), and a conjugate time is a zero of the determinant of their
+`(q, y)` block. docs/second_order.md has the theory; this module computes them as
+HamPath does, by forward-mode differentiation of the solution's own discrete flow.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._bvp import BVP, embed_start
+from ._custom_types import Args
+from ._misc import check_float, check_x64, is_traced, traced_args
+from ._results import result_at, RESULTS
+from ._solution import Solution
+
+
+class ConjugatePoints(eqx.Module):
+    """What `tdstar.conjugate_points` returns: the Jacobi fields along an extremal,
+    the test function, the conjugate times and the verdict.
+
+    **Attributes:**
+
+    - `ts`: the times of the fields below, shape `(k,)`.
+    - `zs`: the extremal's states there, shape `(k, 2 (nq + ny))`.
+    - `jacobi`: the Jacobi fields, shape `(k, 2 (nq + ny), nq + ny)`: column `j` at
+        `ts[i]` is `d z(t) / d u_j`, `u` the start's unknowns (the costate of a fixed
+        component, the state of a free one).
+    - `sigma_min`: the test function, the smallest singular value of the `(q, y)` block
+        of the fields after orthonormalising them (a number in `[0, 1]`, the cosine of
+        the largest principal angle between their span and the `(q, y)` plane; zero
+        exactly at a conjugate time, and at `t0` for a fixed start).
+    - `det`: the determinant of the `(q, y)` block over the product of the fields'
+        norms (in `[-1, 1]`; it changes sign at a conjugate time of odd multiplicity).
+    - `det_sign`: its sign.
+    - `conjugate_times`: the conjugate (focal, for a partly free start) times found on
+        `(t0, t1]`, increasing, located to round-off; empty if none.
+    - `legendre`: whether the strong Legendre condition holds at every `ts` (and
+        every step point of the search grid).
+    - `legendre_min_eigenvalue`: the smallest eigenvalue met: of the cost's Hessian
+        in `u` for a BVP built from a `tdstar.OptimalControlProblem`, else of
+        `d^2 H / dpy^2`.
+    - `locally_optimal`: `legendre`, no conjugate time on `(t0, t1]` and every flow
+        successful: the extremal is a strict local minimum for fixed ends (for a
+        partly free end, see docs/second_order.md).
+    - `result`: a `tdstar.RESULTS` item, the first failure of the flows.
+    """
+
+    ts: Float[Array, " k"]
+    zs: Float[Array, "k n2"]
+    jacobi: Float[Array, "k n2 n"]
+    sigma_min: Float[Array, " k"]
+    det: Float[Array, " k"]
+    det_sign: Float[Array, " k"]
+    conjugate_times: Float[Array, " m"]
+    legendre: Bool[Array, ""]
+    legendre_min_eigenvalue: Float[Array, ""]
+    locally_optimal: Bool[Array, ""]
+    result: RESULTS
+
+
+# ---------------------------------------------------------------------------------
+# Jacobi fields by forward-mode differentiation of the discrete flow.
+# ---------------------------------------------------------------------------------
+
+
+def _push(integrator, ham, z, J, a, b, args, steps):
+    """The flow over `[a, b]` from `z` and its derivative applied to the fields `J`:
+    `n` tangents (a `jacfwd` over the fields' coefficients), not the full `2n`."""
+
+    def f(u):
+        z1, result, _ = integrator.segment(ham, z + J @ u, a, b, args, steps)
+        return z1, (z1, result)
+
+    dz, (z1, result) = jax.jacfwd(f, has_aux=True)(jnp.zeros(J.shape[1], J.dtype))
+    return z1, dz, result
+
+
+@eqx.filter_jit
+def _jacobi_grid(sol: Solution, args, E, per_segment: int, sub_steps):
+    """Fields on the step points: each segment of `sol` from its own node (as the
+    shooting solve flowed it), in `per_segment` pieces of `sub_steps` steps (for a
+    fixed-step integrator, one of the solve's own steps each), the fields carried from
+    segment to segment."""
+    ham, integrator = sol.hamiltonian, sol.integrator
+    fractions = jnp.arange(per_segment + 1) / per_segment
+
+    def one_segment(carry, k):
+        J, result = carry
+        a, b = sol.ts[k], sol.ts[k + 1]
+        sub = a + (b - a) * fractions
+
+        def one_piece(carry, i):
+            z, J, result = carry
+            z1, J1, piece = _push(integrator, ham, z, J, sub[i], sub[i + 1], args,
+                                  sub_steps)
+            result = RESULTS.where(result == RESULTS.successful, piece, result)
+            return (z1, J1, result), (z1, J1)
+
+        (_, J_end, result), (zs, Js) = jax.lax.scan(
+            one_piece, (sol.zs[k], J, result), jnp.arange(per_segment)
+        )
+        return (J_end, result), (sub[1:], zs, Js)
+
+    segments = sol.ts.shape[0] - 1
+    (_, result), (ts, zs, Js) = jax.lax.scan(
+        one_segment, (E, RESULTS.successful), jnp.arange(segments)
+    )
+    n2, n = E.shape
+    ts = jnp.concatenate([sol.ts[:1], ts.reshape(-1)])
+    zs = jnp.concatenate([sol.zs[:1], zs.reshape(-1, n2)])
+    Js = jnp.concatenate([E[None], Js.reshape(-1, n2, n)])
+    return ts, zs, Js, result
+
+
+def _fields_at(sol, args, grid, t, sub_steps, left=None):
+    """State and fields at `t`: one partial piece from the step point on its left
+    (or from the step point `left`), so that the fields are continuous in `t` and
+    equal to the grid's at its points."""
+    grid_ts, grid_zs, grid_Js = grid
+    if left is None:
+        left = jnp.clip(jnp.searchsorted(grid_ts, t, side="right") - 1, 0,
+                        grid_ts.shape[0] - 2)
+    a = grid_ts[left]
+    z, J, result = _push(sol.integrator, sol.hamiltonian, grid_zs[left],
+                         grid_Js[left], a, t, args, sub_steps)
+    at_point = t == a  # a zero-length piece: the grid's own values
+    z = jnp.where(at_point, grid_zs[left], z)
+    J = jnp.where(at_point, grid_Js[left], J)
+    result = RESULTS.where(at_point, RESULTS.successful, result)
+    return z, J, result
+
+
+def _test_function(J, n):
+    """`(det, sigma_min)` of the `(q, y)` block of the fields `J` (shape `(2n, n)`).
+
+    Both are invariant under a change of basis of the fields' span up to the sign of
+    `det` (the unknowns have different units): `det` is divided by the product of the
+    columns' norms (Hadamard: `|det| <= 1`), `sigma_min` is taken after
+    orthonormalising the columns.
+    """
+    norms = jnp.linalg.norm(J, axis=0)
+    det = jnp.linalg.det(J[:n] / norms)
+    Q, _ = jnp.linalg.qr(J)
+    sigma = jnp.linalg.svd(Q[:n], compute_uv=False)
+    return det, sigma[-1]
+
+
+@eqx.filter_jit
+def _fields_and_tests(sol, args, grid, ts, sub_steps):
+    n = sol.hamiltonian.nq + sol.hamiltonian.ny
+    zs, Js, results = jax.vmap(
+        lambda t: _fields_at(sol, args, grid, t, sub_steps)
+    )(ts)
+    det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
+    ok = jnp.all(results == RESULTS.successful)
+    first = jnp.argmax(~(results == RESULTS.successful))
+    result = RESULTS.where(ok, RESULTS.successful, result_at(results, first))
+    return zs, Js, det, sigma, result
+
+
+@eqx.filter_jit
+def _grid_tests(Js, n):
+    return jax.vmap(lambda J: _test_function(J, n))(Js)
+
+
+# Root finding on the test function within one step, from its left step point. The
+# determinant crosses zero linearly at a conjugate time of odd multiplicity: Illinois
+# regula falsi (superlinear, always bracketing) to a bracket of a few ulps. At an even
+# multiplicity it touches zero without a sign change; there `sigma_min` has a V-shaped
+# zero and golden-section search on it finds the minimum. Each loop evaluates the test
+# function in one place only (the ends' values come in, golden section's first two
+# points are its first two iterations): every copy of the integrator's step with its
+# derivatives in a program is compiled anew, seconds each.
+_MAX_ITERATIONS = 200
+
+
+def _narrow(lo, hi):
+    return hi - lo > 4 * jnp.finfo(lo.dtype).eps * jnp.maximum(jnp.abs(lo), jnp.abs(hi))
+
+
+@eqx.filter_jit
+def _refine_sign_change(sol, args, grid, left, lo, hi, flo, fhi, sub_steps):
+    n = sol.hamiltonian.nq + sol.hamiltonian.ny
+
+    def cond(c):
+        lo, hi, flo, fhi, side, it = c
+        return _narrow(lo, hi) & (it < _MAX_ITERATIONS) & (flo != 0) & (fhi != 0)
+
+    def body(c):
+        lo, hi, flo, fhi, side, it = c
+        t = (lo * fhi - hi * flo) / (fhi - flo)
+        # Safeguard: bisect if regula falsi leaves the open bracket (round-off).
+        t = jnp.where((t > lo) & (t < hi), t, (lo + hi) / 2)
+        _, J, _ = _fields_at(sol, args, grid, t, sub_steps, left)
+        ft = _test_function(J, n)[0]
+        left_moves = jnp.sign(ft) == jnp.sign(flo)
+        # Illinois: halve the value kept at the end that stays twice in a row.
+        new_lo = jnp.where(left_moves, t, lo)
+        new_hi = jnp.where(left_moves, hi, t)
+        new_flo = jnp.where(left_moves, ft, jnp.where(side == -1, flo / 2, flo))
+        new_fhi = jnp.where(left_moves, jnp.where(side == 1, fhi / 2, fhi), ft)
+        new_side = jnp.where(left_moves, 1, -1)
+        return new_lo, new_hi, new_flo, new_fhi, new_side, it + 1
+
+    init = (lo, hi, flo, fhi, jnp.asarray(0), jnp.asarray(0))
+    lo, hi, flo, fhi, _, _ = jax.lax.while_loop(cond, body, init)
+    # A bracket of a few ulps: its midpoint; an exact zero at an end: that end.
+    return jnp.where(flo == 0, lo, jnp.where(fhi == 0, hi, (lo + hi) / 2))
+
+
+_GOLDEN = (np.sqrt(5.0) - 1) / 2
+
+
+@eqx.filter_jit
+def _refine_touch(sol, args, grid, left, lo, hi, sub_steps):
+    """Golden-section search for the minimum of `sigma_min` on `[lo, hi]`; returns the
+    best point and its value."""
+    n = sol.hamiltonian.nq + sol.hamiltonian.ny
+
+    def cond(c):
+        lo, hi, *_, it = c
+        return (it < 2) | (_narrow(lo, hi) & (it < _MAX_ITERATIONS))
+
+    def body(c):
+        lo, hi, x1, f1, x2, f2, it = c
+        # Iterations 0 and 1 evaluate the two first interior points.
+        keep_left = (f1 < f2) & (it >= 2)
+        shrink = it >= 2
+        new_lo = jnp.where(shrink & ~keep_left, x1, lo)
+        new_hi = jnp.where(shrink & keep_left, x2, hi)
+        x = jnp.where(
+            it == 0, x1, jnp.where(it == 1, x2, jnp.where(
+                keep_left, new_hi - _GOLDEN * (new_hi - new_lo),
+                new_lo + _GOLDEN * (new_hi - new_lo))))
+        _, J, _ = _fields_at(sol, args, grid, x, sub_steps, left)
+        fx = _test_function(J, n)[1]
+        x1, f1, x2, f2 = (
+            jnp.where(it == 0, x, jnp.where(it == 1, x1, jnp.where(keep_left, x, x2))),
+            jnp.where(it == 0, fx, jnp.where(it == 1, f1, jnp.where(keep_left, fx,
+                                                                     f2))),
+            jnp.where(it == 0, x2, jnp.where(it == 1, x, jnp.where(keep_left, x1, x))),
+            jnp.where(it == 0, f2, jnp.where(it == 1, fx, jnp.where(keep_left, f1,
+                                                                     fx))),
+        )
+        return new_lo, new_hi, x1, f1, x2, f2, it + 1
+
+    x1, x2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
+    inf = jnp.asarray(jnp.inf, lo.dtype)
+    init = (lo, hi, x1, inf, x2, inf, jnp.asarray(0))
+    lo, hi, x1, f1, x2, f2, _ = jax.lax.while_loop(cond, body, init)
+    return jnp.where(f1 < f2, x1, x2), jnp.minimum(f1, f2)
+
+
+# A minimum of `sigma_min` (which lies in [0, 1]) below this is a conjugate point of
+# even multiplicity: at one, sigma_min is |t - t*| times a slope of order one, so its
+# located minimum is round-off; away from one it is of the order of the distance of
+# closest approach of the fields' span to the vertical.
+TOUCH_TOLERANCE = 1e-9
+# A grid minimum of sigma is searched when at most this fraction of its larger
+# neighbour (1/3 for an exact V on a uniform grid, with a margin for curvature).
+TOUCH_CANDIDATE = 0.5
+
+
+# ---------------------------------------------------------------------------------
+# The strong Legendre condition.
+# ---------------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def _legendre_eigenvalues(bvp, ham, zs, args):
+    def one(z):
+        q, y, pq, py = ham.split(z)
+        if bvp.problem is not None:
+            problem = bvp.problem
+            u = problem.optimal_controls(q, y, py, args)
+            hess = jax.hessian(problem.C, argnums=2)(q, y, u, args)
+        else:
+            # H = max over ydot of (py.ydot + pq.rho y - L): d^2H/dpy^2 is the inverse
+            # of d^2L/dydot^2, positive definite exactly when L is strictly convex in
+            # ydot, the strong Legendre condition for a minimum.
+            hess = jax.hessian(lambda py_: ham.H(q, y, pq, py_, args))(py)
+        return jnp.linalg.eigvalsh((hess + hess.T) / 2)[0]
+
+    return jax.vmap(one)(zs)
+
+
+# ---------------------------------------------------------------------------------
+# The entry point.
+# ---------------------------------------------------------------------------------
+
+
+def _check_inputs(bvp, sol, ts):
+    check_x64("tdstar.conjugate_points")
+    if not isinstance(bvp, BVP):
+        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    if not isinstance(sol, Solution):
+        raise ValueError(
+            f"`sol` must be a `tdstar.Solution`; got {type(sol).__name__}."
+        )
+    if is_traced(sol) or is_traced(bvp):
+        raise ValueError(
+            "`tdstar.conjugate_points` locates the conjugate times with a number of "
+            "root finds known only from the values, and returns them as an array of "
+            "that length: call it outside `jax.jit` and `jax.vmap`."
+        )
+    if sol.zs.ndim != 2:
+        raise ValueError(
+            "`sol` must be one Solution, not a batch (a sweep's): index it first, "
+            f"e.g. `jax.tree.map(lambda x: x[i], sols)`; its `zs` has shape "
+            f"{sol.zs.shape}."
+        )
+    if not bool(np.asarray(sol.converged)):
+        raise ValueError(
+            "conjugate points of a non-converged Solution are meaningless: the "
+            "second-order test is about an extremal, and this one failed with: "
+            f"{RESULTS[sol.result]}"
+        )
+    if sol.hamiltonian is None or sol.integrator is None:
+        raise ValueError(
+            "`sol` has no Hamiltonian (it was loaded with `tdstar.load(path)`): load "
+            "it with `tdstar.load(path, hamiltonian)`."
+        )
+    ham = bvp.hamiltonian
+    if sol.zs.shape[1] != ham.size or (sol.hamiltonian.nq, sol.hamiltonian.ny) != (
+            ham.nq, ham.ny):
+        raise ValueError(
+            f"`sol` does not match `bvp`: its states have size {sol.zs.shape[1]} "
+            f"(nq={sol.hamiltonian.nq}, ny={sol.hamiltonian.ny}), the BVP's "
+            f"{ham.size} (nq={ham.nq}, ny={ham.ny})."
+        )
+    if not bool(eqx.tree_equal(sol.hamiltonian, ham)):
+        raise ValueError(
+            "`sol` does not match `bvp`: it was solved for another Hamiltonian. Pass "
+            "the BVP that `tdstar.solve` was given."
+        )
+    t0, t1 = float(bvp.t0), float(bvp.t1)
+    scale = max(1.0, abs(t0), abs(t1))
+    if (abs(float(sol.ts[0]) - t0) > 1e-12 * scale
+            or abs(float(sol.ts[-1]) - t1) > 1e-12 * scale):
+        raise ValueError(
+            f"`sol` does not match `bvp`: it runs over [{float(sol.ts[0])}, "
+            f"{float(sol.ts[-1])}], the BVP over [{t0}, {t1}]."
+        )
+    if bvp.start is None:
+        raise ValueError(
+            "`bvp.start` is None: the Jacobi fields start from the start's free "
+            "directions (its costates, and the states it leaves free), so the start "
+            "must be a `tdstar.Fixed`, not conditions in `bc`."
+        )
+    # The start's conditions, at the solution's first node: another BVP's solution
+    # of the same Hamiltonian and interval is caught here.
+    mask = bvp.start._masks(ham.nq, ham.ny, "start")
+    values = np.asarray(bvp.start._values(ham.nq, ham.ny))
+    z0 = np.asarray(sol.zs[0])
+    n = ham.nq + ham.ny
+    gap = np.concatenate([(z0[:n] - values)[mask], z0[n:][~mask]])
+    if gap.size and np.max(np.abs(gap)) > _START_TOLERANCE * max(1.0, np.max(
+            np.abs(z0))):
+        raise ValueError(
+            "`sol` does not match `bvp`: its first state does not satisfy "
+            f"`bvp.start` (off by {np.max(np.abs(gap)):.3e}; fixed components must "
+            "have their values, free ones a zero costate)."
+        )
+    if ts is not None:
+        ts = check_float("ts", ts)
+        if ts.ndim != 1 or ts.size == 0:
+            raise ValueError(
+                f"`ts` must be a non-empty 1-D array; got shape {ts.shape}."
+            )
+        ts_np = np.asarray(ts)
+        if not np.all(np.isfinite(ts_np)) or np.any(np.diff(ts_np) < 0) or (
+                ts_np[0] < t0 - 1e-12 * scale) or ts_np[-1] > t1 + 1e-12 * scale:
+            raise ValueError(
+                f"`ts` must be finite, non-decreasing and inside [t0, t1] = [{t0}, "
+                f"{t1}]; got values from {ts_np.min()} to {ts_np.max()}."
+            )
+        ts = jnp.clip(ts, t0, t1)
+    return ts
+
+
+# How far a converged solution's start may be from `bvp.start` (relative): far above
+# a solve's residual (~1e-14), far below a mismatch.
+_START_TOLERANCE = 1e-6
+DEFAULT_PIECES = 8  # per segment, for an adaptive integrator (no steps to follow)
+
+
+def conjugate_points(
+    bvp: BVP, sol: Solution, args: Args = None, *, ts=None
+) -> ConjugatePoints:
+    """The second-order test of an extremal: Jacobi fields, conjugate times, verdict.
+
+    The Jacobi fields are the derivatives of the flow `z(t) = Phi_t(z(t0))` with
+    respect to the start's unknowns: for each fixed component of `(q, y)` at `t0` its
+    costate, for each component left free (`tdstar.Fixed(free_q=..., free_y=...)`) the
+    state itself, its costate held at zero (the fields of the focal-point test). They
+    are computed by forward-mode differentiation of `sol`'s own discrete flow (its
+    integrator and steps, each shooting segment from its node), so that at the nodes
+    they are the derivatives that the shooting Jacobian is built from. The test
+    function is the smallest singular value of their `(q, y)` block (after
+    orthonormalisation), with the sign of its determinant; a conjugate time is a zero
+    of that determinant on `(t0, t1]`. It is bracketed on the integrator's step points
+    (and `ts`) and located to round-off by root finding on the fields flowed from the
+    step point on its left: Illinois regula falsi where the determinant changes sign,
+    golden-section search on `sigma_min` where it touches zero (an even multiplicity).
+    The strong Legendre condition is checked at the same points. docs/second_order.md
+    has the theory.
+
+    **Arguments:**
+
+    - `bvp`: the `tdstar.BVP` that `sol` solves (its `start` must be a `tdstar.Fixed`).
+    - `sol`: a converged `tdstar.Solution` of it, as `tdstar.solve` returns it.
+    - `args`: the parameters; `None` (default) takes `sol.args`.
+    - `ts`: the times at which to report the fields and the test function (a 1-D
+        non-decreasing array in `[t0, t1]`); default: the integrator's step points
+        (for a fixed-step integrator `segments * steps + 1` points; for an adaptive
+        one, 8 per segment). Given times also join the search grid.
+
+    **Returns:** a `tdstar.ConjugatePoints`.
+
+    **Raises:** `ValueError` for a non-converged `sol`, a `sol` that does not match
+    `bvp` (another Hamiltonian, state size or interval), a batch of solutions, a `sol`
+    without its Hamiltonian, a `bvp` without a `Fixed` start, malformed `ts`, or a
+    call under `jax.jit`.
+    """
+    ts = _check_inputs(bvp, sol, ts)
+    if args is None:
+        args = sol.args
+    args = traced_args(args)
+    ham = sol.hamiltonian
+    n = ham.nq + ham.ny
+    E = jax.jacfwd(lambda u: embed_start(bvp, u))(jnp.zeros(n))
+    if sol.steps is None:
+        per_segment, sub_steps = DEFAULT_PIECES, None
+    else:
+        per_segment, sub_steps = sol.steps, 1
+    grid_ts, grid_zs, grid_Js, result = _jacobi_grid(sol, args, E, per_segment,
+                                                     sub_steps)
+    grid = (grid_ts, grid_zs, grid_Js)
+    grid_det, grid_sigma = _grid_tests(grid_Js, n)
+    if ts is None:
+        ts, zs, Js, det, sigma = grid_ts, grid_zs, grid_Js, grid_det, grid_sigma
+        search_ts, search_det, search_sigma = grid_ts, grid_det, grid_sigma
+    else:
+        zs, Js, det, sigma, at_result = _fields_and_tests(sol, args, grid, ts,
+                                                          sub_steps)
+        result = RESULTS.where(result == RESULTS.successful, at_result, result)
+        order = np.argsort(np.concatenate([grid_ts, ts]), kind="stable")
+        search_ts = np.concatenate([grid_ts, ts])[order]
+        search_det = np.concatenate([grid_det, det])[order]
+        search_sigma = np.concatenate([grid_sigma, sigma])[order]
+    times = _conjugate_times(sol, args, grid, np.asarray(search_ts),
+                             np.asarray(search_det), np.asarray(search_sigma),
+                             sub_steps)
+    eig = _legendre_eigenvalues(bvp, ham, jnp.concatenate([grid_zs, zs]), args)
+    min_eig = jnp.min(eig)
+    legendre = min_eig > 0
+    flows_ok = result == RESULTS.successful
+    return ConjugatePoints(
+        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=jnp.sign(det),
+        conjugate_times=jnp.asarray(times, dtype=float), legendre=legendre,
+        legendre_min_eigenvalue=min_eig,
+        locally_optimal=legendre & flows_ok & (times.size == 0),
+        result=result,
+    )
+
+
+def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
+    """Bracket the zeros of `det` (sign changes, exact zeros) and the touching minima
+    of `sigma` on the sorted search grid `ts` over `(t0, t1]`, and locate each."""
+    grid_ts = np.asarray(grid[0])
+
+    def left_step_point(a):
+        return jnp.asarray(
+            np.clip(np.searchsorted(grid_ts, a, side="right") - 1, 0,
+                    grid_ts.size - 2)
+        )
+
+    times = []
+    for i in range(len(ts) - 1):
+        a, b = ts[i], ts[i + 1]
+        if b <= a:
+            continue
+        if det[i + 1] == 0:
+            times.append(b)
+        elif det[i] * det[i + 1] < 0:
+            # a and b lie in one step: refine from the step point left of a.
+            t = _refine_sign_change(sol, args, grid, left_step_point(a),
+                                    jnp.asarray(a), jnp.asarray(b),
+                                    jnp.asarray(det[i]), jnp.asarray(det[i + 1]),
+                                    sub_steps)
+            times.append(float(t))
+    # Touching zeros: interior local minima of sigma on the grid with no sign change
+    # of det on either side, refined on the two steps around them. Only V-shaped
+    # minima: near a zero sigma is |t - t*| times a slope, so on a uniform grid the
+    # point nearest t* is at most 1/3 of its neighbour on the same arm; a smooth
+    # minimum on a fine grid is close to its neighbours and is not searched.
+    for i in range(1, len(ts) - 1):
+        if not (sigma[i] <= sigma[i - 1] and sigma[i] <= sigma[i + 1]):
+            continue
+        if sigma[i] > TOUCH_CANDIDATE * max(sigma[i - 1], sigma[i + 1]):
+            continue
+        if det[i - 1] * det[i] < 0 or det[i] * det[i + 1] < 0 or det[i] == 0:
+            continue
+        best = None
+        for lo, hi in ((ts[i - 1], ts[i]), (ts[i], ts[i + 1])):
+            if hi <= lo:
+                continue
+            t, s = _refine_touch(sol, args, grid, left_step_point(lo),
+                                 jnp.asarray(lo), jnp.asarray(hi), sub_steps)
+            if best is None or float(s) < best[1]:
+                best = (float(t), float(s))
+        if best is not None and best[1] < TOUCH_TOLERANCE:
+            times.append(best[0])
+    # At t1 itself, a touching zero is at the end of the grid.
+    if sigma[-1] < TOUCH_TOLERANCE and det[-1] != 0 and not any(
+            abs(t - ts[-1]) <= 1e-12 * max(1.0, abs(ts[-1])) for t in times):
+        times.append(float(ts[-1]))
+    return np.unique(np.asarray(times, dtype=float))
