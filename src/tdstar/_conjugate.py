@@ -150,7 +150,7 @@ def _test_function(J, n):
     orthonormalising the columns.
     """
     norms = jnp.linalg.norm(J, axis=0)
-    det = jnp.linalg.det(J[:n] / norms)
+    det = jnp.linalg.det(J[:n] / norms[None, :])
     Q, _ = jnp.linalg.qr(J)
     sigma = jnp.linalg.svd(Q[:n], compute_uv=False)
     return det, sigma[-1]
