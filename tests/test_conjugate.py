@@ -230,7 +230,7 @@ def test_wronskian_is_constant(branches):
     J = np.asarray(cps[0].jacobi)
     W = np.einsum("tki,kl,tlj->tij", J, omega, J)
     assert np.max(np.abs(W)) < 1e-12 * np.max(np.abs(J)) ** 2
-    _, _, full, _ = _jacobi_grid(sols[0], sols[0].args, jnp.eye(2 * n),
+    _, _, full, _ = eqx.filter_jit(_jacobi_grid)(sols[0], sols[0].args, jnp.eye(2 * n),
                                  sols[0].steps, 1)
     full = np.asarray(full)
     W = np.einsum("tki,kl,tlj->tij", full, omega, full)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._bvp import BVP, embed_start
+from ._bvp import BVP
 from ._custom_types import Args
 from ._misc import check_float, check_x64, is_traced, traced_args
 from ._results import result_at, RESULTS
@@ -86,7 +86,6 @@ def _push(integrator, ham, z, J, a, b, args, steps):
     return z1, dz, result
 
 
-@eqx.filter_jit
 def _jacobi_grid(sol: Solution, args, E, per_segment: int, sub_steps):
     """Fields on the step points: each segment of `sol` from its own node (as the
     shooting solve flowed it), in `per_segment` pieces of `sub_steps` steps (for a
@@ -156,8 +155,22 @@ def _test_function(J, n):
     return det, sigma[-1]
 
 
+# One compiled program for the grid and one for given times, each with its test
+# function and Legendre eigenvalues: a handful of small dispatches would cost more
+# than the arithmetic.
+
+
 @eqx.filter_jit
-def _fields_and_tests(sol, args, grid, ts, sub_steps):
+def _analyse_grid(bvp, sol, args, E, per_segment, sub_steps):
+    n = sol.hamiltonian.nq + sol.hamiltonian.ny
+    ts, zs, Js, result = _jacobi_grid(sol, args, E, per_segment, sub_steps)
+    det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
+    eig = _legendre_eigenvalues(bvp, sol.hamiltonian, zs, args)
+    return ts, zs, Js, det, sigma, jnp.min(eig), result
+
+
+@eqx.filter_jit
+def _analyse_at(bvp, sol, args, grid, ts, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
     zs, Js, results = jax.vmap(
         lambda t: _fields_at(sol, args, grid, t, sub_steps)
@@ -166,12 +179,8 @@ def _fields_and_tests(sol, args, grid, ts, sub_steps):
     ok = jnp.all(results == RESULTS.successful)
     first = jnp.argmax(~(results == RESULTS.successful))
     result = RESULTS.where(ok, RESULTS.successful, result_at(results, first))
-    return zs, Js, det, sigma, result
-
-
-@eqx.filter_jit
-def _grid_tests(Js, n):
-    return jax.vmap(lambda J: _test_function(J, n))(Js)
+    eig = _legendre_eigenvalues(bvp, sol.hamiltonian, zs, args)
+    return zs, Js, det, sigma, jnp.min(eig), result
 
 
 # Root finding on the test function within one step, from its left step point. The
@@ -277,7 +286,6 @@ TOUCH_CANDIDATE = 0.5
 # ---------------------------------------------------------------------------------
 
 
-@eqx.filter_jit
 def _legendre_eigenvalues(bvp, ham, zs, args):
     def one(z):
         q, y, pq, py = ham.split(z)
@@ -339,18 +347,19 @@ def _check_inputs(bvp, sol, ts):
             f"(nq={sol.hamiltonian.nq}, ny={sol.hamiltonian.ny}), the BVP's "
             f"{ham.size} (nq={ham.nq}, ny={ham.ny})."
         )
-    if not bool(eqx.tree_equal(sol.hamiltonian, ham)):
+    if not _same_tree(sol.hamiltonian, ham):
         raise ValueError(
             "`sol` does not match `bvp`: it was solved for another Hamiltonian. Pass "
             "the BVP that `tdstar.solve` was given."
         )
+    # One transfer each, then numpy (indexing device arrays one by one dispatches).
     t0, t1 = float(bvp.t0), float(bvp.t1)
+    sol_ts = np.asarray(sol.ts)
     scale = max(1.0, abs(t0), abs(t1))
-    if (abs(float(sol.ts[0]) - t0) > 1e-12 * scale
-            or abs(float(sol.ts[-1]) - t1) > 1e-12 * scale):
+    if abs(sol_ts[0] - t0) > 1e-12 * scale or abs(sol_ts[-1] - t1) > 1e-12 * scale:
         raise ValueError(
-            f"`sol` does not match `bvp`: it runs over [{float(sol.ts[0])}, "
-            f"{float(sol.ts[-1])}], the BVP over [{t0}, {t1}]."
+            f"`sol` does not match `bvp`: it runs over [{sol_ts[0]}, "
+            f"{sol_ts[-1]}], the BVP over [{t0}, {t1}]."
         )
     if bvp.start is None:
         raise ValueError(
@@ -361,8 +370,11 @@ def _check_inputs(bvp, sol, ts):
     # The start's conditions, at the solution's first node: another BVP's solution
     # of the same Hamiltonian and interval is caught here.
     mask = bvp.start._masks(ham.nq, ham.ny, "start")
-    values = np.asarray(bvp.start._values(ham.nq, ham.ny))
-    z0 = np.asarray(sol.zs[0])
+    values = np.concatenate([
+        np.zeros(k) if v is None else np.asarray(v)
+        for v, k in ((bvp.start.q, ham.nq), (bvp.start.y, ham.ny))
+    ])
+    z0 = np.asarray(sol.zs)[0]
     n = ham.nq + ham.ny
     gap = np.concatenate([(z0[:n] - values)[mask], z0[n:][~mask]])
     if gap.size and np.max(np.abs(gap)) > _START_TOLERANCE * max(1.0, np.max(
@@ -392,7 +404,19 @@ def _check_inputs(bvp, sol, ts):
 # How far a converged solution's start may be from `bvp.start` (relative): far above
 # a solve's residual (~1e-14), far below a mismatch.
 _START_TOLERANCE = 1e-6
-DEFAULT_PIECES = 8  # per segment, for an adaptive integrator (no steps to follow)
+DEFAULT_PIECES = 8
+
+
+def _same_tree(a, b) -> bool:
+    """`eqx.tree_equal` on concrete values, with numpy comparisons (no dispatch)."""
+    if a is b:
+        return True
+    leaves_a, tree_a = jax.tree_util.tree_flatten(a)
+    leaves_b, tree_b = jax.tree_util.tree_flatten(b)
+    return tree_a == tree_b and all(
+        np.shape(x) == np.shape(y) and np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(leaves_a, leaves_b)
+    )  # per segment, for an adaptive integrator (no steps to follow)
 
 
 def conjugate_points(
@@ -437,24 +461,23 @@ def conjugate_points(
     if args is None:
         args = sol.args
     args = traced_args(args)
-    ham = sol.hamiltonian
-    n = ham.nq + ham.ny
-    E = jax.jacfwd(lambda u: embed_start(bvp, u))(jnp.zeros(n))
+    E = _start_directions(bvp)
     if sol.steps is None:
         per_segment, sub_steps = DEFAULT_PIECES, None
     else:
         per_segment, sub_steps = sol.steps, 1
-    grid_ts, grid_zs, grid_Js, result = _jacobi_grid(sol, args, E, per_segment,
-                                                     sub_steps)
+    grid_ts, grid_zs, grid_Js, grid_det, grid_sigma, min_eig, result = _analyse_grid(
+        bvp, sol, args, E, per_segment, sub_steps
+    )
     grid = (grid_ts, grid_zs, grid_Js)
-    grid_det, grid_sigma = _grid_tests(grid_Js, n)
     if ts is None:
         ts, zs, Js, det, sigma = grid_ts, grid_zs, grid_Js, grid_det, grid_sigma
         search_ts, search_det, search_sigma = grid_ts, grid_det, grid_sigma
     else:
-        zs, Js, det, sigma, at_result = _fields_and_tests(sol, args, grid, ts,
-                                                          sub_steps)
+        zs, Js, det, sigma, at_eig, at_result = _analyse_at(bvp, sol, args, grid, ts,
+                                                            sub_steps)
         result = RESULTS.where(result == RESULTS.successful, at_result, result)
+        min_eig = jnp.minimum(min_eig, at_eig)
         order = np.argsort(np.concatenate([grid_ts, ts]), kind="stable")
         search_ts = np.concatenate([grid_ts, ts])[order]
         search_det = np.concatenate([grid_det, det])[order]
@@ -462,8 +485,6 @@ def conjugate_points(
     times = _conjugate_times(sol, args, grid, np.asarray(search_ts),
                              np.asarray(search_det), np.asarray(search_sigma),
                              sub_steps)
-    eig = _legendre_eigenvalues(bvp, ham, jnp.concatenate([grid_zs, zs]), args)
-    min_eig = jnp.min(eig)
     legendre = min_eig > 0
     flows_ok = result == RESULTS.successful
     return ConjugatePoints(
@@ -473,6 +494,18 @@ def conjugate_points(
         locally_optimal=legendre & flows_ok & (times.size == 0),
         result=result,
     )
+
+
+def _start_directions(bvp) -> np.ndarray:
+    """`d embed_start / d unknowns`, shape `(2n, n)`: for a fixed component of the
+    start the unit vector of its costate, for a free one that of its state."""
+    ham = bvp.hamiltonian
+    n = ham.nq + ham.ny
+    mask = bvp.start._masks(ham.nq, ham.ny, "start")
+    E = np.zeros((2 * n, n))
+    for i in range(n):
+        E[n + i if mask[i] else i, i] = 1.0
+    return E
 
 
 def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
@@ -523,7 +556,7 @@ def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
         if best is not None and best[1] < TOUCH_TOLERANCE:
             times.append(best[0])
     # At t1 itself, a touching zero is at the end of the grid.
-    if sigma[-1] < TOUCH_TOLERANCE and det[-1] != 0 and not any(
+    if sigma[-1] < TOUCH_TOLERANCE and not any(
             abs(t - ts[-1]) <= 1e-12 * max(1.0, abs(ts[-1])) for t in times):
         times.append(float(ts[-1]))
     return np.unique(np.asarray(times, dtype=float))
