@@ -249,8 +249,9 @@ def test_fields_at_given_times(branches):
     np.testing.assert_allclose(np.asarray(at.jacobi)[on_grid],
                                np.asarray(cp.jacobi[::16]), rtol=0, atol=1e-12 * float(
                                    jnp.max(jnp.abs(cp.jacobi))))
-    np.testing.assert_array_equal(np.asarray(at.zs)[on_grid],
-                                  np.asarray(cp.zs[::16]))
+    # (t1 is the end of a step from the last step point but one: equal to round-off.)
+    np.testing.assert_allclose(np.asarray(at.zs)[on_grid], np.asarray(cp.zs[::16]),
+                               rtol=0, atol=1e-13)
     assert at.conjugate_times.shape == (0,)
 
 

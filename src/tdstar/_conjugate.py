@@ -20,8 +20,9 @@ from jaxtyping import Array, Bool, Float
 
 from ._bvp import BVP
 from ._custom_types import Args
+from ._integrators.base import AbstractFixedStep, mark_nonfinite
 from ._misc import check_float, check_x64, is_traced, traced_args
-from ._results import result_at, RESULTS
+from ._results import result_at, result_code, RESULTS
 from ._solution import Solution
 
 
@@ -93,21 +94,47 @@ def _jacobi_grid(sol: Solution, args, E, per_segment: int, sub_steps):
     segment to segment."""
     ham, integrator = sol.hamiltonian, sol.integrator
     fractions = jnp.arange(per_segment + 1) / per_segment
+    stepwise = isinstance(integrator, AbstractFixedStep) and sub_steps == 1
 
     def one_segment(carry, k):
         J, result = carry
         a, b = sol.ts[k], sol.ts[k + 1]
         sub = a + (b - a) * fractions
 
-        def one_piece(carry, i):
-            z, J, result = carry
-            z1, J1, piece = _push(integrator, ham, z, J, sub[i], sub[i + 1], args,
-                                  sub_steps)
-            result = RESULTS.where(result == RESULTS.successful, piece, result)
-            return (z1, J1, result), (z1, J1)
+        if stepwise:
+            # The solve's own steps, each differentiated, with the method's state
+            # (Gauss-Legendre: the stage guess extrapolated from the previous step)
+            # carried as `segment` carries it: restarted at every step, the stage
+            # solves would take more iterations.
+            h = (b - a) / per_segment
 
-        (_, J_end, result), (zs, Js) = jax.lax.scan(
-            one_piece, (sol.zs[k], J, result), jnp.arange(per_segment)
+            def one_piece(carry, i):
+                z, J, result, state = carry
+
+                def f(u):
+                    z1, r, _, new_state = integrator.step(ham, a + i * h, z + J @ u,
+                                                          h, args, state)
+                    return z1, (z1, r, new_state)
+
+                J1, (z1, piece, state) = jax.jacfwd(f, has_aux=True)(
+                    jnp.zeros(J.shape[1], J.dtype))
+                piece = mark_nonfinite(piece, z1, J1)
+                result = RESULTS.where(result == RESULTS.successful, piece, result)
+                return (z1, J1, result, state), (z1, J1)
+
+            init = (sol.zs[k], J, result,
+                    integrator.init(ham, a, sol.zs[k], h, args))
+        else:
+            def one_piece(carry, i):
+                z, J, result, state = carry
+                z1, J1, piece = _push(integrator, ham, z, J, sub[i], sub[i + 1], args,
+                                      sub_steps)
+                result = RESULTS.where(result == RESULTS.successful, piece, result)
+                return (z1, J1, result, state), (z1, J1)
+
+            init = (sol.zs[k], J, result, None)
+        (_, J_end, result, _), (zs, Js) = jax.lax.scan(
+            one_piece, init, jnp.arange(per_segment)
         )
         return (J_end, result), (sub[1:], zs, Js)
 
@@ -485,13 +512,15 @@ def conjugate_points(
     times = _conjugate_times(sol, args, grid, np.asarray(search_ts),
                              np.asarray(search_det), np.asarray(search_sigma),
                              sub_steps)
-    legendre = min_eig > 0
-    flows_ok = result == RESULTS.successful
+    # The verdict from concrete values: no eager device operations (each a dispatch).
+    legendre = bool(np.asarray(min_eig) > 0)
+    flows_ok = int(np.asarray(result_code(result))) == int(
+        np.asarray(result_code(RESULTS.successful)))
     return ConjugatePoints(
-        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=jnp.sign(det),
-        conjugate_times=jnp.asarray(times, dtype=float), legendre=legendre,
+        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=np.sign(det),
+        conjugate_times=np.asarray(times, dtype=float), legendre=np.asarray(legendre),
         legendre_min_eigenvalue=min_eig,
-        locally_optimal=legendre & flows_ok & (times.size == 0),
+        locally_optimal=np.asarray(legendre and flows_ok and times.size == 0),
         result=result,
     )
 
@@ -520,31 +549,30 @@ def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
         )
 
     times = []
-    for i in range(len(ts) - 1):
-        a, b = ts[i], ts[i + 1]
-        if b <= a:
-            continue
-        if det[i + 1] == 0:
-            times.append(b)
-        elif det[i] * det[i + 1] < 0:
-            # a and b lie in one step: refine from the step point left of a.
-            t = _refine_sign_change(sol, args, grid, left_step_point(a),
-                                    jnp.asarray(a), jnp.asarray(b),
-                                    jnp.asarray(det[i]), jnp.asarray(det[i + 1]),
-                                    sub_steps)
-            times.append(float(t))
+    # Vectorised candidate search (a Python loop over every grid interval would cost
+    # more than the test's arithmetic); the loops below run over candidates only.
+    a, b = ts[:-1], ts[1:]
+    forward = b > a
+    for i in np.flatnonzero(forward & (det[1:] == 0)):
+        times.append(float(b[i]))
+    for i in np.flatnonzero(forward & (det[:-1] * det[1:] < 0)):
+        # a and b lie in one step: refine from the step point left of a.
+        t = _refine_sign_change(sol, args, grid, left_step_point(a[i]),
+                                jnp.asarray(a[i]), jnp.asarray(b[i]),
+                                jnp.asarray(det[i]), jnp.asarray(det[i + 1]),
+                                sub_steps)
+        times.append(float(t))
     # Touching zeros: interior local minima of sigma on the grid with no sign change
     # of det on either side, refined on the two steps around them. Only V-shaped
     # minima: near a zero sigma is |t - t*| times a slope, so on a uniform grid the
     # point nearest t* is at most 1/3 of its neighbour on the same arm; a smooth
     # minimum on a fine grid is close to its neighbours and is not searched.
-    for i in range(1, len(ts) - 1):
-        if not (sigma[i] <= sigma[i - 1] and sigma[i] <= sigma[i + 1]):
-            continue
-        if sigma[i] > TOUCH_CANDIDATE * max(sigma[i - 1], sigma[i + 1]):
-            continue
-        if det[i - 1] * det[i] < 0 or det[i] * det[i + 1] < 0 or det[i] == 0:
-            continue
+    left, mid, right = sigma[:-2], sigma[1:-1], sigma[2:]
+    dl, dm, dr = det[:-2], det[1:-1], det[2:]
+    candidates = ((mid <= left) & (mid <= right)
+                  & (mid <= TOUCH_CANDIDATE * np.maximum(left, right))
+                  & ~(dl * dm < 0) & ~(dm * dr < 0) & (dm != 0))
+    for i in np.flatnonzero(candidates) + 1:
         best = None
         for lo, hi in ((ts[i - 1], ts[i]), (ts[i], ts[i + 1])):
             if hi <= lo:
