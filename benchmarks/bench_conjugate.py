@@ -57,8 +57,11 @@ def main():
         lambda: tdstar.solve(bvp, kappa, guess=lower_right_path, root_finder=DOGLEG),
         10,
     )
-    previous = tdstar.solve(bvp, {"kappa": 0.24}, guess=sol)
-    c_warm, t_warm, warm = first_and_median(
+    # The first Newton solve compiles (Dogleg and Newton are different programs).
+    start = time.perf_counter()
+    previous = jax.block_until_ready(tdstar.solve(bvp, {"kappa": 0.24}, guess=sol))
+    c_warm = time.perf_counter() - start
+    _, t_warm, warm = first_and_median(
         lambda: tdstar.solve(bvp, kappa, guess=previous), 20
     )
     assert bool(sol.converged) and bool(warm.converged)

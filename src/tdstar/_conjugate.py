@@ -517,10 +517,11 @@ def conjugate_points(
     flows_ok = int(np.asarray(result_code(result))) == int(
         np.asarray(result_code(RESULTS.successful)))
     return ConjugatePoints(
-        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=np.sign(det),
-        conjugate_times=np.asarray(times, dtype=float), legendre=np.asarray(legendre),
-        legendre_min_eigenvalue=min_eig,
-        locally_optimal=np.asarray(legendre and flows_ok and times.size == 0),
+        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det,
+        det_sign=jnp.asarray(np.sign(np.asarray(det))),
+        conjugate_times=jnp.asarray(times, dtype=float),
+        legendre=jnp.asarray(legendre), legendre_min_eigenvalue=min_eig,
+        locally_optimal=jnp.asarray(legendre and flows_ok and times.size == 0),
         result=result,
     )
 
