@@ -30,6 +30,8 @@ sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 
+from tdstar._conjugate import _analyse_grid, _start_directions  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
@@ -69,6 +71,13 @@ def main():
     c_cp, t_cp, cp = first_and_median(lambda: tdstar.conjugate_points(bvp, sol), 20)
     assert cp.conjugate_times.size == 0 and bool(cp.locally_optimal)
 
+    # The compiled part alone (fields, test function, Legendre eigenvalues), without
+    # the input checks, the search on the host and the dispatch around it.
+    E = _start_directions(bvp)
+    _, t_core, _ = first_and_median(
+        lambda: _analyse_grid(bvp.problem, sol, sol.args, E, sol.steps, 1), 20
+    )
+
     ham = bvp.hamiltonian
     total_steps = (len(sol.ts) - 1) * sol.steps
     flow_jac = jax.jit(jax.jacfwd(
@@ -84,6 +93,8 @@ def main():
     ms = lambda s: f"{1e3 * s:.1f} ms"  # noqa: E731
     rows = [
         ("`tdstar.conjugate_points(bvp, sol)`", t_cp, c_cp),
+        ("of which its compiled program (fields, test function, Legendre)", t_core,
+         float("nan")),
         ("one flow over [0, 1] (64 steps) with its full Jacobian, jitted", t_flow,
          c_flow),
         (f"`tdstar.solve`, cold (Dogleg, {int(sol.iterations)} iterations)", t_cold,
@@ -92,7 +103,10 @@ def main():
          "iterations)", t_warm, c_warm),
         ("the same warm solve with `check_second_order=True`", t_check, c_check),
     ]
-    table = "\n".join(f"| {name} | {ms(t)} | {c:.1f} s |" for name, t, c in rows)
+    table = "\n".join(
+        f"| {name} | {ms(t)} | {'-' if np.isnan(c) else f'{c:.1f} s'} |"
+        for name, t, c in rows
+    )
     title = "Conjugate points on the obstacle extremal"
     text = f"""## {title} (`benchmarks/bench_conjugate.py`)
 
@@ -107,9 +121,12 @@ solve: 10).
 | --- | --- | --- |
 {table}
 
-The test costs {t_cp / t_flow:.2f}x one flow with its Jacobian (goal: at most 1x; it
-pushes forward the 5 costate directions, not all 10), {t_cp / t_warm:.2f}x the warm
-solve and {t_cp / t_cold:.2f}x the cold one.
+The test costs {t_cp / t_flow:.2f}x one flow with its Jacobian (goal: at most 1x), its
+compiled program {t_core / t_flow:.2f}x: it pushes forward the 5 costate directions,
+not all 10, but a step's cost is mostly its stage solve and the factorisation that the
+tangents share, so fewer tangents save little; the rest is the input checks and the
+dispatch on the host. Against the solves: {t_cp / t_warm:.2f}x the warm solve,
+{t_cp / t_cold:.2f}x the cold one.
 """
     print(text)
     write_section("bench_conjugate", text)

@@ -188,16 +188,16 @@ def _test_function(J, n):
 
 
 @eqx.filter_jit
-def _analyse_grid(bvp, sol, args, E, per_segment, sub_steps):
+def _analyse_grid(problem, sol, args, E, per_segment, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
     ts, zs, Js, result = _jacobi_grid(sol, args, E, per_segment, sub_steps)
     det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
-    eig = _legendre_eigenvalues(bvp, sol.hamiltonian, zs, args)
-    return ts, zs, Js, det, sigma, jnp.min(eig), result
+    eig = _legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
+    return ts, zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), result
 
 
 @eqx.filter_jit
-def _analyse_at(bvp, sol, args, grid, ts, sub_steps):
+def _analyse_at(problem, sol, args, grid, ts, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
     zs, Js, results = jax.vmap(
         lambda t: _fields_at(sol, args, grid, t, sub_steps)
@@ -206,8 +206,8 @@ def _analyse_at(bvp, sol, args, grid, ts, sub_steps):
     ok = jnp.all(results == RESULTS.successful)
     first = jnp.argmax(~(results == RESULTS.successful))
     result = RESULTS.where(ok, RESULTS.successful, result_at(results, first))
-    eig = _legendre_eigenvalues(bvp, sol.hamiltonian, zs, args)
-    return zs, Js, det, sigma, jnp.min(eig), result
+    eig = _legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
+    return zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), result
 
 
 # Root finding on the test function within one step, from its left step point. The
@@ -313,11 +313,10 @@ TOUCH_CANDIDATE = 0.5
 # ---------------------------------------------------------------------------------
 
 
-def _legendre_eigenvalues(bvp, ham, zs, args):
+def _legendre_eigenvalues(problem, ham, zs, args):
     def one(z):
         q, y, pq, py = ham.split(z)
-        if bvp.problem is not None:
-            problem = bvp.problem
+        if problem is not None:
             u = problem.optimal_controls(q, y, py, args)
             hess = jax.hessian(problem.C, argnums=2)(q, y, u, args)
         else:
@@ -493,32 +492,34 @@ def conjugate_points(
         per_segment, sub_steps = DEFAULT_PIECES, None
     else:
         per_segment, sub_steps = sol.steps, 1
-    grid_ts, grid_zs, grid_Js, grid_det, grid_sigma, min_eig, result = _analyse_grid(
-        bvp, sol, args, E, per_segment, sub_steps
-    )
+    (grid_ts, grid_zs, grid_Js, grid_det, grid_sign, grid_sigma, min_eig,
+     result) = _analyse_grid(bvp.problem, sol, args, E, per_segment, sub_steps)
     grid = (grid_ts, grid_zs, grid_Js)
+    # What the search and the verdict read, in one transfer to the host.
+    host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
+        (grid_ts, grid_det, grid_sigma, min_eig, result_code(result))
+    )
     if ts is None:
-        ts, zs, Js, det, sigma = grid_ts, grid_zs, grid_Js, grid_det, grid_sigma
-        search_ts, search_det, search_sigma = grid_ts, grid_det, grid_sigma
+        ts, zs, Js, det, sign, sigma = (grid_ts, grid_zs, grid_Js, grid_det,
+                                        grid_sign, grid_sigma)
     else:
-        zs, Js, det, sigma, at_eig, at_result = _analyse_at(bvp, sol, args, grid, ts,
-                                                            sub_steps)
+        zs, Js, det, sign, sigma, at_eig, at_result = _analyse_at(
+            bvp.problem, sol, args, grid, ts, sub_steps
+        )
         result = RESULTS.where(result == RESULTS.successful, at_result, result)
         min_eig = jnp.minimum(min_eig, at_eig)
-        order = np.argsort(np.concatenate([grid_ts, ts]), kind="stable")
-        search_ts = np.concatenate([grid_ts, ts])[order]
-        search_det = np.concatenate([grid_det, det])[order]
-        search_sigma = np.concatenate([grid_sigma, sigma])[order]
-    times = _conjugate_times(sol, args, grid, np.asarray(search_ts),
-                             np.asarray(search_det), np.asarray(search_sigma),
-                             sub_steps)
-    # The verdict from concrete values: no eager device operations (each a dispatch).
-    legendre = bool(np.asarray(min_eig) > 0)
-    flows_ok = int(np.asarray(result_code(result))) == int(
-        np.asarray(result_code(RESULTS.successful)))
+        at_ts, at_det, at_sigma, at_eig, code = jax.device_get(
+            (ts, det, sigma, at_eig, result_code(result)))
+        host_eig = min(host_eig, at_eig)
+        order = np.argsort(np.concatenate([host_ts, at_ts]), kind="stable")
+        host_ts = np.concatenate([host_ts, at_ts])[order]
+        host_det = np.concatenate([host_det, at_det])[order]
+        host_sigma = np.concatenate([host_sigma, at_sigma])[order]
+    times = _conjugate_times(sol, args, grid, host_ts, host_det, host_sigma, sub_steps)
+    legendre = bool(host_eig > 0)
+    flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
     return ConjugatePoints(
-        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det,
-        det_sign=jnp.asarray(np.sign(np.asarray(det))),
+        ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=sign,
         conjugate_times=jnp.asarray(times, dtype=float),
         legendre=jnp.asarray(legendre), legendre_min_eigenvalue=min_eig,
         locally_optimal=jnp.asarray(legendre and flows_ok and times.size == 0),
