@@ -110,7 +110,9 @@ def main():
     title = "Conjugate points on the obstacle extremal"
     text = f"""## {title} (`benchmarks/bench_conjugate.py`)
 
-Machine: {machine()}. Command: `python benchmarks/bench_conjugate.py`.
+Machine: {machine()}; load average {os.getloadavg()[0]:.1f} at the end of the run (above
+the core count, other processes shared the cores: absolute times are inflated, the
+ratios less so). Command: `python benchmarks/bench_conjugate.py`.
 
 kappa = 0.25, 8 segments x 8 GL3 steps; `conjugate_points` on the default grid (the
 {len(cp.ts)} step points: Jacobi fields, test function, Legendre condition; no

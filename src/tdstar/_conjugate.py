@@ -518,12 +518,15 @@ def conjugate_points(
     times = _conjugate_times(sol, args, grid, host_ts, host_det, host_sigma, sub_steps)
     legendre = bool(host_eig > 0)
     flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
+    # Back to the device in one call (three `jnp.asarray`s cost more than the search).
+    times, legendre, optimal = jax.device_put((
+        np.asarray(times, dtype=float), np.asarray(legendre),
+        np.asarray(legendre and flows_ok and times.size == 0),
+    ))
     return ConjugatePoints(
         ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=sign,
-        conjugate_times=jnp.asarray(times, dtype=float),
-        legendre=jnp.asarray(legendre), legendre_min_eigenvalue=min_eig,
-        locally_optimal=jnp.asarray(legendre and flows_ok and times.size == 0),
-        result=result,
+        conjugate_times=times, legendre=legendre, legendre_min_eigenvalue=min_eig,
+        locally_optimal=optimal, result=result,
     )
 
 
