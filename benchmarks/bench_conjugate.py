@@ -38,57 +38,67 @@ jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
 
 
-def first_and_median(fn, repeats):
-    """`(first call seconds, median of `repeats` later calls, last output)`."""
+def first_call(fn):
+    """`(seconds of the first call (tracing and compilation included), output)`."""
     start = time.perf_counter()
     out = jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return first, statistics.median(times), out
+    return time.perf_counter() - start, out
+
+
+def interleaved_medians(fns, rounds):
+    """The median time of each function over `rounds` rounds, each round calling every
+    function once in turn: on a machine whose load changes (this one is shared), every
+    function sees the same load, so that their ratios stay meaningful."""
+    times = [[] for _ in fns]
+    for _ in range(rounds):
+        for k, fn in enumerate(fns):
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[k].append(time.perf_counter() - start)
+    return [statistics.median(t) for t in times]
 
 
 def main():
     bvp = obstacle_problem()
     kappa = {"kappa": 0.25}
 
-    c_cold, t_cold, sol = first_and_median(
-        lambda: tdstar.solve(bvp, kappa, guess=lower_right_path, root_finder=DOGLEG),
-        10,
-    )
+    cold = lambda: tdstar.solve(  # noqa: E731
+        bvp, kappa, guess=lower_right_path, root_finder=DOGLEG)
+    c_cold, sol = first_call(cold)
     # The first Newton solve compiles (Dogleg and Newton are different programs).
-    start = time.perf_counter()
-    previous = jax.block_until_ready(tdstar.solve(bvp, {"kappa": 0.24}, guess=sol))
-    c_warm = time.perf_counter() - start
-    _, t_warm, warm = first_and_median(
-        lambda: tdstar.solve(bvp, kappa, guess=previous), 20
-    )
-    assert bool(sol.converged) and bool(warm.converged)
+    c_warm, previous = first_call(
+        lambda: tdstar.solve(bvp, {"kappa": 0.24}, guess=sol))
+    warm = lambda: tdstar.solve(bvp, kappa, guess=previous)  # noqa: E731
+    warm_sol = warm()
+    assert bool(sol.converged) and bool(warm_sol.converged)
 
-    c_cp, t_cp, cp = first_and_median(lambda: tdstar.conjugate_points(bvp, sol), 20)
+    test = lambda: tdstar.conjugate_points(bvp, sol)  # noqa: E731
+    c_cp, cp = first_call(test)
     assert cp.conjugate_times.size == 0 and bool(cp.locally_optimal)
 
     # The compiled part alone (fields, test function, Legendre eigenvalues), without
     # the input checks, the search on the host and the dispatch around it.
     E = _start_directions(bvp)
-    _, t_core, _ = first_and_median(
-        lambda: _analyse_grid(bvp.problem, sol, sol.args, E, sol.steps, 1), 20
-    )
+    core = lambda: _analyse_grid(  # noqa: E731
+        bvp.problem, sol, sol.args, E, sol.steps, 1)
+    core()
 
     ham = bvp.hamiltonian
     total_steps = (len(sol.ts) - 1) * sol.steps
     flow_jac = jax.jit(jax.jacfwd(
         lambda z0, args: tdstar.flow(ham, z0, 0.0, 1.0, args, steps=total_steps)
     ))
-    c_flow, t_flow, _ = first_and_median(lambda: flow_jac(sol.zs[0], sol.args), 20)
+    c_flow, _ = first_call(lambda: flow_jac(sol.zs[0], sol.args))
 
-    c_check, t_check, checked = first_and_median(
-        lambda: tdstar.solve(bvp, kappa, guess=previous, check_second_order=True), 20
-    )
+    check = lambda: tdstar.solve(  # noqa: E731
+        bvp, kappa, guess=previous, check_second_order=True)
+    c_check, checked = first_call(check)
     assert checked.conjugate_times.size == 0
+
+    t_cp, t_core, t_flow, t_warm, t_check = interleaved_medians(
+        [test, core, lambda: flow_jac(sol.zs[0], sol.args), warm, check], 30)
+    (t_cold,) = interleaved_medians([cold], 10)
+    warm = warm_sol
 
     ms = lambda s: f"{1e3 * s:.1f} ms"  # noqa: E731
     rows = [
@@ -116,19 +126,19 @@ ratios less so). Command: `python benchmarks/bench_conjugate.py`.
 
 kappa = 0.25, 8 segments x 8 GL3 steps; `conjugate_points` on the default grid (the
 {len(cp.ts)} step points: Jacobi fields, test function, Legendre condition; no
-conjugate time, so no root finding). Medians of 20 calls after compilation (cold
-solve: 10).
+conjugate time, so no root finding). Medians of 30 rounds after compilation, each
+round calling every row once in turn (cold solve: 10 calls).
 
 | what | median time | compile (first call) |
 | --- | --- | --- |
 {table}
 
 The test costs {t_cp / t_flow:.2f}x one flow with its Jacobian (goal: at most 1x), its
-compiled program {t_core / t_flow:.2f}x: it pushes forward the 5 costate directions,
-not all 10, but a step's cost is mostly its stage solve and the factorisation that the
-tangents share, so fewer tangents save little; the rest is the input checks and the
-dispatch on the host. Against the solves: {t_cp / t_warm:.2f}x the warm solve,
-{t_cp / t_cold:.2f}x the cold one.
+compiled program {t_core / t_flow:.2f}x (it pushes forward the 5 costate directions, not
+all 10, but most of a step's cost is its stage solve, which the tangents share); the
+rest is the input checks and the dispatch on the host. Against the solves:
+{t_cp / t_warm:.2f}x the warm solve, {t_cp / t_cold:.2f}x the cold one. (On this shared
+machine repeated runs differ by up to 2x in absolute times.)
 """
     print(text)
     write_section("bench_conjugate", text)
