@@ -36,6 +36,10 @@ class Solution(eqx.Module):
         where `result` found the cause.)
     - `hamiltonian`, `args`, `integrator`, `steps`: what produced it, so that
         `evaluate` can re-integrate (absent after `tdstar.load` without a Hamiltonian).
+    - `conjugate_times`: with `tdstar.solve(..., check_second_order=True)`, the
+        conjugate times on `(t0, t1]` found by `tdstar.conjugate_points` (empty when
+        the extremal is locally optimal); `None` when not checked (and after
+        `tdstar.load`: it is not saved).
     """
 
     converged: Bool[Array, ""]
@@ -49,6 +53,7 @@ class Solution(eqx.Module):
     args: Any = None
     integrator: AbstractIntegrator | None = eqx.field(static=True, default=None)
     steps: int | None = eqx.field(static=True, default=None)
+    conjugate_times: Float[Array, " m"] | None = None
 
     @property
     def t1(self) -> Float[Array, ""]:
