@@ -41,6 +41,9 @@ from ._solution import Solution
 # its bound, when the structure is read off a barrier solution.
 _AT_BOUND = 1e-3
 _GRID = 4001
+# A run of vanishing switching function longer than this fraction of the horizon is
+# a singular arc, not a crossing.
+_SINGULAR = 0.02
 
 
 def _arc_controls(problem: OptimalControlProblem, pattern, q, y, py, args):
@@ -157,6 +160,12 @@ class Arcs(eqx.Module):
         return u[0] if t.ndim == 0 else u
 
 
+def _runs(mask):
+    """The `[a, b)` index ranges where a boolean array is True."""
+    edges = np.diff(np.r_[0, mask.astype(int), 0])
+    return zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0])
+
+
 def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
                  *, grid: int = _GRID) -> tuple[tuple[tuple[int, ...], ...], Array]:
     """Read the arcs off a solution of the bounded (typically barrier) problem.
@@ -164,7 +173,9 @@ def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
     On a grid of `grid` times, each control is classified at `u_max` (`+1`), at
     `u_min` (`-1`) or interior (`0`): for a cost without a quadratic part in `u`, by
     the sign of the switching function (such a problem is bang-bang off singular
-    arcs); otherwise by whether it lies within `1e-3` of the box's width of a bound.
+    arcs, and where it stays below 1e-3 of its largest value for longer than 2% of
+    the horizon the arc is singular, class `0`); otherwise by whether it lies within
+    `1e-3` of the box's width of a bound.
     Runs of equal classes are the arcs.
 
     **Returns:** `(structure, junctions)`, the junction times estimated as the
@@ -177,6 +188,14 @@ def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
     if problem.quadratic and _cost_is_affine(problem, args):
         sigma = np.asarray(sol.switching(ts))
         cls = np.where(sigma >= 0, 1, -1)
+        # A singular arc: sigma vanishes on an interval, not at a crossing. Where
+        # |sigma| stays below 1e-3 of its largest value for longer than 2% of the
+        # horizon, the control is neither bang: class 0 (multi_arc refuses it).
+        small = np.abs(sigma) <= _AT_BOUND * np.max(np.abs(sigma), axis=0)
+        for c in range(cls.shape[1]):
+            for a, b in _runs(small[:, c]):
+                if b - a > _SINGULAR * grid:
+                    cls[a:b, c] = 0
     else:
         width = np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
         cls = np.where(u_max - u <= _AT_BOUND * width, 1,
@@ -262,6 +281,14 @@ def multi_arc(
                 f"`structure` has {len(structure)} arcs but the guess shows "
                 f"{len(found)} ({found}): give a guess with that structure."
             )
+    if _cost_is_affine(problem, args) and any(0 in arc for arc in structure):
+        k = next(k for k, arc in enumerate(structure) if 0 in arc)
+        raise ValueError(
+            f"The structure has a singular arc (arc {k}, {structure[k]}: a control "
+            "whose switching function vanishes on an interval, neither bang): "
+            "`tdstar.multi_arc` handles bang and bound/interior arcs, not singular "
+            "ones. The homotopy's solution is then the answer at its `epsilon`."
+        )
     for k in range(len(structure) - 1):
         if sum(a != b for a, b in zip(structure[k], structure[k + 1])) != 1:
             raise ValueError(
