@@ -17,7 +17,10 @@ left, with equal cost.
    (`tdstar.Arclength("d", ...)`) over d in [-D, D]: as the obstacle moves onto a
    branch's side, that branch's cost rises and the other's falls; the costs exchange
    at d = 0. Folds, if any, are located and reported with their d.
-3. The verdict is checked again at the ends of each branch.
+3. The verdict is checked again at the ends of each branch. Measured: no
+   conjugate point on either branch at d = 0 or at d = +-0.2, no fold in
+   [-0.2, 0.2], and the branches exchange at d = 0 (cost 16.979868 each; at d = 0.2
+   15.126 on the side away from the obstacle against 24.447).
 
 Run: `python examples/obstacle_branches.py [--out output]` (a few minutes).
 """
@@ -92,7 +95,7 @@ def main(out: str) -> None:
         branches[name] = (up, down)
         folds = np.concatenate([np.asarray(up.fold_parameter),
                                 np.asarray(down.fold_parameter)])
-        print(f"{name}: {int(up.size) + int(down.size)} branch points "
+        print(f"{name}: {int(up.size) + int(down.size)} points on the branch "
               f"({time.perf_counter() - tic:.1f} s), d in "
               f"[{float(np.min(down.parameter)):.3f}, "
               f"{float(np.max(up.parameter)):.3f}], folds at d = {folds}")
@@ -103,6 +106,21 @@ def main(out: str) -> None:
                   f"cost {float(last.cost):.6f}, "
                   f"{'locally optimal' if bool(cp.locally_optimal) else 'NOT'} "
                   f"(conjugate times {np.asarray(cp.conjugate_times)})")
+    # Where the branches exchange: the d at which their costs cross, by linear
+    # interpolation of each branch's cost in d (at the symmetric centre d = 0 the
+    # two are mirror images with equal cost).
+    curves = []
+    for up, down in branches.values():
+        d = np.concatenate([np.asarray(down.parameter[:int(down.size)])[::-1],
+                            np.asarray(up.parameter[:int(up.size)])])
+        J = np.concatenate([np.asarray(down.solution.cost[:int(down.size)])[::-1],
+                            np.asarray(up.solution.cost[:int(up.size)])])
+        order = np.argsort(d)
+        curves.append((d[order], J[order]))
+    grid = np.linspace(-D, D, 40001)
+    gap = np.interp(grid, *curves[0]) - np.interp(grid, *curves[1])
+    cross = grid[np.nonzero(np.diff(np.sign(gap)))[0]]
+    print(f"the branches exchange (equal cost) at d = {cross} (interpolated)")
     figures(out, bvp, branches)
 
 
@@ -139,6 +157,8 @@ def figures(out, bvp, branches):
     for d, style in ((D, "-"), (-D, "--")):
         ax.add_patch(plt.Circle((0.5 - d, 0.5 + d), 0.04, fill=False, ls=style))
     ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
     ax.legend(fontsize=8)
     ax.set_title("paths at the ends of the branches")
     fig.tight_layout()
