@@ -9,6 +9,7 @@ import time
 
 import jax
 
+
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -39,11 +39,13 @@ import optimistix as optx
 
 import tdstar
 
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
@@ -222,7 +224,7 @@ int newton(double* u, double kappa, double tol, int max_iter) {
   }
   return max_iter;
 }
-""" % {"segments": SEGMENTS}
+""" % {"segments": SEGMENTS}  # noqa: UP031 (C code: braces)
 
 
 def median_seconds(fn, repeats=REPEATS):

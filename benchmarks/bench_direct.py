@@ -27,11 +27,13 @@ import optimistix as optx
 import tdstar
 from tdstar import _direct
 
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from _common import machine, write_section  # noqa: E402
 from direct_convergence import bent_path, obstacle_problem  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)
 

@@ -27,9 +27,11 @@ import jax.scipy.linalg as jsl
 
 import tdstar
 
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _common import machine, write_section  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

@@ -17,13 +17,16 @@ import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+
 import tdstar
+
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..",
                                 "examples"))
 from _common import compile_and_median, machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

@@ -33,11 +33,13 @@ import optimistix as optx
 
 import tdstar
 
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from _common import machine  # noqa: E402
-from chaplygin_obstacle import CENTRE, B, J, M, lower_right_path  # noqa: E402
+from chaplygin_obstacle import B, CENTRE, J, lower_right_path, M  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

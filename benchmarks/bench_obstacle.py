@@ -21,7 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+
 import tdstar
+
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -30,6 +32,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

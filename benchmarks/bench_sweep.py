@@ -36,6 +36,7 @@ import numpy as np
 
 import tdstar
 
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
@@ -44,6 +45,7 @@ from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 from kappa_sweep import KAPPA_FIRST, KAPPA_LAST, start_solution  # noqa: E402
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

@@ -30,7 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+
 import tdstar
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
@@ -134,7 +136,8 @@ def table_rows(solutions, ts):
 
 
 def print_table(rows):
-    print("Chaplygin sleigh with obstacle (m = J = 1, b = 0.1, T = 1, centre (0.5, 0.5))")
+    print("Chaplygin sleigh with obstacle "
+          "(m = J = 1, b = 0.1, T = 1, centre (0.5, 0.5))")
     print("branch: passes below/right of the obstacle for kappa > 0\n")
     header = (f"{'kappa':>6} {'cost J':>12} {'min dist':>9} {'conv':>5} {'iter':>5} "
               f"{'residual':>9}   paper J (rel. diff)")

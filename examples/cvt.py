@@ -21,7 +21,9 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 import tdstar
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
@@ -48,8 +50,8 @@ def main(argv=None):
     u = np.asarray(jax.vmap(lambda z: H.optimal_controls(z))(z))
 
     print("CVT (J1 = J2 = m = 1): rest at (0, 0, 0.3) -> rest at (1, 0.5, 0.6), T = 1")
-    print(f"converged {bool(sol.converged)} in {int(sol.iterations)} Newton iterations, "
-          f"residual {float(sol.residual):.1e}")
+    print(f"converged {bool(sol.converged)} in {int(sol.iterations)} Newton "
+          f"iterations, residual {float(sol.residual):.1e}")
     print(f"cost J = {float(sol.cost):.10f}")
     print(f"x ranges over [{q[:, 2].min():.4f}, {q[:, 2].max():.4f}]; "
           f"p_theta1, p_theta2 = {float(sol.zs[0, 5]):.6f}, {float(sol.zs[0, 6]):.6f} "

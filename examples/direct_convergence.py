@@ -27,6 +27,7 @@ import optimistix as optx
 
 import tdstar
 
+
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 NODES = (16, 32, 64, 128)

@@ -36,16 +36,18 @@ import numpy as np
 
 import tdstar
 
+
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from chaplygin_obstacle import (  # noqa: E402
     CENTRE,
     COLD_ROOT_FINDER,
-    PAPER_COSTS,
     lower_right_path,
     obstacle_problem,
+    PAPER_COSTS,
 )
+
 
 KAPPA_FIRST, KAPPA_LAST = 0.5, 0.01
 

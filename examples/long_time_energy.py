@@ -16,7 +16,9 @@ import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 import tdstar
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

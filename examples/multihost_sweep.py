@@ -3,7 +3,8 @@ multi-controller runtime (`jax.distributed`).
 
 On a cluster, run the same command on every host, with its own `--process-id`:
 
-    python examples/multihost_sweep.py --coordinator host0:1234 --processes 4 --process-id i
+    python examples/multihost_sweep.py --coordinator host0:1234 --processes 4 \
+        --process-id i
 
 To try it on one machine, `--local N` starts N processes here, each with two CPU
 devices and gloo collectives, and checks that every process gets the same costs as a
@@ -19,6 +20,7 @@ import argparse
 import os
 import subprocess
 import sys
+
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -44,8 +46,8 @@ def worker(coordinator, processes, process_id, local_devices):
     import tdstar
 
     sys.path.insert(0, HERE)
-    from kappa_sweep import start_solution
     from chaplygin_obstacle import obstacle_problem
+    from kappa_sweep import start_solution
 
     bvp = obstacle_problem()
     start = start_solution(bvp)  # kappa = 0.5, solved on every process alike
@@ -84,8 +86,8 @@ def launch_local(n):
 
     jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
     sys.path.insert(0, HERE)
-    from kappa_sweep import start_solution
     from chaplygin_obstacle import obstacle_problem
+    from kappa_sweep import start_solution
 
     bvp = obstacle_problem()
     single = tdstar.sweep(bvp, {"kappa": jnp.linspace(0.5, 0.4, 10)},

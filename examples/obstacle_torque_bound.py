@@ -23,7 +23,9 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 import tdstar
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

@@ -32,6 +32,7 @@ import optimistix as optx
 
 import tdstar
 
+
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 PARAMS = dict(m=1.0, R=0.5, I=0.125, K=0.0625, g=9.81, alpha=0.1)

@@ -37,7 +37,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+
 import tdstar
+
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 

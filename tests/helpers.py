@@ -185,6 +185,7 @@ def sleigh_closed_form_bvp():
     the closed form's end states and the costates (0, 0, a, p10, p2) that generated
     it, which `solve` must recover."""
     import scipy.integrate
+
     import tdstar
 
     m, J, b = 1.2, 0.8, 0.5

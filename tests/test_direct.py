@@ -18,6 +18,7 @@ import pytest
 import tdstar
 from tdstar import NonholonomicSystem, OptimalControlProblem
 
+
 NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
 
 

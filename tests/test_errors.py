@@ -18,10 +18,12 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 import pytest
-import tdstar
 from helpers import CountingH, sleigh_closed_form_bvp
+
+import tdstar
 from tdstar._integrate import check_integrator
 from tdstar._misc import traced_args
+
 
 # The double integrator with a control weight: H = pq v + kappa py^2 / 2, so that
 # u = v' = kappa py and the running cost is L = u^2 / (2 kappa). Rest at 0 to rest

@@ -5,8 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import tdstar
 from helpers import central_difference_gradient
+
+import tdstar
+
 
 N_POINTS = 100
 
@@ -177,7 +179,8 @@ def test_lagrangian_is_running_cost_and_controls():
         got = obstacle.lagrangian(jnp.asarray(z), {"kappa": kappa})
         np.testing.assert_allclose(got, want, rtol=1e-12)
         np.testing.assert_allclose(
-            obstacle.optimal_controls(jnp.asarray(z), {"kappa": kappa}), [u1, u2], rtol=1e-12
+            obstacle.optimal_controls(jnp.asarray(z), {"kappa": kappa}), [u1, u2],
+            rtol=1e-12,
         )
         # The controls reproduce the controlled equations of section 3.2:
         # ydot2 / m = u1, b ydot1 / J = u2.

@@ -19,6 +19,7 @@ from helpers import max_abs_diff
 import tdstar
 from tdstar import NonholonomicSystem, OptimalControlProblem
 
+
 N_POINTS = 100
 # Identities evaluated by different arithmetic agree to a few ulps of the values'
 # scale; 1e-12 relative to that scale is the tolerance for every identity here.
@@ -869,7 +870,8 @@ def test_rolling_disk_hand_derived():
 
     def hand(z):
         x, y, th, ph, y1, y2, px, py_, pth, pph, p1, p2 = z
-        m, R, I, K, g, al = (params[k] for k in ("m", "R", "I", "K", "g", "alpha"))
+        m, R, I, K, g, al = (params[k]
+                             for k in ("m", "R", "I", "K", "g", "alpha"))
         M = I + m * R**2
         return (p1**2 / (2 * M**2) + p2**2 / (2 * K**2)
                 - p1 * m * g * np.sin(al) * R * jnp.cos(ph) / M

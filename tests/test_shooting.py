@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-import tdstar
 from helpers import (
     CountingH,
     lower_right_path,
@@ -17,6 +16,9 @@ from helpers import (
     obstacle_scipy,
     sleigh_closed_form_bvp,
 )
+
+import tdstar
+
 
 DOUBLE_INTEGRATOR = tdstar.Hamiltonian(
     lambda q, y, pq, py, args: jnp.sum(pq * y) + jnp.sum(py**2) / 2, nq=1, ny=1
@@ -267,7 +269,8 @@ def test_save_load_roundtrip(obstacle, tmp_path):
         assert np.array_equal(np.asarray(getattr(loaded, name)),
                               np.asarray(getattr(sol, name))), name
     assert loaded.result == sol.result
-    assert np.array_equal(np.asarray(loaded.args["kappa"]), np.asarray(sol.args["kappa"]))
+    assert np.array_equal(np.asarray(loaded.args["kappa"]),
+                          np.asarray(sol.args["kappa"]))
     assert loaded.integrator == sol.integrator and loaded.steps == sol.steps
     np.testing.assert_array_equal(loaded.states(0.3), sol.states(0.3))
     # Without the Hamiltonian it still warm-starts on the same grid.

@@ -19,10 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from helpers import lower_right_path, OBSTACLE_CENTRE as CENTRE, obstacle_problem
 
 import tdstar
 
-from helpers import OBSTACLE_CENTRE as CENTRE, lower_right_path, obstacle_problem
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 

@@ -7,9 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
-import tdstar
 from helpers import CountingH
 from scipy.stats import linregress
+
+import tdstar
+
 
 OBSTACLE = tdstar.chaplygin_obstacle()  # m = J = 1, b = 0.1, centre (0.5, 0.5)
 KAPPA = {"kappa": 0.25}
@@ -415,7 +417,8 @@ def test_bad_flow_input():
         tdstar.GaussLegendre(7)
     with pytest.raises(ValueError, match="`integrator` must be a tdstar integrator"):
         tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, integrator="rk4")
-    with pytest.raises(ValueError, match="`hamiltonian` must be a `tdstar.Hamiltonian`"):
+    with pytest.raises(ValueError,
+                       match="`hamiltonian` must be a `tdstar.Hamiltonian`"):
         tdstar.flow(lambda *a: 0.0, Z0, 0.0, 1.0, steps=2)
     with pytest.raises(ValueError, match="`t1` must be a scalar or a non-empty 1-D"):
         tdstar.flow(OBSTACLE, Z0, 0.0, jnp.ones((2, 2)), KAPPA, steps=2)
