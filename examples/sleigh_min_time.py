@@ -164,10 +164,12 @@ def figures(out, last, arcs, structure, junctions, scaled, T_s, law):
             for tau in np.asarray(arcs.switching_times):
                 ax.axvline(tau, color="0.8", lw=0.5)
         edges = np.r_[0.0, np.asarray(junctions), float(last.t1)]
+        labelled = False
         for k, arc in enumerate(structure):
             if arc[c] == 0:
                 ax.axvspan(edges[k], edges[k + 1], color="C2", alpha=0.15,
-                           label="singular arc")
+                           label=None if labelled else "singular arc")
+                labelled = True
         sigma = np.asarray(last.switching(ts_h))[:, c]
         ax2 = ax.twinx()
         ax2.plot(ts_h, sigma, "C3-", lw=0.8)
