@@ -166,7 +166,8 @@ runs after compilation.
 | --- | --- | --- | --- |
 {rows}
 
-The homotopy: tdstar {sp / td:.1f}x faster than scipy. The barrier's limit T(1e-4) -
+The homotopy: tdstar takes {td / sp:.2f}x scipy's time (goal of issue 13: at least
+as far ahead of scipy as the fixed-time solve; missed here). The barrier's limit T(1e-4) -
 T* = {float(sweep.t1[-1]) - 2:.2e} (O(epsilon)); multi-arc shooting gives the exact
 limit and the switch at T*/2 (error {abs(float(arcs.switching_times[0]) - 1):.1e}).
 """
