@@ -121,9 +121,8 @@ class Solution(eqx.Module):
 
     def _along(self, method, t):
         t = jnp.asarray(t, dtype=float)
-        z = self.states(t)
-        fn = lambda z_: getattr(self.hamiltonian, method)(z_, self.args)  # noqa: E731
-        return fn(z) if t.ndim == 0 else jax.vmap(fn)(z)
+        out = _along(self, method, jnp.atleast_1d(t))
+        return out[0] if t.ndim == 0 else out
 
     def save(self, path) -> None:
         """Save to an `.npz` file (`.npz` is appended if `path` lacks it); every array
@@ -236,6 +235,14 @@ def _split_batch(hamiltonian, zs):
     nq, ny = hamiltonian.nq, hamiltonian.ny
     return (zs[:, :nq], zs[:, nq : nq + ny], zs[:, nq + ny : 2 * nq + ny],
             zs[:, 2 * nq + ny :])
+
+
+@eqx.filter_jit
+def _along(sol: Solution, method: str, t):
+    # One compiled program for the states and the Hamiltonian's `method` at them (an
+    # eager vmap dispatched op by op cost ~0.1 s for a few thousand times).
+    z = _evaluate(sol, t)
+    return jax.vmap(lambda z_: getattr(sol.hamiltonian, method)(z_, sol.args))(z)
 
 
 @eqx.filter_jit
