@@ -244,6 +244,16 @@ def test_minimum_time_homotopy_and_multi_arc():
     last = sweep[-1]
     structure, _ = tdstar.structure_of(problem, last)
     assert structure == ((1,), (-1,))
+    # Structures multi_arc cannot take, refused before anything is compiled.
+    with pytest.raises(ValueError, match="singular arc"):
+        tdstar.multi_arc(bvp, last, structure=((1,), (0,)))
+    with pytest.raises(ValueError, match="3 arcs but the guess shows 2"):
+        tdstar.multi_arc(bvp, last, structure=((1,), (-1,), (1,)))
+    with pytest.raises(ValueError, match="must have 1 entries"):
+        tdstar.multi_arc(bvp, last, structure=((1, 1), (-1, 1)))
+    with pytest.raises(ValueError, match="with `bounds`"):
+        tdstar.multi_arc(tdstar.BVP(tdstar.OptimalControlProblem(
+            _system(), _effort, quadratic=True), 0.0, 1.0, *ENDS), last)
     arcs = tdstar.multi_arc(bvp, last)
     assert abs(float(arcs.t1) - T) < 1e-10
     assert abs(float(arcs.switching_times[0]) - T / 2) < 1e-10
