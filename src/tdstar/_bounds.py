@@ -61,9 +61,9 @@ def check_bounds(u_min, u_max, ny: int, saturation: str, where: str = "bounds"):
 
     **Raises:** `ValueError` naming `where` and the offending entries.
     """
-    u_min, u_max = jnp.broadcast_to(u_min, (ny,)) if jnp.ndim(u_min) == 0 else u_min, (
-        jnp.broadcast_to(u_max, (ny,)) if jnp.ndim(u_max) == 0 else u_max
-    )
+    # A scalar bound is the same for every control.
+    u_min, u_max = (jnp.broadcast_to(b, (ny,)) if jnp.ndim(b) == 0 else b
+                    for b in (u_min, u_max))
     for name, b in (("u_min", u_min), ("u_max", u_max)):
         if jnp.shape(b) != (ny,):
             raise ValueError(

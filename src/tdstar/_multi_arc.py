@@ -34,6 +34,7 @@ from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import check_int, check_x64, throw_if_failed, traced_args
 from ._nonholonomic import _cost_is_affine, OptimalControlProblem
 from ._results import RESULTS, ShootingError
+from ._shooting import first_cause, flows_result
 from ._solution import Solution
 
 
@@ -52,14 +53,11 @@ def _arc_controls(problem: OptimalControlProblem, pattern, q, y, py, args):
     u_min, u_max = problem.control_bounds(args)
     _, GD, _ = problem.system._drift(q, y, args)
     w = problem._w(GD, py)
-    u0 = jnp.zeros_like(w)
     pattern = np.asarray(pattern)
-    if np.any(pattern == 0):
-        v = w - jax.grad(problem.C, argnums=2)(q, y, u0, args)
-        W = jax.hessian(problem.C, argnums=2)(q, y, u0, args)
-        free = v / jnp.diagonal(W)  # separable: the clip route's maximiser
-    else:
-        free = u0
+    # Interior controls: the unconstrained maximiser, each component's own for a
+    # separable cost (the clip route's, unclipped).
+    free = (problem._quadratic_controls(q, y, w, args) if np.any(pattern == 0)
+            else jnp.zeros_like(w))
     return jnp.where(pattern > 0, u_max, jnp.where(pattern < 0, u_min, free))
 
 
@@ -130,17 +128,19 @@ class Arcs(eqx.Module):
     arcs: tuple[Solution, ...]
     structure: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
-    def _arc_index(self, t):
-        return jnp.searchsorted(self.switching_times, t, side="right")
+    def _per_arc(self, method: str, t):
+        """Each arc's `Solution.<method>` at `t` (scalar or 1-D), taken from the arc
+        that `t` lies on."""
+        t = jnp.asarray(t, dtype=float)
+        ts = jnp.atleast_1d(t)
+        k = jnp.searchsorted(self.switching_times, ts, side="right")
+        values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
+        out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
+        return out[0] if t.ndim == 0 else out
 
     def states(self, t) -> Float[Array, "... n2"]:
         """The flat states `z(t)` (scalar or 1-D `t`), each from its own arc."""
-        t = jnp.asarray(t, dtype=float)
-        ts = jnp.atleast_1d(t)
-        k = self._arc_index(ts)
-        zs = jnp.stack([arc.states(ts) for arc in self.arcs])  # (K, m, n2)
-        z = jnp.take_along_axis(zs, k[None, :, None], axis=0)[0]
-        return z[0] if t.ndim == 0 else z
+        return self._per_arc("states", t)
 
     def evaluate(self, t):
         """`(q, y, pq, py)` at `t` (scalar or 1-D), split as `tdstar.Solution` does."""
@@ -152,12 +152,7 @@ class Arcs(eqx.Module):
 
     def controls(self, t) -> Float[Array, "... ny"]:
         """The controls `u(t)`, at their bounds or interior as the structure says."""
-        t = jnp.asarray(t, dtype=float)
-        ts = jnp.atleast_1d(t)
-        k = self._arc_index(ts)
-        us = jnp.stack([arc.controls(ts) for arc in self.arcs])
-        u = jnp.take_along_axis(us, k[None, :, None], axis=0)[0]
-        return u[0] if t.ndim == 0 else u
+        return self._per_arc("controls", t)
 
 
 def _runs(mask):
@@ -183,8 +178,6 @@ def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
     """
     args = sol.args if args is None else args
     ts = np.linspace(float(sol.ts[0]), float(sol.ts[-1]), grid)
-    u = np.asarray(sol.controls(ts))
-    u_min, u_max = (np.asarray(b) for b in problem.control_bounds(args))
     if problem.quadratic and _cost_is_affine(problem, args):
         sigma = np.asarray(sol.switching(ts))
         cls = np.where(sigma >= 0, 1, -1)
@@ -197,6 +190,8 @@ def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
                 if b - a > _SINGULAR * grid:
                     cls[a:b, c] = 0
     else:
+        u = np.asarray(sol.controls(ts))
+        u_min, u_max = (np.asarray(b) for b in problem.control_bounds(args))
         width = np.where(np.isfinite(u_max - u_min), u_max - u_min, 1.0)
         cls = np.where(u_max - u <= _AT_BOUND * width, 1,
                        np.where(u - u_min <= _AT_BOUND * width, -1, 0))
@@ -397,17 +392,11 @@ def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
                           max_steps=max_steps, throw=False)
     x = root.value
     nodes, durations, ends, results, cost = shooting.flows(x, args, integrand=True)
-    res = jnp.max(jnp.abs(shooting.residual(x, args)))
-    seg_ok = jnp.all(results == RESULTS.successful)
-    root_result = RESULTS.promote(root.result)
-    result = RESULTS.where(root_result == RESULTS.nonlinear_max_steps_reached,
-                           RESULTS.shooting_max_steps, root_result)
-    result = RESULTS.where(result == RESULTS.nonlinear_divergence,
-                           RESULTS.shooting_diverged, result)
-    result = RESULTS.where(result == RESULTS.singular,
-                           RESULTS.singular_jacobian, result)
-    result = RESULTS.where(jnp.isfinite(res), result, RESULTS.nonfinite_state)
-    result = RESULTS.where(seg_ok, result, RESULTS.stage_solve_failed)
+    R = shooting.residual(x, args)
+    res = jnp.max(jnp.abs(R))
+    # The codes as `tdstar.solve` reports them, then the arcs' own failure.
+    result = first_cause(flows_result(results, R, cost),
+                         RESULTS.promote(root.result))
     result = RESULTS.where(jnp.all(durations > 0), result, RESULTS.arc_order_lost)
     return nodes, durations, ends, cost, res, result, root.stats["num_steps"]
 

@@ -1497,13 +1497,16 @@ class OptimalControlProblem(eqx.Module):
         if self.bounds is not None:
             return self._bounded_controls(q, y, w, args)
         if self.quadratic:
-            # Exact for a quadratic cost: one Newton step from u = 0,
-            # u = W^{-1} (w - dC/du(0)), W = d^2 C / du^2.
-            u0 = jnp.zeros_like(w)
-            g0 = jax.grad(self.C, argnums=2)(q, y, u0, args)
-            W = jax.hessian(self.C, argnums=2)(q, y, u0, args)
-            return _spd_solve(W, w - g0)
+            return self._quadratic_controls(q, y, w, args)
         return self._newton_controls(q, y, w, args)
+
+    def _quadratic_controls(self, q, y, w, args):
+        # Exact for a quadratic cost: one Newton step from u = 0,
+        # u = W^{-1} (w - dC/du(0)), W = d^2 C / du^2.
+        u0 = jnp.zeros_like(w)
+        g0 = jax.grad(self.C, argnums=2)(q, y, u0, args)
+        W = jax.hessian(self.C, argnums=2)(q, y, u0, args)
+        return _spd_solve(W, w - g0)
 
     def _newton_controls(self, q, y, w, args):
         cost_dynamic, cost_static = eqx.partition(self._maximised_cost(), eqx.is_array)
@@ -1519,8 +1522,6 @@ class OptimalControlProblem(eqx.Module):
         u_min, u_max = self.control_bounds(args)
         if not self.quadratic:  # the barrier (clipping needs a quadratic cost)
             return self._newton_controls(q, y, w, args)
-        u0 = jnp.zeros_like(w)
-        v = w - jax.grad(self.C, argnums=2)(q, y, u0, args)
         if _cost_is_affine(self, args):
             if not is_traced((u_min, u_max)) and not (
                 np.all(np.isfinite(u_min)) and np.all(np.isfinite(u_max))
@@ -1530,8 +1531,10 @@ class OptimalControlProblem(eqx.Module):
                     "needs finite `bounds` for every control: the maximum of a "
                     "linear function on an unbounded box is infinite."
                 )
-            # C = C0 + g.u (minimum time: C = 1): the maximiser of v.u on the box is
-            # bang-bang, and with the barrier it has a closed form (`_bounds`).
+            # C = C0 + g.u (minimum time: C = 1): the maximiser of v.u, v = w - g,
+            # on the box is bang-bang, and with the barrier it has a closed form
+            # (`_bounds`).
+            v = w - jax.grad(self.C, argnums=2)(q, y, jnp.zeros_like(w), args)
             if self._saturation == "clip":
                 return bang(v, u_min, u_max)
             return affine_barrier_maximiser(v, u_min, u_max, epsilon_from(args))
@@ -1539,8 +1542,7 @@ class OptimalControlProblem(eqx.Module):
             # Exact for a diagonal W (checked where the Hamiltonian is traced): a
             # separable concave quadratic is maximised on a box one component at a
             # time, by its unconstrained maximiser clipped.
-            W = jax.hessian(self.C, argnums=2)(q, y, u0, args)
-            return jnp.clip(_spd_solve(W, v), u_min, u_max)
+            return jnp.clip(self._quadratic_controls(q, y, w, args), u_min, u_max)
         return self._newton_controls(q, y, w, args)
 
     def inverse_legendre(self, q, y, py, args: Args = None) -> Float[Array, " ny"]:

@@ -300,6 +300,12 @@ def final_pass(shooting: Shooting, u, args):
     ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
     residual = shooting.residual(nodes, ends, args)
     cost = jnp.sum(costs)
+    return residual, cost, ends, flows_result(seg_results, residual, cost)
+
+
+def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
+    """What the flows alone say: the first failing segment's own code, else
+    `nonfinite_state` for a non-finite residual or cost, else `successful`."""
     seg_ok = jnp.all(seg_results == RESULTS.successful)
     first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
     result = RESULTS.where(
@@ -308,10 +314,9 @@ def final_pass(shooting: Shooting, u, args):
     finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
     # A failing segment's own code is the cause; the non-finite numbers that usually
     # come with it are its symptom, so they do not overwrite it.
-    result = RESULTS.where(
+    return RESULTS.where(
         (result == RESULTS.successful) & ~finite, RESULTS.nonfinite_state, result
     )
-    return residual, cost, ends, result
 
 
 @eqx.filter_jit
@@ -360,11 +365,18 @@ def _first_cause(shooting: Shooting, u, flows_result: RESULTS,
     """One result code for a solve: the first cause wins, not its symptoms.
 
     In order: an invalid (traced) interval, or a free final time solved to `T <= 0`
-    (`horizon_result`); a failing segment's own code (an adaptive
-    integrator's max steps, a stage solve failure); a singular shooting Jacobian
-    (lineax's `singular`: a finite residual but a non-finite Newton step); non-finite
-    numbers (in the final flows, or a non-finite residual met by the root finder);
-    then the root finder's own verdict, translated into advice for shooting.
+    (`horizon_result`); then `first_cause`'s order.
+    """
+    return horizon_result(shooting, u, first_cause(flows_result, root_result))
+
+
+def first_cause(flows_result: RESULTS, root_result: RESULTS) -> RESULTS:
+    """The flows' and the root finder's codes as one, the first cause winning:
+    a failing segment's own code (an adaptive integrator's max steps, a stage solve
+    failure); a singular shooting Jacobian (lineax's `singular`: a finite residual
+    but a non-finite Newton step); non-finite numbers (in the final flows, or a
+    non-finite residual met by the root finder); then the root finder's own verdict,
+    translated into advice for shooting. Shared with `tdstar.multi_arc`.
     """
     nonfinite = (flows_result == RESULTS.nonfinite_state) | (
         root_result == RESULTS.nonfinite_input
@@ -384,8 +396,7 @@ def _first_cause(shooting: Shooting, u, flows_result: RESULTS,
     result = RESULTS.where(
         root_result == RESULTS.singular, RESULTS.singular_jacobian, result
     )
-    result = RESULTS.where(segment_failed, flows_result, result)
-    return horizon_result(shooting, u, result)
+    return RESULTS.where(segment_failed, flows_result, result)
 
 
 def horizon_result(shooting: Shooting, u, result: RESULTS) -> RESULTS:
