@@ -8,7 +8,16 @@ accident.
 
 import os
 
-import jax
+
+# XLA's older LLVM-IR emitters instead of its MLIR fusion emitters: the suite is
+# compilation-bound, and they compile tdstar's programs in about half the time with
+# the same numbers (BENCHMARKS.md, "execution"). XLA reads its flags once, when the
+# backend starts, so this comes before anything runs on it.
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+).strip()
+
+import jax  # noqa: E402
 
 
 jax.config.update("jax_enable_x64", True)

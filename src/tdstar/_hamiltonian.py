@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Args, Scalar, State
-from ._misc import check_float, check_int, check_x64
+from ._misc import check_float, check_int, check_x64, static_leaves_hashable
 
 
 class Hamiltonian(eqx.Module):
@@ -134,11 +134,14 @@ class Hamiltonian(eqx.Module):
         signature `(t, z, args) -> zdot` of a `diffrax.ODETerm`.
         """
         del t
-        grad = jax.grad(self.__call__)(z, args)
-        half = self.nq + self.ny
-        # In the flat ordering z = (Q, P) with Q = (q, y), P = (pq, py):
-        # zdot = Omega^{-1} dH = (dH/dP, -dH/dQ).
-        return jnp.concatenate([grad[half:], -grad[:half]])
+        # One jitted call per Hamiltonian and argument shapes: every step, stage
+        # residual and stage Jacobian of an integrator calls the field, many times
+        # under jvp and vmap, and JAX then transforms the cached jaxpr of the call
+        # instead of tracing `H` again each time (BENCHMARKS.md, "execution"). XLA
+        # inlines the call, so the compiled program is the same.
+        if static_leaves_hashable(self, args):
+            return _jitted_field(self, z, args)
+        return _field(self, z, args)
 
     @property
     def term(self):
@@ -363,3 +366,14 @@ def chaplygin_obstacle(
     """
     H = _Sleigh(m, J, b, centre=jnp.asarray([x_C, y_C], dtype=float), obstacle=True)
     return Hamiltonian(H, nq=3, ny=2, optimal_controls_fn=H.optimal_controls)
+
+
+def _field(hamiltonian: Hamiltonian, z: State, args: Args) -> State:
+    grad = jax.grad(hamiltonian.__call__)(z, args)
+    half = hamiltonian.nq + hamiltonian.ny
+    # In the flat ordering z = (Q, P) with Q = (q, y), P = (pq, py):
+    # zdot = Omega^{-1} dH = (dH/dP, -dH/dQ).
+    return jnp.concatenate([grad[half:], -grad[:half]])
+
+
+_jitted_field = eqx.filter_jit(_field)

@@ -140,3 +140,15 @@ def jvp_nonzero(fn, primal, tangent):
     )
     _, out = jax.jvp(lambda d: fn(eqx.combine(d, rest)), (diff,), (tangent,))
     return out
+
+
+def static_leaves_hashable(*trees) -> bool:
+    """Whether the leaves that `equinox.filter_jit` would treat as static (every leaf
+    that is not an array) can be hashed, as its cache needs; a Module with a list
+    field, say, cannot be passed through it."""
+    static = [x for x in jtu.tree_leaves(trees) if not eqx.is_array(x)]
+    try:
+        hash(tuple(static))
+    except TypeError:
+        return False
+    return True
