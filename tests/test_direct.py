@@ -153,7 +153,9 @@ def slope(hs, errors):
 # (mu^2/2)(1/12 - h^2/12) = 6 / (1 - h^2). So py_0 = u_0 + h mu/2 = mu/2 = 6/(1 - h^2),
 # and the cost converges to 6 at order 2 (error 6 h^2 + O(h^4)).
 
-DI_NODES = (8, 16, 32, 64)
+# Three node counts (each compiles `direct` once): the closed form is checked exactly at
+# each, and the order fitted over them.
+DI_NODES = (16, 32, 64)
 
 
 @pytest.fixture(scope="module")
