@@ -23,13 +23,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-# One persistent compilation cache for the test run, inside the checkout: the two
-# pytest-xdist workers (and a later run) reuse each other's compiled programs where
-# their files solve the same configuration. Entries are keyed by the program and the
-# JAX version, so a hit is the same executable a fresh compile would give.
-jax.config.update(
-    "jax_compilation_cache_dir",
-    os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                 ".pytest_cache", "jax"),
-)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+# No persistent compilation cache: writing an entry costs about as much as the compile
+# it saves (tests/test_shooting.py alone: 69 s with the cache in the checkout, even
+# with only its 12 programs over 1 s written, against 39-41 s without), and the two
+# pytest-xdist workers, each taking whole files, rarely compile the same program.
