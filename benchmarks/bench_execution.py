@@ -19,7 +19,8 @@ Settings: XLA's default; `--xla_cpu_use_fusion_emitters=false` (XLA's older
 LLVM-IR emitters instead of the MLIR fusion emitters); the small-while-loop threshold
 (`xla_cpu_small_while_loop_byte_threshold`, loops run inline rather than through the
 thunk executor); both; both on one core (`taskset -c 0`); and the persistent
-compilation cache (`JAX_COMPILATION_CACHE_DIR`) in a second process.
+compilation cache (`JAX_COMPILATION_CACHE_DIR`): a first process that fills an empty
+cache, then a second that reads it.
 
 Needs `pip install casadi` and gcc. Run:
 `python benchmarks/bench_execution.py [--rounds 2]` (writes the `execution` section of
@@ -51,8 +52,10 @@ SETTINGS = {
     "both": dict(flags=f"{FUSION} {SMALL_LOOPS}"),
     "both, one core (taskset -c 0)": dict(flags=f"{FUSION} {SMALL_LOOPS}",
                                           taskset=True),
-    "both, compilation cache (second process)": dict(flags=f"{FUSION} {SMALL_LOOPS}",
-                                                     cache=True),
+    "both, compilation cache, first process (writes it)": dict(
+        flags=f"{FUSION} {SMALL_LOOPS}", cache="first"),
+    "both, compilation cache, second process (reads it)": dict(
+        flags=f"{FUSION} {SMALL_LOOPS}", cache="second"),
 }
 
 
@@ -147,11 +150,10 @@ def run_worker(setting, workdir, cache_dir):
     if setting.get("taskset"):
         command = ["taskset", "-c", "0", *command]
     if setting.get("cache"):
-        shutil.rmtree(cache_dir, ignore_errors=True)
         env["JAX_COMPILATION_CACHE_DIR"] = cache_dir
         env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-        # The first process fills the cache; the second is measured.
-        subprocess.run(command, env=env, check=True, capture_output=True)
+        if setting["cache"] == "first":  # an empty cache, filled by this process
+            shutil.rmtree(cache_dir, ignore_errors=True)
     proc = subprocess.run(command, env=env, check=True, capture_output=True,
                           text=True)
     return json.loads(proc.stdout.strip().splitlines()[-1])
