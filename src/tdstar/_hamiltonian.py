@@ -12,18 +12,15 @@ automatic differentiation, the running cost along an extremal, and the splitting
 flat state. The paper's three examples are at the bottom of this module.
 """
 
-import functools as ft
 from collections.abc import Callable
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.tree_util as jtu
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Args, Scalar, State
-from ._misc import check_float, check_int, check_x64, static_leaves_hashable
+from ._misc import check_float, check_int, check_x64, traced_once
 
 
 class Hamiltonian(eqx.Module):
@@ -137,14 +134,9 @@ class Hamiltonian(eqx.Module):
         signature `(t, z, args) -> zdot` of a `diffrax.ODETerm`.
         """
         del t
-        # One jitted call per Hamiltonian and argument shapes: every step, stage
-        # residual and stage Jacobian of an integrator calls the field, many times
-        # under jvp and vmap, and JAX then transforms the cached jaxpr of the call
-        # instead of tracing `H` again each time (BENCHMARKS.md, "execution"). XLA
-        # inlines the call, so the compiled program is the same.
-        if static_leaves_hashable(self, args):
-            return _jitted_field(self, z, args)
-        return _field(self, z, args)
+        # Traced once per Hamiltonian and argument shapes: integrators call the field
+        # many times, under jvp and vmap (`tdstar._misc.traced_once`).
+        return _jitted_field(self, z, args)
 
     @property
     def term(self):
@@ -379,28 +371,4 @@ def _field(hamiltonian: Hamiltonian, z: State, args: Args) -> State:
     return jnp.concatenate([grad[half:], -grad[:half]])
 
 
-class _Static(eqx.Module):
-    """The non-array leaves of `(hamiltonian, args)` and their structure, hashable,
-    as a static argument of `jax.jit`."""
-
-    leaves: tuple = eqx.field(static=True)
-    treedef: Any = eqx.field(static=True)
-
-
-@ft.partial(jax.jit, static_argnums=2, inline=True)
-def _field_jit(dynamic, z, static):
-    hamiltonian, args = jtu.tree_unflatten(
-        static.treedef, [d if s is None else s for d, s in zip(dynamic, static.leaves)]
-    )
-    return _field(hamiltonian, z, args)
-
-
-def _jitted_field(hamiltonian, z, args):
-    # `inline=True`: the call's jaxpr is inlined into the caller's as it is traced
-    # (a nested call left in the program stops XLA fusing across it: measured 1.6x
-    # slower flows), while JAX still traces `_field` once per Hamiltonian and shapes
-    # and transforms that cached jaxpr under jvp and vmap.
-    leaves, treedef = jtu.tree_flatten((hamiltonian, args))
-    arrays = [x if eqx.is_array(x) else None for x in leaves]
-    static = _Static(tuple(None if eqx.is_array(x) else x for x in leaves), treedef)
-    return _field_jit(arrays, z, static)
+_jitted_field = traced_once(_field)

@@ -4,6 +4,8 @@ Everything here is internal (the module is private); the names carry no leading
 underscore because other modules import them.
 """
 
+import functools as ft
+from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
@@ -142,13 +144,43 @@ def jvp_nonzero(fn, primal, tangent):
     return out
 
 
-def static_leaves_hashable(*trees) -> bool:
-    """Whether the leaves that `equinox.filter_jit` would treat as static (every leaf
-    that is not an array) can be hashed, as its cache needs; a Module with a list
-    field, say, cannot be passed through it."""
-    static = [x for x in jtu.tree_leaves(trees) if not eqx.is_array(x)]
-    try:
-        hash(tuple(static))
-    except TypeError:
-        return False
-    return True
+
+class _Static(eqx.Module):
+    """The non-array leaves of a call's arguments and their structure, hashable, as
+    a static argument of `jax.jit`."""
+
+    leaves: tuple = eqx.field(static=True)
+    treedef: Any = eqx.field(static=True)
+
+
+def traced_once(fn: Callable) -> Callable:
+    """`fn`, traced once per structure, non-array values and array shapes of its
+    arguments, and inlined into its caller.
+
+    A function that tdstar calls many times while tracing one program (the
+    Hamiltonian's vector field in every step, stage residual and stage Jacobian of
+    an integrator; the Lagrangian on D^(2) in every block of the direct method), most
+    of them under jvp and vmap, is then traced once: JAX transforms the cached
+    jaxpr of the call instead of running the user's Python again. `inline=True`
+    puts the call's operations into the caller's program, as without it (a call left
+    in the program stops XLA fusing across it, measured 1.6x slower flows). Where a
+    non-array argument cannot be hashed, `fn` is called directly.
+    """
+
+    @ft.partial(jax.jit, static_argnums=1, inline=True)
+    def call(arrays, static):
+        leaves = [a if s is None else s for a, s in zip(arrays, static.leaves)]
+        return fn(*jtu.tree_unflatten(static.treedef, leaves))
+
+    @ft.wraps(fn)
+    def wrapper(*args):
+        leaves, treedef = jtu.tree_flatten(args)
+        arrays = [x if eqx.is_array(x) else None for x in leaves]
+        static = _Static(tuple(None if eqx.is_array(x) else x for x in leaves), treedef)
+        try:
+            hash(static)
+        except TypeError:
+            return fn(*args)
+        return call(arrays, static)
+
+    return wrapper

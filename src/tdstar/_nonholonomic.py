@@ -88,7 +88,7 @@ from ._bounds import (
 from ._custom_types import Args, Scalar
 from ._hamiltonian import Hamiltonian
 from ._implicit import implicit_solve
-from ._misc import check_float, check_int, is_traced
+from ._misc import check_float, check_int, is_traced, traced_once
 
 
 _CONVENTIONS = ("force", "acceleration")
@@ -1402,8 +1402,9 @@ class OptimalControlProblem(eqx.Module):
 
     def lagrangian(self, q, y, ydot, args: Args = None) -> Scalar:
         """`L(q, y, ydot) = C(q, y, u(q, y, ydot))` on `D^(2)` (lagrangiancontrol)."""
-        u = self.system.controls_from_motion(q, y, ydot, args, controls=self.controls)
-        return self.C(q, y, u, args)
+        # Traced once per problem and argument shapes: the direct method differentiates
+        # it in every block of its KKT system (`tdstar._misc.traced_once`).
+        return _traced_lagrangian(self, q, y, ydot, args)
 
     def regularity_matrix(self, q, y, ydot, args: Args = None) -> Float[Array, "k k"]:
         """The Hessian `d^2 L / dydot^A dydot^B` of section 4.3."""
@@ -1781,3 +1782,12 @@ def chaplygin_obstacle_problem(
     """
     cost = _ObstacleCost(jnp.stack([_param(x_C), _param(y_C)]))
     return OptimalControlProblem(_sleigh_system(m, J, b), cost, quadratic=True)
+
+
+def _lagrangian(problem: OptimalControlProblem, q, y, ydot, args) -> Scalar:
+    u = problem.system.controls_from_motion(q, y, ydot, args,
+                                            controls=problem.controls)
+    return problem.C(q, y, u, args)
+
+
+_traced_lagrangian = traced_once(_lagrangian)
