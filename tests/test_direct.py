@@ -370,7 +370,9 @@ def test_obstacle_branch_is_the_readme_one(obstacle_direct, obstacle_reference, 
                                atol=1e-6)
 
 
-CONVERGENCE_NODES = (16, 32, 64, 128)
+# Three node counts in the asymptotic range (fitted slopes 2.00 in the cost and 2.02 in
+# the costates; with 16 nodes too, 1.92 and 1.84: h = 1/16 is not yet asymptotic).
+CONVERGENCE_NODES = (32, 64, 128)
 
 
 @pytest.mark.slow
@@ -386,8 +388,8 @@ def test_obstacle_direct_converges_at_order_two(obstacle_bvp, obstacle_direct):
         errors_cost.append(abs(float(sol.cost) - float(shot.cost)))
         errors_p.append(float(jnp.max(jnp.abs(sol.zs[0, 5:] - shot.zs[0, 5:]))))
     hs = 1.0 / np.array(CONVERGENCE_NODES)
-    assert abs(slope(hs, errors_cost) - 2) < 0.2, errors_cost
-    assert abs(slope(hs, errors_p) - 2) < 0.2, errors_p
+    assert abs(slope(hs, errors_cost) - 2) < 0.1, errors_cost
+    assert abs(slope(hs, errors_p) - 2) < 0.1, errors_p
 
 
 # ---------------------------------------------------------------------------------
