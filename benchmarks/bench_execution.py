@@ -59,16 +59,6 @@ SETTINGS = {
 }
 
 
-def median_seconds(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def worker(workdir):
     """One process's measurements, printed as JSON on the last line."""
     import ctypes
