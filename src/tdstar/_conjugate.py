@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float
 from ._bvp import BVP
 from ._custom_types import Args
 from ._integrators.base import AbstractFixedStep, mark_nonfinite
-from ._misc import check_float, check_x64, is_traced, traced_args
+from ._misc import check_float, check_instance, check_x64, is_traced, traced_args
 from ._results import result_at, result_code, RESULTS
 from ._solution import Solution
 
@@ -336,12 +336,8 @@ def _legendre_eigenvalues(problem, ham, zs, args):
 
 def _check_inputs(bvp, sol, ts):
     check_x64("tdstar.conjugate_points")
-    if not isinstance(bvp, BVP):
-        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
-    if not isinstance(sol, Solution):
-        raise ValueError(
-            f"`sol` must be a `tdstar.Solution`; got {type(sol).__name__}."
-        )
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
+    check_instance("sol", sol, Solution, "tdstar.Solution")
     if is_traced(sol) or is_traced(bvp):
         raise ValueError(
             "`tdstar.conjugate_points` locates the conjugate times with a number of "

@@ -70,7 +70,7 @@ from jaxtyping import Array, Float
 
 from ._bvp import BVP
 from ._integrate import GaussLegendre
-from ._misc import check_int, check_x64, traced_args
+from ._misc import check_instance, check_int, check_x64, traced_args
 from ._nonholonomic import OptimalControlProblem
 from ._results import RESULTS, ShootingError
 from ._solution import Solution
@@ -629,8 +629,7 @@ def direct(
     - `tdstar.ShootingError` with `throw=True` if the solve fails.
     """
     check_x64("tdstar.direct")
-    if not isinstance(bvp, BVP):
-        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
     problem = getattr(bvp, "problem", None)
     if problem is None:
         raise ValueError(

@@ -90,6 +90,14 @@ def check_int(name: str, value: Any, minimum: int = 1, *, optional: bool = False
     return int(value)
 
 
+def check_instance(name: str, x: Any, cls: type, what: str):
+    """`x`, or a `ValueError` naming the argument if it is not a `cls` (`what`: the
+    public name, e.g. `"tdstar.BVP"`)."""
+    if not isinstance(x, cls):
+        raise ValueError(f"`{name}` must be a `{what}`; got {type(x).__name__}.")
+    return x
+
+
 def traced_args(tree):
     """`args` with every Python number made a float64 numpy array.
 

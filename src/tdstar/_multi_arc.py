@@ -31,7 +31,7 @@ from ._bvp import BVP, embed_start, end_residual, start_unknowns
 from ._custom_types import Args
 from ._hamiltonian import Hamiltonian
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import check_int, check_x64, throw_if_failed, traced_args
+from ._misc import check_instance, check_int, check_x64, throw_if_failed, traced_args
 from ._nonholonomic import _cost_is_affine, OptimalControlProblem
 from ._results import RESULTS, ShootingError
 from ._shooting import first_cause, flows_result
@@ -242,8 +242,7 @@ def multi_arc(
     `tdstar.ShootingError` with `throw=True` when the solve fails.
     """
     check_x64("tdstar.multi_arc")
-    if not isinstance(bvp, BVP):
-        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
     problem = bvp.problem
     if problem is None or problem.bounds is None:
         raise ValueError(
@@ -258,10 +257,7 @@ def multi_arc(
             "without u, as minimum time's C = 1, counts): the controls of an "
             "interior arc are then the unconstrained maximiser in closed form."
         )
-    if not isinstance(guess, Solution):
-        raise ValueError(
-            f"`guess` must be a `tdstar.Solution`; got {type(guess).__name__}."
-        )
+    check_instance("guess", guess, Solution, "tdstar.Solution")
     integrator, steps = check_integrator(integrator, steps, 16)
     steps = check_int("steps", steps)
     max_steps = check_int("max_steps", max_steps)

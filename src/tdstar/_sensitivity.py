@@ -11,7 +11,7 @@ import jax.tree_util as jtu
 from jaxtyping import PyTree
 
 from ._bvp import BVP
-from ._misc import check_x64
+from ._misc import check_instance, check_x64
 from ._point import solve_from
 from ._shooting import DEFAULT_ROOT_FINDER, Shooting
 from ._solution import Solution
@@ -97,12 +97,8 @@ def sensitivity(
     without one), or does not match `bvp`.
     """
     check_x64("tdstar.sensitivity")
-    if not isinstance(bvp, BVP):
-        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
-    if not isinstance(sol, Solution):
-        raise ValueError(
-            f"`sol` must be a `tdstar.Solution`; got {type(sol).__name__}."
-        )
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
+    check_instance("sol", sol, Solution, "tdstar.Solution")
     if sol.hamiltonian is None or sol.integrator is None:
         raise ValueError(
             "`sol` has no Hamiltonian or integrator (loaded with "

@@ -41,6 +41,7 @@ from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import (
+    check_instance,
     check_int,
     check_x64,
     is_traced,
@@ -487,8 +488,7 @@ def solve(
         raise ValueError(
             f"`check_second_order` must be a bool; got {check_second_order!r}."
         )
-    if not isinstance(bvp, BVP):
-        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
     integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)

@@ -29,7 +29,7 @@ from ._continuation_newton import ContinuationNewton
 from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import check_int, check_x64, is_traced, throw_if_failed
+from ._misc import check_instance, check_int, check_x64, is_traced, throw_if_failed
 from ._point import Point
 from ._progress import AbstractProgressMeter, NoProgressMeter
 from ._results import result_at, RESULTS, ShootingError
@@ -134,8 +134,7 @@ def sweep(
     - `tdstar.ShootingError` with `throw=True` if any point failed.
     """
     check_x64("tdstar.sweep")
-    if not isinstance(bvp, BVP):
-        raise ValueError(f"`bvp` must be a `tdstar.BVP`; got {type(bvp).__name__}.")
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
     mode = _as_mode(mode)
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
