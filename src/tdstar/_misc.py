@@ -152,7 +152,6 @@ def jvp_nonzero(fn, primal, tangent):
     return out
 
 
-
 class _Static(eqx.Module):
     """The non-array leaves of a call's arguments and their structure, hashable, as
     a static argument of `jax.jit`."""
@@ -183,8 +182,10 @@ def traced_once(fn: Callable) -> Callable:
     @ft.wraps(fn)
     def wrapper(*args):
         leaves, treedef = jtu.tree_flatten(args)
-        arrays = [x if eqx.is_array(x) else None for x in leaves]
-        static = _Static(tuple(None if eqx.is_array(x) else x for x in leaves), treedef)
+        is_array = [eqx.is_array(x) for x in leaves]
+        arrays = [x if a else None for x, a in zip(leaves, is_array)]
+        static = _Static(tuple(None if a else x for x, a in zip(leaves, is_array)),
+                         treedef)
         try:
             hash(static)
         except TypeError:
