@@ -35,7 +35,7 @@ from ._continuation_newton import ContinuationNewton
 from ._misc import check_int, is_traced, traced_args
 from ._point import Point, tree_select
 from ._results import RESULTS
-from ._shooting import _over_segments, final_pass
+from ._shooting import final_pass, over_segments
 
 
 # The most secant (Illinois) evaluations spent locating one event.
@@ -318,7 +318,7 @@ class _Context(eqx.Module):
 def _ends(nodes, lam, ctx: _Context):
     ts = ctx.shooting.node_times(None)  # fixed horizon (refused when free)
     args = ctx.at(lam)
-    ends, _ = _over_segments(
+    ends, _ = over_segments(
         lambda z, a, b: ctx.shooting.segment(z, a, b, args), nodes, ts[:-1], ts[1:])
     return ends
 
@@ -343,7 +343,7 @@ def _ends_jvp(primals, tangents):
         jac, z1 = jax.jacfwd(f, has_aux=True)(jnp.concatenate([z, lam[None]]))
         return z1, jac
 
-    ends, blocks = _over_segments(one, nodes, ts[:-1], ts[1:])
+    ends, blocks = over_segments(one, nodes, ts[:-1], ts[1:])
     t_nodes = jnp.zeros_like(nodes) if t_nodes is None else t_nodes
     t_lam = jnp.zeros_like(lam) if t_lam is None else t_lam
     t_ends = (jnp.einsum("kij,kj->ki", blocks[..., :-1], t_nodes)
@@ -827,7 +827,7 @@ def _arclength_chunk(ctx: _Context, cfg: _Config, carry: _Carry, *, length, enab
 def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
                   progress_meter, max_steps) -> Branch:
     """The branch from `u0` at the parameter's starting value in `args`."""
-    from ._sweep import _to_solution  # sweep builds on this module
+    from ._sweep import to_solution  # sweep builds on this module
 
     if not isinstance(root_finder, ContinuationNewton):
         raise ValueError(
@@ -905,7 +905,7 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
         lambda *xs: jnp.concatenate(xs), *records)
     batch = min(batch, rec.lam.shape[0])
     rec = slice_tree(rec, 0, batch)
-    return _to_branch(shooting, rec, args, path, batch, _to_solution)
+    return _to_branch(shooting, rec, args, path, batch, to_solution)
 
 
 def _to_branch(shooting, rec: _Record, args, path, batch, to_solution) -> Branch:

@@ -32,7 +32,7 @@ from ._custom_types import Args
 from ._hamiltonian import Hamiltonian
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import check_instance, check_int, check_x64, throw_if_failed, traced_args
-from ._nonholonomic import _cost_is_affine, OptimalControlProblem
+from ._nonholonomic import cost_is_affine, OptimalControlProblem
 from ._results import RESULTS, ShootingError
 from ._shooting import first_cause, flows_result
 from ._solution import Solution
@@ -178,7 +178,7 @@ def structure_of(problem: OptimalControlProblem, sol: Solution, args=None,
     """
     args = sol.args if args is None else args
     ts = np.linspace(float(sol.ts[0]), float(sol.ts[-1]), grid)
-    if problem.quadratic and _cost_is_affine(problem, args):
+    if problem.quadratic and cost_is_affine(problem, args):
         sigma = np.asarray(sol.switching(ts))
         cls = np.where(sigma >= 0, 1, -1)
         # A singular arc: sigma vanishes on an interval, not at a crossing. Where
@@ -272,7 +272,7 @@ def multi_arc(
                 f"`structure` has {len(structure)} arcs but the guess shows "
                 f"{len(found)} ({found}): give a guess with that structure."
             )
-    if _cost_is_affine(problem, args) and any(0 in arc for arc in structure):
+    if cost_is_affine(problem, args) and any(0 in arc for arc in structure):
         k = next(k for k, arc in enumerate(structure) if 0 in arc)
         raise ValueError(
             f"The structure has a singular arc (arc {k}, {structure[k]}: a control "

@@ -1523,7 +1523,7 @@ class OptimalControlProblem(eqx.Module):
         u_min, u_max = self.control_bounds(args)
         if not self.quadratic:  # the barrier (clipping needs a quadratic cost)
             return self._newton_controls(q, y, w, args)
-        if _cost_is_affine(self, args):
+        if cost_is_affine(self, args):
             if not is_traced((u_min, u_max)) and not (
                 np.all(np.isfinite(u_min)) and np.all(np.isfinite(u_max))
             ):
@@ -1605,7 +1605,7 @@ class OptimalControlProblem(eqx.Module):
         )
 
 
-def _cost_is_affine(problem, args) -> bool:
+def cost_is_affine(problem, args) -> bool:
     """Whether a cost declared quadratic has no quadratic part (`C = C0 + g.u`, as
     minimum time's `C = 1`): its Hessian in `u` is exactly zero at random points
     (the test of `_find_structure`), decided at trace time."""

@@ -163,7 +163,7 @@ class Shooting(eqx.Module):
         )
 
 
-def _over_segments(fn, *xs):
+def over_segments(fn, *xs):
     """Map `fn` over the segments.
 
     A sequential `lax.map`, not `vmap`: on a CPU, vmap of these small solves gives no
@@ -178,7 +178,7 @@ def plain_residual(u, args, shooting):
     """The shooting residual, differentiated by plain autodiff through the flows."""
     nodes = shooting.nodes(u)
     ts = shooting.node_times(u)
-    ends, _ = _over_segments(
+    ends, _ = over_segments(
         lambda z, a, b: shooting.segment(z, a, b, args), nodes, ts[:-1], ts[1:]
     )
     return shooting.residual(nodes, ends, args)
@@ -228,7 +228,7 @@ def _residual_jvp(primals, tangents):
         return z1, jac
 
     s = shooting.fractions()
-    ends, blocks = _over_segments(one, nodes, ts[:-1], ts[1:], s[:-1], s[1:])
+    ends, blocks = over_segments(one, nodes, ts[:-1], ts[1:], s[:-1], s[1:])
     out = shooting.residual(nodes, ends, args)
     # The tangent: d ends = blocks @ d nodes (+ d ends / dT . dT + d ends / d args .
     # t_args), then the same linear assembly.
@@ -240,7 +240,7 @@ def _residual_jvp(primals, tangents):
         t_ends = t_ends + blocks[:, :, n2] * t_u[-1]
     if t_args is not None:
         def ends_of_args(a_):
-            e, _ = _over_segments(
+            e, _ = over_segments(
                 lambda z, a, b: shooting.segment(z, a, b, a_), nodes, ts[:-1], ts[1:]
             )
             return e
@@ -298,7 +298,7 @@ def final_pass(shooting: Shooting, u, args):
             ham, z, a, b, args, shooting.steps, _cost_integrand(ham, args)
         )
 
-    ends, seg_results, costs = _over_segments(segment, nodes, ts[:-1], ts[1:])
+    ends, seg_results, costs = over_segments(segment, nodes, ts[:-1], ts[1:])
     residual = shooting.residual(nodes, ends, args)
     cost = jnp.sum(costs)
     return residual, cost, ends, flows_result(seg_results, residual, cost)

@@ -168,7 +168,7 @@ def sweep(
     run = run_continuation if continuation else run_independent
     points = run(mode, shooting, root_finder, fixed, dyn, u0, batch, chunk_size,
                  progress_meter, max_steps)
-    sol = _to_solution(shooting, points, dyn, fixed, batch)
+    sol = to_solution(shooting, points, dyn, fixed, batch)
     if throw:
         sol = _raise_if_any_failed(sol)
     return sol
@@ -259,7 +259,7 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool)
     return jnp.broadcast_to(u0, (batch,) + u0.shape)
 
 
-def _to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
+def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     nodes = jax.vmap(shooting.nodes)(points.u)
     zs = jnp.concatenate([nodes, points.end[:, None]], axis=1)
     # Per point: for a free final time each has its own horizon.
