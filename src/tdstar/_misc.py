@@ -193,3 +193,32 @@ def traced_once(fn: Callable) -> Callable:
         return call(arrays, static)
 
     return wrapper
+
+
+
+@eqx.filter_custom_jvp
+def bound_whole(fn, *xs):
+    """`fn(*xs)`, which `jax.linearize` binds as one call when every `x` is known.
+
+    The JVP is `fn`'s own (plain autodiff), so this changes no derivative. What it
+    changes is the cost of tracing: JAX's linearisation partially evaluates every
+    loop of a function it linearises, inputs known or not, but binds a
+    `custom_jvp` call with known inputs without looking inside. The shooting
+    residual's JVP rule computes each segment's flow and Jacobian from the primal
+    alone; bound whole, a linearisation of the residual traces in about half the
+    time. `fn` must be a function of `xs` only (no closed-over arrays).
+    """
+    return fn(*xs)
+
+
+@bound_whole.def_jvp
+def _bound_whole_jvp(primals, tangents):
+    fn, *xs = primals
+    _, *t_xs = tangents
+    xs, t_xs = tuple(xs), tuple(t_xs)
+    is_none = lambda t: t is None  # noqa: E731
+    diff = jtu.tree_map(lambda t, p: None if t is None else p, t_xs, xs,
+                        is_leaf=is_none)
+    rest = jtu.tree_map(lambda t, p: p if t is None else None, t_xs, xs,
+                        is_leaf=is_none)
+    return jax.jvp(lambda d: fn(*eqx.combine(d, rest)), (diff,), (t_xs,))

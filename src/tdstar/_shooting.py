@@ -41,6 +41,7 @@ from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import (
+    bound_whole,
     check_instance,
     check_int,
     check_x64,
@@ -184,19 +185,8 @@ def plain_residual(u, args, shooting):
     return shooting.residual(nodes, ends, args)
 
 
-# The same, with the exact block Jacobian as its JVP (below).
-shooting_residual = eqx.filter_custom_jvp(plain_residual)
-
-
-@shooting_residual.def_jvp
-def _residual_jvp(primals, tangents):
-    u, args, shooting = primals
-    t_u, t_args, t_shooting = tangents
-    if t_shooting is not None and jtu.tree_leaves(t_shooting):
-        raise NotImplementedError(
-            "Derivatives with respect to the problem's fields (times, boundary data) "
-            "are not supported; pass parameters through `args`."
-        )
+def _flows_and_blocks(shooting: Shooting, u, args):
+    """Every segment's end state and the Jacobian of its flow map, `(ends, blocks)`."""
     nodes = shooting.nodes(u)
     ts = shooting.node_times(u)
     free = shooting.free_time
@@ -228,11 +218,38 @@ def _residual_jvp(primals, tangents):
         return z1, jac
 
     s = shooting.fractions()
-    ends, blocks = over_segments(one, nodes, ts[:-1], ts[1:], s[:-1], s[1:])
+    return over_segments(one, nodes, ts[:-1], ts[1:], s[:-1], s[1:])
+
+
+# The same, with the exact block Jacobian as its JVP (below).
+shooting_residual = eqx.filter_custom_jvp(plain_residual)
+
+
+@shooting_residual.def_jvp
+def _residual_jvp(primals, tangents):
+    u, args, shooting = primals
+    t_u, t_args, t_shooting = tangents
+    if t_shooting is not None and jtu.tree_leaves(t_shooting):
+        raise NotImplementedError(
+            "Derivatives with respect to the problem's fields (times, boundary data) "
+            "are not supported; pass parameters through `args`."
+        )
+    nodes = shooting.nodes(u)
+    ts = shooting.node_times(u)
+    free = shooting.free_time
+    n2 = 2 * shooting.bvp.n
+    # The flows and their Jacobians depend on the primal alone: bound whole, a
+    # linearisation (optimistix's Newton) does not partially evaluate their loops.
+    ends, blocks = bound_whole(_flows_and_blocks, shooting, u, args)
     out = shooting.residual(nodes, ends, args)
     # The tangent: d ends = blocks @ d nodes (+ d ends / dT . dT + d ends / d args .
     # t_args), then the same linear assembly.
     t_u = jnp.zeros_like(u) if t_u is None else t_u
+    # equinox passes a symbolic zero as `None` leaf by leaf: `args` not being
+    # differentiated is `{"kappa": None}`, not `None`. Tested leaf by leaf, so that a
+    # linearisation in `u` alone does not trace the flows a third time.
+    if not jtu.tree_leaves(t_args):
+        t_args = None
     # `nodes` is affine in `u`: its tangent is the linear part.
     t_nodes = shooting.nodes(t_u) - shooting.nodes(jnp.zeros_like(u))
     t_ends = jnp.einsum("kij,kj->ki", blocks[:, :, :n2], t_nodes)
