@@ -101,7 +101,9 @@ def _checked_guess(bvp: BVP, guess, segments):
                     )
                 return guess.zs
             s = jnp.arange(segments + 1) / segments
-            return guess.states(guess.ts[0] + (guess.ts[-1] - guess.ts[0]) * s)
+            ts = guess.ts[0] + (guess.ts[-1] - guess.ts[0]) * s
+            at_nodes = _nodes_at(guess, ts)
+            return guess.states(ts) if at_nodes is None else at_nodes
         if guess.zs.shape == (segments + 1, n2):
             try:
                 t0, horizon = float(bvp.t0), float(bvp.horizon())
@@ -112,7 +114,12 @@ def _checked_guess(bvp: BVP, guess, segments):
             if same or not evaluable:
                 return guess.zs
         if evaluable:
-            return guess
+            try:
+                ts = np.asarray(node_times(bvp, segments))
+            except (TypeError, jax.errors.ConcretizationTypeError):
+                return guess  # traced times: evaluated in the caller's program
+            at_nodes = _nodes_at(guess, ts)
+            return guess if at_nodes is None else at_nodes
         raise ValueError(
             f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments without a "
             f"Hamiltonian, so it cannot be evaluated on {segments} segments: load it "
@@ -125,6 +132,32 @@ def _checked_guess(bvp: BVP, guess, segments):
             f"2 (nq + ny)) = ({segments + 1}, {n2}); got shape {shape}."
         )
     return check_float("guess", guess)
+
+
+def _nodes_at(sol: Solution, ts):
+    """`sol`'s node states at the times `ts` where every one of them is a node of
+    `sol` (to round-off), else `None`.
+
+    The usual warm starts ask for exactly that: a direct solution seeding shooting (its
+    nodes a multiple of the segments), a Solution on a finer grid. Read off the nodes,
+    the guess needs no dense output, whose compilation (a vmapped segment flow) cost
+    more than the solve it seeds (~2-4 s against ~0.05 s). Dense output at a node
+    returns the node state, so the guess is the same. Traced values: `None`.
+    """
+    try:
+        ts = np.asarray(ts, dtype=float)
+        nodes = np.asarray(sol.ts, dtype=float)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return None
+    k = np.clip(np.searchsorted(nodes, ts), 0, nodes.size - 1)
+    left = np.clip(k - 1, 0, nodes.size - 1)
+    k = np.where(np.abs(nodes[left] - ts) < np.abs(nodes[k] - ts), left, k)
+    # Node times computed two ways (t0 + T k / N against t0 + T j / M) differ by a
+    # few ulps of the interval.
+    scale = np.finfo(float).eps * 16 * max(1.0, np.max(np.abs(nodes)))
+    if not np.all(np.abs(nodes[k] - ts) <= scale):
+        return None
+    return jnp.asarray(sol.zs)[k]
 
 
 @ft.partial(jax.jit, static_argnums=0)
