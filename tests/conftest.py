@@ -34,3 +34,21 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # it saves (tests/test_shooting.py alone: 69 s with the cache in the checkout, even
 # with only its 12 programs over 1 s written, against 39-41 s without), and the two
 # pytest-xdist workers, each taking whole files, rarely compile the same program.
+
+
+# The files, heaviest first (summed test time on the 2-core machine, 2026-12-17:
+# direct 143 s, sweeps 103, nonholonomic 100, symplectic 70, shooting 66, free_time 55,
+# errors 33, conjugate 32, bounds 28, arclength 20, hamiltonians 6). pytest-xdist
+# hands whole files to the two workers in collection order (`--dist loadfile
+# --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
+# fill in, so that both workers finish together. A file not listed runs last.
+HEAVIEST_FIRST = ("test_direct.py", "test_sweeps.py", "test_nonholonomic.py",
+                  "test_symplectic.py", "test_shooting.py", "test_free_time.py",
+                  "test_errors.py", "test_conjugate.py", "test_bounds.py",
+                  "test_arclength.py", "test_hamiltonians.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVIEST_FIRST)}
+    # A stable sort: the tests of a file keep their order.
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
