@@ -49,6 +49,7 @@ from ._misc import (
     jvp_nonzero,
     throw_if_failed,
     traced_args,
+    traced_once,
 )
 from ._results import result_at, RESULTS, ShootingError
 from ._solution import Solution
@@ -219,6 +220,11 @@ def _flows_and_blocks(shooting: Shooting, u, args):
 
     s = shooting.fractions()
     return over_segments(one, nodes, ts[:-1], ts[1:], s[:-1], s[1:])
+
+
+# Traced once per configuration: a trust-region root finder linearises the residual
+# twice in its program (at the start and in its loop), a sweep in each of its loops.
+_flows_and_blocks = traced_once(_flows_and_blocks)
 
 
 # The same, with the exact block Jacobian as its JVP (below).
