@@ -13,8 +13,10 @@ affects both alike), and reports the medians and their ratio:
 - a 100-point continuation sweep over kappa in [0.5, 0.25] after compilation.
 
 Only API that both commits share is used. Run:
-`python benchmarks/bench_regression.py [REFERENCE_COMMIT]` (default: 59329c9, the
-last commit before issue 10); writes the `regression` section of BENCHMARKS.md.
+`python benchmarks/bench_regression.py [REFERENCE_COMMIT] [--rounds N]` (default:
+59329c9, the last commit before issue 10; 3 rounds); writes the `regression` section
+of BENCHMARKS.md. The processes are bimodal on this machine: pin them
+(`taskset -c 1 python ...`) and take 4 rounds or more to compare a few percent.
 """
 
 import json
@@ -106,14 +108,20 @@ def run(tree):
 def main():
     from _common import machine, write_section
 
-    reference = sys.argv[1] if len(sys.argv) > 1 else "59329c9"
+    argv = sys.argv[1:]
+    rounds = ROUNDS
+    if "--rounds" in argv:
+        i = argv.index("--rounds")
+        rounds = int(argv[i + 1])
+        del argv[i : i + 2]
+    reference = argv[0] if argv else "59329c9"
     with tempfile.TemporaryDirectory() as tmp:
         old = os.path.join(tmp, "reference")
         subprocess.run(["git", "worktree", "add", "--detach", old, reference],
                        cwd=ROOT, check=True, capture_output=True)
         try:
             results = {"reference": [], "this": []}
-            for _ in range(ROUNDS):
+            for _ in range(rounds):
                 results["reference"].append(run(old))
                 results["this"].append(run(ROOT))
         finally:
@@ -123,7 +131,7 @@ def main():
     lines = [
         f"## Before and after issue 10 (reference commit {reference})",
         "",
-        f"Machine: {machine()}. Each column is the median over {ROUNDS} fresh "
+        f"Machine: {machine()}. Each column is the median over {rounds} fresh "
         "processes per commit, alternating (each process itself reports medians "
         "after compilation).",
         "",
