@@ -285,3 +285,36 @@ def test_save_load_roundtrip(obstacle, tmp_path):
 # implicit adjoint) against central differences: tests/test_sweeps.py,
 # test_grad_and_jacfwd_through_solve and test_dcost_dkappa_against_finite_differences_
 # and_the_envelope.
+
+
+# ---------------------------------------------------------------------------------
+# The helper that the residual's JVP rule binds its flows with.
+# ---------------------------------------------------------------------------------
+
+
+def test_bound_whole_changes_no_derivative():
+    """`tdstar._misc.bound_whole` only changes how `jax.linearize` traces: every
+    derivative of a wrapped function with a loop (first and second order, forward and
+    reverse, linearize, in both arguments) is that of the function itself, exactly."""
+    from tdstar._misc import bound_whole
+
+    def fn(x, a):
+        def body(c, _):
+            return jnp.sin(c) * a + 0.1 * c**2, None
+
+        return jax.lax.scan(body, x, None, length=5)[0]
+
+    def wrapped(x, a):
+        return bound_whole(fn, x, a)
+
+    x, a = jnp.array([0.3, -0.2]), jnp.asarray(1.3)
+    for transform in (jax.jacfwd, jax.jacrev, jax.hessian):
+        got = jax.tree.leaves(transform(wrapped, argnums=(0, 1))(x, a))
+        want = jax.tree.leaves(transform(fn, argnums=(0, 1))(x, a))
+        assert len(got) == len(want) > 0
+        for f, g in zip(got, want):
+            np.testing.assert_array_equal(np.asarray(f), np.asarray(g))
+    out, lin = jax.linearize(lambda y: wrapped(y, a), x)
+    _, tangent = jax.jvp(lambda y: fn(y, a), (x,), (x,))
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(fn(x, a)))
+    np.testing.assert_array_equal(np.asarray(lin(x)), np.asarray(tangent))

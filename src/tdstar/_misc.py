@@ -141,6 +141,11 @@ def jvp_nonzero(fn, primal, tangent):
 
     Only the leaves with a tangent are differentiated; the rest are held fixed.
     """
+    return _jvp_where_nonzero(fn, primal, tangent)[1]
+
+
+def _jvp_where_nonzero(fn, primal, tangent):
+    # `jax.jvp` of `fn` in the leaves of `primal` whose tangent is not `None`.
     is_none = lambda t: t is None  # noqa: E731
     diff = jtu.tree_map(
         lambda t, p: None if t is None else p, tangent, primal, is_leaf=is_none
@@ -148,8 +153,7 @@ def jvp_nonzero(fn, primal, tangent):
     rest = jtu.tree_map(
         lambda t, p: p if t is None else None, tangent, primal, is_leaf=is_none
     )
-    _, out = jax.jvp(lambda d: fn(eqx.combine(d, rest)), (diff,), (tangent,))
-    return out
+    return jax.jvp(lambda d: fn(eqx.combine(d, rest)), (diff,), (tangent,))
 
 
 class _Static(eqx.Module):
@@ -205,8 +209,8 @@ def bound_whole(fn, *xs):
     loop of a function it linearises, inputs known or not, but binds a
     `custom_jvp` call with known inputs without looking inside. The shooting
     residual's JVP rule computes each segment's flow and Jacobian from the primal
-    alone; bound whole, a linearisation of the residual traces in about half the
-    time. `fn` must be a function of `xs` only (no closed-over arrays).
+    alone: bound whole, they are traced once, not once more by the partial
+    evaluation. `fn` must be a function of `xs` only (no closed-over arrays).
     """
     return fn(*xs)
 
@@ -215,10 +219,4 @@ def bound_whole(fn, *xs):
 def _bound_whole_jvp(primals, tangents):
     fn, *xs = primals
     _, *t_xs = tangents
-    xs, t_xs = tuple(xs), tuple(t_xs)
-    is_none = lambda t: t is None  # noqa: E731
-    diff = jtu.tree_map(lambda t, p: None if t is None else p, t_xs, xs,
-                        is_leaf=is_none)
-    rest = jtu.tree_map(lambda t, p: p if t is None else None, t_xs, xs,
-                        is_leaf=is_none)
-    return jax.jvp(lambda d: fn(*eqx.combine(d, rest)), (diff,), (t_xs,))
+    return _jvp_where_nonzero(lambda ys: fn(*ys), tuple(xs), tuple(t_xs))
