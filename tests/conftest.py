@@ -13,10 +13,9 @@ import os
 # - its older LLVM-IR emitters instead of its MLIR fusion emitters, which compile
 #   tdstar's programs in about half the time with the same numbers (BENCHMARKS.md,
 #   "execution");
-# - LLVM at -O0 (the HLO optimisations are unchanged, and without fast-math the
-#   machine code computes the same IEEE operations): a cold Dogleg solve's backend
-#   compile 4.3 s -> 2.1 s, the cost the same to 15 digits; tests/test_shooting.py
-#   73 s -> 58 s, tests/test_direct.py 130 s -> 105 s (one process each).
+# - LLVM at -O0 (XLA's HLO optimisations are unchanged, and without fast-math the
+#   machine code computes the same IEEE operations): half the backend compile, for
+#   slower runs (README, "The first call, and the execution settings").
 # XLA reads its flags once, when the backend starts, so this comes before anything
 # runs on it. The benchmarks and the examples run at XLA's defaults.
 os.environ["XLA_FLAGS"] = (

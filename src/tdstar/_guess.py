@@ -104,21 +104,16 @@ def _checked_guess(bvp: BVP, guess, segments):
             ts = guess.ts[0] + (guess.ts[-1] - guess.ts[0]) * s
             at_nodes = _nodes_at(guess, ts)
             return guess.states(ts) if at_nodes is None else at_nodes
-        if guess.zs.shape == (segments + 1, n2):
-            try:
-                t0, horizon = float(bvp.t0), float(bvp.horizon())
-                ts = t0 + horizon * np.arange(segments + 1) / segments
-                same = np.array_equal(np.asarray(guess.ts), ts)
-            except (TypeError, jax.errors.ConcretizationTypeError):
-                same = True  # traced times (inside a user's jit): same segment count
-            if same or not evaluable:
-                return guess.zs
+        try:
+            ts = np.asarray(node_times(bvp, segments))
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            ts = None  # traced times (inside a user's jit)
+        if guess.zs.shape == (segments + 1, n2) and (ts is None or not evaluable):
+            return guess.zs  # the same segment count: its nodes as they are
         if evaluable:
-            try:
-                ts = np.asarray(node_times(bvp, segments))
-            except (TypeError, jax.errors.ConcretizationTypeError):
-                return guess  # traced times: evaluated in the caller's program
-            at_nodes = _nodes_at(guess, ts)
+            # Its nodes where they are this solve's (the same grid, or a finer one
+            # that contains it), else dense output (traced: in the caller's program).
+            at_nodes = None if ts is None else _nodes_at(guess, ts)
             return guess if at_nodes is None else at_nodes
         raise ValueError(
             f"`guess` is a Solution on {guess.zs.shape[0] - 1} segments without a "

@@ -199,7 +199,6 @@ def traced_once(fn: Callable) -> Callable:
     return wrapper
 
 
-
 @eqx.filter_custom_jvp
 def bound_whole(fn, *xs):
     """`fn(*xs)`, which `jax.linearize` binds as one call when every `x` is known.
