@@ -305,7 +305,9 @@ def test_grad_and_jacfwd_through_solve(problem, continuation):
 
 SHARDED_SCRIPT = textwrap.dedent("""
     import json, os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    # The suite's compile settings (tests/conftest.py), and four host devices.
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
     import jax, jax.numpy as jnp, numpy as np
     jax.config.update("jax_enable_x64", True)
     import tdstar
@@ -355,7 +357,6 @@ def sharded_run(problem, tmp_path_factory):
     script = SHARDED_SCRIPT.format(tests=TESTS, inputs=str(inputs),
                                    outputs=str(outputs))
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
     process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=env)
     yield process, outputs

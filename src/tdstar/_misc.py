@@ -219,3 +219,18 @@ def _bound_whole_jvp(primals, tangents):
     fn, *xs = primals
     _, *t_xs = tangents
     return _jvp_where_nonzero(lambda ys: fn(*ys), tuple(xs), tuple(t_xs))
+
+
+def evaluate_now(jitted, *args):
+    """`jitted(*args)` for an `eqx.filter_jit` function of concrete arguments,
+    computed now as one compiled program, also while a caller is being traced.
+
+    Called plainly inside a trace, a jitted function is staged into the caller; under
+    `jax.ensure_compile_time_eval` it runs op by op, each operation compiled as a
+    program of its own (a structure sample of `_nonholonomic`: about 60 small
+    compiles instead of one). The ahead-of-time path neither stages nor splits, and
+    JAX caches its lowering and compilation like a call's.
+
+    Raises `TypeError` (JAX's) for a traced argument.
+    """
+    return jitted.lower(*args).compile()(*args)

@@ -88,7 +88,7 @@ from ._bounds import (
 from ._custom_types import Args, Scalar
 from ._hamiltonian import Hamiltonian
 from ._implicit import implicit_solve
-from ._misc import check_float, check_int, is_traced, traced_once
+from ._misc import check_float, check_int, evaluate_now, is_traced, traced_once
 
 
 _CONVENTIONS = ("force", "acceleration")
@@ -648,7 +648,10 @@ def _stand_in(tree, rng, *, keep_concrete: bool):
             return jnp.ones(x.shape, x.dtype) if kept is None else jnp.asarray(kept)
         return x
 
-    return jtu.tree_map(leaf, tree)
+    # Concrete stand-ins also while a caller is being traced (`jnp.asarray` of a
+    # numpy array would otherwise be staged into that trace).
+    with jax.ensure_compile_time_eval():
+        return jtu.tree_map(leaf, tree)
 
 
 class _Parameters:
@@ -697,8 +700,8 @@ def _derivatives(problem, args, q, y) -> dict[str, Array]:
 def _sample(problem, args, q, y) -> dict[str, np.ndarray]:
     """The mechanics at one point, as numpy arrays: `_derivatives`, and from them
     `G^D`, its derivatives and the spray (`NonholonomicSystem.spray`)."""
-    s = {k: np.asarray(v) for k, v in _derivatives(problem, args, jnp.asarray(q),
-                                                    jnp.asarray(y)).items()}
+    values = evaluate_now(_derivatives, problem, args, np.asarray(q), np.asarray(y))
+    s = {k: np.asarray(v) for k, v in values.items()}
     rho, G, drho, dG = s["rho"], s["G"], s["drho"], s["dG"]
     s["GD"] = rho.T @ G @ rho
     s["dGD"] = (np.einsum("iak,ij,jb->abk", drho, G, rho)
@@ -727,13 +730,12 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
     """
     nq, ny = problem.nq, problem.ny
     rng = np.random.default_rng(0)
-    with jax.ensure_compile_time_eval():
-        samples = []
-        for _ in range(_SAMPLES):
-            q = rng.uniform(0.2, 0.8, nq)
-            y = rng.uniform(0.5, 1.5, ny) * rng.choice([-1, 1], ny)
-            samples.append(_sample(_stand_in(problem, rng, keep_concrete=True),
-                                   _stand_in(args, rng, keep_concrete=False), q, y))
+    samples = []
+    for _ in range(_SAMPLES):
+        q = rng.uniform(0.2, 0.8, nq)
+        y = rng.uniform(0.5, 1.5, ny) * rng.choice([-1, 1], ny)
+        samples.append(_sample(_stand_in(problem, rng, keep_concrete=True),
+                               _stand_in(args, rng, keep_concrete=False), q, y))
 
     def entries(key, shape):
         # For a derivative, `s[key][idx]` is the vector of its partials.
@@ -802,9 +804,8 @@ def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
 
         # The numbers must not depend on the parameters either: one more sample
         # with random values for them.
-        with jax.ensure_compile_time_eval():
-            samples.append(_sample(_stand_in(problem, rng, keep_concrete=False),
-                                   _stand_in(args, rng, keep_concrete=False), q, y))
+        samples.append(_sample(_stand_in(problem, rng, keep_concrete=False),
+                               _stand_in(args, rng, keep_concrete=False), q, y))
         cost = dict(cost_hessian=W, cost_hessian_value=number("W", W),
                     cost_gradient=g, cost_gradient_value=number("g", g))
     return _Structure(rho, metric, restricted, restricted_at, spray, force,
@@ -1610,16 +1611,19 @@ def cost_is_affine(problem, args) -> bool:
     minimum time's `C = 1`): its Hessian in `u` is exactly zero at random points
     (the test of `_find_structure`), decided at trace time."""
     rng = np.random.default_rng(0)
-    with jax.ensure_compile_time_eval():
-        p = _stand_in(problem, rng, keep_concrete=True)
-        a = _stand_in(args, rng, keep_concrete=False)
-        for _ in range(2):
-            q, y, u = (jnp.asarray(rng.uniform(0.5, 1.5, n))
-                       for n in (problem.nq, problem.ny, problem.ny))
-            W = jax.hessian(p.C, argnums=2)(q, y, u, a)
-            if np.any(np.asarray(W) != 0):
-                return False
+    p = _stand_in(problem, rng, keep_concrete=True)
+    a = _stand_in(args, rng, keep_concrete=False)
+    for _ in range(2):
+        q, y, u = (rng.uniform(0.5, 1.5, n)
+                   for n in (problem.nq, problem.ny, problem.ny))
+        if np.any(np.asarray(evaluate_now(_cost_hessian, p, q, y, u, a)) != 0):
+            return False
     return True
+
+
+@eqx.filter_jit
+def _cost_hessian(problem, q, y, u, args):
+    return jax.hessian(problem.C, argnums=2)(q, y, u, args)
 
 
 @eqx.filter_jit
