@@ -909,6 +909,39 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
 
 
 def _to_branch(shooting, rec: _Record, args, path, batch, to_solution) -> Branch:
+    if is_traced((rec, args)):
+        return _whole_branch(shooting, rec, args, path, batch, to_solution)[0]
+    # Outside jit: assembled as one compiled program (op by op, each of its ~50
+    # operations would compile on its own), then the points of the branch only and
+    # one entry per event, taken on the host.
+    branch, fold_found, point_found = _whole_branch_jitted(
+        shooting, rec, args, path, batch, to_solution)
+
+    def take(tree, idx):
+        return jtu.tree_map(lambda x: jnp.asarray(np.asarray(x)[idx])
+                            if eqx.is_array(x) and jnp.ndim(x) > 0 else x, tree)
+
+    fields = [
+        (np.arange(int(branch.size)), ("solution", "parameter", "arclength", "step",
+                                       "tangent", "determinant_sign")),
+        (np.flatnonzero(np.asarray(fold_found)), (
+            "fold_parameter", "fold_arclength", "fold_index", "fold_located",
+            "folds")),
+        (np.flatnonzero(np.asarray(point_found)), (
+            "branch_point_parameter", "branch_point_arclength", "branch_point_index",
+            "branch_point_located", "branch_points")),
+    ]
+    names = [name for _, group in fields for name in group]
+    return eqx.tree_at(
+        lambda b: [getattr(b, name) for name in names], branch,
+        [take(getattr(branch, name), idx) for idx, group in fields
+         for name in group],
+    )
+
+
+def _whole_branch(shooting, rec: _Record, args, path, batch, to_solution) -> Branch:
+    """The branch with every record (`batch` of them) and both events' arrays, and
+    where each event was found."""
     mask = _with(jtu.tree_map(lambda _: False, args), path, True)
     dyn, fixed = eqx.partition(_with(args, path, rec.lam), mask)
     sol = to_solution(shooting, rec.point, dyn, fixed, batch)
@@ -937,23 +970,7 @@ def _to_branch(shooting, rec: _Record, args, path, batch, to_solution) -> Branch
         branch_point_arclength=bs, branch_point_index=bi, branch_point_located=bok,
         branch_points=bsol,
     )
-    if is_traced(branch):
-        return branch
-    # Outside jit: the points of the branch only, one entry per event.
-    n = int(size)
-    take = lambda tree, idx: jtu.tree_map(  # noqa: E731
-        lambda x: x[idx] if eqx.is_array(x) and jnp.ndim(x) > 0 else x, tree)
-    on = np.arange(n)
-    fidx = np.flatnonzero(np.asarray(ffound))
-    bidx = np.flatnonzero(np.asarray(bfound))
-    return Branch(
-        solution=take(sol, on), parameter=rec.lam[:n], arclength=rec.s[:n],
-        step=rec.step[:n], tangent=rec.t[:n],
-        determinant_sign=branch.determinant_sign[:n], size=size,
-        fold_parameter=fl[fidx], fold_arclength=fs[fidx], fold_index=fi[fidx],
-        fold_located=fok[fidx], folds=take(fsol, fidx),
-        branch_point_parameter=bl[bidx], branch_point_arclength=bs[bidx],
-        branch_point_index=bi[bidx], branch_point_located=bok[bidx],
-        branch_points=take(bsol, bidx),
-    )
+    return branch, ffound, bfound
 
+
+_whole_branch_jitted = eqx.filter_jit(_whole_branch)

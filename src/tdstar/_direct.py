@@ -70,7 +70,7 @@ from jaxtyping import Array, Float
 
 from ._bvp import BVP
 from ._integrate import GaussLegendre
-from ._misc import check_instance, check_int, check_x64, traced_args
+from ._misc import check_instance, check_int, check_x64, is_traced, traced_args
 from ._nonholonomic import OptimalControlProblem
 from ._results import RESULTS, ShootingError
 from ._solution import Solution
@@ -106,7 +106,12 @@ class _Discrete(eqx.Module):
         return (self.t1 - self.t0) / self.N
 
     def times(self):
-        return self.t0 + (self.t1 - self.t0) * (jnp.arange(self.N + 1) / self.N)
+        s = np.arange(self.N + 1) / self.N
+        if is_traced((self.t0, self.t1)):
+            return self.t0 + (self.t1 - self.t0) * s
+        # Concrete times in numpy: the same IEEE operations, nothing compiled.
+        t0, t1 = np.asarray(self.t0), np.asarray(self.t1)
+        return jnp.asarray(t0 + (t1 - t0) * s)
 
     def lagrangian_d(self, xa, xb, args):
         """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)`."""
@@ -498,13 +503,19 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
         # A component free at one end takes the other end's value (zero if free at
         # both), as shooting's default guess does.
         f0, f1 = np.asarray(disc.fixed0[:nq]), np.asarray(disc.fixed1[:nq])
-        v0, v1 = disc.values0[:nq], disc.values1[:nq]
-        q0 = jnp.where(f0, v0, jnp.where(f1, v1, 0.0))
-        q1 = jnp.where(f1, v1, jnp.where(f0, v0, 0.0))
+        values = (disc.values0, disc.values1, ts)
+        # Concrete ends in numpy (no small program compiled per operation), traced
+        # ones into the caller's program.
+        xp = jnp if is_traced(values) else np
+        v0, v1, ts = (x if xp is jnp else np.asarray(x) for x in values)
+        v0, v1 = v0[:nq], v1[:nq]
+        q0 = xp.where(f0, v0, xp.where(f1, v1, 0.0))
+        q1 = xp.where(f1, v1, xp.where(f0, v0, 0.0))
         s = ((ts - ts[0]) / (ts[-1] - ts[0]))[:, None]
         q = (1 - s) * q0[None, :] + s * q1[None, :]
-        qdot = jnp.broadcast_to((q1 - q0) / (ts[-1] - ts[0]), q.shape)
-        return q, qdot, jnp.zeros((ts.shape[0], ny)), np.asarray(False)
+        qdot = xp.broadcast_to((q1 - q0) / (ts[-1] - ts[0]), q.shape)
+        return (jnp.asarray(q), jnp.asarray(qdot),
+                jnp.asarray(np.zeros((ts.shape[0], ny))), np.asarray(False))
     if isinstance(guess, Solution):
         z = guess.states(ts)
         return z[:, :nq], jnp.zeros((ts.shape[0], nq)), z[:, nq : nq + ny], np.asarray(

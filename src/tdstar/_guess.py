@@ -13,9 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._bvp import BVP, node_times
-from ._misc import (
-    check_float,
-)
+from ._misc import check_float, is_traced
 from ._solution import Solution
 
 
@@ -29,16 +27,21 @@ def _default_guess(bvp: BVP, ts):
 
     def end_data(end):
         if end is None:
-            return np.zeros(n, bool), jnp.zeros(n)
+            return np.zeros(n, bool), np.zeros(n)
         return end._masks(ham.nq, ham.ny, "end"), end._values(ham.nq, ham.ny)
 
     m0, v0 = end_data(bvp.start)
     m1, v1 = end_data(bvp.end)
-    a = jnp.where(m0, v0, jnp.where(m1, v1, 0.0))
-    b = jnp.where(m1, v1, jnp.where(m0, v0, 0.0))
-    s = ((ts - bvp.t0) / bvp.horizon())[:, None]
+    values = (v0, v1, ts, bvp.t0, bvp.horizon())
+    # Concrete ends in numpy (the same IEEE operations, without compiling a small
+    # program per operation on first use); traced ones into the caller's program.
+    xp = jnp if is_traced(values) else np
+    v0, v1, ts, t0, horizon = (x if xp is jnp else np.asarray(x) for x in values)
+    a = xp.where(m0, v0, xp.where(m1, v1, 0.0))
+    b = xp.where(m1, v1, xp.where(m0, v0, 0.0))
+    s = ((ts - t0) / horizon)[:, None]
     states = (1 - s) * a[None, :] + s * b[None, :]
-    return jnp.concatenate([states, jnp.zeros_like(states)], axis=1)
+    return jnp.asarray(xp.concatenate([states, xp.zeros_like(states)], axis=1))
 
 
 def guess_horizon(bvp: BVP, guess):
@@ -142,6 +145,7 @@ def _nodes_at(sol: Solution, ts):
     try:
         ts = np.asarray(ts, dtype=float)
         nodes = np.asarray(sol.ts, dtype=float)
+        zs = np.asarray(sol.zs)
     except (TypeError, jax.errors.ConcretizationTypeError):
         return None
     k = np.clip(np.searchsorted(nodes, ts), 0, nodes.size - 1)
@@ -152,7 +156,7 @@ def _nodes_at(sol: Solution, ts):
     scale = np.finfo(float).eps * 16 * max(1.0, np.max(np.abs(nodes)))
     if not np.all(np.abs(nodes[k] - ts) <= scale):
         return None
-    return jnp.asarray(sol.zs)[k]
+    return jnp.asarray(zs[k])
 
 
 @ft.partial(jax.jit, static_argnums=0)
