@@ -102,6 +102,20 @@ def test_continuation_equals_independent_solves(continuation, references):
     np.testing.assert_allclose(q, [[0, 0, 0], [1, 1, 0]], atol=1e-9)
 
 
+def test_continuation_inside_jit_equals_outside(problem, continuation):
+    """A continuation sweep traced into a user's `jax.jit` (the parameter values
+    traced): the same path as outside, point for point. (The default progress meter
+    was once asked, inside the trace, how many points had failed.)"""
+    bvp, start = problem
+    jitted = jax.jit(lambda k: tdstar.sweep(bvp, {"kappa": k}, guess=start))
+    sol = jitted(jnp.asarray(KAPPAS))
+    assert np.all(np.asarray(sol.converged))
+    np.testing.assert_array_equal(sol.iterations, continuation.iterations)
+    # The same arithmetic compiled into another program: round-off apart.
+    np.testing.assert_allclose(sol.cost, continuation.cost, rtol=1e-12)
+    np.testing.assert_allclose(sol.zs, continuation.zs, rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize("mode", [tdstar.Independent(), tdstar.Independent(vmap=True)])
 def test_independent_modes_equal_solve_from_the_same_guess(problem, mode):
     bvp, start = problem

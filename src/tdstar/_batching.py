@@ -103,10 +103,13 @@ def in_chunks(run, batch: int, chunk_size: int,
         if jnp.shape(points.cost)[0] != stop - start:
             points = slice_tree(points, 0, stop - start)
         chunks.append(points)
-        state = progress_meter.update(
-            state, stop - start,
-            int(np.sum(np.asarray(points.result != RESULTS.successful))),
-        )
+        # Inside a user's `jax.jit` the points are traced: a meter runs on the host
+        # between compiled chunks, so there it reports nothing.
+        if not is_traced(points):
+            state = progress_meter.update(
+                state, stop - start,
+                int(np.sum(np.asarray(points.result != RESULTS.successful))),
+            )
     progress_meter.close(state)
     return chunks[0] if len(chunks) == 1 else _stack(chunks)
 
