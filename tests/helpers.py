@@ -7,9 +7,10 @@ import numpy as np
 
 def max_abs_diff(a, b) -> float:
     """The largest absolute difference between two pytrees of arrays."""
-    leaves = jax.tree_util.tree_leaves(
-        jax.tree_util.tree_map(lambda x, y: jnp.max(jnp.abs(x - y)), a, b)
-    )
+    # On the host, in numpy: the same numbers, and no small program compiled per
+    # leaf shape.
+    leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+        lambda x, y: np.max(np.abs(np.asarray(x) - np.asarray(y))), a, b))
     return float(max(leaves)) if leaves else 0.0
 
 
