@@ -363,8 +363,12 @@ class _MultiArc(eqx.Module):
         return nodes, durations, ends, results, jnp.sum(costs)
 
     def residual(self, x, args):
-        bvp, problem, structure = self.bvp, self.bvp.problem, self.structure
         nodes, durations, ends, _, _ = self.flows(x, args)
+        return self.residual_of_flows(nodes, durations, ends, args)
+
+    def residual_of_flows(self, nodes, durations, ends, args):
+        """The residual from the arcs' flows (`flows`' first three outputs)."""
+        bvp, problem, structure = self.bvp, self.bvp.problem, self.structure
         ham = self.ham()
         parts = [(ends[:-1] - nodes[1:]).reshape(-1)]
         for k in range(self.K - 1):
@@ -388,7 +392,9 @@ def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
                           max_steps=max_steps, throw=False)
     x = root.value
     nodes, durations, ends, results, cost = shooting.flows(x, args, integrand=True)
-    R = shooting.residual(x, args)
+    # From the same flows (the integrand changes no state): one copy of the arcs'
+    # flows in the program instead of two.
+    R = shooting.residual_of_flows(nodes, durations, ends, args)
     res = jnp.max(jnp.abs(R))
     # The codes as `tdstar.solve` reports them, then the arcs' own failure.
     result = first_cause(flows_result(results, R, cost),
