@@ -68,6 +68,7 @@ def worker(workdir):
     import jax.numpy as jnp
     import numpy as np
     import optimistix as optx
+    from bench_casadi import median_seconds
     from chaplygin_obstacle import lower_right_path, obstacle_problem
 
     import tdstar
