@@ -20,6 +20,7 @@ from ._misc import (
     check_float,
     check_x64,
     is_traced,
+    uniform_grid,
 )
 from ._nonholonomic import OptimalControlProblem
 
@@ -325,12 +326,7 @@ def node_times(bvp: BVP, segments: int, horizon=None):
     """The node times `t0 + s_k T`, `s_k = k / segments`, for the horizon `T`
     (default `bvp.horizon()`: `t1 - t0`, or a free final time's guess)."""
     horizon = bvp.horizon() if horizon is None else horizon
-    s = np.arange(segments + 1) / segments
-    if is_traced((bvp.t0, horizon)):
-        return bvp.t0 + horizon * s
-    # Concrete times in numpy: the same IEEE operations, without compiling three
-    # small programs on first use.
-    return jnp.asarray(np.asarray(bvp.t0) + np.asarray(horizon) * s)
+    return uniform_grid(bvp.t0, horizon, segments)
 
 
 def with_horizon(bvp: BVP, horizon) -> BVP:

@@ -70,7 +70,15 @@ from jaxtyping import Array, Float
 
 from ._bvp import BVP
 from ._integrate import GaussLegendre
-from ._misc import check_instance, check_int, check_x64, is_traced, traced_args
+from ._misc import (
+    check_instance,
+    check_int,
+    check_x64,
+    is_traced,
+    linear_path,
+    traced_args,
+    uniform_grid,
+)
 from ._nonholonomic import OptimalControlProblem
 from ._results import RESULTS, ShootingError
 from ._solution import Solution
@@ -106,12 +114,10 @@ class _Discrete(eqx.Module):
         return (self.t1 - self.t0) / self.N
 
     def times(self):
-        s = np.arange(self.N + 1) / self.N
-        if is_traced((self.t0, self.t1)):
-            return self.t0 + (self.t1 - self.t0) * s
-        # Concrete times in numpy: the same IEEE operations, nothing compiled.
-        t0, t1 = np.asarray(self.t0), np.asarray(self.t1)
-        return jnp.asarray(t0 + (t1 - t0) * s)
+        t0, t1 = self.t0, self.t1
+        if not is_traced((t0, t1)):
+            t0, t1 = np.asarray(t0), np.asarray(t1)
+        return uniform_grid(t0, t1 - t0, self.N)
 
     def lagrangian_d(self, xa, xb, args):
         """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)`."""
@@ -503,17 +509,10 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
         # A component free at one end takes the other end's value (zero if free at
         # both), as shooting's default guess does.
         f0, f1 = np.asarray(disc.fixed0[:nq]), np.asarray(disc.fixed1[:nq])
-        values = (disc.values0, disc.values1, ts)
-        # Concrete ends in numpy (no small program compiled per operation), traced
-        # ones into the caller's program.
-        xp = jnp if is_traced(values) else np
-        v0, v1, ts = (x if xp is jnp else np.asarray(x) for x in values)
-        v0, v1 = v0[:nq], v1[:nq]
-        q0 = xp.where(f0, v0, xp.where(f1, v1, 0.0))
-        q1 = xp.where(f1, v1, xp.where(f0, v0, 0.0))
-        s = ((ts - ts[0]) / (ts[-1] - ts[0]))[:, None]
-        q = (1 - s) * q0[None, :] + s * q1[None, :]
-        qdot = xp.broadcast_to((q1 - q0) / (ts[-1] - ts[0]), q.shape)
+        v0, v1 = disc.values0, disc.values1
+        if not is_traced((v0, v1, ts)):
+            v0, v1, ts = np.asarray(v0), np.asarray(v1), np.asarray(ts)
+        q, qdot = linear_path(f0, v0[:nq], f1, v1[:nq], ts, ts[0], ts[-1] - ts[0])
         return (jnp.asarray(q), jnp.asarray(qdot),
                 jnp.asarray(np.zeros((ts.shape[0], ny))), np.asarray(False))
     if isinstance(guess, Solution):

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._bvp import BVP, node_times
-from ._misc import check_float, is_traced
+from ._misc import check_float, is_traced, linear_path, uniform_grid
 from ._solution import Solution
 
 
@@ -32,15 +32,8 @@ def _default_guess(bvp: BVP, ts):
 
     m0, v0 = end_data(bvp.start)
     m1, v1 = end_data(bvp.end)
-    values = (v0, v1, ts, bvp.t0, bvp.horizon())
-    # Concrete ends in numpy (the same IEEE operations, without compiling a small
-    # program per operation on first use); traced ones into the caller's program.
-    xp = jnp if is_traced(values) else np
-    v0, v1, ts, t0, horizon = (x if xp is jnp else np.asarray(x) for x in values)
-    a = xp.where(m0, v0, xp.where(m1, v1, 0.0))
-    b = xp.where(m1, v1, xp.where(m0, v0, 0.0))
-    s = ((ts - t0) / horizon)[:, None]
-    states = (1 - s) * a[None, :] + s * b[None, :]
+    states, _ = linear_path(m0, v0, m1, v1, ts, bvp.t0, bvp.horizon())
+    xp = np if isinstance(states, np.ndarray) else jnp
     return jnp.asarray(xp.concatenate([states, xp.zeros_like(states)], axis=1))
 
 
@@ -103,8 +96,8 @@ def _checked_guess(bvp: BVP, guess, segments):
                         "hamiltonian)`, or solve with the same `segments`."
                     )
                 return guess.zs
-            s = jnp.arange(segments + 1) / segments
-            ts = guess.ts[0] + (guess.ts[-1] - guess.ts[0]) * s
+            gts = guess.ts if is_traced(guess.ts) else np.asarray(guess.ts)
+            ts = uniform_grid(gts[0], gts[-1] - gts[0], segments)
             at_nodes = _nodes_at(guess, ts)
             return guess.states(ts) if at_nodes is None else at_nodes
         try:
