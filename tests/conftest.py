@@ -35,15 +35,15 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # pytest-xdist workers, each taking whole files, rarely compile the same program.
 
 
-# The files, heaviest first (summed test time on the 2-core machine, 2026-12-17:
-# direct 143 s, sweeps 103, nonholonomic 100, symplectic 70, shooting 66, free_time 55,
-# errors 33, conjugate 32, bounds 28, arclength 20, hamiltonians 6). pytest-xdist
+# The files, heaviest first (summed test time on the 2-core machine, 2026-12-18:
+# direct 77 s, sweeps 71, nonholonomic 59, symplectic 49, bounds 39, shooting 36,
+# free_time 34, errors 23, conjugate 19, arclength 16, hamiltonians 4). pytest-xdist
 # hands whole files to the two workers in collection order (`--dist loadfile
 # --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
 # fill in, so that both workers finish together. A file not listed runs last.
 HEAVIEST_FIRST = ("test_direct.py", "test_sweeps.py", "test_nonholonomic.py",
-                  "test_symplectic.py", "test_shooting.py", "test_free_time.py",
-                  "test_errors.py", "test_conjugate.py", "test_bounds.py",
+                  "test_symplectic.py", "test_bounds.py", "test_shooting.py",
+                  "test_free_time.py", "test_errors.py", "test_conjugate.py",
                   "test_arclength.py", "test_hamiltonians.py")
 
 

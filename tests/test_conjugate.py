@@ -2,6 +2,7 @@
 symplectic form, conjugate and focal times of a closed form, the obstacle's two
 branches, the Legendre condition, and bad input."""
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -90,18 +91,49 @@ def test_clamped_conjugate_time(omega):
     assert sign[np.asarray(cp.ts[1:]) < expected].min() == 1.0
 
 
+@pytest.mark.parametrize("integrator", [tdstar.RungeKutta(),
+                                        tdstar.Adaptive(diffrax.Dopri8())],
+                         ids=["DOP853", "diffrax"])
+def test_clamped_conjugate_time_with_other_integrators(integrator):
+    # The same conjugate time from the fields of an explicit method with fixed steps
+    # (the fundamental matrices of all segments stepped together, then chained) and
+    # of a diffrax solver (pieces of a segment flowed one after another, each with
+    # its derivative, the path an adaptive integrator takes; here with constant
+    # steps, which compile faster), each solve's own discrete flow: to 1e-9 as with
+    # Gauss-Legendre. (Through `solve`, whose final pass computes the fields;
+    # `conjugate_points` computes them with the same function, `_jacobi_grid`.)
+    bvp = _closed_form_bvp(6.0)
+    sol = tdstar.solve(bvp, {"omega": 1.0, "s": 1.0}, integrator=integrator,
+                       steps=STEPS, check_second_order=True)
+    assert sol.conjugate_times.shape == (1,)
+    assert abs(float(sol.conjugate_times[0]) - _clamped_root()) < 1e-9
+    assert not bool(sol.locally_optimal)
+
+
 def test_no_conjugate_time_before_the_first():
     bvp, sol, cp = _closed_form(4.0)
     assert cp.conjugate_times.shape == (0,)
     assert bool(cp.locally_optimal)
     assert np.all(np.asarray(cp.sigma_min[1:]) > 0)
-    # The verdict on the Solution from `solve` itself.
+    # The verdict on the Solution from `solve` itself, whose final pass computes the
+    # fields along with the flows and the cost: the same extremal and cost as without
+    # the check (to round-off: one pass differentiates the steps, the other not).
     checked = tdstar.solve(bvp, sol.args, steps=STEPS, check_second_order=True)
-    assert checked.conjugate_times.shape == (0,)
+    assert checked.conjugate_times.shape == (0,) and bool(checked.locally_optimal)
+    assert abs(float(checked.cost) - float(sol.cost)) < 1e-14 * abs(float(sol.cost))
+    np.testing.assert_allclose(np.asarray(checked.zs), np.asarray(sol.zs), rtol=0,
+                               atol=1e-13)
+    assert float(checked.residual) < 1e-12
     past = _closed_form_bvp(6.0)
     checked = tdstar.solve(past, sol.args, steps=STEPS, check_second_order=True)
     assert abs(float(checked.conjugate_times[0]) - _clamped_root()) < 1e-9
-    assert tdstar.solve(bvp, sol.args, steps=STEPS).conjugate_times is None
+    assert not bool(checked.locally_optimal)
+    # The same time as the test on the solution afterwards, to the root finder's
+    # round-off.
+    after = tdstar.conjugate_points(past, checked).conjugate_times
+    assert abs(float(after[0]) - float(checked.conjugate_times[0])) < 1e-12
+    unchecked = tdstar.solve(bvp, sol.args, steps=STEPS)
+    assert unchecked.conjugate_times is None and unchecked.locally_optimal is None
 
 
 def test_focal_time_of_a_free_start():
@@ -119,10 +151,14 @@ def test_focal_time_of_a_free_start():
 def test_legendre_condition_fails_for_the_concave_hamiltonian():
     # d^2H/dpy^2 = s = -1: the extremal maximises; no conjugate time before 4.73 is
     # then no verdict of optimality.
-    _, _, cp = _closed_form(4.0, s=-1.0)
+    bvp, sol, cp = _closed_form(4.0, s=-1.0)
     assert not bool(cp.legendre)
     assert float(cp.legendre_min_eigenvalue) == -1.0
     assert not bool(cp.locally_optimal)
+    # On the Solution: no conjugate time, and still no minimum.
+    checked = tdstar.solve(bvp, sol.args, steps=STEPS, check_second_order=True)
+    assert checked.conjugate_times.shape == (0,)
+    assert not bool(checked.locally_optimal)
 
 
 @pytest.mark.slow  # the built Hamiltonian's solve compiles for ~30 s here
@@ -191,10 +227,9 @@ def test_obstacle_branches_are_locally_optimal(branches):
         assert np.all(np.asarray(cp.sigma_min[1:]) > 0)
         assert np.all(np.asarray(cp.det_sign[1:]) == 1.0)
         assert float(cp.sigma_min[0]) == 0.0  # fixed start: no (q, y) part at t0
-    # `solve` carries the same verdict.
-    checked = tdstar.solve(bvp, {"kappa": 0.25}, guess=lower, root_finder=DOGLEG,
-                           check_second_order=True)
-    assert checked.conjugate_times.shape == (0,)
+    # (`solve(..., check_second_order=True)` on this extremal: in
+    # benchmarks/bench_conjugate.py, which asserts the same verdict; its own test is
+    # on the closed form, with one conjugate time and with none.)
 
 
 def test_jacobi_fields_are_central_differences_of_the_flow(branches):
@@ -230,8 +265,10 @@ def test_wronskian_is_constant(branches):
     J = np.asarray(cps[0].jacobi)
     W = np.einsum("tki,kl,tlj->tij", J, omega, J)
     assert np.max(np.abs(W)) < 1e-12 * np.max(np.abs(J)) ** 2
-    _, _, full, _ = eqx.filter_jit(_jacobi_grid)(sols[0], sols[0].args, jnp.eye(2 * n),
-                                 sols[0].steps, 1)
+    sol = sols[0]
+    _, _, full, _, _ = eqx.filter_jit(_jacobi_grid)(
+        sol.hamiltonian, sol.integrator, sol.ts, sol.zs[:-1], sol.args,
+        jnp.eye(2 * n), sol.steps, 1)
     full = np.asarray(full)
     W = np.einsum("tki,kl,tlj->tij", full, omega, full)
     assert np.max(np.abs(W - omega)) < 1e-12 * np.max(np.abs(full)) ** 2
@@ -289,5 +326,13 @@ def test_bad_input(branches):
         tdstar.conjugate_points(bvp, sols[0].zs)
     with pytest.raises(ValueError, match="`check_second_order` must be a bool"):
         tdstar.solve(bvp, {"kappa": 0.25}, check_second_order="yes")
+    # A free final time: the test here is the fixed horizon's, which the error
+    # names; both refuse before anything is compiled.
+    free = tdstar.BVP(CLOSED_FORM, 0.0, tdstar.FreeTime(4.0),
+                      tdstar.Fixed(q=[0.0], y=[0.0]), tdstar.Fixed(q=[1.0], y=[0.0]))
+    with pytest.raises(ValueError, match="free final time.*fixed-horizon BVP"):
+        tdstar.conjugate_points(free, closed)
+    with pytest.raises(ValueError, match="with a free final time"):
+        tdstar.solve(free, {"omega": 1.0, "s": 1.0}, check_second_order=True)
     with pytest.raises(ValueError, match="call it outside `jax.jit`"):
         jax.jit(lambda s: tdstar.conjugate_points(bvp, s).det)(sols[0])

@@ -122,12 +122,16 @@ def test_independent_modes_equal_solve_from_the_same_guess(problem, mode):
     # vmapped, 64 points: with 50 or more lanes XLA:CPU hung, idle, on the batched
     # `lax.cond` of ContinuationNewton's Jacobian refresh (12 lanes ran); the vmapped
     # solves now select instead (`branchless`).
+    # (The vmapped sweep on 2 steps per segment: each of its 64 lanes runs every
+    # branch of the stage solver's `cond`, so it is the slowest configuration here,
+    # and what it checks does not depend on the step count.)
     kappas = np.linspace(1.0, 0.8, 64) if mode.vmap else KAPPAS
-    sol = tdstar.sweep(bvp, kappa_args(kappas), guess=start, mode=mode)
+    steps = 2 if mode.vmap else None
+    sol = tdstar.sweep(bvp, kappa_args(kappas), guess=start, mode=mode, steps=steps)
     assert np.all(np.asarray(sol.converged))
     # Each against `solve` from the same guess (not warm-started along the sweep).
     for i in (0, 5, 11) if not mode.vmap else (0, 37, 63):
-        ref = tdstar.solve(bvp, {"kappa": kappas[i]}, guess=start)
+        ref = tdstar.solve(bvp, {"kappa": kappas[i]}, guess=start, steps=steps)
         np.testing.assert_allclose(sol.cost[i], ref.cost, rtol=0, atol=AGREE)
         np.testing.assert_allclose(sol.zs[i], ref.zs, rtol=0, atol=AGREE)
 

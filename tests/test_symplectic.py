@@ -194,6 +194,15 @@ def test_lockstep_segments_equal_one_segment_at_a_time():
         np.testing.assert_allclose(np.asarray(z1s[i]), np.asarray(z1), rtol=1e-15,
                                    atol=1e-15)
         np.testing.assert_allclose(float(quads[i]), float(quad), rtol=1e-15)
+    # `step_states`, the same loop keeping every step's state (the Jacobi fields'
+    # grid): its last states and quadratures are `segments`' to the last bit.
+    zs, results_kept, quads_kept = jax.jit(
+        lambda z, a, b: integrator.step_states(OBSTACLE, z, a, b, KAPPA, 7,
+                                               integrand))(z0s, t0s, t1s)
+    assert zs.shape == (4, 7, 10)
+    np.testing.assert_array_equal(np.asarray(zs[:, -1]), np.asarray(z1s))
+    np.testing.assert_array_equal(np.asarray(quads_kept), np.asarray(quads))
+    assert np.all(np.asarray(results_kept == tdstar.RESULTS.successful))
     # A non-finite lane is marked in its own result only.
     bad = z0s.at[2, 0].set(jnp.nan)
     _, results, _ = many(bad, t0s, t1s)

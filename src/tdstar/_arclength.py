@@ -32,10 +32,10 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._batching import slice_tree
 from ._continuation_newton import ContinuationNewton
-from ._misc import check_int, is_traced, traced_args
+from ._misc import block_jacobian, check_int, is_traced, traced_args
 from ._point import Point, tree_select
 from ._results import RESULTS
-from ._shooting import block_jacobian, final_pass
+from ._shooting import final_pass
 
 
 # The most secant (Illinois) evaluations spent locating one event.

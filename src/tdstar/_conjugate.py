@@ -21,7 +21,14 @@ from jaxtyping import Array, Bool, Float
 from ._bvp import BVP
 from ._custom_types import Args
 from ._integrators.base import AbstractFixedStep, mark_nonfinite
-from ._misc import check_float, check_instance, check_x64, is_traced, traced_args
+from ._misc import (
+    block_jacobian,
+    check_float,
+    check_instance,
+    check_x64,
+    is_traced,
+    traced_args,
+)
 from ._results import result_at, result_code, RESULTS
 from ._solution import Solution
 
@@ -75,78 +82,106 @@ class ConjugatePoints(eqx.Module):
 # ---------------------------------------------------------------------------------
 
 
-def _push(integrator, ham, z, J, a, b, args, steps):
+def _push(integrator, ham, z, J, a, b, args, steps, integrand=None):
     """The flow over `[a, b]` from `z` and its derivative applied to the fields `J`:
-    `n` tangents (a `jacfwd` over the fields' coefficients), not the full `2n`."""
+    `n` tangents (a `jacfwd` over the fields' coefficients), not the full `2n`; with
+    the quadrature of `integrand` over the piece (undifferentiated)."""
 
     def f(u):
-        z1, result, _ = integrator.segment(ham, z + J @ u, a, b, args, steps)
-        return z1, (z1, result)
+        z1, result, quad = integrator.segment(ham, z + J @ u, a, b, args, steps,
+                                              integrand)
+        return z1, (z1, result, quad)
 
-    dz, (z1, result) = jax.jacfwd(f, has_aux=True)(jnp.zeros(J.shape[1], J.dtype))
-    return z1, dz, result
+    dz, (z1, result, quad) = jax.jacfwd(f, has_aux=True)(jnp.zeros(J.shape[1],
+                                                                    J.dtype))
+    return z1, dz, result, quad
 
 
-def _jacobi_grid(sol: Solution, args, E, per_segment: int, sub_steps):
-    """Fields on the step points: each segment of `sol` from its own node (as the
-    shooting solve flowed it), in `per_segment` pieces of `sub_steps` steps (for a
-    fixed-step integrator, one of the solve's own steps each), the fields carried from
-    segment to segment."""
-    ham, integrator = sol.hamiltonian, sol.integrator
+def _jacobi_grid(ham, integrator, node_ts, nodes, args, E, per_segment: int,
+                 sub_steps, integrand=None):
+    """Fields on the step points: each shooting segment from its own node (`nodes`,
+    the `segments` left node states, at `node_ts`, as the shooting solve flowed them),
+    in `per_segment` pieces of `sub_steps` steps (for a fixed-step integrator, one of
+    the solve's own steps each), the fields carried from segment to segment.
+
+    Returns `(ts, zs, Js, segment_results, quads)`: the grid's times, states and
+    fields (the start's included), each segment's own result, and each segment's
+    quadrature of `integrand` (zeros without one). At a converged solution the
+    segments' last states are the shooting solve's segment ends, so that one pass
+    gives the final pass's residual and cost and the fields.
+    """
+    if isinstance(integrator, AbstractFixedStep) and sub_steps == 1:
+        return _jacobi_steps(ham, integrator, node_ts, nodes, args, E, per_segment,
+                             integrand)
     fractions = jnp.arange(per_segment + 1) / per_segment
-    stepwise = isinstance(integrator, AbstractFixedStep) and sub_steps == 1
+    zero = jnp.zeros((), nodes.dtype)
 
-    def one_segment(carry, k):
-        J, result = carry
-        a, b = sol.ts[k], sol.ts[k + 1]
+    def one_segment(J, k):
+        a, b = node_ts[k], node_ts[k + 1]
         sub = a + (b - a) * fractions
 
-        if stepwise:
-            # The solve's own steps, each differentiated, with the method's state
-            # (Gauss-Legendre: the stage guess extrapolated from the previous step)
-            # carried as `segment` carries it: restarted at every step, the stage
-            # solves would take more iterations.
-            h = (b - a) / per_segment
+        def one_piece(carry, i):
+            z, J, result, quad = carry
+            z1, J1, piece, q = _push(integrator, ham, z, J, sub[i], sub[i + 1],
+                                     args, sub_steps, integrand)
+            result = RESULTS.where(result == RESULTS.successful, piece, result)
+            return (z1, J1, result, quad + q), (z1, J1)
 
-            def one_piece(carry, i):
-                z, J, result, state = carry
-
-                def f(u):
-                    z1, r, _, new_state = integrator.step(ham, a + i * h, z + J @ u,
-                                                          h, args, state)
-                    return z1, (z1, r, new_state)
-
-                J1, (z1, piece, state) = jax.jacfwd(f, has_aux=True)(
-                    jnp.zeros(J.shape[1], J.dtype))
-                piece = mark_nonfinite(piece, z1, J1)
-                result = RESULTS.where(result == RESULTS.successful, piece, result)
-                return (z1, J1, result, state), (z1, J1)
-
-            init = (sol.zs[k], J, result,
-                    integrator.init(ham, a, sol.zs[k], h, args))
-        else:
-            def one_piece(carry, i):
-                z, J, result, state = carry
-                z1, J1, piece = _push(integrator, ham, z, J, sub[i], sub[i + 1], args,
-                                      sub_steps)
-                result = RESULTS.where(result == RESULTS.successful, piece, result)
-                return (z1, J1, result, state), (z1, J1)
-
-            init = (sol.zs[k], J, result, None)
-        (_, J_end, result, _), (zs, Js) = jax.lax.scan(
+        init = (nodes[k], J, RESULTS.successful, zero)
+        (_, J_end, result, quad), (zs, Js) = jax.lax.scan(
             one_piece, init, jnp.arange(per_segment)
         )
-        return (J_end, result), (sub[1:], zs, Js)
+        return J_end, (zs, Js, result, quad)
 
-    segments = sol.ts.shape[0] - 1
-    (_, result), (ts, zs, Js) = jax.lax.scan(
-        one_segment, (E, RESULTS.successful), jnp.arange(segments)
-    )
+    _, (zs, Js, results, quads) = jax.lax.scan(one_segment, E,
+                                               jnp.arange(nodes.shape[0]))
+    return _stacked(node_ts, nodes, E, per_segment, zs, Js, results, quads)
+
+
+def _jacobi_steps(ham, integrator, node_ts, nodes, args, E, per_segment, integrand):
+    """`_jacobi_grid` on a fixed-step integrator's own steps. Each segment's
+    fundamental matrix at its step points, `Phi_k(t) = d z(t) / d z(t_k)`, comes from
+    `2n` tangents pushed through all the segments at once (`block_jacobian`, the
+    shooting Jacobian's own mechanism: for a `lockstep` integrator one loop of
+    `per_segment` iterations over every segment), the flows in `step_states`' same
+    loops as the solve's; then the fields are chained, `J(t) = Phi_k(t) J(t_k)`.
+    Differentiating the steps one after another instead (64 sequential steps with the
+    tangents, as `jax.jacfwd` of the whole flow does) costs about a flow with its full
+    Jacobian whatever the number of fields: per step, the kernels and not their
+    width set the time on a CPU."""
+
+    def flows(x, _):
+        zs, results, quads = integrator.step_states(
+            ham, x, node_ts[:-1], node_ts[1:], args, per_segment, integrand)
+        return zs, (zs, results, quads)
+
+    _, Phi, (zs, results, quads) = block_jacobian(
+        flows, nodes, jnp.zeros((0,), nodes.dtype), has_aux=True)
+    results = jax.vmap(mark_nonfinite)(results, Phi)
+
+    def chain(J, Phi_k):
+        return Phi_k[-1] @ J, Phi_k @ J
+
+    _, Js = jax.lax.scan(chain, E, Phi)
+    return _stacked(node_ts, nodes, E, per_segment, zs, Js, results, quads)
+
+
+def _stacked(node_ts, nodes, E, per_segment, zs, Js, results, quads):
+    """The grid's arrays with the start prepended, segments' pieces concatenated."""
     n2, n = E.shape
-    ts = jnp.concatenate([sol.ts[:1], ts.reshape(-1)])
-    zs = jnp.concatenate([sol.zs[:1], zs.reshape(-1, n2)])
+    fractions = jnp.arange(1, per_segment + 1) / per_segment
+    ts = node_ts[:-1, None] + (node_ts[1:] - node_ts[:-1])[:, None] * fractions[None]
+    ts = jnp.concatenate([node_ts[:1], ts.reshape(-1)])
+    zs = jnp.concatenate([nodes[:1], zs.reshape(-1, n2)])
     Js = jnp.concatenate([E[None], Js.reshape(-1, n2, n)])
-    return ts, zs, Js, result
+    return ts, zs, Js, results, quads
+
+
+def _first_failure(results) -> RESULTS:
+    """The first non-successful code of an array of results, else `successful`."""
+    ok = jnp.all(results == RESULTS.successful)
+    first = jnp.argmax(~(results == RESULTS.successful))
+    return RESULTS.where(ok, RESULTS.successful, result_at(results, first))
 
 
 def _fields_at(sol, args, grid, t, sub_steps, left=None):
@@ -158,8 +193,8 @@ def _fields_at(sol, args, grid, t, sub_steps, left=None):
         left = jnp.clip(jnp.searchsorted(grid_ts, t, side="right") - 1, 0,
                         grid_ts.shape[0] - 2)
     a = grid_ts[left]
-    z, J, result = _push(sol.integrator, sol.hamiltonian, grid_zs[left],
-                         grid_Js[left], a, t, args, sub_steps)
+    z, J, result, _ = _push(sol.integrator, sol.hamiltonian, grid_zs[left],
+                            grid_Js[left], a, t, args, sub_steps)
     at_point = t == a  # a zero-length piece: the grid's own values
     z = jnp.where(at_point, grid_zs[left], z)
     J = jnp.where(at_point, grid_Js[left], J)
@@ -187,13 +222,28 @@ def _test_function(J, n):
 # than the arithmetic.
 
 
+def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
+                    per_segment: int, sub_steps, integrand=None):
+    """The fields on the grid with their test function and Legendre eigenvalues (see
+    `_jacobi_grid`); returns `(grid, segment_results, quads)` with `grid` the tuple
+    `(ts, zs, Js, det, det_sign, sigma_min, min_eigenvalue, result)` that
+    `conjugate_verdict` reads. Traced: `tdstar.solve(..., check_second_order=True)`
+    runs it in its final pass, in place of the flows it would otherwise make again."""
+    n = ham.nq + ham.ny
+    ts, zs, Js, results, quads = _jacobi_grid(ham, integrator, node_ts, nodes, args,
+                                              E, per_segment, sub_steps, integrand)
+    det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
+    eig = _legendre_eigenvalues(problem, ham, zs, args)
+    grid = (ts, zs, Js, det, jnp.sign(det), sigma, jnp.min(eig),
+            _first_failure(results))
+    return grid, results, quads
+
+
 @eqx.filter_jit
 def _analyse_grid(problem, sol, args, E, per_segment, sub_steps):
-    n = sol.hamiltonian.nq + sol.hamiltonian.ny
-    ts, zs, Js, result = _jacobi_grid(sol, args, E, per_segment, sub_steps)
-    det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
-    eig = _legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
-    return ts, zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), result
+    grid, _, _ = jacobi_analysis(problem, sol.hamiltonian, sol.integrator, sol.ts,
+                                 sol.zs[:-1], args, E, per_segment, sub_steps)
+    return grid
 
 
 @eqx.filter_jit
@@ -203,9 +253,7 @@ def _analyse_at(problem, sol, args, grid, ts, sub_steps):
         lambda t: _fields_at(sol, args, grid, t, sub_steps)
     )(ts)
     det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
-    ok = jnp.all(results == RESULTS.successful)
-    first = jnp.argmax(~(results == RESULTS.successful))
-    result = RESULTS.where(ok, RESULTS.successful, result_at(results, first))
+    result = _first_failure(results)
     eig = _legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
     return zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), result
 
@@ -374,6 +422,14 @@ def _check_inputs(bvp, sol, ts):
             "`sol` does not match `bvp`: it was solved for another Hamiltonian. Pass "
             "the BVP that `tdstar.solve` was given."
         )
+    if bvp.free_time:
+        raise ValueError(
+            "`bvp` has a free final time: the conjugate-point test here is that of a "
+            "fixed horizon. Pass the fixed-horizon BVP, `tdstar.BVP(h, t0, "
+            "float(sol.t1), start, end)`: a conjugate time on it means the extremal is "
+            "not a minimum for the free-time problem either (the converse does not "
+            "hold)."
+        )
     # One transfer each, then numpy (indexing device arrays one by one dispatches).
     t0, t1 = float(bvp.t0), float(bvp.t1)
     sol_ts = np.asarray(sol.ts)
@@ -484,13 +540,24 @@ def conjugate_points(
         args = sol.args
     args = traced_args(args)
     E = _start_directions(bvp)
-    if sol.steps is None:
-        per_segment, sub_steps = DEFAULT_PIECES, None
-    else:
-        per_segment, sub_steps = sol.steps, 1
+    per_segment, sub_steps = grid_spacing(sol.steps)
+    grid = _analyse_grid(bvp.problem, sol, args, E, per_segment, sub_steps)
+    return conjugate_verdict(bvp, sol, args, grid, sub_steps, ts)
+
+
+def grid_spacing(steps):
+    """`(per_segment, sub_steps)` of the grid for a solve's `steps`: a fixed-step
+    integrator's own steps, else `DEFAULT_PIECES` pieces of adaptive steps."""
+    return (DEFAULT_PIECES, None) if steps is None else (steps, 1)
+
+
+def conjugate_verdict(bvp, sol, args, grid, sub_steps, ts=None) -> ConjugatePoints:
+    """From `jacobi_analysis`'s grid (on the device) to the `ConjugatePoints`: the
+    fields at `ts` if given, the search for conjugate times on the host (a root find
+    only where the grid brackets one), the verdict."""
     (grid_ts, grid_zs, grid_Js, grid_det, grid_sign, grid_sigma, min_eig,
-     result) = _analyse_grid(bvp.problem, sol, args, E, per_segment, sub_steps)
-    grid = (grid_ts, grid_zs, grid_Js)
+     result) = grid
+    fields = (grid_ts, grid_zs, grid_Js)
     # What the search and the verdict read, in one transfer to the host.
     host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
         (grid_ts, grid_det, grid_sigma, min_eig, result_code(result))
@@ -500,7 +567,7 @@ def conjugate_points(
                                         grid_sign, grid_sigma)
     else:
         zs, Js, det, sign, sigma, at_eig, at_result = _analyse_at(
-            bvp.problem, sol, args, grid, ts, sub_steps
+            bvp.problem, sol, args, fields, ts, sub_steps
         )
         result = RESULTS.where(result == RESULTS.successful, at_result, result)
         min_eig = jnp.minimum(min_eig, at_eig)
@@ -511,19 +578,38 @@ def conjugate_points(
         host_ts = np.concatenate([host_ts, at_ts])[order]
         host_det = np.concatenate([host_det, at_det])[order]
         host_sigma = np.concatenate([host_sigma, at_sigma])[order]
-    times = _conjugate_times(sol, args, grid, host_ts, host_det, host_sigma, sub_steps)
-    legendre = bool(host_eig > 0)
-    flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
+    times, legendre, optimal = _host_verdict(sol, args, fields, host_ts, host_det,
+                                             host_sigma, host_eig, code, sub_steps)
     # Back to the device in one call (three `jnp.asarray`s cost more than the search).
-    times, legendre, optimal = jax.device_put((
-        np.asarray(times, dtype=float), np.asarray(legendre),
-        np.asarray(legendre and flows_ok and times.size == 0),
-    ))
+    times, legendre, optimal = jax.device_put((times, legendre, optimal))
     return ConjugatePoints(
         ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=sign,
         conjugate_times=times, legendre=legendre, legendre_min_eigenvalue=min_eig,
         locally_optimal=optimal, result=result,
     )
+
+
+def _host_verdict(sol, args, fields, ts, det, sigma, min_eig, code, sub_steps):
+    """The conjugate times located from the test function on the host arrays `ts`,
+    `det`, `sigma`, with the Legendre verdict from `min_eig` and the flows' result
+    code: `(times, legendre, locally_optimal)` as numpy values."""
+    times = _conjugate_times(sol, args, fields, ts, det, sigma, sub_steps)
+    legendre = bool(min_eig > 0)
+    flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
+    return (np.asarray(times, dtype=float), np.asarray(legendre),
+            np.asarray(legendre and flows_ok and times.size == 0))
+
+
+def solution_verdict(sol: Solution, args, grid, sub_steps):
+    """`(conjugate_times, locally_optimal)` on the device, for `tdstar.solve`'s
+    `check_second_order=True`: `conjugate_verdict` without the `ConjugatePoints` (one
+    transfer each way)."""
+    ts, zs, Js, det, _, sigma, min_eig, result = grid
+    host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
+        (ts, det, sigma, min_eig, result_code(result)))
+    times, _, optimal = _host_verdict(sol, args, (ts, zs, Js), host_ts, host_det,
+                                      host_sigma, host_eig, code, sub_steps)
+    return jax.device_put((times, optimal))
 
 
 def _start_directions(bvp) -> np.ndarray:

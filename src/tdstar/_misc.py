@@ -265,3 +265,28 @@ def linear_path(m0, v0, m1, v1, ts, t0, horizon):
     s = ((ts - t0) / horizon)[:, None]
     states = (1 - s) * a[None, :] + s * b[None, :]
     return states, xp.broadcast_to((b - a) / horizon, states.shape)
+
+
+def block_jacobian(flows, x, p, has_aux=False):
+    """`flows(x, p)` and its blocks, for independent rows: row `i` of the output
+    depends on row `i` of `x` (shape `(k, m)`) and on the shared parameters `p`
+    (shape `(l,)`) alone, as segments' end states on their nodes do.
+
+    **Returns:** `(y, blocks)`, `blocks[i] = d y[i] / d (x[i], p)` of shape
+    `(k, ..., m + l)`: `m + l` tangents, each pushed through every row at once (row
+    `i` of a tangent's image is then exactly column `j` of block `i`), instead of the
+    `k (m + l)` a full Jacobian would take. With a `lockstep` integrator the rows
+    are stepped together; otherwise `segments` maps over them and each tangent runs
+    segment by segment, as `jax.jacfwd` of each segment would. With `has_aux`,
+    `flows` returns `(y, aux)` and `(y, blocks, aux)` is returned (`aux` not
+    differentiated).
+    """
+    m = x.shape[1]
+    eye = jnp.eye(m + p.shape[0], dtype=x.dtype)
+
+    def column(e):
+        return jax.jvp(flows, (x, p), (jnp.broadcast_to(e[:m], x.shape), e[m:]),
+                       has_aux=has_aux)
+
+    out_axes = (None, -1, None) if has_aux else (None, -1)
+    return jax.vmap(column, out_axes=out_axes)(eye)

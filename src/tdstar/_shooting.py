@@ -19,6 +19,8 @@ map with respect to its end times, one more tangent in the same forward pass.
 """
 
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -36,11 +38,17 @@ from ._bvp import (
     start_unknowns,
     with_horizon,
 )
-from ._conjugate import conjugate_points
+from ._conjugate import (
+    _start_directions,
+    grid_spacing,
+    jacobi_analysis,
+    solution_verdict,
+)
 from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
 from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import (
+    block_jacobian,
     bound_whole,
     check_instance,
     check_int,
@@ -205,27 +213,6 @@ def _flows_and_blocks(shooting: Shooting, u, args):
     return block_jacobian(flows, nodes, p)
 
 
-def block_jacobian(flows, x, p):
-    """`flows(x, p)` and its blocks, for independent rows: row `i` of the output
-    depends on row `i` of `x` (shape `(k, m)`) and on the shared parameters `p`
-    (shape `(l,)`) alone, as segments' end states on their nodes do.
-
-    **Returns:** `(y, blocks)`, `blocks[i] = d y[i] / d (x[i], p)` of shape
-    `(k, n, m + l)`: `m + l` tangents, each pushed through every row at once (row
-    `i` of a tangent's image is then exactly column `j` of block `i`), instead of the
-    `k (m + l)` a full Jacobian would take. With a `lockstep` integrator the rows
-    are stepped together; otherwise `segments` maps over them and each tangent runs
-    segment by segment, as `jax.jacfwd` of each segment would.
-    """
-    m = x.shape[1]
-    eye = jnp.eye(m + p.shape[0], dtype=x.dtype)
-
-    def column(e):
-        return jax.jvp(flows, (x, p), (jnp.broadcast_to(e[:m], x.shape), e[m:]))
-
-    return jax.vmap(column, out_axes=(None, -1))(eye)
-
-
 # Traced once per configuration: a trust-region root finder linearises the residual
 # twice in its program (at the start and in its loop), a sweep in each of its loops.
 _flows_and_blocks = traced_once(_flows_and_blocks)
@@ -326,6 +313,31 @@ def final_pass(shooting: Shooting, u, args):
     return residual, cost, ends, flows_result(seg_results, residual, cost)
 
 
+def final_pass_with_fields(shooting: Shooting, u, args, second_order):
+    """`final_pass` with the Jacobi fields of the second-order test along: one pass
+    over the segments computes the flows, the cost, and the derivatives of the flow
+    with respect to the start's unknowns at every step point (`jacobi_analysis`), so
+    that `check_second_order=True` costs the fields' tangents and not the flows
+    again. `second_order` is `(per_segment, sub_steps)`, static. Returns
+    `final_pass`'s four outputs and the grid for `conjugate_verdict`."""
+    per_segment, sub_steps = second_order
+    # The fields' initial directions depend only on which start components are
+    # fixed (static): a constant of the program.
+    E = _start_directions(shooting.bvp)
+    nodes = shooting.nodes(u)
+    ts = shooting.node_times(u)
+    ham = shooting.bvp.hamiltonian
+    grid, seg_results, costs = jacobi_analysis(
+        shooting.bvp.problem, ham, shooting.integrator, ts, nodes, args, E,
+        per_segment, sub_steps, _cost_integrand(ham, args),
+    )
+    # The last state of each segment's pieces is that segment's end.
+    ends = grid[1][1:].reshape(shooting.segments, per_segment, -1)[:, -1]
+    residual = shooting.residual(nodes, ends, args)
+    cost = jnp.sum(costs)
+    return residual, cost, ends, flows_result(seg_results, residual, cost), grid
+
+
 def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
     """What the flows alone say: the first failing segment's own code, else
     `nonfinite_state` for a non-finite residual or cost, else `successful`."""
@@ -343,8 +355,11 @@ def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
 
 
 @eqx.filter_jit
-def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
+def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
+                   second_order=None):
     """The jitted solve from `guess`, the node states (`prepare_guess`'s output).
+    With `second_order = (per_segment, sub_steps)`, the final pass carries the
+    Jacobi fields (`final_pass_with_fields`) and `(Solution, grid)` is returned.
 
     (Other kinds of guess are accepted for compatibility, but a callable or Solution
     here becomes part of the compiled program: `tdstar.solve` never passes one.)
@@ -365,10 +380,14 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
         jnp.all(jnp.isfinite(root.value)), root.value, jax.lax.stop_gradient(root.aux)
     )
     nodes = shooting.nodes(u)
-    R, cost, ends, flows_result = final_pass(shooting, u, args)
+    if second_order is None:
+        R, cost, ends, flows_result = final_pass(shooting, u, args)
+    else:
+        R, cost, ends, flows_result, grid = final_pass_with_fields(
+            shooting, u, args, second_order)
     residual = jnp.max(jnp.abs(R))
     result = _first_cause(shooting, u, flows_result, RESULTS.promote(root.result))
-    return Solution(
+    sol = Solution(
         converged=result == RESULTS.successful,
         result=result,
         iterations=root.stats["num_steps"],
@@ -381,6 +400,7 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps):
         integrator=shooting.integrator,
         steps=shooting.steps,
     )
+    return sol if second_order is None else (sol, grid)
 
 
 def _first_cause(shooting: Shooting, u, flows_result: RESULTS,
@@ -527,26 +547,45 @@ def solve(
     bvp = with_horizon(bvp, guess_horizon(bvp, guess))
     shooting = Shooting(bvp, integrator, steps, int(segments))
     nodes = prepare_guess(bvp, guess, int(segments))
-    sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
+    if not check_second_order:
+        sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
+        return raise_if_failed(sol) if throw else sol
+    _check_second_order(bvp, nodes, args)
+    per_segment, sub_steps = grid_spacing(shooting.steps)
+    sol, grid = compiled_solve(shooting, nodes, args, root_finder, max_steps,
+                               (per_segment, sub_steps))
     if throw:
         sol = raise_if_failed(sol)
-    if check_second_order:
-        sol = _with_conjugate_times(bvp, sol)
-    return sol
+    if not bool(np.asarray(sol.converged)):
+        return sol
+    times, optimal = solution_verdict(sol, args, grid, sub_steps)
+    # (`dataclasses.replace` rebuilds the Solution from its fields: half the time of
+    # `eqx.tree_at`, which flattens the whole tree with the Hamiltonian.)
+    return dataclasses.replace(sol, conjugate_times=times, locally_optimal=optimal)
 
 
-def _with_conjugate_times(bvp: BVP, sol: Solution) -> Solution:
-    if is_traced(sol):
+def _check_second_order(bvp: BVP, nodes, args) -> None:
+    """What `check_second_order=True` needs, checked before anything is compiled."""
+    if is_traced((nodes, args, bvp)):
         raise ValueError(
             "`check_second_order=True` needs concrete values (the number of conjugate "
             "times is known only from them): solve outside `jax.jit`, or call "
             "`tdstar.conjugate_points(bvp, sol)` afterwards."
         )
-    if not bool(np.asarray(sol.converged)):
-        return sol
-    times = conjugate_points(bvp, sol).conjugate_times
-    return eqx.tree_at(lambda s: s.conjugate_times, sol, times,
-                       is_leaf=lambda x: x is None)
+    if bvp.free_time:
+        raise ValueError(
+            "`check_second_order=True` with a free final time: the conjugate-point "
+            "test here is that of a fixed horizon. Solve, then call "
+            "`tdstar.conjugate_points(tdstar.BVP(h, t0, float(sol.t1), start, end), "
+            "sol)`: a conjugate time on that horizon means the extremal is not a "
+            "minimum for the free-time problem either (the converse does not hold)."
+        )
+    if bvp.start is None:
+        raise ValueError(
+            "`check_second_order=True` needs `bvp.start`: the Jacobi fields start "
+            "from the start's free directions (its costates, and the states it leaves "
+            "free), so the start must be a `tdstar.Fixed`, not conditions in `bc`."
+        )
 
 
 # The direct solve that seeds a problem-built BVP without a guess: at least this many

@@ -37,9 +37,14 @@ class Solution(eqx.Module):
     - `hamiltonian`, `args`, `integrator`, `steps`: what produced it, so that
         `evaluate` can re-integrate (absent after `tdstar.load` without a Hamiltonian).
     - `conjugate_times`: with `tdstar.solve(..., check_second_order=True)`, the
-        conjugate times on `(t0, t1]` found by `tdstar.conjugate_points` (empty when
-        the extremal is locally optimal); `None` when not checked (and after
-        `tdstar.load`: it is not saved).
+        conjugate times on `(t0, t1]` that `tdstar.conjugate_points` finds (empty if
+        none); `None` when not checked (and after `tdstar.load`: it is not saved).
+    - `locally_optimal`: with `check_second_order=True`, the verdict of
+        `tdstar.conjugate_points`: the strong Legendre condition holds along the path,
+        no conjugate time on `(t0, t1]`, and the fields' flows succeeded (a strict
+        local minimum for fixed ends; docs/second_order.md); `None` when not checked
+        (not saved either). An empty `conjugate_times` alone is not the verdict: a
+        path that violates the Legendre condition has none and is no minimum.
     """
 
     converged: Bool[Array, ""]
@@ -54,6 +59,7 @@ class Solution(eqx.Module):
     integrator: AbstractIntegrator | None = eqx.field(static=True, default=None)
     steps: int | None = eqx.field(static=True, default=None)
     conjugate_times: Float[Array, " m"] | None = None
+    locally_optimal: Bool[Array, ""] | None = None
 
     @property
     def t1(self) -> Float[Array, ""]:

@@ -125,6 +125,12 @@ class AbstractFixedStep(AbstractIntegrator):
         """
 
     def segment(self, hamiltonian, z0, t0, t1, args, steps, integrand=None):
+        z1, result, quad, _ = self._segment(hamiltonian, z0, t0, t1, args, steps,
+                                            integrand, keep=False)
+        return z1, result, quad
+
+    def _segment(self, hamiltonian, z0, t0, t1, args, steps, integrand, keep):
+        # `keep`: also the state after every step (else `None`).
         h = (t1 - t0) / steps
 
         def body(carry, i):
@@ -133,17 +139,41 @@ class AbstractFixedStep(AbstractIntegrator):
                 hamiltonian, t0 + i * h, z, h, args, state, integrand
             )
             return (z_next, first_failure(result, step_result), quad + step_quad,
-                    state), None
+                    state), (z_next if keep else None)
 
         state = self.init(hamiltonian, t0, z0, h, args)
         init = (z0, RESULTS.successful, jnp.zeros((), z0.dtype), state)
-        (z1, result, quad, _), _ = jax.lax.scan(body, init, jnp.arange(steps))
-        return z1, mark_nonfinite(result, z1, quad), quad
+        (z1, result, quad, _), zs = jax.lax.scan(body, init, jnp.arange(steps))
+        return z1, mark_nonfinite(result, z1, quad), quad, zs
 
     def segments(self, hamiltonian, z0s, t0s, t1s, args, steps, integrand=None):
         if not self.lockstep:
             return super().segments(hamiltonian, z0s, t0s, t1s, args, steps,
                                     integrand)
+        z1s, results, quads, _ = self._lockstep(hamiltonian, z0s, t0s, t1s, args,
+                                                steps, integrand, keep=False)
+        return z1s, results, quads
+
+    def step_states(self, hamiltonian, z0s, t0s, t1s, args, steps, integrand=None):
+        """`segments` with the state after every step of each interval.
+
+        **Returns:** `(zs, results, quadratures)`, `zs` of shape `(k, steps, n2)`
+        (the last step's state is the interval's end), each interval's result and
+        quadrature. The same loops as `segments` (stepped together for a `lockstep`
+        integrator), so the same numbers.
+        """
+        if self.lockstep:
+            _, results, quads, zs = self._lockstep(hamiltonian, z0s, t0s, t1s, args,
+                                                   steps, integrand, keep=True)
+            return jnp.swapaxes(zs, 0, 1), results, quads
+        _, results, quads, zs = jax.lax.map(
+            lambda x: self._segment(hamiltonian, *x, args, steps, integrand,
+                                    keep=True),
+            (z0s, t0s, t1s),
+        )
+        return zs, results, quads
+
+    def _lockstep(self, hamiltonian, z0s, t0s, t1s, args, steps, integrand, keep):
         # All the intervals in one loop of `steps` iterations, the step vmapped over
         # them: 8 segments of 8 steps are 8 loop iterations, not 8 + 64 (on a CPU
         # each iteration of a compiled loop costs microseconds of its own, as much as
@@ -163,11 +193,12 @@ class AbstractFixedStep(AbstractIntegrator):
             return z_next, first_failure(result, step_result), quad + step_quad, state
 
         def body(carry, i):
-            return jax.vmap(lane)(t0s + i * hs, hs, *carry), None
+            carry = jax.vmap(lane)(t0s + i * hs, hs, *carry)
+            return carry, (carry[0] if keep else None)
 
         carry = jax.vmap(start)(t0s, z0s, hs)
-        (z1s, result, quads, _), _ = jax.lax.scan(body, carry, jnp.arange(steps))
-        return z1s, jax.vmap(mark_nonfinite)(result, z1s, quads), quads
+        (z1s, result, quads, _), zs = jax.lax.scan(body, carry, jnp.arange(steps))
+        return z1s, jax.vmap(mark_nonfinite)(result, z1s, quads), quads, zs
 
     def states(self, hamiltonian, z0, t0, ts, args, steps):
         return states_by_segments(self, hamiltonian, z0, t0, ts, args, steps)
