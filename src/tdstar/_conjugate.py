@@ -12,6 +12,8 @@ their costate zero), and a conjugate time is a zero of the determinant of their
 HamPath does, by forward-mode differentiation of the solution's own discrete flow.
 """
 
+import functools as ft
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -600,16 +602,33 @@ def _host_verdict(sol, args, fields, ts, det, sigma, min_eig, code, sub_steps):
             np.asarray(legendre and flows_ok and times.size == 0))
 
 
-def solution_verdict(sol: Solution, args, grid, sub_steps):
+def solution_verdict(sol: Solution, args, grid, quiet, sub_steps):
     """`(conjugate_times, locally_optimal)` on the device, for `tdstar.solve`'s
-    `check_second_order=True`: `conjugate_verdict` without the `ConjugatePoints` (one
-    transfer each way)."""
+    `check_second_order=True`: `conjugate_verdict` without the `ConjugatePoints`.
+    `quiet` is the compiled `nothing_to_search(grid)`: when it holds (the usual case:
+    no sign change, no touching minimum), the host reads three scalars and locates
+    nothing; else the test function, as `conjugate_verdict` does."""
     ts, zs, Js, det, _, sigma, min_eig, result = grid
-    host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
-        (ts, det, sigma, min_eig, result_code(result)))
+    quiet, host_eig, code = jax.device_get((quiet, min_eig, result_code(result)))
+    if quiet:
+        flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
+        return _no_times(), _device_bool(bool(host_eig > 0) and flows_ok)
+    host_ts, host_det, host_sigma = jax.device_get((ts, det, sigma))
     times, _, optimal = _host_verdict(sol, args, (ts, zs, Js), host_ts, host_det,
                                       host_sigma, host_eig, code, sub_steps)
     return jax.device_put((times, optimal))
+
+
+# Device arrays are immutable, so every quiet verdict can share the same ones (made
+# on first use, not at import: that would start the backend).
+@ft.cache
+def _no_times():
+    return jnp.zeros((0,))
+
+
+@ft.cache
+def _device_bool(value: bool):
+    return jnp.asarray(value)
 
 
 def _start_directions(bvp) -> np.ndarray:
@@ -624,9 +643,41 @@ def _start_directions(bvp) -> np.ndarray:
     return E
 
 
+def _brackets(ts, det, sigma, xp):
+    """The grid's candidates for conjugate times, in numpy (`xp = np`, on the host)
+    or traced (`xp = jnp`, the compiled program's flag that there is nothing to
+    search): `(zeros, changes, touches, at_end)`, boolean masks over the grid's
+    intervals `[ts[i], ts[i + 1]]` (exact zeros of `det` at their right end, sign
+    changes inside), over its interior points (V-shaped minima of `sigma` with no
+    sign change of `det` around them: possible zeros of even multiplicity), and
+    whether `sigma` is below `TOUCH_TOLERANCE` at `t1`.
+
+    Touching zeros: near one `sigma` is |t - t*| times a slope, so on a uniform grid
+    the point nearest t* is at most 1/3 of its neighbour on the same arm; a smooth
+    minimum on a fine grid is close to its neighbours and is not searched."""
+    forward = ts[1:] > ts[:-1]
+    zeros = forward & (det[1:] == 0)
+    changes = forward & (det[:-1] * det[1:] < 0)
+    left, mid, right = sigma[:-2], sigma[1:-1], sigma[2:]
+    dl, dm, dr = det[:-2], det[1:-1], det[2:]
+    touches = ((mid <= left) & (mid <= right)
+               & (mid <= TOUCH_CANDIDATE * xp.maximum(left, right))
+               & ~(dl * dm < 0) & ~(dm * dr < 0) & (dm != 0))
+    return zeros, changes, touches, sigma[-1] < TOUCH_TOLERANCE
+
+
+def nothing_to_search(grid):
+    """Traced: no candidate for a conjugate time on the grid (`_brackets`), so that
+    the host need not read the test function at all."""
+    ts, _, _, det, _, sigma, _, _ = grid
+    zeros, changes, touches, at_end = _brackets(ts, det, sigma, jnp)
+    return ~(jnp.any(zeros) | jnp.any(changes) | jnp.any(touches) | at_end)
+
+
 def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
     """Bracket the zeros of `det` (sign changes, exact zeros) and the touching minima
-    of `sigma` on the sorted search grid `ts` over `(t0, t1]`, and locate each."""
+    of `sigma` on the sorted search grid `ts` over `(t0, t1]` (`_brackets`), and
+    locate each."""
     grid_ts = np.asarray(grid[0])
 
     def left_step_point(a):
@@ -638,28 +689,19 @@ def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
     times = []
     # Vectorised candidate search (a Python loop over every grid interval would cost
     # more than the test's arithmetic); the loops below run over candidates only.
+    zeros, changes, touches, at_end = _brackets(ts, det, sigma, np)
     a, b = ts[:-1], ts[1:]
-    forward = b > a
-    for i in np.flatnonzero(forward & (det[1:] == 0)):
+    for i in np.flatnonzero(zeros):
         times.append(float(b[i]))
-    for i in np.flatnonzero(forward & (det[:-1] * det[1:] < 0)):
+    for i in np.flatnonzero(changes):
         # a and b lie in one step: refine from the step point left of a.
         t = _refine_sign_change(sol, args, grid, left_step_point(a[i]),
                                 jnp.asarray(a[i]), jnp.asarray(b[i]),
                                 jnp.asarray(det[i]), jnp.asarray(det[i + 1]),
                                 sub_steps)
         times.append(float(t))
-    # Touching zeros: interior local minima of sigma on the grid with no sign change
-    # of det on either side, refined on the two steps around them. Only V-shaped
-    # minima: near a zero sigma is |t - t*| times a slope, so on a uniform grid the
-    # point nearest t* is at most 1/3 of its neighbour on the same arm; a smooth
-    # minimum on a fine grid is close to its neighbours and is not searched.
-    left, mid, right = sigma[:-2], sigma[1:-1], sigma[2:]
-    dl, dm, dr = det[:-2], det[1:-1], det[2:]
-    candidates = ((mid <= left) & (mid <= right)
-                  & (mid <= TOUCH_CANDIDATE * np.maximum(left, right))
-                  & ~(dl * dm < 0) & ~(dm * dr < 0) & (dm != 0))
-    for i in np.flatnonzero(candidates) + 1:
+    # Touching zeros, refined on the two steps around the grid's minimum.
+    for i in np.flatnonzero(touches) + 1:
         best = None
         for lo, hi in ((ts[i - 1], ts[i]), (ts[i], ts[i + 1])):
             if hi <= lo:
@@ -671,7 +713,7 @@ def _conjugate_times(sol, args, grid, ts, det, sigma, sub_steps):
         if best is not None and best[1] < TOUCH_TOLERANCE:
             times.append(best[0])
     # At t1 itself, a touching zero is at the end of the grid.
-    if sigma[-1] < TOUCH_TOLERANCE and not any(
+    if at_end and not any(
             abs(t - ts[-1]) <= 1e-12 * max(1.0, abs(ts[-1])) for t in times):
         times.append(float(ts[-1]))
     return np.unique(np.asarray(times, dtype=float))

@@ -42,6 +42,7 @@ from ._conjugate import (
     _start_directions,
     grid_spacing,
     jacobi_analysis,
+    nothing_to_search,
     solution_verdict,
 )
 from ._custom_types import Args
@@ -359,7 +360,8 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
                    second_order=None):
     """The jitted solve from `guess`, the node states (`prepare_guess`'s output).
     With `second_order = (per_segment, sub_steps)`, the final pass carries the
-    Jacobi fields (`final_pass_with_fields`) and `(Solution, grid)` is returned.
+    Jacobi fields (`final_pass_with_fields`) and `(Solution, grid, quiet)` is
+    returned, `quiet` the flag `nothing_to_search(grid)`.
 
     (Other kinds of guess are accepted for compatibility, but a callable or Solution
     here becomes part of the compiled program: `tdstar.solve` never passes one.)
@@ -400,7 +402,7 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
         integrator=shooting.integrator,
         steps=shooting.steps,
     )
-    return sol if second_order is None else (sol, grid)
+    return sol if second_order is None else (sol, grid, nothing_to_search(grid))
 
 
 def _first_cause(shooting: Shooting, u, flows_result: RESULTS,
@@ -552,13 +554,13 @@ def solve(
         return raise_if_failed(sol) if throw else sol
     _check_second_order(bvp, nodes, args)
     per_segment, sub_steps = grid_spacing(shooting.steps)
-    sol, grid = compiled_solve(shooting, nodes, args, root_finder, max_steps,
-                               (per_segment, sub_steps))
+    sol, grid, quiet = compiled_solve(shooting, nodes, args, root_finder, max_steps,
+                                      (per_segment, sub_steps))
     if throw:
         sol = raise_if_failed(sol)
     if not bool(np.asarray(sol.converged)):
         return sol
-    times, optimal = solution_verdict(sol, args, grid, sub_steps)
+    times, optimal = solution_verdict(sol, args, grid, quiet, sub_steps)
     # (`dataclasses.replace` rebuilds the Solution from its fields: half the time of
     # `eqx.tree_at`, which flattens the whole tree with the Hamiltonian.)
     return dataclasses.replace(sol, conjugate_times=times, locally_optimal=optimal)
