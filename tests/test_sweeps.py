@@ -202,9 +202,15 @@ def disturbed_kappas():
 @pytest.mark.parametrize("mode", ["continuation", "map", "vmap"])
 def test_failing_points_leave_the_others_untouched(problem, continuation, mode):
     bvp, start = problem
+    # (vmap on 2 steps per segment, the configuration of the 64-lane test above: a
+    # vmapped solve runs every branch of the stage solver in every lane, and what is
+    # checked here does not depend on the step count.)
+    steps = 2 if mode == "vmap" else None
     clean = (continuation if mode == "continuation"
-             else tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode))
-    sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start, mode=mode)
+             else tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode,
+                               steps=steps))
+    sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start, mode=mode,
+                       steps=steps)
     converged = np.asarray(sol.converged)
     expected = np.ones(12, bool)
     expected[list(SINGULAR)] = False
