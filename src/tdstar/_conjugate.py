@@ -245,7 +245,7 @@ def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
 def _analyse_grid(problem, sol, args, E, per_segment, sub_steps):
     grid, _, _ = jacobi_analysis(problem, sol.hamiltonian, sol.integrator, sol.ts,
                                  sol.zs[:-1], args, E, per_segment, sub_steps)
-    return grid
+    return grid, nothing_to_search(grid)
 
 
 @eqx.filter_jit
@@ -543,8 +543,8 @@ def conjugate_points(
     args = traced_args(args)
     E = _start_directions(bvp)
     per_segment, sub_steps = grid_spacing(sol.steps)
-    grid = _analyse_grid(bvp.problem, sol, args, E, per_segment, sub_steps)
-    return conjugate_verdict(bvp, sol, args, grid, sub_steps, ts)
+    grid, quiet = _analyse_grid(bvp.problem, sol, args, E, per_segment, sub_steps)
+    return conjugate_verdict(bvp, sol, args, grid, sub_steps, ts, quiet)
 
 
 def grid_spacing(steps):
@@ -553,13 +553,27 @@ def grid_spacing(steps):
     return (DEFAULT_PIECES, None) if steps is None else (steps, 1)
 
 
-def conjugate_verdict(bvp, sol, args, grid, sub_steps, ts=None) -> ConjugatePoints:
+def conjugate_verdict(bvp, sol, args, grid, sub_steps, ts=None,
+                      quiet=None) -> ConjugatePoints:
     """From `jacobi_analysis`'s grid (on the device) to the `ConjugatePoints`: the
     fields at `ts` if given, the search for conjugate times on the host (a root find
-    only where the grid brackets one), the verdict."""
+    only where the grid brackets one), the verdict. With `quiet`, the compiled
+    `nothing_to_search(grid)`, and no `ts`, a grid that brackets nothing is not read
+    back at all (as in `solution_verdict`)."""
     (grid_ts, grid_zs, grid_Js, grid_det, grid_sign, grid_sigma, min_eig,
      result) = grid
     fields = (grid_ts, grid_zs, grid_Js)
+    if ts is None and quiet is not None:
+        quiet, host_eig, code = jax.device_get((quiet, min_eig, result_code(result)))
+        if quiet:
+            legendre = bool(host_eig > 0)
+            flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
+            return ConjugatePoints(
+                ts=grid_ts, zs=grid_zs, jacobi=grid_Js, sigma_min=grid_sigma,
+                det=grid_det, det_sign=grid_sign, conjugate_times=_no_times(),
+                legendre=_device_bool(legendre), legendre_min_eigenvalue=min_eig,
+                locally_optimal=_device_bool(legendre and flows_ok), result=result,
+            )
     # What the search and the verdict read, in one transfer to the host.
     host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
         (grid_ts, grid_det, grid_sigma, min_eig, result_code(result))
