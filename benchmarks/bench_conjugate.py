@@ -223,7 +223,8 @@ segment, then the test function and the Legendre condition on the grid, and a fl
 for whether the grid brackets anything; with nothing bracketed the host reads three
 numbers and locates nothing. Not every run meets the goal: in some runs on this
 shared machine (2026-12-18) the fused Gauss-Legendre program ran 2-3x slower on two
-threads than on one, giving 1.8-2.3x with two threads and 0.8-0.9x on one core; no
+threads than on one: over five runs GL3 gave 0.89-2.61x with two threads and
+0.78-0.89x on one core, DOP853 0.86-0.99x with either; no
 per-program XLA option tried (`xla_cpu_multi_thread_eigen`, `xla_cpu_use_xnnpack`,
 `xla_cpu_enable_concurrency_optimized_scheduler`) nor `OPENBLAS_NUM_THREADS=1`
 changed it, and the cause was not found. `conjugate_points` on the extremal afterwards costs {m['t_cp'] / m['t_flow']:.2f}x one flow with its
