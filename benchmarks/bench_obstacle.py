@@ -37,6 +37,10 @@ from helpers import obstacle_scipy  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
+# The CasADi-generated C flow + Jacobian over the 64 DOP853 steps (bench_casadi.py,
+# BENCHMARKS.md "tdstar against CasADi-generated C", commit a483961): the floor of one
+# trust-region iteration of compiled code, for the estimate below.
+C_FLOW_JACOBIAN = 0.738e-3
 
 
 def timed(fn, repeats):
@@ -71,6 +75,22 @@ def main():
     warm = lambda: tdstar.solve(bvp, kappa, guess=previous)  # noqa: E731
     t_warm, sol_warm = timed(warm, 20)
 
+    # The explicit DOP853 on the same 8 x 8 steps: cold (Dogleg) and warm (chord).
+    rk = tdstar.RungeKutta()
+    cold_rk = lambda: tdstar.solve(bvp, kappa, guess=lower_right_path,  # noqa: E731
+                                   root_finder=DOGLEG, integrator=rk)
+    start = time.perf_counter()
+    jax.block_until_ready(cold_rk().cost)
+    compile_cold_rk = time.perf_counter() - start
+    t_cold_rk, sol_cold_rk = timed(cold_rk, 10)
+    chord = tdstar.ContinuationNewton(rtol=1e-10, atol=1e-10)
+    warm_rk = lambda: tdstar.solve(bvp, kappa, guess=previous,  # noqa: E731
+                                   root_finder=chord, integrator=rk)
+    start = time.perf_counter()
+    jax.block_until_ready(warm_rk().cost)
+    compile_warm_rk = time.perf_counter() - start
+    t_warm_rk, sol_warm_rk = timed(warm_rk, 20)
+
     t = np.linspace(0.0, 1.0, 41)
     q, y = jax.vmap(lower_right_path)(jnp.asarray(t))
     z = np.concatenate([np.asarray(q), np.asarray(y), np.zeros((41, 5))], axis=1).T
@@ -88,6 +108,11 @@ def main():
          rel(float(sol_cold.cost)), compile_cold),
         ("tdstar warm from kappa = 0.24 (Newton)", t_warm, int(sol_warm.iterations),
          rel(float(sol_warm.cost)), compile_warm),
+        ("tdstar cold (Dogleg, 8 x 8 DOP853 steps)", t_cold_rk,
+         int(sol_cold_rk.iterations), rel(float(sol_cold_rk.cost)), compile_cold_rk),
+        ("tdstar warm from kappa = 0.24 (ContinuationNewton, 8 x 8 DOP853 steps)",
+         t_warm_rk, int(sol_warm_rk.iterations), rel(float(sol_warm_rk.cost)),
+         compile_warm_rk),
         (f"scipy solve_bvp(tol=1e-8), {ref_sol.x.size} final nodes", t_scipy,
          int(ref_sol.niter), rel(scipy_cost), float("nan")),
     ]
@@ -107,9 +132,22 @@ def main():
         lines.append(f"| {name} | {1e3 * t_:.1f} ms | {it} | {err:.1e} | {comp_s} |")
     lines += [
         "",
-        f"Cold speed-up over scipy: {t_scipy / t_cold:.0f}x (goal: at least 50x). Warm "
-        f"solve: {1e3 * t_warm:.1f} ms (goal: under 2 ms). Compile: {compile_cold:.1f} s "
-        f"cold (Dogleg), {compile_warm:.1f} s warm (Newton) (goal: under 5 s).",
+        f"Cold speed-up over scipy: {t_scipy / t_cold:.0f}x with GL3, "
+        f"{t_scipy / t_cold_rk:.0f}x with DOP853 (issue 11's goal: at least 50x; "
+        f"{'met' if t_scipy / min(t_cold, t_cold_rk) >= 50 else 'missed'}). The cold "
+        f"solve takes {int(sol_cold_rk.iterations)} trust-region iterations from the "
+        "bent path, each a residual and the shooting Jacobian: at the CasADi-generated "
+        f"C code's cost per Jacobian ({1e3 * C_FLOW_JACOBIAN:.2f} ms for the 64 steps' "
+        "flow and Jacobian, BENCHMARKS.md's CasADi section) the same iterations would "
+        f"take at least {1e3 * C_FLOW_JACOBIAN * int(sol_cold_rk.iterations):.0f} ms, "
+        f"{t_scipy / (C_FLOW_JACOBIAN * int(sol_cold_rk.iterations)):.0f}x scipy, so "
+        "50x needs fewer iterations (a better start: `tdstar.direct`, continuation), "
+        "not faster ones. Warm "
+        f"solve: {1e3 * t_warm:.1f} ms with GL3 and Newton, {1e3 * t_warm_rk:.1f} ms "
+        "with DOP853 and the chord (goal: under 2 ms). Compile: "
+        f"{compile_cold:.1f} s cold (Dogleg), {compile_warm:.1f} s warm (Newton), "
+        f"{compile_cold_rk:.1f} s and {compile_warm_rk:.1f} s with DOP853 (goal: under "
+        "5 s).",
     ]
     write_section("bench_obstacle", "\n".join(lines))
     print("\n".join(lines))
