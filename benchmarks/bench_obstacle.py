@@ -37,10 +37,21 @@ from helpers import obstacle_scipy  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
-# The CasADi-generated C flow + Jacobian over the 64 DOP853 steps (bench_casadi.py,
-# BENCHMARKS.md "tdstar against CasADi-generated C", commit a483961): the floor of one
-# trust-region iteration of compiled code, for the estimate below.
-C_FLOW_JACOBIAN = 0.738e-3
+
+
+def c_flow_jacobian_seconds(z0):
+    """The CasADi-generated C flow + Jacobian over the 64 DOP853 steps
+    (bench_casadi.py's program, compiled with gcc here), median after compilation:
+    the floor of one trust-region iteration of compiled code, measured in this run."""
+    import tempfile
+
+    from bench_casadi import casadi_programs, median_seconds
+
+    with tempfile.TemporaryDirectory() as workdir:
+        c_fns, _, _ = casadi_programs(workdir)
+        z0 = np.asarray(z0)
+        c_fns["flow_jac"](z0, 0.25)
+        return median_seconds(lambda: c_fns["flow_jac"](z0, 0.25))
 
 
 def timed(fn, repeats):
@@ -102,6 +113,7 @@ def main():
     t_scipy = statistics.median(times)
     _, scipy_cost = obstacle_scipy(0.25, t, z, tol=1e-8)
 
+    C_FLOW_JACOBIAN = c_flow_jacobian_seconds(reference.zs[0])
     rel = lambda c: abs(c - ref_cost) / ref_cost  # noqa: E731
     rows = [
         ("tdstar cold (Dogleg, 8 x 8 GL3 steps)", t_cold, int(sol_cold.iterations),
@@ -138,7 +150,8 @@ def main():
         f"solve takes {int(sol_cold_rk.iterations)} trust-region iterations from the "
         "bent path, each a residual and the shooting Jacobian: at the CasADi-generated "
         f"C code's cost per Jacobian ({1e3 * C_FLOW_JACOBIAN:.2f} ms for the 64 steps' "
-        "flow and Jacobian, BENCHMARKS.md's CasADi section) the same iterations would "
+        "flow and Jacobian, bench_casadi.py's program timed in this run) the same "
+        "iterations would "
         f"take at least {1e3 * C_FLOW_JACOBIAN * int(sol_cold_rk.iterations):.0f} ms, "
         f"{t_scipy / (C_FLOW_JACOBIAN * int(sol_cold_rk.iterations)):.0f}x scipy, so "
         "50x needs fewer iterations (a better start: `tdstar.direct`, continuation), "
