@@ -974,8 +974,9 @@ def test_entry_derivatives_are_autodiff_of_the_entries(name):
     """The built Hamiltonian takes the frame's and the metric's entries with their own
     derivative rule (`_lean_entries`): it agrees with plain autodiff of the same
     entries, to 1e-13, in value, in first, second and third derivatives in q in
-    every order of forward and reverse mode, and in derivatives in a parameter that
-    comes through `args` (closed over), at 20 random points."""
+    every order of forward and reverse mode (the generic system: all but pure reverse
+    to third order), and in derivatives in a parameter that comes through `args`
+    (closed over), at 20 random points."""
     from tdstar._nonholonomic import _find_structure, _lean_entries
 
     if name == "generic":
@@ -1003,13 +1004,26 @@ def test_entry_derivatives_are_autodiff_of_the_entries(name):
 
         def derivatives(f):
             jf, jr = jax.jacfwd, jax.jacrev
-            return eqx.filter_jit(jax.vmap(lambda q, g: dict(
-                value=f(q, g), fwd=jf(f)(q, g), rev=jr(f)(q, g),
-                fwd_rev=jf(jr(f))(q, g), rev_fwd=jr(jf(f))(q, g),
-                rev_rev=jr(jr(f))(q, g), fwd3=jf(jf(jf(f)))(q, g),
-                rev3=jr(jr(jr(f)))(q, g), g=jr(f, argnums=1)(q, g),
-                g_q=jf(jr(f), argnums=1)(q, g), q_g=jr(jf(f, argnums=1))(q, g),
-            ), in_axes=(0, None)))
+            kinds = dict(
+                value=lambda q, g: f(q, g), fwd=lambda q, g: jf(f)(q, g),
+                rev=lambda q, g: jr(f)(q, g), fwd_rev=lambda q, g: jf(jr(f))(q, g),
+                rev_fwd=lambda q, g: jr(jf(f))(q, g),
+                rev_rev=lambda q, g: jr(jr(f))(q, g),
+                fwd3=lambda q, g: jf(jf(jf(f)))(q, g),
+                rev3=lambda q, g: jr(jr(jr(f)))(q, g),
+                g=lambda q, g: jr(f, argnums=1)(q, g),
+                g_q=lambda q, g: jf(jr(f), argnums=1)(q, g),
+                q_g=lambda q, g: jr(jf(f, argnums=1))(q, g),
+            )
+            if name == "generic":
+                # Pure reverse mode to third order (which tdstar never composes: its
+                # third derivatives are forward over its Hessians) is the costliest to
+                # trace through the lean entries' nested rules, 2.5 s of this case's
+                # 6 s; the sleigh and the CVT check it on the same code.
+                del kinds["rev3"]
+            return eqx.filter_jit(jax.vmap(
+                lambda q, g: {k: fn(q, g) for k, fn in kinds.items()},
+                in_axes=(0, None)))
 
         rng = np.random.default_rng(23)
         q = jnp.asarray(rng.uniform(0.05, 0.95, size=(20, 3)))
