@@ -33,6 +33,18 @@ def compile_and_median(fn, *args, repeats=20):
     return first, statistics.median(times)
 
 
+def solver_table(rows, digits: int = 1) -> list[str]:
+    """A markdown table of solves: `rows` of `(name, median seconds, iterations,
+    cost relative error, compile seconds or nan)`, times in ms to `digits`."""
+    lines = ["| solver | median time | iterations | cost rel. error | compile |",
+             "| --- | --- | --- | --- | --- |"]
+    for name, t, iterations, error, compile_s in rows:
+        c = "-" if compile_s != compile_s else f"{compile_s:.1f} s"  # nan: none
+        lines.append(f"| {name} | {1e3 * t:.{digits}f} ms | {iterations} | "
+                     f"{error:.1e} | {c} |")
+    return lines
+
+
 def machine() -> str:
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,

@@ -30,7 +30,7 @@ import tdstar
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
-from _common import machine, write_section  # noqa: E402
+from _common import machine, solver_table, write_section  # noqa: E402
 from cvt import END, guess, START  # noqa: E402
 
 
@@ -140,12 +140,8 @@ def main():
         "scipy of 3 (given the same vector field and its exact Jacobian as jitted JAX "
         "calls on its grid; its cost quadrature not timed).",
         "",
-        "| solver | median time | iterations | cost rel. error | compile |",
-        "| --- | --- | --- | --- | --- |",
+        *solver_table(rows, digits=2),
     ]
-    for name, t_, it, err, comp in rows:
-        comp_s = "-" if np.isnan(comp) else f"{comp:.1f} s"
-        lines.append(f"| {name} | {1e3 * t_:.2f} ms | {it} | {err:.1e} | {comp_s} |")
     t_gl, t_rk = rows[0][1], rows[1][1]
     ratios = {exact: scipy_rows[exact, equal[exact]][0] / np.array([t_gl, t_rk])
               for exact in (True, False)}

@@ -29,7 +29,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
-from _common import machine, write_section  # noqa: E402
+from _common import machine, solver_table, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 
@@ -64,6 +64,14 @@ def timed(fn, repeats):
     return statistics.median(times), out
 
 
+def first_and_timed(fn, repeats):
+    """`(seconds of the first call, median of `repeats` more, last output)`."""
+    start = time.perf_counter()
+    jax.block_until_ready(fn().cost)
+    first = time.perf_counter() - start
+    return (first, *timed(fn, repeats))
+
+
 def main():
     bvp = obstacle_problem()
     kappa = {"kappa": 0.25}
@@ -73,10 +81,7 @@ def main():
 
     cold = lambda: tdstar.solve(bvp, kappa, guess=lower_right_path,  # noqa: E731
                                 root_finder=DOGLEG)
-    start = time.perf_counter()
-    jax.block_until_ready(cold().cost)
-    compile_cold = time.perf_counter() - start
-    t_cold, sol_cold = timed(cold, 10)
+    compile_cold, t_cold, sol_cold = first_and_timed(cold, 10)
 
     # The first Newton solve compiles (Dogleg and Newton are different programs).
     start = time.perf_counter()
@@ -90,17 +95,11 @@ def main():
     rk = tdstar.RungeKutta()
     cold_rk = lambda: tdstar.solve(bvp, kappa, guess=lower_right_path,  # noqa: E731
                                    root_finder=DOGLEG, integrator=rk)
-    start = time.perf_counter()
-    jax.block_until_ready(cold_rk().cost)
-    compile_cold_rk = time.perf_counter() - start
-    t_cold_rk, sol_cold_rk = timed(cold_rk, 10)
+    compile_cold_rk, t_cold_rk, sol_cold_rk = first_and_timed(cold_rk, 10)
     chord = tdstar.ContinuationNewton(rtol=1e-10, atol=1e-10)
     warm_rk = lambda: tdstar.solve(bvp, kappa, guess=previous,  # noqa: E731
                                    root_finder=chord, integrator=rk)
-    start = time.perf_counter()
-    jax.block_until_ready(warm_rk().cost)
-    compile_warm_rk = time.perf_counter() - start
-    t_warm_rk, sol_warm_rk = timed(warm_rk, 20)
+    compile_warm_rk, t_warm_rk, sol_warm_rk = first_and_timed(warm_rk, 20)
 
     t = np.linspace(0.0, 1.0, 41)
     q, y = jax.vmap(lower_right_path)(jnp.asarray(t))
@@ -136,12 +135,8 @@ def main():
         f"Reference cost {ref_cost:.12f} (tdstar, 8 x 32 GL3 steps). Medians: tdstar cold "
         "of 10 runs, warm of 20, scipy of 3 (its time excludes the cost quadrature).",
         "",
-        "| solver | median time | iterations | cost rel. error | compile |",
-        "| --- | --- | --- | --- | --- |",
+        *solver_table(rows),
     ]
-    for name, t_, it, err, comp in rows:
-        comp_s = "-" if np.isnan(comp) else f"{comp:.1f} s"
-        lines.append(f"| {name} | {1e3 * t_:.1f} ms | {it} | {err:.1e} | {comp_s} |")
     lines += [
         "",
         f"Cold speed-up over scipy: {t_scipy / t_cold:.0f}x with GL3, "
