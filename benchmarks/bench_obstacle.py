@@ -39,19 +39,28 @@ jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
 
 
-def c_flow_jacobian_seconds(z0):
-    """The CasADi-generated C flow + Jacobian over the 64 DOP853 steps
-    (bench_casadi.py's program, compiled with gcc here), median after compilation:
-    the floor of one trust-region iteration of compiled code, measured in this run."""
+def flow_jacobian_seconds(bvp, z0, rounds=5):
+    """`(C, tdstar)`: the median seconds of the CasADi-generated C flow + Jacobian over
+    the 64 DOP853 steps (bench_casadi.py's program, compiled with gcc here) and of
+    tdstar's (`jax.jacfwd` of `tdstar.flow` with `RungeKutta`), interleaved over
+    `rounds` rounds after compilation: the floor of one trust-region iteration of
+    compiled code, and tdstar's, measured in this run."""
     import tempfile
 
-    from bench_casadi import casadi_programs, median_seconds
+    from bench_casadi import casadi_programs, median_seconds, STEPS
 
+    args = {"kappa": jnp.asarray(0.25)}
+    jac = jax.jit(jax.jacfwd(lambda z: tdstar.flow(
+        bvp.hamiltonian, z, 0.0, 1.0, args, integrator=tdstar.RungeKutta(),
+        steps=STEPS)))
     with tempfile.TemporaryDirectory() as workdir:
         c_fns, _, _ = casadi_programs(workdir)
-        z0 = np.asarray(z0)
-        c_fns["flow_jac"](z0, 0.25)
-        return median_seconds(lambda: c_fns["flow_jac"](z0, 0.25))
+        z0_np = np.asarray(z0)
+        c, j = [], []
+        for _ in range(rounds):
+            c.append(median_seconds(lambda: c_fns["flow_jac"](z0_np, 0.25), 20))
+            j.append(median_seconds(lambda: jax.block_until_ready(jac(z0)), 20))
+        return statistics.median(c), statistics.median(j)
 
 
 def timed(fn, repeats):
@@ -101,6 +110,9 @@ def main():
                                    root_finder=chord, integrator=rk)
     compile_warm_rk, t_warm_rk, sol_warm_rk = first_and_timed(warm_rk, 20)
 
+    # After every tdstar solve, so that both see the machine as the solves did.
+    c_flow_jacobian, rk_flow_jacobian = flow_jacobian_seconds(bvp, reference.zs[0])
+
     t = np.linspace(0.0, 1.0, 41)
     q, y = jax.vmap(lower_right_path)(jnp.asarray(t))
     z = np.concatenate([np.asarray(q), np.asarray(y), np.zeros((41, 5))], axis=1).T
@@ -112,7 +124,6 @@ def main():
     t_scipy = statistics.median(times)
     _, scipy_cost = obstacle_scipy(0.25, t, z, tol=1e-8)
 
-    C_FLOW_JACOBIAN = c_flow_jacobian_seconds(reference.zs[0])
     rel = lambda c: abs(c - ref_cost) / ref_cost  # noqa: E731
     rows = [
         ("tdstar cold (Dogleg, 8 x 8 GL3 steps)", t_cold, int(sol_cold.iterations),
@@ -143,12 +154,13 @@ def main():
         f"{t_scipy / t_cold_rk:.0f}x with DOP853 (issue 11's goal: at least 50x; "
         f"{'met' if t_scipy / min(t_cold, t_cold_rk) >= 50 else 'missed'}). The cold "
         f"solve takes {int(sol_cold_rk.iterations)} trust-region iterations from the "
-        "bent path, each a residual and the shooting Jacobian: at the CasADi-generated "
-        f"C code's cost per Jacobian ({1e3 * C_FLOW_JACOBIAN:.2f} ms for the 64 steps' "
-        "flow and Jacobian, bench_casadi.py's program timed in this run) the same "
-        "iterations would "
-        f"take at least {1e3 * C_FLOW_JACOBIAN * int(sol_cold_rk.iterations):.0f} ms, "
-        f"{t_scipy / (C_FLOW_JACOBIAN * int(sol_cold_rk.iterations)):.0f}x scipy, so "
+        "bent path, each a residual and the shooting Jacobian. The 64 steps' flow "
+        f"and Jacobian take {1e3 * c_flow_jacobian:.2f} ms in CasADi-generated C "
+        f"(bench_casadi.py's program, timed in this run) against tdstar's "
+        f"{1e3 * rk_flow_jacobian:.2f} ms: at the C code's cost the same iterations "
+        f"would take at least {1e3 * c_flow_jacobian * int(sol_cold_rk.iterations):.0f}"
+        f" ms, {t_scipy / (c_flow_jacobian * int(sol_cold_rk.iterations)):.0f}x "
+        "scipy, so "
         "50x needs fewer iterations (a better start: `tdstar.direct`, continuation), "
         "not faster ones. Warm "
         f"solve: {1e3 * t_warm:.1f} ms with GL3 and Newton, {1e3 * t_warm_rk:.1f} ms "
