@@ -31,7 +31,7 @@ from ._misc import (
     is_traced,
     traced_args,
 )
-from ._results import result_at, result_code, RESULTS
+from ._results import first_failure_among, result_code, RESULTS
 from ._solution import Solution
 
 
@@ -179,13 +179,6 @@ def _stacked(node_ts, nodes, E, per_segment, zs, Js, results, quads):
     return ts, zs, Js, results, quads
 
 
-def _first_failure(results) -> RESULTS:
-    """The first non-successful code of an array of results, else `successful`."""
-    ok = jnp.all(results == RESULTS.successful)
-    first = jnp.argmax(~(results == RESULTS.successful))
-    return RESULTS.where(ok, RESULTS.successful, result_at(results, first))
-
-
 def _fields_at(sol, args, grid, t, sub_steps, left=None):
     """State and fields at `t`: one partial piece from the step point on its left
     (or from the step point `left`), so that the fields are continuous in `t` and
@@ -237,7 +230,7 @@ def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
     det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
     eig = _legendre_eigenvalues(problem, ham, zs, args)
     grid = (ts, zs, Js, det, jnp.sign(det), sigma, jnp.min(eig),
-            _first_failure(results))
+            first_failure_among(results))
     return grid, results, quads
 
 
@@ -255,7 +248,7 @@ def _analyse_at(problem, sol, args, grid, ts, sub_steps):
         lambda t: _fields_at(sol, args, grid, t, sub_steps)
     )(ts)
     det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
-    result = _first_failure(results)
+    result = first_failure_among(results)
     eig = _legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
     return zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), result
 
@@ -424,14 +417,7 @@ def _check_inputs(bvp, sol, ts):
             "`sol` does not match `bvp`: it was solved for another Hamiltonian. Pass "
             "the BVP that `tdstar.solve` was given."
         )
-    if bvp.free_time:
-        raise ValueError(
-            "`bvp` has a free final time: the conjugate-point test here is that of a "
-            "fixed horizon. Pass the fixed-horizon BVP, `tdstar.BVP(h, t0, "
-            "float(sol.t1), start, end)`: a conjugate time on it means the extremal is "
-            "not a minimum for the free-time problem either (the converse does not "
-            "hold)."
-        )
+    check_second_order_bvp(bvp, "`tdstar.conjugate_points`")
     # One transfer each, then numpy (indexing device arrays one by one dispatches).
     t0, t1 = float(bvp.t0), float(bvp.t1)
     sol_ts = np.asarray(sol.ts)
@@ -440,12 +426,6 @@ def _check_inputs(bvp, sol, ts):
         raise ValueError(
             f"`sol` does not match `bvp`: it runs over [{sol_ts[0]}, "
             f"{sol_ts[-1]}], the BVP over [{t0}, {t1}]."
-        )
-    if bvp.start is None:
-        raise ValueError(
-            "`bvp.start` is None: the Jacobi fields start from the start's free "
-            "directions (its costates, and the states it leaves free), so the start "
-            "must be a `tdstar.Fixed`, not conditions in `bc`."
         )
     # The start's conditions, at the solution's first node: another BVP's solution
     # of the same Hamiltonian and interval is caught here.
@@ -485,6 +465,25 @@ def _check_inputs(bvp, sol, ts):
 # a solve's residual (~1e-14), far below a mismatch.
 _START_TOLERANCE = 1e-6
 DEFAULT_PIECES = 8
+
+
+def check_second_order_bvp(bvp: BVP, who: str) -> None:
+    """What the second-order test needs of the BVP, for `tdstar.conjugate_points` and
+    `tdstar.solve(..., check_second_order=True)` alike (`who` names the caller)."""
+    if bvp.free_time:
+        raise ValueError(
+            f"{who} with a free final time: the conjugate-point test here is that of "
+            "a fixed horizon. Pass the fixed-horizon BVP, `tdstar.BVP(h, t0, "
+            "float(sol.t1), start, end)`, to `tdstar.conjugate_points`: a conjugate "
+            "time on it means the extremal is not a minimum for the free-time problem "
+            "either (the converse does not hold)."
+        )
+    if bvp.start is None:
+        raise ValueError(
+            f"{who} needs `bvp.start`, which is None: the Jacobi fields start from the "
+            "start's free directions (its costates, and the states it leaves free), "
+            "so the start must be a `tdstar.Fixed`, not conditions in `bc`."
+        )
 
 
 def _same_tree(a, b) -> bool:
@@ -544,7 +543,7 @@ def conjugate_points(
     E = _start_directions(bvp)
     per_segment, sub_steps = grid_spacing(sol.steps)
     grid, quiet = _analyse_grid(bvp.problem, sol, args, E, per_segment, sub_steps)
-    return conjugate_verdict(bvp, sol, args, grid, sub_steps, ts, quiet)
+    return conjugate_verdict(bvp, sol, args, grid, quiet, sub_steps, ts)
 
 
 def grid_spacing(steps):
@@ -553,26 +552,27 @@ def grid_spacing(steps):
     return (DEFAULT_PIECES, None) if steps is None else (steps, 1)
 
 
-def conjugate_verdict(bvp, sol, args, grid, sub_steps, ts=None,
-                      quiet=None) -> ConjugatePoints:
+def conjugate_verdict(bvp, sol, args, grid, quiet, sub_steps,
+                      ts=None) -> ConjugatePoints:
     """From `jacobi_analysis`'s grid (on the device) to the `ConjugatePoints`: the
     fields at `ts` if given, the search for conjugate times on the host (a root find
-    only where the grid brackets one), the verdict. With `quiet`, the compiled
-    `nothing_to_search(grid)`, and no `ts`, a grid that brackets nothing is not read
-    back at all (as in `solution_verdict`)."""
+    only where the grid brackets one), the verdict. `quiet` is the compiled
+    `nothing_to_search(grid)`: when it holds and no `ts` are asked for (the usual
+    case), the host reads three scalars and locates nothing. Shared by
+    `tdstar.conjugate_points` and `tdstar.solve(..., check_second_order=True)`."""
     (grid_ts, grid_zs, grid_Js, grid_det, grid_sign, grid_sigma, min_eig,
      result) = grid
     fields = (grid_ts, grid_zs, grid_Js)
-    if ts is None and quiet is not None:
+    if ts is None:
         quiet, host_eig, code = jax.device_get((quiet, min_eig, result_code(result)))
         if quiet:
             legendre = bool(host_eig > 0)
-            flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
             return ConjugatePoints(
                 ts=grid_ts, zs=grid_zs, jacobi=grid_Js, sigma_min=grid_sigma,
                 det=grid_det, det_sign=grid_sign, conjugate_times=_no_times(),
                 legendre=_device_bool(legendre), legendre_min_eigenvalue=min_eig,
-                locally_optimal=_device_bool(legendre and flows_ok), result=result,
+                locally_optimal=_device_bool(legendre and _flows_ok(code)),
+                result=result,
             )
     # What the search and the verdict read, in one transfer to the host.
     host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
@@ -611,26 +611,13 @@ def _host_verdict(sol, args, fields, ts, det, sigma, min_eig, code, sub_steps):
     code: `(times, legendre, locally_optimal)` as numpy values."""
     times = _conjugate_times(sol, args, fields, ts, det, sigma, sub_steps)
     legendre = bool(min_eig > 0)
-    flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
     return (np.asarray(times, dtype=float), np.asarray(legendre),
-            np.asarray(legendre and flows_ok and times.size == 0))
+            np.asarray(legendre and _flows_ok(code) and times.size == 0))
 
 
-def solution_verdict(sol: Solution, args, grid, quiet, sub_steps):
-    """`(conjugate_times, locally_optimal)` on the device, for `tdstar.solve`'s
-    `check_second_order=True`: `conjugate_verdict` without the `ConjugatePoints`.
-    `quiet` is the compiled `nothing_to_search(grid)`: when it holds (the usual case:
-    no sign change, no touching minimum), the host reads three scalars and locates
-    nothing; else the test function, as `conjugate_verdict` does."""
-    ts, zs, Js, det, _, sigma, min_eig, result = grid
-    quiet, host_eig, code = jax.device_get((quiet, min_eig, result_code(result)))
-    if quiet:
-        flows_ok = int(code) == int(np.asarray(result_code(RESULTS.successful)))
-        return _no_times(), _device_bool(bool(host_eig > 0) and flows_ok)
-    host_ts, host_det, host_sigma = jax.device_get((ts, det, sigma))
-    times, _, optimal = _host_verdict(sol, args, (ts, zs, Js), host_ts, host_det,
-                                      host_sigma, host_eig, code, sub_steps)
-    return jax.device_put((times, optimal))
+def _flows_ok(code) -> bool:
+    """Whether the host's result `code` is `successful`'s."""
+    return int(code) == int(np.asarray(result_code(RESULTS.successful)))
 
 
 # Device arrays are immutable, so every quiet verdict can share the same ones (made

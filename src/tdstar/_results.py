@@ -120,3 +120,11 @@ def result_from_code(code) -> RESULTS:
 def result_at(result: RESULTS, index) -> RESULTS:
     """Entry `index` of a batch of `RESULTS` items."""
     return jtu.tree_map(lambda code: code[index], result)
+
+
+def first_failure_among(results: RESULTS) -> RESULTS:
+    """The first non-successful item of a batch of `RESULTS` (e.g. one per segment),
+    else `successful`."""
+    ok = jnp.all(results == RESULTS.successful)
+    first = jnp.argmax(~(results == RESULTS.successful))
+    return RESULTS.where(ok, RESULTS.successful, result_at(results, first))

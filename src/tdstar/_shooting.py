@@ -40,10 +40,11 @@ from ._bvp import (
 )
 from ._conjugate import (
     _start_directions,
+    check_second_order_bvp,
+    conjugate_verdict,
     grid_spacing,
     jacobi_analysis,
     nothing_to_search,
-    solution_verdict,
 )
 from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
@@ -60,7 +61,7 @@ from ._misc import (
     traced_args,
     traced_once,
 )
-from ._results import result_at, RESULTS, ShootingError
+from ._results import first_failure_among, RESULTS, ShootingError
 from ._solution import Solution
 
 
@@ -342,11 +343,7 @@ def final_pass_with_fields(shooting: Shooting, u, args, second_order):
 def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
     """What the flows alone say: the first failing segment's own code, else
     `nonfinite_state` for a non-finite residual or cost, else `successful`."""
-    seg_ok = jnp.all(seg_results == RESULTS.successful)
-    first_bad = jnp.argmax(~(seg_results == RESULTS.successful))
-    result = RESULTS.where(
-        seg_ok, RESULTS.successful, result_at(seg_results, first_bad)
-    )
+    result = first_failure_among(seg_results)
     finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
     # A failing segment's own code is the cause; the non-finite numbers that usually
     # come with it are its symptom, so they do not overwrite it.
@@ -560,10 +557,11 @@ def solve(
         sol = raise_if_failed(sol)
     if not bool(np.asarray(sol.converged)):
         return sol
-    times, optimal = solution_verdict(sol, args, grid, quiet, sub_steps)
+    verdict = conjugate_verdict(bvp, sol, args, grid, quiet, sub_steps)
     # (`dataclasses.replace` rebuilds the Solution from its fields: half the time of
     # `eqx.tree_at`, which flattens the whole tree with the Hamiltonian.)
-    return dataclasses.replace(sol, conjugate_times=times, locally_optimal=optimal)
+    return dataclasses.replace(sol, conjugate_times=verdict.conjugate_times,
+                               locally_optimal=verdict.locally_optimal)
 
 
 def _check_second_order(bvp: BVP, nodes, args) -> None:
@@ -574,20 +572,7 @@ def _check_second_order(bvp: BVP, nodes, args) -> None:
             "times is known only from them): solve outside `jax.jit`, or call "
             "`tdstar.conjugate_points(bvp, sol)` afterwards."
         )
-    if bvp.free_time:
-        raise ValueError(
-            "`check_second_order=True` with a free final time: the conjugate-point "
-            "test here is that of a fixed horizon. Solve, then call "
-            "`tdstar.conjugate_points(tdstar.BVP(h, t0, float(sol.t1), start, end), "
-            "sol)`: a conjugate time on that horizon means the extremal is not a "
-            "minimum for the free-time problem either (the converse does not hold)."
-        )
-    if bvp.start is None:
-        raise ValueError(
-            "`check_second_order=True` needs `bvp.start`: the Jacobi fields start "
-            "from the start's free directions (its costates, and the states it leaves "
-            "free), so the start must be a `tdstar.Fixed`, not conditions in `bc`."
-        )
+    check_second_order_bvp(bvp, "`check_second_order=True`")
 
 
 # The direct solve that seeds a problem-built BVP without a guess: at least this many
