@@ -47,57 +47,51 @@ _GRID = 4001
 _SINGULAR = 0.02
 
 
-def _arc_controls(problem: OptimalControlProblem, pattern, q, y, py, args):
+def _arc_controls(problem: OptimalControlProblem, pattern, q, y, py, args,
+                  interior: bool):
     """The controls on an arc: each at its bound (`+1` max, `-1` min) or interior
-    (`0`: the unconstrained maximiser of a cost quadratic in `u`)."""
+    (`0`: the unconstrained maximiser of a cost quadratic in `u`). `pattern` may be
+    traced (one entry per control); `interior` says (statically) whether any arc has
+    an interior control, so that the maximiser is computed only then."""
     u_min, u_max = problem.control_bounds(args)
     _, GD, _ = problem.system._drift(q, y, args)
     w = problem._w(GD, py)
-    pattern = np.asarray(pattern)
     # Interior controls: the unconstrained maximiser, each component's own for a
     # separable cost (the clip route's, unclipped).
-    free = (problem._quadratic_controls(q, y, w, args) if np.any(pattern == 0)
+    free = (problem._quadratic_controls(q, y, w, args) if interior
             else jnp.zeros_like(w))
     return jnp.where(pattern > 0, u_max, jnp.where(pattern < 0, u_min, free))
 
 
 class _ArcH(eqx.Module):
-    """The pre-Hamiltonian `py.ydot(u) + pq.qdot - C(q, y, u)` at the controls of
-    one of `patterns`, chosen by the index that rides in `args = (args, k)`: one
-    Hamiltonian for every arc, so that the arcs share one compiled flow."""
+    """The pre-Hamiltonian `py.ydot(u) + pq.qdot - C(q, y, u)` at the controls of an
+    arc's pattern, which rides in `args = (args, pattern)`: one Hamiltonian for every
+    arc, so that the arcs share one compiled flow. The pattern selects the controls
+    elementwise (no `lax.switch` over the arcs' kinds, whose every branch each
+    derivative of the flow would trace and run)."""
 
     problem: OptimalControlProblem
-    patterns: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    interior: bool = eqx.field(static=True)
 
-    def __call__(self, q, y, pq, py, args_k):
-        args, k = args_k
-
-        def branch(pattern):
-            def value(q, y, pq, py, args):
-                u = _arc_controls(self.problem, pattern, q, y, py, args)
-                return self.problem.pre_hamiltonian(q, y, pq, py, u, args)
-            return value
-
-        if len(self.patterns) == 1:
-            return branch(self.patterns[0])(q, y, pq, py, args)
-        return jax.lax.switch(k, [branch(p) for p in self.patterns],
-                              q, y, pq, py, args)
+    def __call__(self, q, y, pq, py, args_pattern):
+        args, pattern = args_pattern
+        u = _arc_controls(self.problem, pattern, q, y, py, args, self.interior)
+        return self.problem.pre_hamiltonian(q, y, pq, py, u, args)
 
 
 class _ArcControls(eqx.Module):
     problem: OptimalControlProblem
-    patterns: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    interior: bool = eqx.field(static=True)
 
-    def __call__(self, q, y, pq, py, args_k):
-        args, k = args_k
-        us = jnp.stack([_arc_controls(self.problem, p, q, y, py, args)
-                        for p in self.patterns])
-        return us[k]
+    def __call__(self, q, y, pq, py, args_pattern):
+        args, pattern = args_pattern
+        return _arc_controls(self.problem, pattern, q, y, py, args, self.interior)
 
 
-def _arc_hamiltonian(problem, patterns) -> Hamiltonian:
-    return Hamiltonian(_ArcH(problem, patterns), nq=problem.nq, ny=problem.ny,
-                       optimal_controls_fn=_ArcControls(problem, patterns))
+def _arc_hamiltonian(problem, structure) -> Hamiltonian:
+    interior = any(0 in arc for arc in structure)
+    return Hamiltonian(_ArcH(problem, interior), nq=problem.nq, ny=problem.ny,
+                       optimal_controls_fn=_ArcControls(problem, interior))
 
 
 class Arcs(eqx.Module):
@@ -327,16 +321,12 @@ class _MultiArc(eqx.Module):
     def K(self) -> int:
         return len(self.structure)
 
-    @property
-    def patterns(self) -> tuple[tuple[int, ...], ...]:
-        return tuple(dict.fromkeys(self.structure))
-
     def ham(self) -> Hamiltonian:
-        return _arc_hamiltonian(self.bvp.problem, self.patterns)
+        return _arc_hamiltonian(self.bvp.problem, self.structure)
 
-    def kinds(self):
-        """Each arc's index into `patterns`."""
-        return jnp.array([self.patterns.index(arc) for arc in self.structure])
+    def patterns(self):
+        """Each arc's pattern, `(K, ny)`: the controls' `+1`, `-1` or `0`."""
+        return jnp.array(self.structure, dtype=float)
 
     def unpack(self, x):
         n, K = self.bvp.n, self.K
@@ -353,13 +343,13 @@ class _MultiArc(eqx.Module):
         nodes, durations = self.unpack(x)
         ham = self.ham()
 
-        def one(z, duration, k):
-            a = (args, k)
+        def one(z, duration, pattern):
+            a = (args, pattern)
             cost = (lambda t, z_: ham.lagrangian(z_, a)) if integrand else None
             return self.integrator.segment(ham, z, 0.0, duration, a, self.steps, cost)
 
         ends, results, costs = jax.lax.map(lambda c: one(*c),
-                                           (nodes, durations, self.kinds()))
+                                           (nodes, durations, self.patterns()))
         return nodes, durations, ends, results, jnp.sum(costs)
 
     def residual(self, x, args):
@@ -376,11 +366,12 @@ class _MultiArc(eqx.Module):
             c = int(np.nonzero(np.asarray(structure[k])
                                != np.asarray(structure[k + 1]))[0][0])
             q, y, _, py = ham.split(ends[k])
-            u = _arc_controls(problem, structure[k], q, y, py, args)
+            u = _arc_controls(problem, np.asarray(structure[k]), q, y, py, args,
+                              0 in structure[k])
             parts.append(problem.switching_at(q, y, py, u, args)[c][None])
         parts.append(end_residual(bvp, ends[-1]))
         if bvp.free_time:
-            parts.append(ham(ends[-1], (args, self.kinds()[-1]))[None])
+            parts.append(ham(ends[-1], (args, self.patterns()[-1]))[None])
         else:
             parts.append((jnp.sum(durations) - (bvp.t1 - bvp.t0))[None])
         return jnp.concatenate(parts)
@@ -417,10 +408,10 @@ def _multi_arc_solve(bvp, structure, integrator, steps, z_nodes, taus, args,
         Solution(
             converged=converged, result=result, iterations=iterations, residual=res,
             cost=cost, ts=taus[k:k + 2], zs=jnp.stack([nodes[k], ends[k]]),
-            hamiltonian=ham, args=(args, jnp.asarray(kind)), integrator=integrator,
+            hamiltonian=ham, args=(args, pattern), integrator=integrator,
             steps=steps,
         )
-        for k, kind in enumerate(np.asarray(shooting.kinds()))
+        for k, pattern in enumerate(shooting.patterns())
     )
     out = Arcs(converged=converged, result=result, iterations=iterations,
                residual=res, cost=cost, t0=taus[0], t1=taus[-1],
