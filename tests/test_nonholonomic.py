@@ -974,9 +974,9 @@ def test_entry_derivatives_are_autodiff_of_the_entries(name):
     """The built Hamiltonian takes the frame's and the metric's entries with their own
     derivative rule (`_lean_entries`): it agrees with plain autodiff of the same
     entries, to 1e-13, in value, in first, second and third derivatives in q in
-    every order of forward and reverse mode (the generic system: all but pure reverse
-    to third order), and in derivatives in a parameter that comes through `args`
-    (closed over), at 20 random points."""
+    every order of forward and reverse mode (the generic system: the orders tdstar
+    composes, and pure forward mode), and in derivatives in a parameter that comes
+    through `args` (closed over), at 20 random points."""
     from tdstar._nonholonomic import _find_structure, _lean_entries
 
     if name == "generic":
@@ -1016,11 +1016,17 @@ def test_entry_derivatives_are_autodiff_of_the_entries(name):
                 q_g=lambda q, g: jr(jf(f, argnums=1))(q, g),
             )
             if name == "generic":
-                # Pure reverse mode to third order (which tdstar never composes: its
-                # third derivatives are forward over its Hessians) is the costliest to
-                # trace through the lean entries' nested rules, 2.5 s of this case's
-                # 6 s; the sleigh and the CVT check it on the same code.
-                del kinds["rev3"]
+                # The generic system's fourteen entries (all of the frame's and the
+                # metric's) make the nested rules costly to trace: here only the
+                # orders tdstar composes (the vector field is a gradient, the
+                # flow's Jacobian and Gauss-Legendre's stage Jacobian forward over
+                # it, their derivatives forward again), with pure forward mode. The
+                # orders that start with reverse over reverse or over forward (rev3,
+                # rev_fwd, rev_rev: 5.3 s of tracing) are checked by the sleigh and
+                # the CVT on the same code.
+                for kind in ("rev3", "rev_fwd", "rev_rev"):
+                    del kinds[kind]
+                kinds["fwd_fwd_rev"] = lambda q, g: jf(jf(jr(f)))(q, g)
             return eqx.filter_jit(jax.vmap(
                 lambda q, g: {k: fn(q, g) for k, fn in kinds.items()},
                 in_axes=(0, None)))
