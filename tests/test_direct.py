@@ -324,6 +324,21 @@ def obstacle_direct(obstacle_bvp):
 
 
 @pytest.fixture(scope="module")
+def obstacle_at_nodes(obstacle_bvp, obstacle_direct):
+    """`direct` at kappa = 0.25 from the bent path on `N` intervals, each `N` solved
+    once for the tests that share it (64: `obstacle_direct`'s)."""
+    cache = {64: obstacle_direct[0.25][0]}
+
+    def at(N):
+        if N not in cache:
+            cache[N] = tdstar.direct(obstacle_bvp, {"kappa": 0.25}, nodes=N,
+                                     guess=bent_path)
+        return cache[N]
+
+    return at
+
+
+@pytest.fixture(scope="module")
 def obstacle_reference(obstacle_bvp):
     """The README's procedure, independent of `direct`: Dogleg from the hand-made
     path at kappa = 0.5, then Newton continuation down in halving steps."""
@@ -376,15 +391,13 @@ CONVERGENCE_NODES = (32, 64, 128)
 
 
 @pytest.mark.slow
-def test_obstacle_direct_converges_at_order_two(obstacle_bvp, obstacle_direct):
+def test_obstacle_direct_converges_at_order_two(obstacle_direct, obstacle_at_nodes):
     """kappa = 0.25: the direct cost and initial costates tend to the shooting ones
     at order 2 in h."""
-    kappa = 0.25
-    _, shot = obstacle_direct[kappa]
+    _, shot = obstacle_direct[0.25]
     errors_cost, errors_p = [], []
     for N in CONVERGENCE_NODES:
-        sol = (obstacle_direct[kappa][0] if N == 64 else
-               tdstar.direct(obstacle_bvp, {"kappa": kappa}, nodes=N, guess=bent_path))
+        sol = obstacle_at_nodes(N)
         errors_cost.append(abs(float(sol.cost) - float(shot.cost)))
         errors_p.append(float(jnp.max(jnp.abs(sol.zs[0, 5:] - shot.zs[0, 5:]))))
     hs = 1.0 / np.array(CONVERGENCE_NODES)
@@ -459,15 +472,15 @@ def test_direct_equals_midpoint_shooting_on_the_double_integrator(di_solutions):
 
 
 @pytest.mark.slow
-def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp):
-    """Obstacle, kappa = 0.25, 16 and 32 intervals: the same extremal to 1e-10 in
-    cost and in the states and costates at every node."""
-    args = {"kappa": 0.25}
-    for N in (16, 32):
-        sol = tdstar.direct(obstacle_bvp, args, nodes=N, guess=bent_path)
-        shot = tdstar.solve(obstacle_bvp, args, guess=sol, segments=N, steps=1,
-                            integrator=tdstar.GaussLegendre(1), root_finder=NEWTON)
-        assert bool(shot.converged)
-        assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
-        np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs),
-                                   atol=1e-10)
+def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp,
+                                                        obstacle_at_nodes):
+    """Obstacle, kappa = 0.25, 32 intervals (the convergence test's direct
+    solution): the same extremal to 1e-10 in cost and in the states and costates at
+    every node. (The double integrator checks it on 16.)"""
+    N = 32
+    sol = obstacle_at_nodes(N)
+    shot = tdstar.solve(obstacle_bvp, {"kappa": 0.25}, guess=sol, segments=N, steps=1,
+                        integrator=tdstar.GaussLegendre(1), root_finder=NEWTON)
+    assert bool(shot.converged)
+    assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
+    np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs), atol=1e-10)

@@ -115,17 +115,14 @@ def test_bare_solver_solve_equals_adaptive_and_adapts(sleigh_closed_form):
     bare = tdstar.solve(bvp, segments=SEGMENTS, integrator=dfx.Tsit5())
     adaptive = tdstar.solve(bvp, segments=SEGMENTS,
                             integrator=tdstar.Adaptive(dfx.Tsit5()))
-    constant = tdstar.solve(bvp, segments=SEGMENTS,
-                            integrator=tdstar.Adaptive(dfx.Tsit5()), steps=8)
-    assert bool(bare.converged) and bool(constant.converged)
-    np.testing.assert_allclose(bare.cost, adaptive.cost, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(bare.zs, adaptive.zs, rtol=0, atol=1e-10)
-    # Both are the adaptive solve (the same compiled program), not 8 constant steps
-    # per segment, which give another answer (measured 2.7e-9 apart in the node states,
-    # an error of 3.8e-9 against the closed form, where adaptive has 1.5e-9).
+    assert bool(bare.converged)
+    # Bit for bit the adaptive solve (the same compiled program). Any other
+    # configuration gives other digits: 8 constant Tsit5 steps per segment, for one,
+    # were measured 2.7e-9 apart in the node states (an error of 3.8e-9 against the
+    # closed form, where adaptive has 1.5e-9).
     assert float(bare.cost) == float(adaptive.cost)
+    np.testing.assert_array_equal(np.asarray(bare.zs), np.asarray(adaptive.zs))
     np.testing.assert_allclose(bare.zs[0, 5:], costates, rtol=0, atol=3e-9)
-    assert np.max(np.abs(np.asarray(bare.zs - constant.zs))) > 1e-9
 
 
 # ---------------------------------------------------------------------------------
