@@ -116,18 +116,30 @@ def test_continuation_inside_jit_equals_outside(problem, continuation):
     np.testing.assert_allclose(sol.zs, continuation.zs, rtol=0, atol=1e-10)
 
 
-@pytest.mark.parametrize("mode", [tdstar.Independent(), tdstar.Independent(vmap=True)])
-def test_independent_modes_equal_solve_from_the_same_guess(problem, mode):
+# The vmapped sweeps: 64 points (with 50 or more lanes XLA:CPU hung, idle, on the
+# batched `lax.cond` of ContinuationNewton's Jacobian refresh, while 12 lanes ran; the
+# vmapped solves now select instead, `branchless`), on 2 steps per segment (each lane
+# runs every branch of the stage solver's `cond`, so it is the slowest configuration
+# here, and what is checked does not depend on the step count). One compiled program
+# for the clean and the disturbed values.
+VMAP_KAPPAS = np.linspace(1.0, 0.8, 64)
+VMAP_STEPS = 2
+
+
+@pytest.fixture(scope="module")
+def vmapped(problem):
     bvp, start = problem
-    # vmapped, 64 points: with 50 or more lanes XLA:CPU hung, idle, on the batched
-    # `lax.cond` of ContinuationNewton's Jacobian refresh (12 lanes ran); the vmapped
-    # solves now select instead (`branchless`).
-    # (The vmapped sweep on 2 steps per segment: each of its 64 lanes runs every
-    # branch of the stage solver's `cond`, so it is the slowest configuration here,
-    # and what it checks does not depend on the step count.)
-    kappas = np.linspace(1.0, 0.8, 64) if mode.vmap else KAPPAS
-    steps = 2 if mode.vmap else None
-    sol = tdstar.sweep(bvp, kappa_args(kappas), guess=start, mode=mode, steps=steps)
+    return tdstar.sweep(bvp, kappa_args(VMAP_KAPPAS), guess=start,
+                        mode=tdstar.Independent(vmap=True), steps=VMAP_STEPS)
+
+
+@pytest.mark.parametrize("mode", [tdstar.Independent(), tdstar.Independent(vmap=True)])
+def test_independent_modes_equal_solve_from_the_same_guess(problem, vmapped, mode):
+    bvp, start = problem
+    kappas = VMAP_KAPPAS if mode.vmap else KAPPAS
+    steps = VMAP_STEPS if mode.vmap else None
+    sol = (vmapped if mode.vmap else
+           tdstar.sweep(bvp, kappa_args(kappas), guess=start, mode=mode))
     assert np.all(np.asarray(sol.converged))
     # Each against `solve` from the same guess (not warm-started along the sweep).
     for i in (0, 5, 11) if not mode.vmap else (0, 37, 63):
@@ -192,27 +204,28 @@ def test_chunks_progress_and_turning_back(problem, continuation, references, cap
 # ---------------------------------------------------------------------------------
 
 
-def disturbed_kappas():
-    values = KAPPAS.copy()
+def disturbed_kappas(values=KAPPAS):
+    values = values.copy()
     for i, v in SINGULAR.items():
         values[i] = v
     return values
 
 
 @pytest.mark.parametrize("mode", ["continuation", "map", "vmap"])
-def test_failing_points_leave_the_others_untouched(problem, continuation, mode):
+def test_failing_points_leave_the_others_untouched(problem, continuation, vmapped,
+                                                   mode):
     bvp, start = problem
-    # (vmap on 2 steps per segment, the configuration of the 64-lane test above: a
-    # vmapped solve runs every branch of the stage solver in every lane, and what is
-    # checked here does not depend on the step count.)
-    steps = 2 if mode == "vmap" else None
-    clean = (continuation if mode == "continuation"
-             else tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode,
-                               steps=steps))
-    sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start, mode=mode,
-                       steps=steps)
+    if mode == "vmap":  # the 64-lane configuration above, and its clean sweep
+        clean = vmapped
+        sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas(VMAP_KAPPAS)),
+                           guess=start, mode=mode, steps=VMAP_STEPS)
+    else:
+        clean = (continuation if mode == "continuation" else
+                 tdstar.sweep(bvp, kappa_args(KAPPAS), guess=start, mode=mode))
+        sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start,
+                           mode=mode)
     converged = np.asarray(sol.converged)
-    expected = np.ones(12, bool)
+    expected = np.ones(len(converged), bool)
     expected[list(SINGULAR)] = False
     np.testing.assert_array_equal(converged, expected)
     for i in SINGULAR:
