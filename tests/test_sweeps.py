@@ -365,24 +365,27 @@ SHARDED_SCRIPT = textwrap.dedent("""
         return tdstar.sweep(bvp, {{"kappa": jnp.asarray(kappas)}}, guess=guess,
                             mode=mode)
 
-    one = jax.devices()[:1]
     # map: 12 points, 3 per device. vmap: 3 points padded to 4, one per device (with
     # more lanes per device, 4 host devices on 2 cores were seen to deadlock XLA:CPU).
+    # The single-device reference: map on one device (`devices=`), whose first three
+    # points serve the vmapped sweep too.
+    single = run("map", data["kappas"], jax.devices()[:1])
+    out["single_devices"] = len(single.cost.sharding.device_set)
+    for name in ("zs", "cost", "converged", "iterations"):
+        arrays[f"single_{{name}}"] = np.asarray(getattr(single, name))
     for mode, kappas in (("map", data["kappas"]), ("vmap", data["kappas"][:3])):
-        sharded, single = run(mode, kappas), run(mode, kappas, one)
+        sharded = run(mode, kappas)
         out[mode] = dict(
             devices=len(sharded.cost.sharding.device_set),
             spec=str(getattr(sharded.zs.sharding, "spec", "")),
             shape=list(sharded.zs.shape),
-            single_devices=len(single.cost.sharding.device_set),
         )
         for name in ("zs", "cost", "converged", "iterations"):
             arrays[f"{{mode}}_sharded_{{name}}"] = np.asarray(getattr(sharded, name))
-            arrays[f"{{mode}}_single_{{name}}"] = np.asarray(getattr(single, name))
     np.savez({outputs!r}, **arrays)
-    out["max_difference"] = {{m: float(np.max(np.abs(arrays[m + "_sharded_zs"]
-                                                  - arrays[m + "_single_zs"])))
-                               for m in ("map", "vmap")}}
+    out["max_difference"] = {{
+        m: float(np.max(np.abs(z - arrays["single_zs"][:len(z)])))
+        for m, z in ((m, arrays[m + "_sharded_zs"]) for m in ("map", "vmap"))}}
     print(json.dumps(out))
 """)
 
@@ -413,24 +416,24 @@ def test_sharded_sweep_equals_single_device(sharded_run):
     info = json.loads(stdout.strip().splitlines()[-1])
     print(info)
     data = np.load(outputs)
-    assert info["devices"] == 4
+    assert info["devices"] == 4 and info["single_devices"] == 1
     for mode, batch in (("map", 12), ("vmap", 3)):
         # The output lives on the four devices, split along the batch axis, and the
         # padding (vmap: 3 points on 4 devices) is dropped.
         assert info[mode]["shape"] == [batch, 9, 10]
-        assert info[mode]["single_devices"] == 1
         if mode == "map":
             assert info[mode]["devices"] == 4 and "batch" in info[mode]["spec"]
         assert np.all(data[f"{mode}_sharded_converged"])
-        # The same iterations point by point; the same values to round-off (measured
-        # <= 1.1e-14 on |z| <= 25, not bit for bit: XLA compiles the per-device
-        # program of `shard_map` separately and fuses it differently).
+        # The same iterations point by point as the single-device map; the same
+        # values to round-off (measured <= 1.1e-14 on |z| <= 25, not always bit for
+        # bit: XLA compiles the per-device program of `shard_map` separately and
+        # fuses it differently, and vmap is another program).
         for name in ("converged", "iterations"):
             np.testing.assert_array_equal(data[f"{mode}_sharded_{name}"],
-                                          data[f"{mode}_single_{name}"])
+                                          data[f"single_{name}"][:batch])
         for name in ("zs", "cost"):
             np.testing.assert_allclose(data[f"{mode}_sharded_{name}"],
-                                       data[f"{mode}_single_{name}"], rtol=0,
+                                       data[f"single_{name}"][:batch], rtol=0,
                                        atol=1e-13)
 
 
