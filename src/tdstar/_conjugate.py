@@ -29,6 +29,7 @@ from ._misc import (
     check_instance,
     check_x64,
     is_traced,
+    scheduled_jit,
     traced_args,
 )
 from ._results import first_failure_among, result_code, RESULTS
@@ -234,14 +235,14 @@ def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
     return grid, results, quads
 
 
-@eqx.filter_jit
+@scheduled_jit
 def _analyse_grid(problem, sol, args, E, per_segment, sub_steps):
     grid, _, _ = jacobi_analysis(problem, sol.hamiltonian, sol.integrator, sol.ts,
                                  sol.zs[:-1], args, E, per_segment, sub_steps)
     return grid, nothing_to_search(grid)
 
 
-@eqx.filter_jit
+@scheduled_jit
 def _analyse_at(problem, sol, args, grid, ts, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
     zs, Js, results = jax.vmap(

@@ -5,6 +5,7 @@ underscore because other modules import them.
 """
 
 import functools as ft
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -154,6 +155,70 @@ def _jvp_where_nonzero(fn, primal, tangent):
         lambda t, p: p if t is None else None, tangent, primal, is_leaf=is_none
     )
     return jax.jvp(lambda d: fn(eqx.combine(d, rest)), (diff,), (tangent,))
+
+
+# XLA:CPU orders a program's kernels ("thunks") for concurrency by default, so that
+# independent ones may run side by side on its thread pool. tdstar's programs are long
+# chains of small kernels; where a program also has independent branches (the solve
+# whose final pass computes the Jacobi fields next to the flows and the cost), that
+# order made the program 2x slower on this 2-core machine, and run pinned to one core
+# it was not: `check_second_order=True` added 7.3 ms to a 20 ms Gauss-Legendre warm
+# solve with the concurrency order, 3.4 ms with the memory-optimised (sequential) one,
+# the same numbers bit for bit, the solve without the check unchanged (BENCHMARKS.md,
+# bench_conjugate). This is the XLA flag
+# `--xla_cpu_enable_concurrency_optimized_scheduler=false`, given here per program
+# (the flag itself is process-wide; as a per-program option only the scheduler type
+# is honoured). A user's own choice in XLA_FLAGS is left alone.
+_CPU_SCHEDULE = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+
+
+@ft.cache
+def cpu_compiler_options() -> dict:
+    """The per-program XLA options tdstar compiles its programs with on a CPU:
+    `_CPU_SCHEDULE`, if this jaxlib accepts it (checked once, on a trivial program),
+    the default backend is the CPU, and XLA_FLAGS says nothing of the scheduler;
+    otherwise none."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "scheduler" in flags or jax.default_backend() != "cpu":
+        return {}
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=_CPU_SCHEDULE).lower(1.0).compile()
+    except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
+        return {}
+    return dict(_CPU_SCHEDULE)
+
+
+def _top_level() -> bool:
+    """Whether no JAX transformation or trace is under way (JAX's own test; private,
+    hence the fallback: when it cannot tell, it answers no)."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # pragma: no cover
+        return False
+    return trace_state_clean()
+
+
+def scheduled_jit(fn: Callable) -> Callable:
+    """`eqx.filter_jit(fn)`, compiled with `cpu_compiler_options()` when called at the
+    top level.
+
+    The options are settled at the first call, not at import (which must not start
+    JAX's backends). Under a transformation (a caller's `jax.jit`, `grad`, `vmap`)
+    the call is the plain `eqx.filter_jit(fn)`: JAX takes per-program options only for
+    a top-level program, and a staged call is compiled with its caller's.
+    """
+    plain = eqx.filter_jit(fn)
+
+    @ft.cache
+    def scheduled():
+        options = cpu_compiler_options()
+        return eqx.filter_jit(fn, compiler_options=options) if options else plain
+
+    @ft.wraps(fn)
+    def call(*args, **kwargs):
+        return (scheduled() if _top_level() else plain)(*args, **kwargs)
+
+    return call
 
 
 class _Static(eqx.Module):

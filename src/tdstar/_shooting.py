@@ -57,6 +57,7 @@ from ._misc import (
     check_x64,
     is_traced,
     jvp_nonzero,
+    scheduled_jit,
     throw_if_failed,
     traced_args,
     traced_once,
@@ -352,7 +353,7 @@ def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
     )
 
 
-@eqx.filter_jit
+@scheduled_jit  # (its `check_second_order` final pass: see `_misc._CPU_SCHEDULE`)
 def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
                    second_order=None):
     """The jitted solve from `guess`, the node states (`prepare_guess`'s output).
