@@ -158,17 +158,18 @@ def _jvp_where_nonzero(fn, primal, tangent):
 
 
 # XLA:CPU orders a program's kernels ("thunks") for concurrency by default, so that
-# independent ones may run side by side on its thread pool. tdstar's programs are long
-# chains of small kernels; where a program also has independent branches (the solve
-# whose final pass computes the Jacobi fields next to the flows and the cost), that
-# order made the program 2x slower on this 2-core machine, and run pinned to one core
-# it was not: `check_second_order=True` added 7.3 ms to a 20 ms Gauss-Legendre warm
-# solve with the concurrency order, 3.4 ms with the memory-optimised (sequential) one,
-# the same numbers bit for bit, the solve without the check unchanged (BENCHMARKS.md,
-# bench_conjugate). This is the XLA flag
+# independent ones may run side by side on its thread pool. In the Gauss-Legendre
+# solve whose final pass computes the Jacobi fields next to the flows and the cost,
+# that order made the program 2x slower on this 2-core machine (pinned to one core it
+# was not): `check_second_order=True` added 7.3 ms to a 20 ms warm solve with the
+# concurrency order, 3.4 ms with the memory-optimised (sequential) one, the same
+# numbers bit for bit, the solve without the check unchanged. With the lockstep
+# `RungeKutta`, whose segments are stepped together in wide kernels, the concurrency
+# order is the faster (the check's extra 2.1-2.4 ms against 2.8 ms, three runs), so
+# it is kept there (BENCHMARKS.md, bench_conjugate). This is the XLA flag
 # `--xla_cpu_enable_concurrency_optimized_scheduler=false`, given here per program
-# (the flag itself is process-wide; as a per-program option only the scheduler type
-# is honoured). A user's own choice in XLA_FLAGS is left alone.
+# (as a per-program option XLA honours only the scheduler type, not that flag). A
+# scheduler named in the user's XLA_FLAGS is left alone.
 _CPU_SCHEDULE = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 
 
@@ -198,27 +199,38 @@ def _top_level() -> bool:
     return trace_state_clean()
 
 
-def scheduled_jit(fn: Callable) -> Callable:
-    """`eqx.filter_jit(fn)`, compiled with `cpu_compiler_options()` when called at the
-    top level.
+def scheduled_jit(applies: Callable[..., bool]) -> Callable[[Callable], Callable]:
+    """A decorator: `eqx.filter_jit(fn)`, compiled with `cpu_compiler_options()` when
+    called at the top level with arguments for which `applies(*args, **kwargs)`.
 
     The options are settled at the first call, not at import (which must not start
     JAX's backends). Under a transformation (a caller's `jax.jit`, `grad`, `vmap`)
     the call is the plain `eqx.filter_jit(fn)`: JAX takes per-program options only for
     a top-level program, and a staged call is compiled with its caller's.
     """
-    plain = eqx.filter_jit(fn)
 
-    @ft.cache
-    def scheduled():
-        options = cpu_compiler_options()
-        return eqx.filter_jit(fn, compiler_options=options) if options else plain
+    def decorator(fn: Callable) -> Callable:
+        plain = eqx.filter_jit(fn)
 
-    @ft.wraps(fn)
-    def call(*args, **kwargs):
-        return (scheduled() if _top_level() else plain)(*args, **kwargs)
+        @ft.cache
+        def scheduled():
+            options = cpu_compiler_options()
+            return eqx.filter_jit(fn, compiler_options=options) if options else plain
 
-    return call
+        @ft.wraps(fn)
+        def call(*args, **kwargs):
+            use = _top_level() and applies(*args, **kwargs)
+            return (scheduled() if use else plain)(*args, **kwargs)
+
+        return call
+
+    return decorator
+
+
+def not_lockstep(integrator) -> bool:
+    """For `scheduled_jit`: the memory-optimised order for the integrators that are
+    not `lockstep` (`_CPU_SCHEDULE`)."""
+    return not getattr(integrator, "lockstep", False)
 
 
 class _Static(eqx.Module):

@@ -57,6 +57,7 @@ from ._misc import (
     check_x64,
     is_traced,
     jvp_nonzero,
+    not_lockstep,
     scheduled_jit,
     throw_if_failed,
     traced_args,
@@ -353,7 +354,9 @@ def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
     )
 
 
-@scheduled_jit  # (its `check_second_order` final pass: see `_misc._CPU_SCHEDULE`)
+# (The kernel order of XLA:CPU for the `check_second_order` final pass:
+# `_misc._CPU_SCHEDULE`.)
+@scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
 def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
                    second_order=None):
     """The jitted solve from `guess`, the node states (`prepare_guess`'s output).
