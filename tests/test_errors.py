@@ -415,3 +415,45 @@ def test_new_lambdas_and_python_ints_do_not_recompile(weighted):
     # The counter does count: a new static setting traces (and compiles) once more.
     tdstar.solve(bvp, {"kappa": 2}, guess=sol, segments=SEGMENTS, max_steps=63)
     assert WEIGHTED_H.calls > sizes[0]
+
+
+def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
+    """`_misc.scheduled_jit` (XLA:CPU's sequential kernel order for tdstar's solve on
+    the non-lockstep integrators): the option only where JAX takes it, a top-level
+    program on the CPU, and never over a scheduler the user named in XLA_FLAGS; under
+    a transformation the plain program, with the same numbers."""
+    from tdstar import _misc
+
+    assert _misc.cpu_compiler_options() == _misc._CPU_SCHEDULE  # this jax, a CPU
+
+    def make():
+        @_misc.scheduled_jit(lambda x, use: use)
+        def f(x, use):
+            return jnp.sin(x) * jnp.cos(x) + x**2
+        return f
+
+    x = jnp.linspace(0.0, 1.0, 7)
+    f = make()
+    top = f(x, True)
+    np.testing.assert_array_equal(f(x, False), top)  # the plain program
+    # Which program gets the options: an option XLA refuses shows it.
+    monkeypatch.setattr(_misc, "cpu_compiler_options",
+                        lambda: {"xla_cpu_scheduler_type": "NOT_A_SCHEDULER"})
+    f = make()
+    with pytest.raises(jax.errors.JaxRuntimeError, match="xla_cpu_scheduler_type"):
+        f(x, True)
+    np.testing.assert_array_equal(f(x, False), top)  # `applies` says no
+    # Under jit, grad and vmap (JAX refuses options there): the plain program.
+    np.testing.assert_array_equal(jax.jit(lambda x: f(x, True))(x), top)
+    jax.grad(lambda x: jnp.sum(f(x, True)))(x)
+    np.testing.assert_array_equal(jax.vmap(lambda x: f(x, True))(x), top)
+    monkeypatch.undo()
+    # A scheduler in the user's XLA_FLAGS wins: no option of tdstar's.
+    monkeypatch.setenv("XLA_FLAGS",
+                       "--xla_cpu_enable_concurrency_optimized_scheduler=true")
+    _misc.cpu_compiler_options.cache_clear()
+    try:
+        assert _misc.cpu_compiler_options() == {}
+    finally:
+        monkeypatch.undo()
+        _misc.cpu_compiler_options.cache_clear()
