@@ -10,6 +10,8 @@ compile time is the first call minus that median):
   ("vmap"), from one guess (the kappa = 0.5
   solution) and from per-point guesses (each point from its neighbour's solution: the
   same work per point as continuation, without the loop-carried state);
+- the RungeKutta (DOP853) continuations again in a child process under XLA's
+  small-while-loop flag (`SMALL_LOOPS`: process-wide, so not tdstar's default);
 - scipy's collocation solver in a loop, each solve started from the previous point's
   solution, at the loosest tolerance whose costs are within 1e-8 (absolute) of the
   reference (checked on every 50th point; its time excludes the cost quadrature).
@@ -25,10 +27,13 @@ Run: `python benchmarks/bench_sweep.py [--points 1000] [--benchmarks-md]`.
 """
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -97,6 +102,37 @@ def scipy_cost_errors(kappas, sols, reference, every, tol):
     return np.asarray(errors)
 
 
+# XLA's small-while-loop threshold: loops run inline rather than through the thunk
+# executor (README, "The first call, and the execution settings"). XLA reads its flags
+# once per process and refuses this one as a per-program option, so the RungeKutta
+# rows under it run in a child process of this run.
+SMALL_LOOPS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+
+
+def rk_loose_sweeps(bvp, start, args):
+    """The RungeKutta (DOP853) continuations with ContinuationNewton at 1e-10, at 8 x 8
+    and at the equal-accuracy steps: `[(steps, sweep thunk)]`."""
+    rk = tdstar.RungeKutta()
+    loose = tdstar.ContinuationNewton(rtol=1e-10, atol=1e-10)
+    return [(steps, lambda steps=steps: tdstar.sweep(
+        bvp, args, guess=start, integrator=rk, root_finder=loose, steps=steps))
+        for steps in (8, RK_EQUAL_ACCURACY_STEPS)]
+
+
+def small_loops_child(n, repeats):
+    """In the child process under SMALL_LOOPS: the RungeKutta rows, as JSON."""
+    bvp = obstacle_problem()
+    start = start_solution(bvp)
+    args = {"kappa": jnp.asarray(np.linspace(KAPPA_FIRST, KAPPA_LAST, n))}
+    out = []
+    for steps, fn in rk_loose_sweeps(bvp, start, args):
+        first, median, sol = run_timed(fn, repeats)
+        out.append(dict(steps=steps, first=first, median=median,
+                        cost=np.asarray(sol.cost).tolist(),
+                        converged=np.asarray(sol.converged).tolist()))
+    print(json.dumps(out))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--points", type=int, default=1000)
@@ -104,8 +140,12 @@ def main(argv=None):
     parser.add_argument("--vmap-points", type=int, default=100,
                         help="vmap runs on every (points / vmap-points)-th value only")
     parser.add_argument("--benchmarks-md", action="store_true")
+    parser.add_argument("--child-small-loops", action="store_true",
+                        help=argparse.SUPPRESS)  # the child process, see SMALL_LOOPS
     options = parser.parse_args(argv)
     n = options.points
+    if options.child_small_loops:
+        return small_loops_child(n, options.repeats)
 
     bvp = obstacle_problem()
     start = start_solution(bvp)
@@ -157,18 +197,11 @@ def main(argv=None):
            "(equal accuracy)", first, median, sol)
     # The same with the corrector's tolerances at 1e-10 instead of 1e-12: far below
     # the discretisation error, and about half the corrections.
-    loose = tdstar.ContinuationNewton(rtol=1e-10, atol=1e-10)
-    first, median, sol = run_timed(
-        sweep(guess=start, integrator=rk, root_finder=loose), options.repeats
-    )
-    record("continuation, RungeKutta (DOP853), 8 x 8 steps, ContinuationNewton "
-           "tolerances 1e-10", first, median, sol)
-    first, median, sol = run_timed(
-        sweep(guess=start, integrator=rk, root_finder=loose,
-              steps=RK_EQUAL_ACCURACY_STEPS), 2
-    )
-    record(f"continuation, RungeKutta (DOP853), 8 x {RK_EQUAL_ACCURACY_STEPS} steps "
-           "(equal accuracy), ContinuationNewton tolerances 1e-10", first, median, sol)
+    for steps, fn in rk_loose_sweeps(bvp, start, args):
+        first, median, sol = run_timed(fn, options.repeats if steps == 8 else 2)
+        record(f"continuation, RungeKutta (DOP853), 8 x {steps} steps"
+               f"{' (equal accuracy)' if steps != 8 else ''}, ContinuationNewton "
+               "tolerances 1e-10", first, median, sol)
 
     # Independent solves. From one guess: far from kappa = 0.5 they converge to other
     # extremals or not at all. From the neighbour's solution: continuation's work
@@ -196,6 +229,23 @@ def main(argv=None):
         # (The first call here reuses the compiled program: no compile to report.)
         record(f"{name}, 8 x 8, per-point guesses (the neighbour's solution){subset}",
                median, median, sol, index=index)
+
+    # The same RungeKutta rows in a child process under SMALL_LOOPS.
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " "
+                                      + SMALL_LOOPS).strip())
+    child = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--points", str(n), "--repeats",
+         str(options.repeats), "--child-small-loops"],
+        env=env, capture_output=True, text=True, check=True)
+    small_loop_rows = []
+    for r in json.loads(child.stdout.strip().splitlines()[-1]):
+        sol = types.SimpleNamespace(cost=np.asarray(r["cost"]),
+                                    converged=np.asarray(r["converged"]))
+        record(f"continuation, RungeKutta (DOP853), 8 x {r['steps']} steps"
+               f"{' (equal accuracy)' if r['steps'] != 8 else ''}, ContinuationNewton "
+               "tolerances 1e-10, small loops inline (XLA_FLAGS, a child process)",
+               r["first"], r["median"], sol)
+        small_loop_rows.append(rows[-1])
 
     # scipy at the loosest tolerance meeting the cost tolerance.
     for tol in (1e-6, 1e-7, 1e-8):
@@ -271,6 +321,15 @@ def main(argv=None):
         f"{RK_EQUAL_ACCURACY_STEPS} ({rk_equal['total']:.3f} s; "
         f"{'met' if scipy_row['total'] / rk_equal['total'] >= 100 else 'missed'}); "
         f"compile {rk['compile']:.1f} s (GL3: {c['compile']:.1f} s).",
+        "",
+        "With small loops inline (the XLA flag `xla_cpu_small_while_loop_byte_threshold`"
+        ", process-wide, set by the user; the rows above from a child process of this "
+        f"run): {small_loop_rows[0]['total']:.3f} s at 8 x 8 "
+        f"({'met' if small_loop_rows[0]['total'] < 0.3 else 'missed'}), "
+        f"{scipy_row['total'] / small_loop_rows[1]['total']:.0f}x the scipy loop at "
+        f"8 x {RK_EQUAL_ACCURACY_STEPS} ({small_loop_rows[1]['total']:.3f} s; "
+        f"{'met' if scipy_row['total'] / small_loop_rows[1]['total'] >= 100 else 'missed'}"
+        f"); compile {small_loop_rows[0]['compile']:.1f} s.",
         "",
         "Default mode: continuation, the fastest here for an ordered sweep; for "
         "independent solves `map` beats `vmap` on this CPU (a vmapped while loop runs "
