@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._bvp import BVP
 from ._custom_types import Args
-from ._integrators.base import AbstractFixedStep, mark_nonfinite
+from ._integrators.base import AbstractFixedStep, first_failure, mark_nonfinite
 from ._misc import (
     block_jacobian,
     check_float,
@@ -128,7 +128,7 @@ def _jacobi_grid(ham, integrator, node_ts, nodes, args, E, per_segment: int,
             z, J, result, quad = carry
             z1, J1, piece, q = _push(integrator, ham, z, J, sub[i], sub[i + 1],
                                      args, sub_steps, integrand)
-            result = RESULTS.where(result == RESULTS.successful, piece, result)
+            result = first_failure(result, piece)
             return (z1, J1, result, quad + q), (z1, J1)
 
         init = (nodes[k], J, RESULTS.successful, zero)
@@ -587,7 +587,7 @@ def conjugate_verdict(bvp, sol, args, grid, quiet, sub_steps,
         zs, Js, det, sign, sigma, at_eig, at_result = _analyse_at(
             bvp.problem, sol, args, fields, ts, sub_steps
         )
-        result = RESULTS.where(result == RESULTS.successful, at_result, result)
+        result = first_failure(result, at_result)
         min_eig = jnp.minimum(min_eig, at_eig)
         at_ts, at_det, at_sigma, at_eig, code = jax.device_get(
             (ts, det, sigma, at_eig, result_code(result)))

@@ -16,6 +16,7 @@ import jax.scipy.linalg as jsl
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from ._integrators.base import first_failure
 from ._point import Point, point_from_solution, solve_from
 from ._results import RESULTS
 from ._shooting import final_pass, horizon_result, Shooting, shooting_residual
@@ -246,7 +247,7 @@ def continuation_newton(shooting, method: ContinuationNewton, u0, args, carried,
             RESULTS.continuation_step_rejected, root_result,
         ),
     )
-    result = RESULTS.where(flows_result == RESULTS.successful, result, flows_result)
+    result = first_failure(flows_result, result)
     result = horizon_result(shooting, state.evaluated, result)
     point = Point(u=state.evaluated, result=result, iterations=state.iterations,
                   residual=residual, cost=cost, end=end)

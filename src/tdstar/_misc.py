@@ -189,14 +189,11 @@ def cpu_compiler_options() -> dict:
     return dict(_CPU_SCHEDULE)
 
 
-def _top_level() -> bool:
-    """Whether no JAX transformation or trace is under way (JAX's own test; private,
-    hence the fallback: when it cannot tell, it answers no)."""
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # pragma: no cover
+try:  # JAX's own test that no transformation or trace is under way (private)
+    from jax._src.core import trace_state_clean as _top_level
+except ImportError:  # pragma: no cover  (when it cannot tell, the answer is no)
+    def _top_level() -> bool:
         return False
-    return trace_state_clean()
 
 
 def scheduled_jit(applies: Callable[..., bool]) -> Callable[[Callable], Callable]:
