@@ -20,7 +20,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 import pytest
 
 import tdstar
@@ -229,16 +228,18 @@ def test_minimum_time_homotopy_and_multi_arc():
         return jnp.array([d * (3 * s**2 - 2 * s**3)]), jnp.array(
             [d * (6 * s - 6 * s**2) / 3.5])
 
-    first = tdstar.solve(bvp, {"epsilon": 1.0}, guess=path, steps=16,
-                         root_finder=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
-    eps = jnp.geomspace(1.0, 1e-6, 13)
-    sweep = tdstar.sweep(bvp, {"epsilon": eps}, guess=first, steps=16)
+    # The homotopy from the path itself: at epsilon = 100 the barrier outweighs the
+    # cost of time, the controls stay well inside the box, and the sweep's first
+    # Newton solve converges from the path without costates (at epsilon = 1 it does
+    # not); then down in half-decades to 1e-6.
+    eps = jnp.geomspace(100.0, 1e-6, 17)
+    sweep = tdstar.sweep(bvp, {"epsilon": eps}, guess=path, steps=16)
     assert bool(jnp.all(sweep.converged))
     gap = np.asarray(sweep.t1) - T
     # T(epsilon) decreases to T at rate O(epsilon) (measured with d = 1:
     # (T(eps) - T) / eps = 1.98 at eps = 1e-3, 2.00 at 1e-7).
     assert np.all(np.diff(gap) < 0) and np.all(gap > 0)
-    rate = gap[4:] / np.asarray(eps[4:])
+    rate = gap[8:] / np.asarray(eps[8:])  # epsilon <= 1e-2
     assert np.all((rate > 1) & (rate < 4)), rate
 
     last = sweep[-1]
