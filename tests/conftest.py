@@ -36,14 +36,14 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
 # The files, heaviest first (summed test time on the 2-core machine, 2026-12-18:
-# direct 77 s, sweeps 71, nonholonomic 59, symplectic 49, bounds 39, shooting 36,
-# free_time 34, errors 23, conjugate 19, arclength 16, hamiltonians 4). pytest-xdist
+# direct 66 s, sweeps 61, nonholonomic 61, symplectic 51, shooting 36, free_time 32,
+# bounds 31, conjugate 28, errors 18, arclength 15, hamiltonians 4). pytest-xdist
 # hands whole files to the two workers in collection order (`--dist loadfile
 # --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
 # fill in, so that both workers finish together. A file not listed runs last.
 HEAVIEST_FIRST = ("test_direct.py", "test_sweeps.py", "test_nonholonomic.py",
-                  "test_symplectic.py", "test_bounds.py", "test_shooting.py",
-                  "test_free_time.py", "test_errors.py", "test_conjugate.py",
+                  "test_symplectic.py", "test_shooting.py", "test_free_time.py",
+                  "test_bounds.py", "test_conjugate.py", "test_errors.py",
                   "test_arclength.py", "test_hamiltonians.py")
 
 

@@ -367,17 +367,13 @@ def test_obstacle_direct_seeds_newton(obstacle_direct, kappa):
     assert abs(float(sol.cost) - float(shot.cost)) < 0.05
 
 
-@pytest.mark.parametrize(
-    "kappa",
-    [pytest.param(0.01, marks=pytest.mark.xfail(
-        strict=True, reason="at 64 intervals direct lands on the mirror optimum "
-        "(equal cost, p_theta(0) = 3.64 against 2.80); 32, 128 and 256 intervals land "
-        "on the README's branch")), 0.1, 0.25, 0.5],
-)
+@pytest.mark.parametrize("kappa", list(README_COSTS))
 def test_obstacle_branch_is_the_readme_one(obstacle_direct, obstacle_reference, kappa):
-    """The kappa > 0 optima come in pairs of equal cost: the seeded solve must be
-    the README's (the same costates as the independent continuation), and its cost
-    equal to the reference's to 1e-8."""
+    """The kappa > 0 optima come in pairs of equal cost (docs/direct.md: the point
+    reflection through the obstacle's centre with time reversed): the seeded solve
+    must be the README's (the same costates as the independent continuation), and
+    its cost equal to the reference's to 1e-8. (Before direct's step limit, kappa =
+    0.01 landed on the mirror optimum at 64 intervals.)"""
     _, shot = obstacle_direct[kappa]
     ref = obstacle_reference[kappa]
     assert abs(float(shot.cost) - float(ref.cost)) < 1e-8

@@ -936,7 +936,8 @@ def test_entry_form_is_the_matrix_form_generic(controls):
     """On a generic system with one zero in its frame (a dense metric depending on q,
     the spray, a potential, a q-dependent quadratic cost with a linear term), the
     entry-wise Hamiltonian is the matrix-form `hamiltonian_value`: value and gradient
-    at 100 points."""
+    at 100 points; and so is the entry-wise Lagrangian (`OptimalControlProblem.
+    lagrangian`) with its gradient."""
     dense = random_system(seed=14, n=3, k=2)
     system = NonholonomicSystem(dense.metric, ZeroEntry(dense.basis), dense.potential,
                                 nq=3, ny=2)
@@ -954,10 +955,25 @@ def test_entry_form_is_the_matrix_form_generic(controls):
         return eqx.filter_jit(jax.vmap(lambda z_: (
             H(z_, RANDOM_ARGS), jax.grad(H)(z_, RANDOM_ARGS))))(z)
 
-    from tdstar._nonholonomic import _find_structure
+    from tdstar._nonholonomic import _find_structure, built_lagrangian
 
     assert _find_structure(problem, RANDOM_ARGS).folds(3, 2)
     close(evaluate(built), evaluate(matrix))
+
+    # The Lagrangian that `tdstar.direct` differentiates, over the same entries:
+    # value and gradient in (q, y, ydot) against the matrix form's. (Its Hessian is
+    # that of the same function through the entries' own derivative rules, which
+    # test_entry_derivatives_are_autodiff_of_the_entries checks to third order; the
+    # matrix form's Hessian here would take 15 s to trace and compile.)
+    lean = built_lagrangian(problem, built)
+
+    def lagrangian(L):
+        def f(v):
+            return L(v[:3], v[3:5], v[5:], RANDOM_ARGS)
+
+        return eqx.filter_jit(jax.vmap(lambda v: (f(v), jax.grad(f)(v))))(z[:, :7])
+
+    close(lagrangian(lean), lagrangian(problem.lagrangian))
 
 
 class ScaledFrame(eqx.Module):

@@ -53,10 +53,13 @@ exactly as many negative eigenvalues as constraints, so that the step is a desce
 direction on the tangent space of the constraints), globalised by backtracking on the
 augmented Lagrangian merit function `f + mu.c + (r/2) |c|^2` in the primal and dual
 variables together (smooth, so no Maratos effect; its penalty `r` is raised to make
-every step a descent direction). The KKT matrix is block tridiagonal in the node
-ordering `w_k = (mu_{k-1}, x_k)`: a block LDL^T elimination in a `lax.scan` solves it in
-`O(N m^3)` (`m = 2 nq + ny`) and gives the inertia for free (Sylvester's law on the
-block pivots).
+every step a descent direction), with a step limit that grows (the first trial step
+of iteration k moves no component by more than `0.1 2^k (1 + |X|)`, SNOPT's "major
+step limit" made to expire), so that the first wild Newton steps from a crude guess
+cannot jump across a barrier of the cost to another optimum. The KKT matrix is block
+tridiagonal in the node ordering `w_k = (mu_{k-1}, x_k)`: a block LDL^T elimination
+in a `lax.scan` solves it in `O(N m^3)` (`m = 2 nq + ny`) and gives the inertia for
+free (Sylvester's law on the block pivots).
 """
 
 from collections.abc import Callable
@@ -79,7 +82,7 @@ from ._misc import (
     traced_args,
     uniform_grid,
 )
-from ._nonholonomic import OptimalControlProblem
+from ._nonholonomic import built_lagrangian, OptimalControlProblem
 from ._results import RESULTS, ShootingError
 from ._solution import Solution
 
@@ -93,6 +96,10 @@ class _Discrete(eqx.Module):
     """The midpoint transcription of one BVP on N intervals (fixed during a solve)."""
 
     problem: OptimalControlProblem
+    # The problem's Lagrangian over the entries of its construction that are not zero
+    # (`tdstar._nonholonomic._lagrangian_on_entries`): its Hessian, taken in every
+    # interval at every iteration, then costs about a hand-written one's.
+    lagrangian: Callable
     t0: Float[Array, ""]
     t1: Float[Array, ""]
     values0: Float[Array, " n"]
@@ -123,7 +130,7 @@ class _Discrete(eqx.Module):
         """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)`."""
         nq, h = self.nq, self.h
         qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
-        return h * self.problem.lagrangian(qbar, ybar, (xb[nq:] - xa[nq:]) / h, args)
+        return h * self.lagrangian(qbar, ybar, (xb[nq:] - xa[nq:]) / h, args)
 
     def constraint(self, xa, xb, args):
         """`c_k = q_{k+1} - q_k - h rho(qbar) ybar` (the paper's D_d^(2), midpoint)."""
@@ -225,7 +232,7 @@ def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
     return D, B
 
 
-def _factor(D, B, shift, r):
+def _factor(D, B, shift, r, inertia=True):
     """Block LDL^T of the block-tridiagonal matrix `D + shift, B` and the forward solve.
 
     `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
@@ -243,10 +250,15 @@ def _factor(D, B, shift, r):
         Sinv_prev, rt_prev = carry
         Dk, Bk, sk, rk = inp
         S = Dk + jnp.diag(sk) - Bk.T @ Sinv_prev @ Bk
+        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
+        if not inertia:
+            # LU: a quarter of the eigendecomposition's time on 8 x 8 blocks here.
+            Sinv = jnp.linalg.inv(S)
+            bad = ~jnp.all(jnp.isfinite(Sinv))
+            return (Sinv, rt), (Sinv, rt, jnp.zeros((), int), bad)
         lam, V = jnp.linalg.eigh((S + S.T) / 2)
         small = jnp.abs(lam) <= 1e-13 * scale
         Sinv = (V / jnp.where(small, 1.0, lam)[None, :]) @ V.T
-        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
         return (Sinv, rt), (Sinv, rt, jnp.sum(lam < 0), jnp.any(small))
 
     init = (jnp.zeros((m, m)), jnp.zeros(m))
@@ -318,43 +330,94 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args):
     return w[:, nq:], w[1:, :nq], delta, ok
 
 
+def _forward(Sinv, B, r):
+    """The forward elimination of `_factor` for another right-hand side `r`, with its
+    pivot inverses: `rt_k = r_k - B_k^T S_{k-1}^{-1} rt_{k-1}`."""
+
+    def step(carry, inp):
+        Sinv_prev, rt_prev = carry
+        Sinv_k, Bk, rk = inp
+        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
+        return (Sinv_k, rt), rt
+
+    init = (jnp.zeros_like(Sinv[0]), jnp.zeros_like(r[0]))
+    _, rt = jax.lax.scan(step, init, (Sinv, B, r))
+    return rt
+
+
 _PROJECTION_STEPS = 20
+_PROJECTION_REFACTOR = 5
+
+
+def _forward(Sinv, B, r):
+    """The forward elimination of `_factor` for another right-hand side `r`, with its
+    pivot inverses: `rt_k = r_k - B_k^T S_{k-1}^{-1} rt_{k-1}`."""
+
+    def step(carry, inp):
+        Sinv_prev, rt_prev = carry
+        Sinv_k, Bk, rk = inp
+        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
+        return (Sinv_k, rt), rt
+
+    init = (jnp.zeros_like(Sinv[0]), jnp.zeros_like(r[0]))
+    _, rt = jax.lax.scan(step, init, (Sinv, B, r))
+    return rt
 
 
 def _project(disc: _Discrete, X0, args):
-    """The nearest point of D_d^(2) to the guess: `min |X - X0|^2` s.t. `c(X) = 0`.
+    """A point of D_d^(2) near the guess: `min |X - X0|^2` s.t. `c(X) = 0`, nearly.
 
     A configuration path with made-up velocities violates the constraints (a
     heading that does not follow the path); the optimisation started there takes
     large first steps that may leave the guess's branch. Projecting first keeps
     the path where the user put it. Gauss-Newton steps (the constraint's curvature
-    neglected, so linear convergence), each one solve with the least-squares matrix,
-    until `|c| < 1e-12`. (Minimum-norm Newton steps instead, quadratic and 4x
-    cheaper at N = 256, were tried: from the bent path they land on the obstacle's
-    mirror optimum more often.)
+    neglected: linear convergence, about 0.3 per step on the obstacle), each one
+    solve with the least-squares matrix `[[I, J^T], [J, 0]]`; after the first
+    `_PROJECTION_REFACTOR` steps the matrix is kept and only the right-hand side
+    changes (chord steps, at the same rate: a constraint evaluation and the two
+    triangular sweeps, against a factorisation), until `|c| < 1e-12`. The limit then
+    differs from the nearest point at the size of the last refactorised step. The
+    pivots are inverted by LU, not by the eigendecomposition of the Newton steps
+    (no inertia is needed here): a quarter of the time on these 8 x 8 blocks.
+    Refactorising at every step cost two-thirds of the whole solve at 64 intervals;
+    minimum-norm Newton steps instead, quadratic, landed on the obstacle's mirror
+    optimum more often from the bent path.
     """
     nq = disc.nq
     M0 = jnp.zeros((disc.N, nq))
 
-    def cond(carry):
-        X, k, cnorm = carry
-        return (cnorm > 1e-12) & (k < _PROJECTION_STEPS)
-
-    def body(carry):
-        X, k, _ = carry
+    def rhs_at(X):
         _, c = _objective_and_constraints(disc, X, args)
-        D, B = _kkt_blocks(disc, X, M0, args, least_squares=True)
-        rhs = jnp.concatenate(
+        return jnp.concatenate(
             [jnp.concatenate([jnp.zeros((1, nq)), -c]), -(X - X0) * disc.free()],
             axis=1,
         )
-        Sinv, rt, _, _ = _factor(D, B, jnp.zeros_like(rhs), rhs)
+
+    def cond(carry):
+        X, k, cnorm, _, _ = carry
+        return (cnorm > 1e-12) & (k < _PROJECTION_STEPS)
+
+    def body(carry):
+        X, k, _, Sinv, B = carry
+        rhs = rhs_at(X)
+
+        def refactor(_):
+            D, B_ = _kkt_blocks(disc, X, M0, args, least_squares=True)
+            Sinv_, rt, _, _ = _factor(D, B_, jnp.zeros_like(rhs), rhs, inertia=False)
+            return Sinv_, B_, rt
+
+        def reuse(_):
+            return Sinv, B, _forward(Sinv, B, rhs)
+
+        Sinv, B, rt = jax.lax.cond(k < _PROJECTION_REFACTOR, refactor, reuse, None)
         w = _back_substitute(Sinv, rt, B)
         X = X + w[:, nq:]
         _, c = _objective_and_constraints(disc, X, args)
-        return X, k + 1, jnp.max(jnp.abs(c))
+        return X, k + 1, jnp.max(jnp.abs(c)), Sinv, B
 
-    X, _, _ = jax.lax.while_loop(cond, body, (X0, 0, jnp.inf))
+    m = 2 * nq + disc.ny
+    blank = jnp.zeros((disc.N + 1, m, m))
+    X, _, _, _, _ = jax.lax.while_loop(cond, body, (X0, 0, jnp.inf, blank, blank))
     return jnp.where(jnp.all(jnp.isfinite(X)), X, X0)
 
 
@@ -380,6 +443,14 @@ class _State(eqx.Module):
 
 
 _ARMIJO = 1e-4
+# SNOPT's "major step limit", growing: far from a solution a Newton step of the KKT
+# system can jump across a thin barrier of the cost (the obstacle's kappa / r^2 at
+# kappa = 0.01: from the bent path, first steps moved nodes by up to 4, in a unit
+# square, and landed on the mirror optimum at some node counts and not at others).
+# Limiting the first trial step to 0.1 (1 + |X|), doubled at each iteration (so that
+# after a few iterations it no longer binds), the solve lands on the guess's side at
+# every N and kappa tested, for one to four more iterations.
+_STEP_LIMIT = 0.1
 _MAX_BACKTRACKS = 40
 # Below this KKT residual the full Newton step is taken without the line search: the
 # merit function's decrease is then at round-off (|dphi| ~ |F|^2) and cannot be
@@ -416,6 +487,12 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
         dphi = -dWd + 2 * cdm - penalty * c2
         phi = phi + (penalty - s.penalty) * 0.5 * c2
         local = norm(s.F) < _LOCAL
+        # The step limit (module docstring): the first trial step moves no node
+        # component by more than `_STEP_LIMIT 2^k (1 + |X|)` at iteration k.
+        limit = _STEP_LIMIT * 2.0 ** s.step * (1 + jnp.max(jnp.abs(s.X)))
+        size = jnp.max(jnp.abs(dX))
+        first = jnp.where(local | (size <= limit), 1.0,
+                          limit / jnp.where(size > 0, size, 1.0))
 
         def ls_cond(carry):
             alpha, accepted, k = carry
@@ -423,7 +500,7 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
 
         def ls_body(carry):
             alpha, _, k = carry
-            alpha = jnp.where(k == 0, 1.0, alpha / 2)
+            alpha = jnp.where(k == 0, first, alpha / 2)
             trial, _ = _merit(disc, s.X + alpha * dX, s.M + alpha * dM, penalty, args)
             accepted = jnp.isfinite(trial) & (
                 local | (trial <= phi + _ARMIJO * alpha * dphi)
@@ -487,7 +564,7 @@ def _initial_states(disc: _Discrete, q, qdot, y, has_y, args):
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     X = _initial_states(disc, q, qdot, y, has_y, args)
     nq_, h = disc.nq, disc.h
-    legendre = jax.hessian(disc.problem.lagrangian, argnums=2)(
+    legendre = jax.hessian(disc.lagrangian, argnums=2)(
         (X[0, :nq_] + X[1, :nq_]) / 2, (X[0, nq_:] + X[1, nq_:]) / 2,
         (X[1, nq_:] - X[0, nq_:]) / h, args)
     singular_values = jnp.linalg.svd(legendre, compute_uv=False)
@@ -677,6 +754,7 @@ def direct(
     args = traced_args(args)
     disc = _Discrete(
         problem=problem,
+        lagrangian=built_lagrangian(problem, bvp.hamiltonian),
         t0=bvp.t0,
         t1=bvp.t1,
         values0=bvp.start._values(nq, ny),

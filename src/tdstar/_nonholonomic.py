@@ -1018,22 +1018,7 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
     pq, py = _check_vector("pq", pq, nq), _check_vector("py", py, ny)
     ys, pys, pqs = list(y), list(py), list(pq)
 
-    r = _lean_entries(lambda q_: system.rho(q_, args), q, S.rho, S.rho_entry_partials)
-    qdot = [_sum(_prod(r.get((i, a)), ys[a]) for a in range(ny)) for i in range(nq)]
-
-    GD = _restricted_on_entries(system, S, q, r, args)
-
-    # b_A = s_A + e_A(V): G^D ydot = u - b for force controls (`_drift`).
-    spray = [None] * ny
-    if S.spray:
-        spray = _spray_on_entries(system, S, q, ys, qdot, r, args)
-    force = [None] * ny
-    if S.force:
-        dV = _entries(lambda: jax.grad(system.V)(q, args),
-                      [(i,) for i in S.potential_grad], (nq,))
-        for a in S.force:
-            force[a] = _sum(_prod(r.get((i, a)), dV[i,]) for i in S.potential_grad)
-    b = [_sum([s, f]) for s, f in zip(spray, force)]
+    qdot, GD, b = _drift_on_entries(system, S, q, ys, args)
 
     pq_qdot = _dot(pqs, qdot)
     if problem.controls == "force":
@@ -1060,6 +1045,46 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
         u = problem._controls_from_w(q, y, _dense(w, py[0]), args)
         max_term = _dot(w, list(u)) - problem._maximised_cost()(q, y, u, args)
     return _sum([max_term, _sub(pq_qdot, w_b)])
+
+
+def _drift_on_entries(system, S: _Structure, q, ys, args):
+    """`NonholonomicSystem._drift` over the entries in `S`: `qdot = rho y`, `G^D` and
+    `b = s + e(V)` (`G^D ydot = u - b` for force controls), as lists with `None`
+    for the entries that vanish identically."""
+    nq, ny = system.nq, system.ny
+    r = _lean_entries(lambda q_: system.rho(q_, args), q, S.rho, S.rho_entry_partials)
+    qdot = [_sum(_prod(r.get((i, a)), ys[a]) for a in range(ny)) for i in range(nq)]
+    GD = _restricted_on_entries(system, S, q, r, args)
+    spray = [None] * ny
+    if S.spray:
+        spray = _spray_on_entries(system, S, q, ys, qdot, r, args)
+    force = [None] * ny
+    if S.force:
+        dV = _entries(lambda: jax.grad(system.V)(q, args),
+                      [(i,) for i in S.potential_grad], (nq,))
+        for a in S.force:
+            force[a] = _sum(_prod(r.get((i, a)), dV[i,]) for i in S.potential_grad)
+    return qdot, GD, [_sum([s, f]) for s, f in zip(spray, force)]
+
+
+def _lagrangian_on_entries(problem, S: _Structure, q, y, ydot, args) -> Scalar:
+    """`OptimalControlProblem.lagrangian`, `C(q, y, u)` with the controls of the
+    motion (`NonholonomicSystem.controls_from_motion`), written over the entries in
+    `S`: what `tdstar.direct` differentiates twice in every interval, at about the
+    cost of a hand-written Lagrangian (the matrix form's forces, built by autodiff of
+    the metric and frame, make its Hessian ~20 times dearer)."""
+    system = problem.system
+    q, y = system._q(q), system._y(y)
+    ydot = _check_vector("ydot", ydot, system.ny)
+    _, GD, b = _drift_on_entries(system, S, q, list(y), args)
+    ydots = list(ydot)
+    if problem.controls == "force":  # u = G^D ydot + b
+        u = [_sum([_dot(row, ydots), ba]) for row, ba in zip(GD, b)]
+    else:  # u = ydot + (G^D)^{-1} b
+        extra = (_spd_solve_entries(GD, b) if any(x is not None for x in b)
+                 else [None] * system.ny)
+        u = [_sum([a, e]) for a, e in zip(ydots, extra)]
+    return problem.C(q, y, _dense(u, ydot[0]), args)
 
 
 def _restricted_on_entries(system, S, q, r, args):
@@ -1642,6 +1667,31 @@ class _BuiltHamiltonian(eqx.Module):
         if not structure.folds(problem.nq, problem.ny):
             return problem.hamiltonian_value(q, y, pq, py, args)
         return _hamiltonian_on_entries(problem, structure, q, y, pq, py, args)
+
+
+class _BuiltLagrangian(eqx.Module):
+    """`OptimalControlProblem.lagrangian` over the entries of the construction that
+    are not zero (`_lagrangian_on_entries`), sharing the Hamiltonian's structure."""
+
+    problem: OptimalControlProblem
+    parameters: _Parameters = eqx.field(static=True)
+
+    def __call__(self, q, y, ydot, args):
+        problem = self.problem
+        structure = self.parameters.structure(args)
+        if not structure.folds(problem.nq, problem.ny):
+            return problem.lagrangian(q, y, ydot, args)
+        return _lagrangian_on_entries(problem, structure, q, y, ydot, args)
+
+
+def built_lagrangian(problem: OptimalControlProblem, hamiltonian) -> _BuiltLagrangian:
+    """The entry-wise Lagrangian of `problem`, with the structure cache of its built
+    `hamiltonian` (a BVP's, so that repeated solves of one BVP share one compiled
+    program; a fresh cache for any other Hamiltonian)."""
+    H = getattr(hamiltonian, "H", None)
+    if isinstance(H, _BuiltHamiltonian) and H.problem is problem:
+        return _BuiltLagrangian(problem, H.parameters)
+    return _BuiltLagrangian(problem, _Parameters(problem))
 
 
 class _BuiltControls(eqx.Module):
