@@ -46,9 +46,11 @@ class HandLagrangianObstacle(tdstar.OptimalControlProblem):
     """The same problem with its Lagrangian written out (the formula of
     `ipopt_solver`): what `direct` costs when the Lagrangian's Hessian is cheap.
 
-    tdstar's `OptimalControlProblem.lagrangian` builds the forces from the metric
-    and frame by autodiff at every call; its Hessian (what each Newton iteration
-    evaluates at every interval) measured ~50x that of the written-out formula.
+    `direct` differentiates the problem's Lagrangian over the non-zero entries of
+    the metric and frame (`tdstar._nonholonomic._lagrangian_on_entries`); the matrix
+    form `OptimalControlProblem.lagrangian`, whose forces come from autodiff of the
+    metric and frame, had a Hessian ~15-50x dearer than this formula's. A subclass
+    that overrides `lagrangian` is used as written.
     """
 
     def lagrangian(self, q, y, ydot, args=None):
@@ -73,7 +75,7 @@ def starting_point(bvp, N):
     """The guess both solvers start from: tdstar's own (before its projection)."""
     problem = bvp.problem
     disc = _direct._Discrete(
-        problem=problem, t0=bvp.t0, t1=bvp.t1,
+        problem=problem, lagrangian=problem.lagrangian, t0=bvp.t0, t1=bvp.t1,
         values0=bvp.start._values(3, 2), values1=bvp.end._values(3, 2),
         fixed0=(True,) * 5, fixed1=(True,) * 5, N=N)
     ts = disc.times()
@@ -226,21 +228,23 @@ def main():
         "8, in a scan; again on an inertia correction) and evaluates the merit "
         "function in the line search: linear in N. The column 'written-out L' is "
         "the same solve with the Lagrangian written out by hand "
-        "(`HandLagrangianObstacle`, identical values): the difference is the cost "
-        "of the Hessian of `OptimalControlProblem.lagrangian`, whose forces are "
-        "rebuilt from the metric and frame by autodiff inside every evaluation.",
+        "(`HandLagrangianObstacle`, identical values) against the entry-wise "
+        "Lagrangian `direct` builds from the metric and frame: equal within the "
+        "noise (before the entry form, its Hessian made the solve 1.3-1.5x longer).",
     ]
     ratios = ", ".join(f"{r['median'] / r['ipopt']:.1f}x at N = {r['N']}" for r in rows)
     lines += [
         "",
         f"Goals: `direct` at least as fast as IPOPT at equal N: missed ({ratios} "
-        "IPOPT's time, with fewer iterations). What holds it back: the Gauss-Newton "
-        "projection of the guess onto the constraints (up to 20 linearly convergent "
-        "steps, one factorisation each, about a third of the time at N = 256; the "
-        "quadratic minimum-norm variant lands on the mirror optimum more often); the "
-        "sequential block factorisation (a scan of N + 1 8 x 8 eigendecompositions, "
-        "~10 us per block on this CPU, against MUMPS's compiled sparse LDL^T); the "
-        "Hessian of the autodiff-built Lagrangian (the 'written-out L' column). "
+        "IPOPT's time; 3.3x, 6.5x and 4.9x at commit 7b5dbba). What holds it back: "
+        "the sequential block factorisation, a scan of N + 1 8 x 8 "
+        "eigendecompositions (~8 us each here, LAPACK's syevd: the inertia test "
+        "needs the pivots' eigenvalues; an LU inverse of the same block takes "
+        "~2 us), done for every Newton step, every inertia correction and the "
+        "multiplier estimate, against MUMPS's compiled sparse LDL^T; the projection "
+        "of the guess (five LU factorisations, then chord steps to |c| < 1e-12); and "
+        "the growing step limit, which costs one or two iterations here and keeps "
+        "the solve on the guess's side of the obstacle. "
         f"Direct + shooting from nothing under 1 s after compilation, to 1e-10 in "
         f"cost: met ({1e3 * pipe_median:.0f} ms; the shooting residual "
         f"{float(pipe.residual):.0e}, the cost "

@@ -233,6 +233,23 @@ def test_solve_without_guess_seeds_itself_with_direct():
 # ---------------------------------------------------------------------------------
 
 
+def test_a_written_out_lagrangian_is_used_as_written():
+    """`direct` differentiates the entry-wise form of `OptimalControlProblem.
+    lagrangian`, except where a subclass overrides the method: then the override."""
+    from tdstar._nonholonomic import _BuiltLagrangian, built_lagrangian
+
+    class Written(tdstar.OptimalControlProblem):
+        def lagrangian(self, q, y, ydot, args=None):
+            return 0.5 * jnp.sum(ydot**2)
+
+    plain = double_integrator()
+    written = Written(plain.system, quadratic_cost, quadratic=True)
+    assert isinstance(built_lagrangian(plain, plain.hamiltonian()), _BuiltLagrangian)
+    chosen = built_lagrangian(written, written.hamiltonian())
+    assert float(chosen(jnp.zeros(1), jnp.zeros(1), jnp.ones(1), None)) == 0.5
+    assert not isinstance(chosen, _BuiltLagrangian)
+
+
 def test_bare_hamiltonian_refused():
     H = tdstar.chaplygin_obstacle(m=1.0, J=1.0, b=0.1, x_C=0.5, y_C=0.5)
     bvp = tdstar.BVP(H, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0, 0], y=[0.0, 0]),

@@ -1684,10 +1684,14 @@ class _BuiltLagrangian(eqx.Module):
         return _lagrangian_on_entries(problem, structure, q, y, ydot, args)
 
 
-def built_lagrangian(problem: OptimalControlProblem, hamiltonian) -> _BuiltLagrangian:
+def built_lagrangian(problem: OptimalControlProblem, hamiltonian):
     """The entry-wise Lagrangian of `problem`, with the structure cache of its built
     `hamiltonian` (a BVP's, so that repeated solves of one BVP share one compiled
-    program; a fresh cache for any other Hamiltonian)."""
+    program; a fresh cache for any other Hamiltonian); a subclass's own `lagrangian`
+    where it overrides it."""
+    if type(problem).lagrangian is not OptimalControlProblem.lagrangian:
+        # A subclass that writes its Lagrangian out: that one, as written.
+        return problem.lagrangian
     H = getattr(hamiltonian, "H", None)
     if isinstance(H, _BuiltHamiltonian) and H.problem is problem:
         return _BuiltLagrangian(problem, H.parameters)
