@@ -349,21 +349,6 @@ _PROJECTION_STEPS = 20
 _PROJECTION_REFACTOR = 5
 
 
-def _forward(Sinv, B, r):
-    """The forward elimination of `_factor` for another right-hand side `r`, with its
-    pivot inverses: `rt_k = r_k - B_k^T S_{k-1}^{-1} rt_{k-1}`."""
-
-    def step(carry, inp):
-        Sinv_prev, rt_prev = carry
-        Sinv_k, Bk, rk = inp
-        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
-        return (Sinv_k, rt), rt
-
-    init = (jnp.zeros_like(Sinv[0]), jnp.zeros_like(r[0]))
-    _, rt = jax.lax.scan(step, init, (Sinv, B, r))
-    return rt
-
-
 def _project(disc: _Discrete, X0, args):
     """A point of D_d^(2) near the guess: `min |X - X0|^2` s.t. `c(X) = 0`, nearly.
 
@@ -449,7 +434,7 @@ _ARMIJO = 1e-4
 # square, and landed on the mirror optimum at some node counts and not at others).
 # Limiting the first trial step to 0.1 (1 + |X|), doubled at each iteration (so that
 # after a few iterations it no longer binds), the solve lands on the guess's side at
-# every N and kappa tested, for one to four more iterations.
+# every N and kappa tested, in between four fewer and two more iterations.
 _STEP_LIMIT = 0.1
 _MAX_BACKTRACKS = 40
 # Below this KKT residual the full Newton step is taken without the line search: the
