@@ -3,7 +3,7 @@
 The paper's obstacle problem (b = 0.1, m = J = 1, kappa = 0.25), from the same
 configuration path `t -> (t + 0.2 sin(pi t), t - 0.2 sin(pi t), 0)` (velocities by
 least squares from the constraint, the prescribed ends imposed) at N = 64, 128, 256
-intervals: time to converge (median of `--repeats` runs after compilation; the
+intervals: time to converge (median of `--repeats` interleaved rounds after compilation; the
 compile time, or CasADi's construction of the NLP, separately), iterations, time per
 iteration, and the cost against IPOPT's (the same discrete problem) and against the
 converged shooting cost (8 segments x 16 GL3 steps). Then the pipeline from nothing
@@ -122,7 +122,7 @@ def ipopt_solver(N):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--benchmarks-md", action="store_true")
     options = parser.parse_args()
 
@@ -146,29 +146,48 @@ def main():
 
     rows = []
     for N in NODES:
-        sol, first, median = timed(
-            lambda: jax.block_until_ready(
-                tdstar.direct(bvp, args, nodes=N, guess=bent_path)), options.repeats)
-        hand_sol, _, hand_median = timed(
-            lambda: jax.block_until_ready(
-                tdstar.direct(hand_bvp, args, nodes=N, guess=bent_path)),
-            options.repeats)
+        def ours():
+            return jax.block_until_ready(
+                tdstar.direct(bvp, args, nodes=N, guess=bent_path))
+
+        def hand():
+            return jax.block_until_ready(
+                tdstar.direct(hand_bvp, args, nodes=N, guess=bent_path))
+
+        start = time.perf_counter()
+        sol = ours()
+        first = time.perf_counter() - start
+        hand_sol = hand()
         if N == NODES[0]:
             shooting = tdstar.solve(bvp, args, guess=sol, steps=16, root_finder=NEWTON)
         x0 = starting_point(bvp, N).reshape(-1)
         start = time.perf_counter()
         solver, bounds, _ = ipopt_solver(N)
         build = time.perf_counter() - start
-        (res, stats), _, ipopt_median = timed(
-            lambda: (lambda r: (r, solver.stats()))(solver(x0=x0, **bounds)),
-            options.repeats)
+
+        def ipopt():
+            return solver(x0=x0, **bounds), solver.stats()
+
+        res, stats = ipopt()
         assert stats["success"], stats["return_status"]
+        # Interleaved rounds (each solver once per round, in turn): the machine is
+        # shared, and a slow spell then slows all three alike. The ratio reported is
+        # the median of the rounds' ratios.
+        times = {"ours": [], "hand": [], "ipopt": []}
+        for _ in range(options.repeats):
+            for name, fn in (("ours", ours), ("hand", hand), ("ipopt", ipopt)):
+                start = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - start)
         j_ipopt = float(res["f"])
         rows.append(dict(
-            N=N, first=first, median=median, its=int(sol.iterations),
-            cost=float(sol.cost), build=build, ipopt=ipopt_median,
+            N=N, first=first, median=statistics.median(times["ours"]),
+            its=int(sol.iterations), cost=float(sol.cost), build=build,
+            ipopt=statistics.median(times["ipopt"]),
+            ratio=statistics.median(a / b for a, b in zip(times["ours"],
+                                                           times["ipopt"])),
             ipopt_its=int(stats["iter_count"]), j_ipopt=j_ipopt,
-            conv=bool(sol.converged), hand=hand_median,
+            conv=bool(sol.converged), hand=statistics.median(times["hand"]),
             hand_its=int(hand_sol.iterations),
         ))
         print(rows[-1], flush=True)
@@ -193,7 +212,8 @@ def main():
         "from the configuration path `t -> (t + 0.2 sin(pi t), t - 0.2 sin(pi t), 0)` "
         "(velocities by least squares, the same start for both), the same midpoint "
         "transcription; medians of "
-        f"{options.repeats} runs after compilation (tdstar) or construction (CasADi). "
+        f"{options.repeats} interleaved rounds (each solver once per round) after "
+        "compilation (tdstar) or construction (CasADi). "
         "J_shoot: shooting seeded by the N = 64 solution, 8 x 16 GL3 steps, "
         f"J = {j_shoot:.10f}.",
         "",
@@ -232,7 +252,7 @@ def main():
         "Lagrangian `direct` builds from the metric and frame: equal within the "
         "noise (before the entry form, its Hessian made the solve 1.3-1.5x longer).",
     ]
-    ratios = ", ".join(f"{r['median'] / r['ipopt']:.1f}x at N = {r['N']}" for r in rows)
+    ratios = ", ".join(f"{r['ratio']:.2f}x at N = {r['N']}" for r in rows)
     lines += [
         "",
         f"Goals: `direct` at least as fast as IPOPT at equal N: missed ({ratios} "

@@ -289,6 +289,79 @@ def test_singular_legendre_map():
 
 
 # ---------------------------------------------------------------------------------
+# The block factorisation of the KKT matrix, against dense linear algebra.
+# ---------------------------------------------------------------------------------
+
+
+def _kkt_like_blocks(seed, blocks=6, nq=3, n=5, hessian_shift=2.0):
+    """A block-tridiagonal symmetric matrix shaped like `direct`'s KKT matrix
+    (`tdstar._direct._kkt_blocks`): node blocks `(mu_{k-1}, x_k)`, no multiplier
+    block on the diagonal (the dummy `mu_{-1}` has -1), couplings from `x_{k-1}` to
+    block `k` only, `x_0` fixed (identity rows, no coupling: block 1's multiplier
+    part of the Schur complement starts at zero)."""
+    rng = np.random.default_rng(seed)
+    m = nq + n
+    D = np.zeros((blocks, m, m))
+    B = np.zeros((blocks, m, m))
+    for k in range(blocks):
+        H = rng.normal(size=(n, n))
+        D[k, nq:, nq:] = (H + H.T) / 2 + hessian_shift * np.eye(n)
+        if k > 0:
+            # c_{k-1} depends on x_k (here) and on x_{k-1} (the coupling).
+            C = rng.normal(size=(nq, n))
+            D[k, :nq, nq:], D[k, nq:, :nq] = C, C.T
+            B[k, nq:, :] = rng.normal(size=(n, m))
+    D[0, :nq, :nq] = -np.eye(nq)
+    D[0, nq:, nq:] = np.eye(n)  # x_0 fixed
+    B[1, nq:, :] = 0.0
+    return D, B
+
+
+def _dense(D, B):
+    blocks, m, _ = D.shape
+    A = np.zeros((blocks * m, blocks * m))
+    for k in range(blocks):
+        A[k * m:(k + 1) * m, k * m:(k + 1) * m] = D[k]
+        if k > 0:
+            A[(k - 1) * m:k * m, k * m:(k + 1) * m] = B[k]
+            A[k * m:(k + 1) * m, (k - 1) * m:k * m] = B[k].T
+    return A
+
+
+@pytest.mark.parametrize("case", ["definite", "indefinite", "weak pivot"])
+def test_block_factorisation_against_dense(case):
+    # `_factor`'s fast path (Gauss-Jordan in a fixed pivot order) and its fallback
+    # (eigendecompositions, taken when a pivot is weak) give the solve and the count
+    # of negative eigenvalues of the dense matrix (numpy's solve and eigvalsh).
+    from tdstar._direct import _back_substitute, _factor
+
+    nq = 3
+    D, B = _kkt_like_blocks(1, hessian_shift=-1.0 if case == "indefinite" else 4.0)
+    if case == "weak pivot":
+        # The first pivot of the static order (block 0's first x component) is zero
+        # (Gauss-Jordan alone would divide by it); the matrix is not singular (its
+        # eigenvalues checked below), and has one more negative eigenvalue.
+        D[0, nq:, nq:] = np.eye(5)
+        D[0, nq, nq] = 0.0
+        D[0, nq, nq + 1] = D[0, nq + 1, nq] = 1.0
+    A = _dense(D, B)
+    eigenvalues = np.linalg.eigvalsh(A)
+    assert np.min(np.abs(eigenvalues)) > 1e-6
+    r = np.random.default_rng(2).normal(size=D.shape[:2])
+    Sinv, rt, neg, small = _factor(jnp.asarray(D), jnp.asarray(B),
+                                   jnp.zeros(D.shape[:2]), jnp.asarray(r), nq)
+    w = np.asarray(_back_substitute(Sinv, rt, jnp.asarray(B)))
+    expected = np.linalg.solve(A, r.reshape(-1)).reshape(r.shape)
+    assert not bool(small)
+    assert int(neg) == int(np.sum(eigenvalues < 0))
+    np.testing.assert_allclose(w, expected, rtol=0,
+                               atol=1e-10 * np.max(np.abs(expected)))
+    if case == "definite":
+        # The KKT shape of the matrix: one negative eigenvalue per multiplier.
+        assert int(neg) == D.shape[0] * nq
+
+
+# ---------------------------------------------------------------------------------
 # The paper's obstacle problem (b = 0.1, m = J = 1, obstacle at (0.5, 0.5)).
 # ---------------------------------------------------------------------------------
 

@@ -232,38 +232,93 @@ def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
     return D, B
 
 
-def _factor(D, B, shift, r, inertia=True):
+def _gauss_jordan(S, order):
+    """`S^{-1}` by Gauss-Jordan elimination on `[S | I]` with the diagonal pivots taken
+    in the static `order`, and those pivots.
+
+    Eliminating a diagonal pivot is a symmetric step (a congruence), so the pivots
+    are those of `P S P^T = L D L^T` for the permutation `P` of `order`, and by
+    Sylvester's law `S` has as many negative eigenvalues as negative pivots. Written
+    out for a static order, the eight steps of an 8 x 8 block are elementwise
+    operations that XLA fuses: measured in the block scan of `_factor`, about a fifth
+    of LAPACK's eigendecomposition of the same blocks (syevd: ~8-15 us per 8 x 8
+    block on this CPU) and well under its LU inverse.
+    """
+    m = S.shape[0]
+    W = jnp.concatenate([S, jnp.eye(m, dtype=S.dtype)], axis=1)
+    pivots = []
+    for p in order:
+        d = W[p, p]
+        row = W[p] / d
+        W = (W - jnp.outer(W[:, p], row)).at[p].set(row)
+        pivots.append(d)
+    return W[:, m:], jnp.stack(pivots)
+
+
+# A pivot below this fraction of its block's largest entry: the elimination in the
+# static order may have lost accuracy (growth up to its inverse), so the block scan
+# is redone with a pivoting factorisation. Not a test of singularity (which pivots
+# need not show): that is the eigendecomposition's, in the redone scan.
+_WEAK_PIVOT = 1e-8
+
+
+def _factor(D, B, shift, r, nq, inertia=True):
     """Block LDL^T of the block-tridiagonal matrix `D + shift, B` and the forward solve.
 
     `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
     law of inertia the matrix has as many negative eigenvalues as the `S_k` together.
-    Each `S_k` is symmetric and small: inverted through its eigendecomposition, which
-    also counts its negative and (near-)zero eigenvalues.
+    Each `S_k` is symmetric and small: inverted by Gauss-Jordan with its diagonal
+    pivots in a fixed order (`_gauss_jordan`), the `x_k` part first and the
+    multipliers `mu_{k-1}` last, which also counts its negative eigenvalues. (The
+    other order fails at once: with `x_0` fixed, `S_1`'s multiplier block is zero.
+    Eliminated first, the `x` part's pivots are those of the shifted Hessian, and the
+    multipliers' those of `-J H^{-1} J^T`.) Where a pivot is weak (`_WEAK_PIVOT`), the
+    whole scan is redone with each `S_k` inverted through its eigendecomposition
+    (`inertia`: it also counts negative and near-zero eigenvalues) or by LU.
 
     Returns the pivot inverses, the forward-eliminated right-hand side, the number of
-    negative eigenvalues, and whether any pivot is numerically singular.
+    negative eigenvalues (zero when `inertia=False`), and whether any pivot is
+    numerically singular.
     """
     m = D.shape[-1]
+    order = tuple(range(nq, m)) + tuple(range(nq))
     scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
 
-    def step(carry, inp):
+    def schur(carry, inp):
         Sinv_prev, rt_prev = carry
         Dk, Bk, sk, rk = inp
         S = Dk + jnp.diag(sk) - Bk.T @ Sinv_prev @ Bk
-        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
+        return (S + S.T) / 2, rk - Bk.T @ (Sinv_prev @ rt_prev)
+
+    def fast(carry, inp):
+        S, rt = schur(carry, inp)
+        Sinv, pivots = _gauss_jordan(S, order)
+        # (Written so that a NaN pivot is weak too.)
+        weak = ~jnp.all(jnp.abs(pivots) > _WEAK_PIVOT * jnp.max(jnp.abs(S)))
+        return (Sinv, rt), (Sinv, rt, jnp.sum(pivots < 0), weak)
+
+    def robust(carry, inp):
+        S, rt = schur(carry, inp)
         if not inertia:
-            # LU: a quarter of the eigendecomposition's time on 8 x 8 blocks here.
             Sinv = jnp.linalg.inv(S)
             bad = ~jnp.all(jnp.isfinite(Sinv))
             return (Sinv, rt), (Sinv, rt, jnp.zeros((), int), bad)
-        lam, V = jnp.linalg.eigh((S + S.T) / 2)
+        lam, V = jnp.linalg.eigh(S)
         small = jnp.abs(lam) <= 1e-13 * scale
         Sinv = (V / jnp.where(small, 1.0, lam)[None, :]) @ V.T
         return (Sinv, rt), (Sinv, rt, jnp.sum(lam < 0), jnp.any(small))
 
     init = (jnp.zeros((m, m)), jnp.zeros(m))
-    _, (Sinv, rt, neg, small) = jax.lax.scan(step, init, (D, B, shift, r))
-    return Sinv, rt, jnp.sum(neg), jnp.any(small)
+    xs = (D, B, shift, r)
+    _, (Sinv, rt, neg, weak) = jax.lax.scan(fast, init, xs)
+    fast_out = (Sinv, rt, jnp.sum(neg) if inertia else jnp.zeros((), int),
+                jnp.zeros((), bool))
+
+    def redo(_):
+        _, (Sinv, rt, neg, small) = jax.lax.scan(robust, init, xs)
+        return Sinv, rt, jnp.sum(neg), jnp.any(small)
+
+    return jax.lax.cond(jnp.any(weak), redo, lambda _: fast_out, None)
 
 
 def _back_substitute(Sinv, rt, B):
@@ -300,7 +355,7 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args):
     want = (N + 1) * nq
 
     def attempt(delta, delta_c):
-        Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F)
+        Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F, nq)
         return Sinv, rt, (neg == want) & ~small, small
 
     Sinv, rt, ok, small = attempt(0.0, 0.0)
@@ -347,6 +402,12 @@ def _forward(Sinv, B, r):
 
 _PROJECTION_STEPS = 20
 _PROJECTION_REFACTOR = 5
+# Projected to |c| < 1e-6, not to round-off: Newton's first step removes the rest
+# (quadratically), and the eight last chord steps, to 1e-12, were a third of the
+# whole solve at 64 intervals (measured; the iterations and the optimum reached, in
+# the branch study of tests/test_direct.py's kappas and N = 32..256, unchanged). At
+# 1e-3 one of the sixteen went to the mirror optimum.
+_PROJECTION_TOL = 1e-6
 
 
 def _project(disc: _Discrete, X0, args):
@@ -360,13 +421,11 @@ def _project(disc: _Discrete, X0, args):
     solve with the least-squares matrix `[[I, J^T], [J, 0]]`; after the first
     `_PROJECTION_REFACTOR` steps the matrix is kept and only the right-hand side
     changes (chord steps, at the same rate: a constraint evaluation and the two
-    triangular sweeps, against a factorisation), until `|c| < 1e-12`. The limit then
-    differs from the nearest point at the size of the last refactorised step. The
-    pivots are inverted by LU, not by the eigendecomposition of the Newton steps
-    (no inertia is needed here): a quarter of the time on these 8 x 8 blocks.
-    Refactorising at every step cost two-thirds of the whole solve at 64 intervals;
-    minimum-norm Newton steps instead, quadratic, landed on the obstacle's mirror
-    optimum more often from the bent path.
+    triangular sweeps, against a factorisation), until `|c| < _PROJECTION_TOL`. The
+    limit then differs from the nearest point at the size of the last refactorised
+    step. Refactorising at every step cost two-thirds of the whole solve at 64
+    intervals; minimum-norm Newton steps instead, quadratic, landed on the obstacle's
+    mirror optimum more often from the bent path.
     """
     nq = disc.nq
     M0 = jnp.zeros((disc.N, nq))
@@ -380,7 +439,7 @@ def _project(disc: _Discrete, X0, args):
 
     def cond(carry):
         X, k, cnorm, _, _ = carry
-        return (cnorm > 1e-12) & (k < _PROJECTION_STEPS)
+        return (cnorm > _PROJECTION_TOL) & (k < _PROJECTION_STEPS)
 
     def body(carry):
         X, k, _, Sinv, B = carry
@@ -388,7 +447,8 @@ def _project(disc: _Discrete, X0, args):
 
         def refactor(_):
             D, B_ = _kkt_blocks(disc, X, M0, args, least_squares=True)
-            Sinv_, rt, _, _ = _factor(D, B_, jnp.zeros_like(rhs), rhs, inertia=False)
+            Sinv_, rt, _, _ = _factor(D, B_, jnp.zeros_like(rhs), rhs, nq,
+                                          inertia=False)
             return Sinv_, B_, rt
 
         def reuse(_):
@@ -412,7 +472,7 @@ def _least_squares_multipliers(disc: _Discrete, X, M0, F0, args):
     nq = disc.nq
     D, B = _kkt_blocks(disc, X, M0, args, least_squares=True)
     rhs = -F0.at[:, :nq].set(0.0)
-    Sinv, rt, _, _ = _factor(D, B, jnp.zeros_like(F0), rhs)
+    Sinv, rt, _, _ = _factor(D, B, jnp.zeros_like(F0), rhs, nq, inertia=False)
     w = _back_substitute(Sinv, rt, B)
     return w[1:, :nq]
 
@@ -441,6 +501,12 @@ _MAX_BACKTRACKS = 40
 # merit function's decrease is then at round-off (|dphi| ~ |F|^2) and cannot be
 # measured, while Newton's local quadratic convergence needs no globalisation.
 _LOCAL = 1e-7
+# Nor can it be measured where the predicted decrease `|dphi|` is below the round-off
+# of the merit function itself (~ eps |phi| for each of its terms): then too the full
+# step is taken. (Measured, obstacle at kappa = 0.25, N = 128: at |F| = 1.4e-7,
+# dphi = -8e-16 against phi = 17; the Armijo test on round-off cut the next two steps
+# to 1/32 and 1/2, two iterations more.)
+_ROUNDOFF = 1e3 * float(np.finfo(np.float64).eps)
 
 
 def _merit(disc, X, M, penalty, args):
@@ -471,7 +537,7 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
         penalty = jnp.maximum(s.penalty, need + 1.0)
         dphi = -dWd + 2 * cdm - penalty * c2
         phi = phi + (penalty - s.penalty) * 0.5 * c2
-        local = norm(s.F) < _LOCAL
+        local = (norm(s.F) < _LOCAL) | (jnp.abs(dphi) <= _ROUNDOFF * (1 + jnp.abs(phi)))
         # The step limit (module docstring): the first trial step moves no node
         # component by more than `_STEP_LIMIT 2^k (1 + |X|)` at iteration k.
         limit = _STEP_LIMIT * 2.0 ** s.step * (1 + jnp.max(jnp.abs(s.X)))
@@ -546,7 +612,9 @@ def _initial_states(disc: _Discrete, q, qdot, y, has_y, args):
 
 
 @eqx.filter_jit
-def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
+def _compiled_direct(disc: _Discrete, hamiltonian, q, qdot, y, has_y, args, max_steps,
+                     tol):
+    """The solve and its Solution, in one program (a warm call dispatches it alone)."""
     X = _initial_states(disc, q, qdot, y, has_y, args)
     nq_, h = disc.nq, disc.h
     legendre = jax.hessian(disc.lagrangian, argnums=2)(
@@ -561,7 +629,20 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     # last node p_N = D_2 l_{N-1}.
     P = jnp.concatenate([-g[:, :n], g[-1:, n + nq :]])
     f, _ = _objective_and_constraints(disc, s.X, args)
-    return s, result, P, f, singular_values
+    sol = Solution(
+        converged=result == RESULTS.successful,
+        result=result,
+        iterations=s.step,
+        residual=jnp.max(jnp.abs(s.F)),
+        cost=f,
+        ts=disc.times(),
+        zs=jnp.concatenate([s.X, P], axis=1),
+        hamiltonian=hamiltonian,
+        args=args,
+        integrator=GaussLegendre(1),
+        steps=1,
+    )
+    return sol, singular_values
 
 
 def _path_arrays(disc: _Discrete, guess, ts, args):
@@ -587,17 +668,26 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
             "`guess` must be None, a callable `t -> q` or `t -> (q, y)`, or a "
             f"`tdstar.Solution`; got {type(guess).__name__}."
         )
+    return _path_from_callable(guess, ts, nq, ny)
+
+
+# Compiled once per path function (a static argument), its output checked while
+# tracing (so that a warm call evaluates the path without tracing it again).
+@eqx.filter_jit
+def _path_from_callable(guess, ts, nq: int, ny: int):
+    """`(q, qdot, y, has_y)` from a callable `t -> q` (the rates `qdot` by
+    forward-mode autodiff) or `t -> (q, y)`."""
     out = jax.eval_shape(guess, ts[0])
     if isinstance(out, tuple) and len(out) == 2:
-        shapes = [(nq,), (ny,)]
-        for name, part, shape in zip(("q", "y"), out, shapes):
+        for name, part, shape in zip(("q", "y"), out, [(nq,), (ny,)]):
             if part.shape != shape:
                 raise ValueError(
                     f"`guess(t)` must return {name} of shape {shape} (nq={nq}, "
                     f"ny={ny}); got shape {part.shape}."
                 )
-        q, y = _path_and_velocities(guess, ts)
-        return q, jnp.zeros_like(q), y, np.asarray(True)
+        q, y = jax.vmap(guess)(ts)
+        q, y = jnp.asarray(q, float), jnp.asarray(y, float)
+        return q, jnp.zeros_like(q), y, jnp.asarray(True)
     if isinstance(out, tuple) or not hasattr(out, "shape") or out.shape != (nq,):
         got = (f"a tuple of length {len(out)}" if isinstance(out, tuple) else
                f"shape {getattr(out, 'shape', type(out).__name__)}")
@@ -605,21 +695,9 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
             f"`guess(t)` must return a configuration q of shape ({nq},), or a pair "
             f"(q, y) with y of shape ({ny},); got {got}."
         )
-    q, qdot = _path_and_derivative(guess, ts)
-    return q, qdot, jnp.zeros((ts.shape[0], ny)), np.asarray(False)
-
-
-# Compiled once per path function (a static argument), not dispatched op by op.
-@eqx.filter_jit
-def _path_and_velocities(guess, ts):
-    q, y = jax.vmap(guess)(ts)
-    return jnp.asarray(q, float), jnp.asarray(y, float)
-
-
-@eqx.filter_jit
-def _path_and_derivative(guess, ts):
     q, qdot = jax.vmap(lambda t: jax.jvp(guess, (t,), (jnp.ones_like(t),)))(ts)
-    return jnp.asarray(q, float), jnp.asarray(qdot, float)
+    return (jnp.asarray(q, float), jnp.asarray(qdot, float),
+            jnp.zeros((ts.shape[0], ny)), jnp.asarray(False))
 
 
 def _check_regular(singular_values):
@@ -750,23 +828,11 @@ def direct(
     )
     ts = disc.times()
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
-    s, result, P, cost, singular_values = _compiled_direct(
-        disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float)
+    sol, singular_values = _compiled_direct(
+        disc, bvp.hamiltonian, q, qdot, y, has_y, args, max_steps,
+        np.asarray(tol, float)
     )
     _check_regular(singular_values)
-    sol = Solution(
-        converged=result == RESULTS.successful,
-        result=result,
-        iterations=s.step,
-        residual=jnp.max(jnp.abs(s.F)),
-        cost=cost,
-        ts=ts,
-        zs=jnp.concatenate([s.X, P], axis=1),
-        hamiltonian=bvp.hamiltonian,
-        args=args,
-        integrator=GaussLegendre(1),
-        steps=1,
-    )
     if throw and not bool(sol.converged):
         raise ShootingError(
             f"tdstar.direct failed: {RESULTS[sol.result]}\n"
