@@ -77,6 +77,17 @@ def test_saturation_closed_form(clipped, closed_form):
     assert np.sum(np.abs(u) == U_MAX) >= 2 * int(100 * (0.5 - U_MAX / b))
 
 
+def test_saturation_from_nothing(clipped, closed_form):
+    # With no guess, `solve` seeds itself with `tdstar.direct` on the unbounded
+    # problem (whose optimum u = 6 - 12 t violates the bound), then solves the
+    # bounded one: the same closed form. (This path once raised from `eqx.tree_at`,
+    # which cannot replace the static `saturation` field.)
+    problem, _ = clipped
+    sol = tdstar.solve(tdstar.BVP(problem, 0.0, 1.0, *ENDS), steps=128)
+    assert bool(sol.converged)
+    assert abs(float(sol.cost) - closed_form[1]) < 1e-9
+
+
 def test_saturation_maximum_principle(clipped):
     # At 100 points of the path, the control maximises the pre-Hamiltonian
     # h(u) = pq.qdot + py.ydot(u) - C(u) = px v + pv u - u^2 / 2 over the box,

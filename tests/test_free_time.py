@@ -19,6 +19,8 @@ is the cubic x(t) = d (3 s^2 - 2 s^3), s = t / T*. Gauss-Legendre with 3 stages
 cost exactly, so every error is round-off.
 """
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -98,6 +100,19 @@ def test_double_integrator_closed_form(di):
                                rtol=0, atol=1e-10)
     np.testing.assert_allclose(np.asarray(y[:, 0]), D * (6 * s - 6 * s**2) / T,
                                rtol=0, atol=1e-10)
+
+
+def test_a_second_solve_from_nothing_compiles_nothing(di, caplog):
+    # The seed is `tdstar.direct` on a fixed-horizon copy of the BVP, rebuilt at
+    # every call: the second call must reuse the first one's programs (it once
+    # compiled the direct solve again at every call, 4 s each on the sleigh).
+    bvp, _ = di
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        sol = tdstar.solve(bvp, {"c": 1.5}, segments=SEGMENTS, steps=STEPS)
+    compiled = [r.getMessage() for r in caplog.records
+                if r.getMessage().startswith("Compiling")]
+    assert compiled == []
+    assert abs(float(sol.t1) - closed_form_T(1.5)) < 1e-10
 
 
 def test_hand_written_hamiltonian_is_the_problems(di):

@@ -612,9 +612,10 @@ def _initial_states(disc: _Discrete, q, qdot, y, has_y, args):
 
 
 @eqx.filter_jit
-def _compiled_direct(disc: _Discrete, hamiltonian, q, qdot, y, has_y, args, max_steps,
-                     tol):
-    """The solve and its Solution, in one program (a warm call dispatches it alone)."""
+def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
+    """The solve and the arrays of its Solution, in one program (a warm call then
+    dispatches nothing else). The Hamiltonian is not an argument: a BVP rebuilt per
+    call (as for a free final time's seed) would bring a new one and recompile."""
     X = _initial_states(disc, q, qdot, y, has_y, args)
     nq_, h = disc.nq, disc.h
     legendre = jax.hessian(disc.lagrangian, argnums=2)(
@@ -629,7 +630,7 @@ def _compiled_direct(disc: _Discrete, hamiltonian, q, qdot, y, has_y, args, max_
     # last node p_N = D_2 l_{N-1}.
     P = jnp.concatenate([-g[:, :n], g[-1:, n + nq :]])
     f, _ = _objective_and_constraints(disc, s.X, args)
-    sol = Solution(
+    fields = dict(
         converged=result == RESULTS.successful,
         result=result,
         iterations=s.step,
@@ -637,12 +638,8 @@ def _compiled_direct(disc: _Discrete, hamiltonian, q, qdot, y, has_y, args, max_
         cost=f,
         ts=disc.times(),
         zs=jnp.concatenate([s.X, P], axis=1),
-        hamiltonian=hamiltonian,
-        args=args,
-        integrator=GaussLegendre(1),
-        steps=1,
     )
-    return sol, singular_values
+    return fields, singular_values
 
 
 def _path_arrays(disc: _Discrete, guess, ts, args):
@@ -828,11 +825,12 @@ def direct(
     )
     ts = disc.times()
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
-    sol, singular_values = _compiled_direct(
-        disc, bvp.hamiltonian, q, qdot, y, has_y, args, max_steps,
-        np.asarray(tol, float)
+    fields, singular_values = _compiled_direct(
+        disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float)
     )
     _check_regular(singular_values)
+    sol = Solution(**fields, hamiltonian=bvp.hamiltonian, args=args,
+                   integrator=GaussLegendre(1), steps=1)
     if throw and not bool(sol.converged):
         raise ShootingError(
             f"tdstar.direct failed: {RESULTS[sol.result]}\n"

@@ -1693,9 +1693,57 @@ def built_lagrangian(problem: OptimalControlProblem, hamiltonian):
         # A subclass that writes its Lagrangian out: that one, as written.
         return problem.lagrangian
     H = getattr(hamiltonian, "H", None)
-    if isinstance(H, _BuiltHamiltonian) and H.problem is problem:
+    if isinstance(H, _BuiltHamiltonian) and _same_problem(H.problem, problem):
         return _BuiltLagrangian(problem, H.parameters)
-    return _BuiltLagrangian(problem, _Parameters(problem))
+    return _BuiltLagrangian(problem, _parameters_of(problem))
+
+
+def _problem_key(problem):
+    """A hashable key of a concrete problem (its structure and parameter values);
+    `None` where a leaf is traced or the structure cannot be hashed."""
+    leaves, treedef = jtu.tree_flatten(problem)
+    if is_traced(leaves):
+        return None
+    def leaf_key(x):
+        if not eqx.is_array(x):
+            return x
+        x = np.asarray(x)
+        return x.shape, str(x.dtype), x.tobytes()
+
+    key = (treedef, tuple(leaf_key(x) for x in leaves))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+def _same_problem(a, b) -> bool:
+    """`a is b`, or the same concrete problem rebuilt (`eqx.tree_at` on a BVP
+    rebuilds its nodes: the free final time's fixed-horizon seed does)."""
+    if a is b:
+        return True
+    key = _problem_key(a)
+    return key is not None and key == _problem_key(b)
+
+
+# Structure caches of the problems given to `built_lagrangian` without their own
+# Hamiltonian (the unbounded seed of a bounded problem, rebuilt per call): without
+# it each call brought a new static field, and `direct` compiled again every time
+# (4 s per `tdstar.solve` of a free-time or bounded problem without a guess).
+_PARAMETERS: dict = {}
+_PARAMETERS_MAX = 64
+
+
+def _parameters_of(problem) -> _Parameters:
+    key = _problem_key(problem)
+    if key is None:
+        return _Parameters(problem)
+    if key not in _PARAMETERS:
+        if len(_PARAMETERS) >= _PARAMETERS_MAX:
+            _PARAMETERS.pop(next(iter(_PARAMETERS)))
+        _PARAMETERS[key] = _Parameters(problem)
+    return _PARAMETERS[key]
 
 
 class _BuiltControls(eqx.Module):

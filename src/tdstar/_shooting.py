@@ -611,8 +611,8 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
         # Bounded controls: the seed is the unbounded problem's optimum (a guess
         # only; the shooting then solves the maximum condition on the box). A cost
         # without u has no unbounded optimum: there a guess is needed.
-        unbounded = eqx.tree_at(lambda p: (p.bounds, p.saturation), bvp.problem,
-                                (None, None), is_leaf=lambda x: x is None)
+        # (`saturation` is a static field, which `eqx.tree_at` cannot replace.)
+        unbounded = dataclasses.replace(bvp.problem, bounds=None, saturation=None)
         bvp = eqx.tree_at(lambda b: b.problem, bvp, unbounded)
     return direct(bvp, args, nodes=nodes, throw=False)
 
