@@ -72,8 +72,8 @@ SEGMENTS, STEPS = 4, 2
 
 @pytest.fixture(scope="module")
 def di():
-    """The double integrator with free T from the default seed: `tdstar.direct` on
-    the fixed horizon of the FreeTime guess (2.0; T* = 2.06 at c = 1)."""
+    """The double integrator with free T from the default seed: `tdstar.direct` with
+    the horizon free too, from the FreeTime guess 2.0 (T* = 2.52 at c = 1)."""
     bvp = double_integrator_bvp(tdstar.FreeTime(2.0))
     sol = tdstar.solve(bvp, {"c": 1.0}, segments=SEGMENTS, steps=STEPS)
     return bvp, sol
@@ -290,10 +290,22 @@ def test_free_time_guess_must_be_a_scalar():
         tdstar.FreeTime([1.0, 2.0])
 
 
-def test_direct_refuses_a_free_time(di):
+@pytest.mark.parametrize("N", [8, 16])
+def test_direct_with_a_free_time_closed_form(di, N):
+    # The midpoint transcription of the energy-time double integrator, T free. On a
+    # fixed horizon its optimum costs E_N(T) = 6 D^2 / (T^3 (1 - 1/N^2)):
+    # test_direct.py's 6 / (1 - h^2) at T = D = 1, scaled (u = D x''/T^2; the
+    # transcription is covariant under t = T s, h = T/N). So J_N(T) = c T + E_N(T)
+    # is stationary at T_N = T* (1 - 1/N^2)^(-1/4), where J_N = 4 c T_N / 3: order 2
+    # towards T*.
     bvp, _ = di
-    with pytest.raises(ValueError, match="fixed horizon"):
-        tdstar.direct(bvp, {"c": 1.0})
+    sol = tdstar.direct(bvp, {"c": 1.0}, nodes=N)
+    T_N = closed_form_T(1.0) * (1 - 1 / N**2) ** -0.25
+    assert bool(sol.converged)
+    assert abs(float(sol.ts[-1] - sol.ts[0]) - T_N) < 1e-10
+    assert abs(float(sol.cost) - 4 * T_N / 3) < 1e-10
+    np.testing.assert_allclose(np.asarray(sol.ts), T_N * np.arange(N + 1) / N,
+                               rtol=0, atol=1e-10)
 
 
 def test_negative_horizon_is_reported(di):

@@ -59,7 +59,8 @@ step limit" made to expire), so that the first wild Newton steps from a crude gu
 cannot jump across a barrier of the cost to another optimum. The KKT matrix is block
 tridiagonal in the node ordering `w_k = (mu_{k-1}, x_k)`: a block LDL^T elimination
 in a `lax.scan` solves it in `O(N m^3)` (`m = 2 nq + ny`) and gives the inertia for
-free (Sylvester's law on the block pivots).
+free (Sylvester's law on the block pivots). A free final time borders the matrix by
+the horizon's row and column (one scalar Schur complement).
 """
 
 from collections.abc import Callable
@@ -107,6 +108,9 @@ class _Discrete(eqx.Module):
     fixed0: tuple[bool, ...] = eqx.field(static=True)
     fixed1: tuple[bool, ...] = eqx.field(static=True)
     N: int = eqx.field(static=True)
+    # A free final time: the horizon `T = t1 - t0` is an unknown too (`t1` holds the
+    # current one), with the stationarity of the sum of `l_k` in `T` as its equation.
+    free_time: bool = eqx.field(static=True, default=False)
 
     @property
     def nq(self):
@@ -172,12 +176,39 @@ def _kkt_gradient(disc: _Discrete, X, M, args):
     gradient in `x_k`. Also returns the per-interval gradients `g_k = dl_k / dv_k`,
     from which the costates are read (module docstring).
     """
-    n, nq = disc.nq + disc.ny, disc.nq
     g = jax.vmap(jax.grad(lambda v: disc.augmented(v, args)))(_stack(X, M))
-    gx = jnp.zeros_like(X).at[:-1].add(g[:, :n]).at[1:].add(g[:, n + nq :])
-    gx = gx * disc.free()  # the fixed components are not unknowns
-    gm = jnp.concatenate([jnp.zeros((1, nq)), g[:, n : n + nq]])  # dummy mu_{-1}
-    return jnp.concatenate([gm, gx], axis=1), g
+    return _to_nodes(disc, g), g
+
+
+def _to_nodes(disc: _Discrete, g):
+    """Per-interval vectors over `v_k = (x_k, mu_k, x_{k+1})`, shape `(N, 2 n + nq)`,
+    gathered into the node blocks `w_k = (mu_{k-1}, x_k)`, shape `(N + 1, m)`, the
+    fixed components zeroed (they are not unknowns) and the dummy `mu_{-1}` zero."""
+    n, nq = disc.nq + disc.ny, disc.nq
+    gx = jnp.zeros((disc.N + 1, n)).at[:-1].add(g[:, :n]).at[1:].add(g[:, n + nq :])
+    gx = gx * disc.free()
+    gm = jnp.concatenate([jnp.zeros((1, nq)), g[:, n : n + nq]])
+    return jnp.concatenate([gm, gx], axis=1)
+
+
+def _with_horizon(disc: _Discrete, T) -> _Discrete:
+    return eqx.tree_at(lambda d: d.t1, disc, disc.t0 + T)
+
+
+def _horizon_terms(disc: _Discrete, X, M, args):
+    """For a free final time: the Lagrangian's derivative in `T` (a scalar), its
+    mixed derivatives in `T` and the node unknowns (the KKT matrix's border, in node
+    blocks), and its second derivative in `T`."""
+    T = disc.t1 - disc.t0
+
+    def l_T(v, T):
+        return jax.grad(lambda T: _with_horizon(disc, T).augmented(v, args))(T)
+
+    V = _stack(X, M)
+    gT = jax.vmap(l_T, (0, None))(V, T)
+    border = jax.vmap(jax.grad(l_T, 0), (0, None))(V, T)
+    dTT = jax.vmap(jax.grad(l_T, 1), (0, None))(V, T)
+    return jnp.sum(gT), _to_nodes(disc, border), jnp.sum(dTT)
 
 
 def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
@@ -342,11 +373,19 @@ _GROW_FIRST, _GROW, _SHRINK = 100.0, 8.0, 1.0 / 3.0
 _DELTA_C = 1e-10
 
 
-def _newton_step(disc: _Discrete, X, M, F, delta_last, args):
+def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
     """The inertia-corrected Newton step on the KKT system.
 
-    Returns the step `(dX, dM)`, the shift used, and whether a correct inertia was
-    found (exactly `(N + 1) nq` negative eigenvalues, none zero).
+    With `horizon = (F_T, b, d)` (a free final time: `_horizon_terms`), the KKT
+    matrix is bordered by the unknown `T`: `[[K, b], [b^T, d]]`. Its step is two
+    solves with `K`'s factors and the scalar Schur complement `s = d - b^T K^{-1} b`;
+    by Haynsworth's inertia additivity the bordered matrix has `K`'s negative
+    eigenvalues plus one if `s < 0`, and `T`, a primal unknown, is shifted with the
+    others.
+
+    Returns the step `(dX, dM, dT)` (`dT = 0` for a fixed horizon), the shift used,
+    and whether a correct inertia was found (exactly `(N + 1) nq` negative
+    eigenvalues, none zero).
     """
     n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
     D, B = _kkt_blocks(disc, X, M, args)
@@ -356,9 +395,19 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args):
 
     def attempt(delta, delta_c):
         Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F, nq)
-        return Sinv, rt, (neg == want) & ~small, small
+        w = _back_substitute(Sinv, rt, B)
+        if horizon is None:
+            return w, jnp.zeros(()), (neg == want) & ~small, small
+        F_T, b, d = horizon
+        v = _back_substitute(Sinv, _forward(Sinv, B, b), B)  # K^{-1} b
+        schur = d + delta - jnp.sum(b * v)
+        weak = ~(jnp.abs(schur) > 1e-13 * (1 + jnp.abs(d)))
+        dT = (-F_T - jnp.sum(b * w)) / jnp.where(weak, 1.0, schur)
+        neg = neg + (schur < 0)
+        small = small | weak
+        return w - dT * v, dT, (neg == want) & ~small, small
 
-    Sinv, rt, ok, small = attempt(0.0, 0.0)
+    w, dT, ok, small = attempt(0.0, 0.0)
     # A singular pivot (rank-deficient constraints, or a degenerate block) is not
     # cured by the primal shift alone: then also shift the dual block, as IPOPT does.
     delta_c = jnp.where(small, _DELTA_C * jnp.max(jnp.abs(D)), 0.0)
@@ -375,14 +424,13 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args):
                       jnp.maximum(_DELTA_MIN, _SHRINK * delta_last)),
             jnp.where(delta_last == 0, _GROW_FIRST, _GROW) * delta,
         )
-        Sinv, rt, ok, _ = attempt(delta, delta_c)
-        return delta, Sinv, rt, ok, tries + 1
+        w, dT, ok, _ = attempt(delta, delta_c)
+        return delta, w, dT, ok, tries + 1
 
-    delta, Sinv, rt, ok, _ = jax.lax.while_loop(
-        cond, body, (jnp.zeros(()), Sinv, rt, ok, 0)
+    delta, w, dT, ok, _ = jax.lax.while_loop(
+        cond, body, (jnp.zeros(()), w, dT, ok, 0)
     )
-    w = _back_substitute(Sinv, rt, B)
-    return w[:, nq:], w[1:, :nq], delta, ok
+    return w[:, nq:], w[1:, :nq], dT, delta, ok
 
 
 def _forward(Sinv, B, r):
@@ -481,6 +529,8 @@ class _State(eqx.Module):
     X: Array
     M: Array
     F: Array
+    T: Array  # the horizon (for a fixed one, constant)
+    F_T: Array  # the Lagrangian's derivative in T (for a fixed horizon, zero)
     penalty: Array
     delta: Array
     step: Array
@@ -515,33 +565,49 @@ def _merit(disc, X, M, penalty, args):
 
 
 def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
-    def norm(F):
-        return jnp.max(jnp.abs(F))
+    free_time = disc.free_time
+
+    def at(T):
+        return _with_horizon(disc, T) if free_time else disc
+
+    def gradient(X, M, T):
+        F, _ = _kkt_gradient(at(T), X, M, args)
+        F_T = _horizon_terms(at(T), X, M, args)[0] if free_time else jnp.zeros(())
+        return F, F_T
+
+    def norm(F, F_T):
+        return jnp.maximum(jnp.max(jnp.abs(F)), jnp.abs(F_T))
 
     def cond(s: _State):
-        return (norm(s.F) > tol) & (s.step < max_steps) & (
+        return (norm(s.F, s.F_T) > tol) & (s.step < max_steps) & (
             s.result == RESULTS.successful
         )
 
     def body(s: _State):
-        dX, dM, delta, ok = _newton_step(disc, s.X, s.M, s.F, s.delta, args)
-        phi, c = _merit(disc, s.X, s.M, s.penalty, args)
-        # Directional derivative of the merit function along (dX, dM): with
-        # W dX + J^T dM = -grad_x Lagrangian and J dX = -c (the Newton equations),
-        # dphi = -dX^T W dX + 2 c.dM - r |c|^2, and dX^T W dX = -Fx.dX + c.dM.
+        d = at(s.T)
+        horizon = _horizon_terms(d, s.X, s.M, args) if free_time else None
+        dX, dM, dT, delta, ok = _newton_step(d, s.X, s.M, s.F, s.delta, args,
+                                             horizon)
+        phi, c = _merit(d, s.X, s.M, s.penalty, args)
+        # Directional derivative of the merit function along (dX, dT, dM): with
+        # W dx + J^T dM = -grad_x Lagrangian and J dx = -c (the Newton equations, x
+        # the primal unknowns X and T), dphi = -dx^T W dx + 2 c.dM - r |c|^2, and
+        # dx^T W dx = -Fx.dx + c.dM.
         Fx = s.F[:, disc.nq :]
         cdm = jnp.sum(c * dM)
-        dWd = -jnp.sum(Fx * dX) + cdm
+        dWd = -jnp.sum(Fx * dX) - s.F_T * dT + cdm
         c2 = jnp.sum(c**2)
         need = jnp.where(c2 > 0, 2 * (2 * cdm - dWd) / jnp.where(c2 > 0, c2, 1.0), 0.0)
         penalty = jnp.maximum(s.penalty, need + 1.0)
         dphi = -dWd + 2 * cdm - penalty * c2
         phi = phi + (penalty - s.penalty) * 0.5 * c2
-        local = (norm(s.F) < _LOCAL) | (jnp.abs(dphi) <= _ROUNDOFF * (1 + jnp.abs(phi)))
+        local = (norm(s.F, s.F_T) < _LOCAL) | (
+            jnp.abs(dphi) <= _ROUNDOFF * (1 + jnp.abs(phi)))
         # The step limit (module docstring): the first trial step moves no node
-        # component by more than `_STEP_LIMIT 2^k (1 + |X|)` at iteration k.
+        # component (nor the horizon) by more than `_STEP_LIMIT 2^k (1 + |X|)` at
+        # iteration k.
         limit = _STEP_LIMIT * 2.0 ** s.step * (1 + jnp.max(jnp.abs(s.X)))
-        size = jnp.max(jnp.abs(dX))
+        size = jnp.maximum(jnp.max(jnp.abs(dX)), jnp.abs(dT))
         first = jnp.where(local | (size <= limit), 1.0,
                           limit / jnp.where(size > 0, size, 1.0))
 
@@ -552,8 +618,12 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
         def ls_body(carry):
             alpha, _, k = carry
             alpha = jnp.where(k == 0, first, alpha / 2)
-            trial, _ = _merit(disc, s.X + alpha * dX, s.M + alpha * dM, penalty, args)
-            accepted = jnp.isfinite(trial) & (
+            T = s.T + alpha * dT
+            trial, _ = _merit(at(T), s.X + alpha * dX, s.M + alpha * dM, penalty,
+                              args)
+            # (A horizon that is not positive is no trajectory: a step to it is
+            # refused and shortened.)
+            accepted = jnp.isfinite(trial) & (T > 0) & (
                 local | (trial <= phi + _ARMIJO * alpha * dphi)
             )
             return alpha, accepted, k + 1
@@ -563,32 +633,37 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
         )
         X = s.X + alpha * dX
         M = s.M + alpha * dM
-        F, _ = _kkt_gradient(disc, X, M, args)
+        T = s.T + alpha * dT
+        F, F_T = gradient(X, M, T)
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.singular)
         result = RESULTS.where(accepted, result, RESULTS.nonlinear_divergence)
-        result = RESULTS.where(jnp.all(jnp.isfinite(F)), result,
+        result = RESULTS.where(jnp.all(jnp.isfinite(F)) & jnp.isfinite(F_T), result,
                                RESULTS.nonfinite_state)
         keep = result == RESULTS.successful
         return _State(
             X=jnp.where(keep, X, s.X), M=jnp.where(keep, M, s.M),
-            F=jnp.where(keep, F, s.F), penalty=penalty, delta=delta,
+            F=jnp.where(keep, F, s.F), T=jnp.where(keep, T, s.T),
+            F_T=jnp.where(keep, F_T, s.F_T), penalty=penalty, delta=delta,
             step=s.step + 1, result=result,
         )
 
+    # The projection and the first multipliers on the starting horizon.
+    T0 = disc.t1 - disc.t0
     X = _project(disc, X, args)
     F, _ = _kkt_gradient(disc, X, M, args)
     M = _least_squares_multipliers(disc, X, M, F, args)
-    F, _ = _kkt_gradient(disc, X, M, args)
-    init = _State(X=X, M=M, F=F, penalty=jnp.ones(()), delta=jnp.zeros(()),
-                  step=jnp.zeros((), int), result=RESULTS.successful)
+    F, F_T = gradient(X, M, T0)
+    init = _State(X=X, M=M, F=F, T=T0, F_T=F_T, penalty=jnp.ones(()),
+                  delta=jnp.zeros(()), step=jnp.zeros((), int),
+                  result=RESULTS.successful)
     init = eqx.tree_at(
         lambda s: s.result, init,
-        RESULTS.where(jnp.all(jnp.isfinite(F)), RESULTS.successful,
-                      RESULTS.nonfinite_state),
+        RESULTS.where(jnp.all(jnp.isfinite(F)) & jnp.isfinite(F_T),
+                      RESULTS.successful, RESULTS.nonfinite_state),
     )
     s = jax.lax.while_loop(cond, body, init)
     result = RESULTS.where(
-        (s.result == RESULTS.successful) & (norm(s.F) > tol),
+        (s.result == RESULTS.successful) & (norm(s.F, s.F_T) > tol),
         RESULTS.nonlinear_max_steps_reached, s.result,
     )
     return s, result
@@ -624,6 +699,8 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     singular_values = jnp.linalg.svd(legendre, compute_uv=False)
     M = jnp.zeros((disc.N, disc.nq))
     s, result = _iterate(disc, X, M, args, max_steps, tol)
+    if disc.free_time:
+        disc = _with_horizon(disc, s.T)
     _, g = _kkt_gradient(disc, s.X, s.M, args)
     n, nq = disc.nq + disc.ny, disc.nq
     # The discrete Legendre transforms (module docstring): p_k = -D_1 l_k, and at the
@@ -634,7 +711,7 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
         converged=result == RESULTS.successful,
         result=result,
         iterations=s.step,
-        residual=jnp.max(jnp.abs(s.F)),
+        residual=jnp.maximum(jnp.max(jnp.abs(s.F)), jnp.abs(s.F_T)),
         cost=f,
         ts=disc.times(),
         zs=jnp.concatenate([s.X, P], axis=1),
@@ -747,7 +824,10 @@ def direct(
     **Arguments:**
 
     - `bvp`: a `tdstar.BVP` built from a `tdstar.OptimalControlProblem` (direct
-        needs the Lagrangian), with `tdstar.Fixed` ends and no `bc`.
+        needs the Lagrangian), with `tdstar.Fixed` ends and no `bc`. Its `t1` may be
+        a `tdstar.FreeTime`: the horizon is then an unknown too, started from the
+        FreeTime guess (or from a Solution guess's own horizon), and the result's
+        `ts` are on the solved horizon (docs/direct.md).
     - `args`: passed to the problem's callables; traced.
     - `nodes`: the number `N` of intervals (the solution has `N + 1` nodes,
         `h = (t1 - t0) / N`); at least 4.
@@ -791,14 +871,6 @@ def direct(
             f"start={type(bvp.start).__name__}, end={type(bvp.end).__name__}, "
             f"bc={'given' if bvp.bc is not None else None}."
         )
-    if bvp.free_time:
-        raise ValueError(
-            "tdstar.direct solves on a fixed horizon; `t1` is a `tdstar.FreeTime`. "
-            "Solve the fixed-horizon problem `tdstar.BVP(problem, t0, t0 + T, start, "
-            "end)` for a guess of T (as `tdstar.solve` does by itself for a free "
-            "final time without a guess), and give its Solution to `tdstar.solve` as "
-            "`guess`."
-        )
     if problem.bounds is not None:
         # The discrete problem has no inequality constraints: it would return the
         # unbounded optimum as if it were the bounded one.
@@ -812,16 +884,24 @@ def direct(
     max_steps = check_int("max_steps", max_steps)
     nq, ny = problem.nq, problem.ny
     args = traced_args(args)
+    if bvp.free_time:
+        # The horizon to start from: the FreeTime guess, or a Solution's own.
+        horizon = (guess.ts[-1] - guess.ts[0] if isinstance(guess, Solution)
+                   else bvp.horizon())
+        t1 = bvp.t0 + horizon
+    else:
+        t1 = bvp.t1
     disc = _Discrete(
         problem=problem,
         lagrangian=built_lagrangian(problem, bvp.hamiltonian),
         t0=bvp.t0,
-        t1=bvp.t1,
+        t1=t1,
         values0=bvp.start._values(nq, ny),
         values1=bvp.end._values(nq, ny),
         fixed0=tuple(bool(b) for b in bvp.start._masks(nq, ny, "start")),
         fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
         N=nodes,
+        free_time=bvp.free_time,
     )
     ts = disc.times()
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)

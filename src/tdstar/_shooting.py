@@ -590,7 +590,9 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
     """`guess`, or for `None` on a BVP built from an `OptimalControlProblem` (ends
     fixed or free, no `bc`, concrete `args`), the solution of `tdstar.direct`: the
     linear default guess is at rest, where a nonholonomic system's shooting Jacobian
-    is singular. `"linear"` asks for the linear guess explicitly."""
+    is singular. For a free final time, `direct` with its horizon free too (on the
+    FreeTime guess's fixed horizon if that fails). `"linear"` asks for the linear
+    guess explicitly."""
     if isinstance(guess, str):
         if guess != "linear":
             raise ValueError(
@@ -603,10 +605,6 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
     from ._direct import direct  # direct builds on this module
 
     nodes = segments * -(-DIRECT_SEED_NODES // segments)
-    if bvp.free_time:
-        # The discrete problem has a fixed horizon: the FreeTime guess's. Its
-        # Solution then brings that horizon to the shooting as the guess of T.
-        bvp = fixed_horizon(bvp, bvp.horizon())
     if bvp.problem.bounds is not None:
         # Bounded controls: the seed is the unbounded problem's optimum (a guess
         # only; the shooting then solves the maximum condition on the box). A cost
@@ -614,7 +612,15 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
         # (`saturation` is a static field, which `eqx.tree_at` cannot replace.)
         unbounded = dataclasses.replace(bvp.problem, bounds=None, saturation=None)
         bvp = eqx.tree_at(lambda b: b.problem, bvp, unbounded)
-    return direct(bvp, args, nodes=nodes, throw=False)
+    seed = direct(bvp, args, nodes=nodes, throw=False)
+    if bvp.free_time and not bool(seed.converged):
+        # The discrete problem with its horizon free did not converge from the
+        # straight line: on the FreeTime guess's fixed horizon it is an easier
+        # problem, and its Solution brings that horizon to the shooting as the
+        # guess of T.
+        seed = direct(fixed_horizon(bvp, bvp.horizon()), args, nodes=nodes,
+                      throw=False)
+    return seed
 
 
 def raise_if_failed(sol: Solution) -> Solution:
