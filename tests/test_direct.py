@@ -328,15 +328,27 @@ def _dense(D, B):
     return A
 
 
-@pytest.mark.parametrize("case", ["definite", "indefinite", "weak pivot"])
+@pytest.mark.parametrize("case", ["definite", "indefinite", "no q curvature",
+                                  "weak pivot"])
 def test_block_factorisation_against_dense(case):
     # `_factor`'s fast path (Gauss-Jordan in a fixed pivot order) and its fallback
     # (eigendecompositions, taken when a pivot is weak) give the solve and the count
     # of negative eigenvalues of the dense matrix (numpy's solve and eigvalsh).
-    from tdstar._direct import _back_substitute, _factor
+    from tdstar._direct import _back_substitute, _factor, _gauss_jordan, _pivot_plan
 
     nq = 3
     D, B = _kkt_like_blocks(1, hessian_shift=-1.0 if case == "indefinite" else 4.0)
+    if case == "no q curvature":
+        # The sleigh's structure: the cost does not depend on q (a zero q block in
+        # the Hessian), the constraint couples mu_{k-1,i} and q_{k,i} by about 1.
+        # No 1 x 1 pivot order works here (zero diagonals); the plan's pairs do, and
+        # need no fallback: S_1 = D_1 (nothing reaches it from block 0).
+        for k in range(1, D.shape[0]):
+            D[k, nq:2 * nq, :] = D[k, :, nq:2 * nq] = 0.0
+            C = np.eye(nq) + 0.1 * np.random.default_rng(k).normal(size=(nq, nq))
+            D[k, :nq, nq:2 * nq], D[k, nq:2 * nq, :nq] = C, C.T
+        _, _, weak = _gauss_jordan(jnp.asarray(D[1]), _pivot_plan(nq, 8))
+        assert not bool(weak)
     if case == "weak pivot":
         # The first pivot of the static order (block 0's first x component) is zero
         # (Gauss-Jordan alone would divide by it); the matrix is not singular (its

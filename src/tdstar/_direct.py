@@ -263,33 +263,67 @@ def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
     return D, B
 
 
-def _gauss_jordan(S, order):
-    """`S^{-1}` by Gauss-Jordan elimination on `[S | I]` with the diagonal pivots taken
-    in the static `order`, and those pivots.
+def _pivot_plan(nq: int, m: int) -> tuple[tuple[int, ...], ...]:
+    """The static pivots of a node block `w_k = (mu_{k-1}, q_k, y_k)`: each velocity
+    alone, then each multiplier with its configuration component as a 2 x 2 pivot.
 
-    Eliminating a diagonal pivot is a symmetric step (a congruence), so the pivots
-    are those of `P S P^T = L D L^T` for the permutation `P` of `order`, and by
-    Sylvester's law `S` has as many negative eigenvalues as negative pivots. Written
-    out for a static order, the eight steps of an 8 x 8 block are elementwise
-    operations that XLA fuses: measured in the block scan of `_factor`, about a fifth
-    of LAPACK's eigendecomposition of the same blocks (syevd: ~8-15 us per 8 x 8
-    block on this CPU) and well under its LU inverse.
+    The pairs are what makes one fixed plan work for every block. A multiplier's
+    diagonal is zero in `S_1` (with `x_0` fixed nothing reaches it), and a
+    configuration's diagonal is zero wherever the cost does not depend on `q` (the
+    sleigh: no potential, and the multipliers start small), so neither can be a pivot
+    alone; but `c_{k-1} = q_k - q_{k-1} - h rho ybar` couples `mu_{k-1,i}` and
+    `q_{k,i}` by about 1, and the pair `[[z, 1], [1, g]]` is far from singular. The
+    velocities' diagonal holds `(y_{k+1} - y_k)^2 / h` of the cost: positive and
+    large.
+    """
+    ys = tuple((2 * nq + j,) for j in range(m - 2 * nq))
+    return ys + tuple((i, nq + i) for i in range(nq))
+
+
+def _gauss_jordan(S, plan):
+    """`S^{-1}` by Gauss-Jordan elimination on `[S | I]` with the diagonal 1 x 1 and
+    2 x 2 pivots of the static `plan`; the number of negative eigenvalues; whether
+    a pivot was weak (`_WEAK_PIVOT`).
+
+    Eliminating a diagonal pivot block is a congruence, so by Sylvester's law `S`
+    has as many negative eigenvalues as its pivot blocks together (a 2 x 2 pivot: one
+    if its determinant is negative, else two or none by its trace). Written out for
+    a static plan, the steps of an 8 x 8 block are elementwise operations that XLA
+    fuses: measured in the block scan of `_factor`, about a fifth of LAPACK's
+    eigendecomposition of the same blocks (syevd: ~8-15 us per 8 x 8 block on this
+    CPU) and well under its LU inverse.
     """
     m = S.shape[0]
     W = jnp.concatenate([S, jnp.eye(m, dtype=S.dtype)], axis=1)
-    pivots = []
-    for p in order:
-        d = W[p, p]
-        row = W[p] / d
-        W = (W - jnp.outer(W[:, p], row)).at[p].set(row)
-        pivots.append(d)
-    return W[:, m:], jnp.stack(pivots)
+    threshold = _WEAK_PIVOT * jnp.max(jnp.abs(S))
+    neg, weak = jnp.zeros((), int), jnp.zeros((), bool)
+    for pivot in plan:
+        if len(pivot) == 1:
+            (p,) = pivot
+            d = W[p, p]
+            row = W[p] / d
+            W = (W - jnp.outer(W[:, p], row)).at[p].set(row)
+            neg = neg + (d < 0)
+            # (Written so that a NaN pivot is weak too.)
+            weak = weak | ~(jnp.abs(d) > threshold)
+            continue
+        a, b = pivot
+        p00, p01, p10, p11 = W[a, a], W[a, b], W[b, a], W[b, b]
+        det = p00 * p11 - p01 * p10
+        ra = (p11 * W[a] - p01 * W[b]) / det
+        rb = (p00 * W[b] - p10 * W[a]) / det
+        W = W - jnp.outer(W[:, a], ra) - jnp.outer(W[:, b], rb)
+        W = W.at[a].set(ra).at[b].set(rb)
+        neg = neg + jnp.where(det < 0, 1, jnp.where(p00 + p11 < 0, 2, 0))
+        weak = weak | ~(jnp.abs(det) > threshold**2)
+    return W[:, m:], neg, weak
 
 
-# A pivot below this fraction of its block's largest entry: the elimination in the
-# static order may have lost accuracy (growth up to its inverse), so the block scan
-# is redone with a pivoting factorisation. Not a test of singularity (which pivots
-# need not show): that is the eigendecomposition's, in the redone scan.
+# A pivot below this fraction of its block's largest entry (a 2 x 2 pivot's
+# determinant below its square): the elimination in the static plan may have lost
+# accuracy (growth up to its inverse), so the block scan is redone with a pivoting
+# factorisation. Not a test of singularity (which pivots need not show): that is the
+# eigendecomposition's, in the redone scan.
 _WEAK_PIVOT = 1e-8
 
 
@@ -298,12 +332,10 @@ def _factor(D, B, shift, r, nq, inertia=True):
 
     `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
     law of inertia the matrix has as many negative eigenvalues as the `S_k` together.
-    Each `S_k` is symmetric and small: inverted by Gauss-Jordan with its diagonal
-    pivots in a fixed order (`_gauss_jordan`), the `x_k` part first and the
-    multipliers `mu_{k-1}` last, which also counts its negative eigenvalues. (The
-    other order fails at once: with `x_0` fixed, `S_1`'s multiplier block is zero.
-    Eliminated first, the `x` part's pivots are those of the shifted Hessian, and the
-    multipliers' those of `-J H^{-1} J^T`.) Where a pivot is weak (`_WEAK_PIVOT`), the
+    Each `S_k` is symmetric and small: inverted by Gauss-Jordan with the diagonal
+    pivots of a fixed plan (`_gauss_jordan`, `_pivot_plan`: the velocities, then
+    each multiplier with its configuration component as a 2 x 2 pivot), which also
+    counts its negative eigenvalues. Where a pivot is weak (`_WEAK_PIVOT`), the
     whole scan is redone with each `S_k` inverted through its eigendecomposition
     (`inertia`: it also counts negative and near-zero eigenvalues) or by LU.
 
@@ -312,7 +344,7 @@ def _factor(D, B, shift, r, nq, inertia=True):
     numerically singular.
     """
     m = D.shape[-1]
-    order = tuple(range(nq, m)) + tuple(range(nq))
+    plan = _pivot_plan(nq, m)
     scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
 
     def schur(carry, inp):
@@ -323,10 +355,8 @@ def _factor(D, B, shift, r, nq, inertia=True):
 
     def fast(carry, inp):
         S, rt = schur(carry, inp)
-        Sinv, pivots = _gauss_jordan(S, order)
-        # (Written so that a NaN pivot is weak too.)
-        weak = ~jnp.all(jnp.abs(pivots) > _WEAK_PIVOT * jnp.max(jnp.abs(S)))
-        return (Sinv, rt), (Sinv, rt, jnp.sum(pivots < 0), weak)
+        Sinv, neg, weak = _gauss_jordan(S, plan)
+        return (Sinv, rt), (Sinv, rt, neg, weak)
 
     def robust(carry, inp):
         S, rt = schur(carry, inp)
