@@ -211,44 +211,22 @@ def _horizon_terms(disc: _Discrete, X, M, args):
     return jnp.sum(gT), _to_nodes(disc, border), jnp.sum(dTT)
 
 
-def _kkt_blocks(disc: _Discrete, X, M, args, least_squares=False):
+def _kkt_blocks(disc: _Discrete, X, M, args):
     """The KKT matrix (the Hessian of the Lagrangian in `(X, M)`) as block tridiagonal.
 
     Ordering `w_k = (mu_{k-1}, x_k)`: interval k's `l_k(x_k, mu_k, x_{k+1})` then
     couples the `x` part of block k with all of block k+1. (The other order,
     `(x_k, mu_k)`, has a singular first pivot when `x_0` is fixed: `mu_0` would meet
-    only zeros.) The dummy `mu_{-1}` has diagonal `-1`, so that the block sizes agree
-    and the inertia count stays simple. Returns the diagonal blocks `D`, shape
-    `(N + 1, m, m)`, and the couplings `B`, `B[k]` the block of rows `w_{k-1}`,
-    columns `w_k` (`B[0] = 0`). The rows and columns of the fixed end components are
-    replaced by the identity (their step is zero).
-
-    With `least_squares=True` the Hessian of the Lagrangian is replaced by the
-    identity, keeping the constraint Jacobian: the matrix of the least-squares
-    multiplier estimate `min |grad f + J^T mu|` (IPOPT's initial multipliers).
+    only zeros.) The dummy `mu_{-1}` has
+    diagonal `-1`, so that the block sizes agree and the inertia count stays simple.
+    Returns the diagonal blocks `D`, shape `(N + 1, m, m)`, and the couplings `B`,
+    `B[k]` the block of rows `w_{k-1}`, columns `w_k` (`B[0] = 0`). The rows and
+    columns of the fixed end components are replaced by the identity (their step is
+    zero).
     """
     n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
     m = n + nq
-    if least_squares:
-        # The Hessian of `mu . c` in (x_k, mu, x_{k+1}) holds the Jacobian of `c`
-        # in its mu rows and columns; the identity goes on the x diagonal (half per
-        # interval, so that an interior x_k collects one).
-        Jk = jax.vmap(jax.jacfwd(lambda a, b: disc.constraint(a, b, args), (0, 1)))(
-            X[:-1], X[1:]
-        )
-        J = jnp.concatenate(Jk, axis=2)  # (N, nq, 2 n)
-        Hk = jnp.zeros((N, 2 * n + nq, 2 * n + nq))
-        Hk = Hk.at[:, n : n + nq, :n].set(J[:, :, :n]).at[:, n : n + nq, n + nq :].set(
-            J[:, :, n:]
-        )
-        Hk = Hk + jnp.swapaxes(Hk, 1, 2)
-        half = np.concatenate([np.full(n, 0.5), np.zeros(nq), np.full(n, 0.5)])
-        Hk = Hk + np.diag(half)[None, :, :]
-        Hk = Hk.at[0, :n, :n].add(0.5 * jnp.eye(n)).at[-1, n + nq :, n + nq :].add(
-            0.5 * jnp.eye(n)
-        )
-    else:
-        Hk = jax.vmap(jax.hessian(lambda v: disc.augmented(v, args)))(_stack(X, M))
+    Hk = jax.vmap(jax.hessian(lambda v: disc.augmented(v, args)))(_stack(X, M))
     D = jnp.zeros((N + 1, m, m))
     D = D.at[:-1, nq:, nq:].add(Hk[:, :n, :n])
     D = D.at[1:].add(Hk[:, n:, n:])
@@ -327,7 +305,7 @@ def _gauss_jordan(S, plan):
 _WEAK_PIVOT = 1e-8
 
 
-def _factor(D, B, shift, r, nq, inertia=True):
+def _factor(D, B, shift, r, nq, inertia=True, plan=None):
     """Block LDL^T of the block-tridiagonal matrix `D + shift, B` and the forward solve.
 
     `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
@@ -335,16 +313,17 @@ def _factor(D, B, shift, r, nq, inertia=True):
     Each `S_k` is symmetric and small: inverted by Gauss-Jordan with the diagonal
     pivots of a fixed plan (`_gauss_jordan`, `_pivot_plan`: the velocities, then
     each multiplier with its configuration component as a 2 x 2 pivot), which also
-    counts its negative eigenvalues. Where a pivot is weak (`_WEAK_PIVOT`), the
-    whole scan is redone with each `S_k` inverted through its eigendecomposition
-    (`inertia`: it also counts negative and near-zero eigenvalues) or by LU.
+    counts its negative eigenvalues (or with the given `plan`). Where a pivot is
+    weak (`_WEAK_PIVOT`), the whole scan is redone with each `S_k` inverted through
+    its eigendecomposition (`inertia`: it also counts negative and near-zero
+    eigenvalues) or by LU.
 
     Returns the pivot inverses, the forward-eliminated right-hand side, the number of
     negative eigenvalues (zero when `inertia=False`), and whether any pivot is
     numerically singular.
     """
     m = D.shape[-1]
-    plan = _pivot_plan(nq, m)
+    plan = _pivot_plan(nq, m) if plan is None else plan
     scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
 
     def schur(carry, inp):
@@ -488,6 +467,41 @@ _PROJECTION_REFACTOR = 5
 _PROJECTION_TOL = 1e-6
 
 
+def _normal_equations(disc: _Discrete, X, args):
+    """The constraint Jacobian at `X` in its interval blocks and the factors of the
+    normal matrix `J F J^T` (`F` the free components: the fixed ones do not move).
+
+    `c_k` depends on `x_k` and `x_{k+1}` only: `J` has the blocks `A_k = dc_k/dx_k`
+    and `C_k = dc_k/dx_{k+1}`, and `J F J^T` is block tridiagonal with `nq x nq`
+    blocks, `A_k A_k^T + C_k C_k^T` on the diagonal and `C_k A_{k+1}^T` beside it,
+    and positive definite where the constraints are independent: its block LDL^T
+    needs no pivoting nor inertia (`_factor` with 1 x 1 pivots in any order).
+    Returns `(A, C, Sinv, U)`, `U[k]` the block of rows `k - 1`, columns `k`.
+    """
+    F = disc.free()
+    A, C = jax.vmap(jax.jacfwd(lambda a, b: disc.constraint(a, b, args), (0, 1)))(
+        X[:-1], X[1:])
+    A, C = A * F[:-1, None, :], C * F[1:, None, :]
+    T = jnp.einsum("kin,kjn->kij", A, A) + jnp.einsum("kin,kjn->kij", C, C)
+    U = jnp.concatenate([jnp.zeros_like(T[:1]),
+                         jnp.einsum("kin,kjn->kij", C[:-1], A[1:])])
+    nq = disc.nq
+    plan = tuple((i,) for i in range(nq))
+    Sinv, _, _, _ = _factor(T, U, jnp.zeros(T.shape[:2]), jnp.zeros(T.shape[:2]), nq,
+                            inertia=False, plan=plan)
+    return A, C, Sinv, U
+
+
+def _normal_solve(A, C, Sinv, U, v, c):
+    """`lam = (J F J^T)^{-1} (J v + c)` with the factors of `_normal_equations`, and
+    `J^T lam` at the nodes (`v` at the nodes, zero on the fixed components)."""
+    rhs = jnp.einsum("kin,kn->ki", A, v[:-1]) + jnp.einsum("kin,kn->ki", C, v[1:]) + c
+    lam = _back_substitute(Sinv, _forward(Sinv, U, rhs), U)
+    JT = jnp.zeros_like(v).at[:-1].add(jnp.einsum("kin,ki->kn", A, lam))
+    JT = JT.at[1:].add(jnp.einsum("kin,ki->kn", C, lam))
+    return lam, JT
+
+
 def _project(disc: _Discrete, X0, args):
     """A point of D_d^(2) near the guess: `min |X - X0|^2` s.t. `c(X) = 0`, nearly.
 
@@ -495,64 +509,53 @@ def _project(disc: _Discrete, X0, args):
     heading that does not follow the path); the optimisation started there takes
     large first steps that may leave the guess's branch. Projecting first keeps
     the path where the user put it. Gauss-Newton steps (the constraint's curvature
-    neglected: linear convergence, about 0.3 per step on the obstacle), each one
-    solve with the least-squares matrix `[[I, J^T], [J, 0]]`; after the first
-    `_PROJECTION_REFACTOR` steps the matrix is kept and only the right-hand side
-    changes (chord steps, at the same rate: a constraint evaluation and the two
-    triangular sweeps, against a factorisation), until `|c| < _PROJECTION_TOL`. The
-    limit then differs from the nearest point at the size of the last refactorised
-    step. Refactorising at every step cost two-thirds of the whole solve at 64
-    intervals; minimum-norm Newton steps instead, quadratic, landed on the obstacle's
-    mirror optimum more often from the bent path.
+    neglected: linear convergence, about 0.3 per step on the obstacle): each is the
+    least-squares step `dX = r - J^T lam`, `J J^T lam = J r + c`, `r = X0 - X` on the
+    free components (the solution of `[[I, J^T], [J, 0]] [dX; lam] = [r; -c]`, by
+    the normal equations' `nq x nq` blocks instead of that matrix's `2 nq + ny`:
+    `_normal_equations`). After the first `_PROJECTION_REFACTOR` steps `J` and its
+    factors are kept and only `r` and `c` change (chord steps, at the same rate: a
+    constraint evaluation and the two triangular sweeps, against a factorisation),
+    until `|c| < _PROJECTION_TOL`. The limit then differs from the nearest point at
+    the size of the last refactorised step. Refactorising at every step cost
+    two-thirds of the whole solve at 64 intervals; minimum-norm Newton steps
+    instead, quadratic, landed on the obstacle's mirror optimum more often from the
+    bent path.
     """
-    nq = disc.nq
-    M0 = jnp.zeros((disc.N, nq))
-
-    def rhs_at(X):
-        _, c = _objective_and_constraints(disc, X, args)
-        return jnp.concatenate(
-            [jnp.concatenate([jnp.zeros((1, nq)), -c]), -(X - X0) * disc.free()],
-            axis=1,
-        )
+    free = disc.free()
 
     def cond(carry):
-        X, k, cnorm, _, _ = carry
+        X, k, cnorm, _ = carry
         return (cnorm > _PROJECTION_TOL) & (k < _PROJECTION_STEPS)
 
     def body(carry):
-        X, k, _, Sinv, B = carry
-        rhs = rhs_at(X)
-
-        def refactor(_):
-            D, B_ = _kkt_blocks(disc, X, M0, args, least_squares=True)
-            Sinv_, rt, _, _ = _factor(D, B_, jnp.zeros_like(rhs), rhs, nq,
-                                          inertia=False)
-            return Sinv_, B_, rt
-
-        def reuse(_):
-            return Sinv, B, _forward(Sinv, B, rhs)
-
-        Sinv, B, rt = jax.lax.cond(k < _PROJECTION_REFACTOR, refactor, reuse, None)
-        w = _back_substitute(Sinv, rt, B)
-        X = X + w[:, nq:]
+        X, k, _, factors = carry
+        factors = jax.lax.cond(k < _PROJECTION_REFACTOR,
+                               lambda: _normal_equations(disc, X, args),
+                               lambda: factors)
         _, c = _objective_and_constraints(disc, X, args)
-        return X, k + 1, jnp.max(jnp.abs(c)), Sinv, B
+        r = (X0 - X) * free
+        _, JT = _normal_solve(*factors, r, c)
+        X = X + r - JT
+        _, c = _objective_and_constraints(disc, X, args)
+        return X, k + 1, jnp.max(jnp.abs(c)), factors
 
-    m = 2 * nq + disc.ny
-    blank = jnp.zeros((disc.N + 1, m, m))
-    X, _, _, _, _ = jax.lax.while_loop(cond, body, (X0, 0, jnp.inf, blank, blank))
+    N, nq, n = disc.N, disc.nq, disc.nq + disc.ny
+    blank = (jnp.zeros((N, nq, n)), jnp.zeros((N, nq, n)), jnp.zeros((N, nq, nq)),
+             jnp.zeros((N, nq, nq)))
+    X, _, _, _ = jax.lax.while_loop(cond, body, (X0, 0, jnp.inf, blank))
     return jnp.where(jnp.all(jnp.isfinite(X)), X, X0)
 
 
 def _least_squares_multipliers(disc: _Discrete, X, M0, F0, args):
     """`mu` minimising `|grad f + J^T mu|` at the guess (`F0` the KKT gradient at
-    `mu = 0`): the x part of `[[I, J^T], [J, 0]] [w; mu] = [-grad f; 0]`."""
-    nq = disc.nq
-    D, B = _kkt_blocks(disc, X, M0, args, least_squares=True)
-    rhs = -F0.at[:, :nq].set(0.0)
-    Sinv, rt, _, _ = _factor(D, B, jnp.zeros_like(F0), rhs, nq, inertia=False)
-    w = _back_substitute(Sinv, rt, B)
-    return w[1:, :nq]
+    `mu = 0`, zero on the fixed components): `J J^T mu = -J grad f`, by the normal
+    equations (`_normal_equations`)."""
+    del M0
+    g = F0[:, disc.nq :]
+    mu, _ = _normal_solve(*_normal_equations(disc, X, args), -g,
+                          jnp.zeros((disc.N, disc.nq)))
+    return mu
 
 
 class _State(eqx.Module):
