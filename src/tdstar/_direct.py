@@ -825,6 +825,16 @@ def _check_regular(singular_values):
         )
 
 
+def _end_values(end, nq: int, ny: int):
+    """An end's prescribed `(q, y)`, in numpy when concrete (no device dispatch on
+    the host path of every call)."""
+    if is_traced((end.q, end.y)):
+        return end._values(nq, ny)
+    q = np.zeros(nq) if end.q is None else np.asarray(end.q, float)
+    y = np.zeros(ny) if end.y is None else np.asarray(end.y, float)
+    return np.concatenate([q, y])
+
+
 # ---------------------------------------------------------------------------------
 # The entry point.
 # ---------------------------------------------------------------------------------
@@ -929,8 +939,8 @@ def direct(
         lagrangian=built_lagrangian(problem, bvp.hamiltonian),
         t0=bvp.t0,
         t1=t1,
-        values0=bvp.start._values(nq, ny),
-        values1=bvp.end._values(nq, ny),
+        values0=_end_values(bvp.start, nq, ny),
+        values1=_end_values(bvp.end, nq, ny),
         fixed0=tuple(bool(b) for b in bvp.start._masks(nq, ny, "start")),
         fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
         N=nodes,
