@@ -122,7 +122,7 @@ def ipopt_solver(N):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--repeats", type=int, default=21)
     parser.add_argument("--benchmarks-md", action="store_true")
     options = parser.parse_args()
 
@@ -245,7 +245,8 @@ def main():
         "",
         "Per iteration `direct` evaluates the Hessian of every `l_k` (autodiff, "
         "vmapped), factors the block-tridiagonal KKT matrix (N + 1 pivots of size "
-        "8, in a scan; again on an inertia correction) and evaluates the merit "
+        "8, each by Gauss-Jordan, in a scan; again on an inertia correction) and "
+        "evaluates the merit "
         "function in the line search: linear in N. The column 'written-out L' is "
         "the same solve with the Lagrangian written out by hand "
         "(`HandLagrangianObstacle`, identical values) against the entry-wise "
@@ -253,18 +254,30 @@ def main():
         "noise (before the entry form, its Hessian made the solve 1.3-1.5x longer).",
     ]
     ratios = ", ".join(f"{r['ratio']:.2f}x at N = {r['N']}" for r in rows)
+    met = all(r["ratio"] <= 1.0 for r in rows)
     lines += [
         "",
-        f"Goals: `direct` at least as fast as IPOPT at equal N: missed ({ratios} "
-        "IPOPT's time; 3.3x, 6.5x and 4.9x at commit 7b5dbba). What holds it back: "
-        "the sequential block factorisation, a scan of N + 1 8 x 8 "
-        "eigendecompositions (~8 us each here, LAPACK's syevd: the inertia test "
-        "needs the pivots' eigenvalues; an LU inverse of the same block takes "
-        "~2 us), done for every Newton step, every inertia correction and the "
-        "multiplier estimate, against MUMPS's compiled sparse LDL^T; the projection "
-        "of the guess (five LU factorisations, then chord steps to |c| < 1e-12); and "
-        "the growing step limit, which keeps the solve on the guess's side of the "
-        "obstacle (here at kappa = 0.25 it changed the iterations by -2 to +1). "
+        f"Goals: `direct` at least as fast as IPOPT at equal N: "
+        f"{'met' if met else 'missed'} ({ratios} IPOPT's time, the median of the "
+        "rounds' ratios; 1.9-2.7x at commit f8ec966, 3.3-6.5x at 7b5dbba; on this "
+        "shared machine the ratio moves by about 0.3 from run to run). Per "
+        "iteration (time over iterations, the start included): "
+        + ", ".join(f"{(r['median'] / r['its']) / (r['ipopt'] / r['ipopt_its']):.2f}x "
+                    f"at N = {r['N']}" for r in rows)
+        + " IPOPT's; tdstar takes fewer iterations at N = 128 and 256 "
+        "(8-9 against 10-12). What remains at "
+        "small N is fixed cost: the projection of the guess and the multiplier "
+        "estimate (about 1.2 ms at N = 64, by the normal equations' 3 x 3 blocks) "
+        "and the host side of the call (~1 ms: the checks, the path's and the "
+        "solve's dispatch, the Solution). What made the difference since f8ec966: "
+        "the block pivots inverted by Gauss-Jordan with a fixed plan of 1 x 1 and "
+        "2 x 2 pivots, whose signs give the inertia (Sylvester), instead of LAPACK's "
+        "eigendecomposition (~8-15 us per 8 x 8 block; about a fifth of that now); "
+        "the projection by the normal equations and only to |c| < 1e-6; the full "
+        "step where the merit decrease is below round-off (two iterations fewer at "
+        "N = 128). The growing step limit, which keeps the solve on the guess's side "
+        "of the obstacle, stays (at kappa = 0.25 it changes the iterations by -2 to "
+        "+1). "
         f"Direct + shooting from nothing under 1 s after compilation, to 1e-10 in "
         f"cost: met ({1e3 * pipe_median:.0f} ms; the shooting residual "
         f"{float(pipe.residual):.0e}, the cost "

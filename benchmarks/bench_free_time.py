@@ -128,8 +128,13 @@ def main():
         return median
 
     t_cold = measure(
-        "tdstar from nothing (direct seed on T = 1, then Newton), 8 x 8 GL3",
+        "tdstar from nothing (direct seed, T free from 1, then Newton), 8 x 8 GL3",
         lambda: tdstar.solve(bvp, args), 10)
+    # The same seed, then the explicit DOP853 with chord iterations (one Jacobian).
+    t_cold_rk = measure(
+        "tdstar from nothing (the same seed, then ContinuationNewton), 8 x 8 DOP853",
+        lambda: tdstar.solve(bvp, args, integrator=tdstar.RungeKutta(),
+                             root_finder=tdstar.ContinuationNewton()), 10)
     # From scipy's guess: the bent path, zero costates, on the FreeTime guess's
     # horizon (Dogleg: plain Newton from zero costates overshoots T).
     t_bent = measure(
@@ -178,11 +183,17 @@ def main():
     for name, t, it, err, comp in rows:
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | {comp} |")
     lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
-              f"direct seed included), {t_scipy / t_bent:.1f}x from the same guess "
+              f"direct seed included; {t_scipy / t_cold_rk:.1f}x with DOP853 and the "
+              f"chord), {t_scipy / t_bent:.1f}x from the same guess "
               f"({t_scipy / t_bent_rk:.1f}x with DOP853), {t_scipy / t_warm:.1f}x "
               "warm. Goal of issue 13: as far ahead as the fixed-time solve, 5x from "
               "the bent path in bench_obstacle "
-              f"({'met' if t_scipy / min(t_bent, t_bent_rk) >= 5 else 'missed'})."]
+              f"({'met' if t_scipy / min(t_bent, t_bent_rk) >= 5 else 'missed'} "
+              "from the same guess; from nothing "
+              f"{'met' if t_scipy / min(t_cold, t_cold_rk) >= 5 else 'missed'}). "
+              "The seed is `tdstar.direct` with the horizon free (64 intervals), "
+              "after which the shooting takes 3 Newton iterations (6 from the "
+              "fixed-horizon seed it replaced)."]
     text = "\n".join(lines)
     print(text)
     write_section("bench_free_time", text)

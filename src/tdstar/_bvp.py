@@ -8,6 +8,7 @@ shooting unknowns at the start to a state (`embed_start`) and the state at the e
 its conditions (`end_residual`).
 """
 
+import copy
 from collections.abc import Callable
 
 import equinox as eqx
@@ -335,15 +336,27 @@ def node_times(bvp: BVP, segments: int, horizon=None):
     return uniform_grid(bvp.t0, horizon, segments)
 
 
+def _replaced(module, name: str, value):
+    """A shallow copy of an equinox Module with the field `name` replaced, its other
+    fields shared. Unlike `eqx.tree_at` it does not flatten and rebuild the tree
+    (~1 ms for a BVP, its problem and Hamiltonian, on every free-time solve's host
+    path; this takes ~30 us); no converter or check runs, so it is for values of
+    the field's type already checked."""
+    new = copy.copy(module)
+    object.__setattr__(new, name, value)
+    return new
+
+
 def with_horizon(bvp: BVP, horizon) -> BVP:
     """For a free final time, the same BVP with `horizon` as the guess of `T` (what
     the compiled solve starts from, a traced leaf: a new value does not recompile);
     a fixed-time BVP unchanged."""
     if not bvp.free_time:
         return bvp
-    return eqx.tree_at(lambda b: b.t1.guess, bvp, jnp.asarray(horizon, dtype=float))
+    t1 = _replaced(bvp.t1, "guess", jnp.asarray(horizon, dtype=float))
+    return _replaced(bvp, "t1", t1)
 
 
 def fixed_horizon(bvp: BVP, horizon) -> BVP:
     """The fixed-time BVP on `[t0, t0 + horizon]` (for a free final time's seed)."""
-    return eqx.tree_at(lambda b: b.t1, bvp, bvp.t0 + jnp.asarray(horizon, dtype=float))
+    return _replaced(bvp, "t1", bvp.t0 + jnp.asarray(horizon, dtype=float))
