@@ -73,6 +73,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._bvp import BVP
+from ._guess import guess_horizon
 from ._integrate import GaussLegendre
 from ._misc import (
     check_instance,
@@ -929,7 +930,7 @@ def direct(
     args = traced_args(args)
     if bvp.free_time:
         # The horizon to start from: the FreeTime guess, or a Solution's own.
-        horizon = (guess.ts[-1] - guess.ts[0] if isinstance(guess, Solution)
+        horizon = (guess_horizon(bvp, guess) if isinstance(guess, Solution)
                    else bvp.horizon())
         t1 = bvp.t0 + horizon
     else:

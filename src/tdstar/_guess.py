@@ -42,7 +42,9 @@ def guess_horizon(bvp: BVP, guess):
     `ts[-1] - ts[0]` (a warm start carries `T`), else the `FreeTime` guess. For a
     fixed time, `t1 - t0`."""
     if bvp.free_time and isinstance(guess, Solution) and jnp.ndim(guess.ts) == 1:
-        return guess.ts[-1] - guess.ts[0]
+        # (In numpy when concrete: one copy to the host, not three device ops.)
+        ts = guess.ts if is_traced(guess.ts) else np.asarray(guess.ts)
+        return ts[-1] - ts[0]
     return bvp.horizon()
 
 
