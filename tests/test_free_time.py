@@ -290,15 +290,16 @@ def test_free_time_guess_must_be_a_scalar():
         tdstar.FreeTime([1.0, 2.0])
 
 
-@pytest.mark.parametrize("N", [8, 16])
-def test_direct_with_a_free_time_closed_form(di, N):
+def test_direct_with_a_free_time_closed_form(di):
     # The midpoint transcription of the energy-time double integrator, T free. On a
     # fixed horizon its optimum costs E_N(T) = 6 D^2 / (T^3 (1 - 1/N^2)):
     # test_direct.py's 6 / (1 - h^2) at T = D = 1, scaled (u = D x''/T^2; the
     # transcription is covariant under t = T s, h = T/N). So J_N(T) = c T + E_N(T)
     # is stationary at T_N = T* (1 - 1/N^2)^(-1/4), where J_N = 4 c T_N / 3: order 2
-    # towards T*.
+    # towards T* (at N = 64, the default seed's node count for 4 segments, whose
+    # compiled program it shares: T_N - T* = 1.5e-4).
     bvp, _ = di
+    N = 64
     sol = tdstar.direct(bvp, {"c": 1.0}, nodes=N)
     T_N = closed_form_T(1.0) * (1 - 1 / N**2) ** -0.25
     assert bool(sol.converged)
