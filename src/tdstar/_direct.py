@@ -417,28 +417,37 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
         small = small | weak
         return w - dT * v, dT, (neg == want) & ~small, small
 
-    w, dT, ok, small = attempt(0.0, 0.0)
-    # A singular pivot (rank-deficient constraints, or a degenerate block) is not
-    # cured by the primal shift alone: then also shift the dual block, as IPOPT does.
-    delta_c = jnp.where(small, _DELTA_C * jnp.max(jnp.abs(D)), 0.0)
+    # One `attempt` in the loop, the first try at no shift, so that the program holds
+    # one copy of the factorisation (with two, one before the loop, the direct solve
+    # compiled in 10-11 s instead of 8.2 at N = 64, measured in one run).
+    scale_c = _DELTA_C * jnp.max(jnp.abs(D))
 
     def cond(state):
-        delta, _, _, ok, tries = state
-        return ~ok & (delta < _DELTA_MAX)
+        tries, delta, _, _, _, ok = state
+        return (tries == 0) | (~ok & (delta < _DELTA_MAX))
 
     def body(state):
-        delta, _, _, _, tries = state
+        tries, delta, delta_c, _, _, _ = state
         delta = jnp.where(
-            delta == 0,
-            jnp.where(delta_last == 0, _DELTA_FIRST,
-                      jnp.maximum(_DELTA_MIN, _SHRINK * delta_last)),
-            jnp.where(delta_last == 0, _GROW_FIRST, _GROW) * delta,
+            tries == 0, 0.0,
+            jnp.where(
+                delta == 0,
+                jnp.where(delta_last == 0, _DELTA_FIRST,
+                          jnp.maximum(_DELTA_MIN, _SHRINK * delta_last)),
+                jnp.where(delta_last == 0, _GROW_FIRST, _GROW) * delta,
+            ),
         )
-        w, dT, ok, _ = attempt(delta, delta_c)
-        return delta, w, dT, ok, tries + 1
+        w, dT, ok, small = attempt(delta, delta_c)
+        # A singular pivot (rank-deficient constraints, or a degenerate block) is not
+        # cured by the primal shift alone: then also shift the dual block, as IPOPT
+        # does (decided at the unshifted try).
+        delta_c = jnp.where(tries == 0, jnp.where(small, scale_c, 0.0), delta_c)
+        return tries + 1, delta, delta_c, w, dT, ok
 
-    delta, w, dT, ok, _ = jax.lax.while_loop(
-        cond, body, (jnp.zeros(()), w, dT, ok, 0)
+    w0 = jnp.zeros((N + 1, n + nq))
+    _, delta, _, w, dT, ok = jax.lax.while_loop(
+        cond, body, (0, jnp.zeros(()), jnp.zeros(()), w0, jnp.zeros(()),
+                     jnp.asarray(False))
     )
     return w[:, nq:], w[1:, :nq], dT, delta, ok
 
