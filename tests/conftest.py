@@ -35,9 +35,10 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # pytest-xdist workers, each taking whole files, rarely compile the same program.
 
 
-# The files, heaviest first (summed test time on the 2-core machine, 2026-12-18:
-# direct 66 s, sweeps 61, nonholonomic 61, symplectic 51, shooting 36, free_time 32,
-# bounds 31, conjugate 28, errors 18, arclength 15, hamiltonians 4). pytest-xdist
+# The files, heaviest first (summed test time on the 2-core machine, 2026-12-18,
+# second session: direct 76 s, sweeps 66, nonholonomic 64, symplectic 57, shooting
+# 37, free_time 35, bounds 35, conjugate 31, errors 18, arclength 16, hamiltonians
+# 3). pytest-xdist
 # hands whole files to the two workers in collection order (`--dist loadfile
 # --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
 # fill in, so that both workers finish together. A file not listed runs last.
