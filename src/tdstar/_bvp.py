@@ -113,9 +113,12 @@ class Fixed(eqx.Module):
         return np.concatenate(masks)
 
     def _values(self, nq, ny):
-        q = jnp.zeros(nq) if self.q is None else self.q
-        y = jnp.zeros(ny) if self.y is None else self.y
-        return jnp.concatenate([q, y])
+        # In numpy when concrete: no device dispatch on the host path of every call
+        # (`tdstar.direct`'s, the default guess's); traced, in the caller's program.
+        xp = jnp if is_traced((self.q, self.y)) else np
+        q = xp.zeros(nq) if self.q is None else xp.asarray(self.q, float)
+        y = xp.zeros(ny) if self.y is None else xp.asarray(self.y, float)
+        return xp.concatenate([q, y])
 
 
 class FreeTime(eqx.Module):

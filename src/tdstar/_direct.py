@@ -218,12 +218,11 @@ def _kkt_blocks(disc: _Discrete, X, M, args):
     Ordering `w_k = (mu_{k-1}, x_k)`: interval k's `l_k(x_k, mu_k, x_{k+1})` then
     couples the `x` part of block k with all of block k+1. (The other order,
     `(x_k, mu_k)`, has a singular first pivot when `x_0` is fixed: `mu_0` would meet
-    only zeros.) The dummy `mu_{-1}` has
-    diagonal `-1`, so that the block sizes agree and the inertia count stays simple.
-    Returns the diagonal blocks `D`, shape `(N + 1, m, m)`, and the couplings `B`,
-    `B[k]` the block of rows `w_{k-1}`, columns `w_k` (`B[0] = 0`). The rows and
-    columns of the fixed end components are replaced by the identity (their step is
-    zero).
+    only zeros.) The dummy `mu_{-1}` has diagonal `-1`, so that the block sizes
+    agree and the inertia count stays simple. Returns the diagonal blocks `D`, shape
+    `(N + 1, m, m)`, and the couplings `B`, `B[k]` the block of rows `w_{k-1}`,
+    columns `w_k` (`B[0] = 0`). The rows and columns of the fixed end components are
+    replaced by the identity (their step is zero).
     """
     n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
     m = n + nq
@@ -534,34 +533,34 @@ def _project(disc: _Discrete, X0, args):
     """
     free = disc.free()
 
+    def constraints(X):
+        return _objective_and_constraints(disc, X, args)[1]
+
     def cond(carry):
-        X, k, cnorm, _ = carry
-        return (cnorm > _PROJECTION_TOL) & (k < _PROJECTION_STEPS)
+        _, k, c, _ = carry
+        return (jnp.max(jnp.abs(c)) > _PROJECTION_TOL) & (k < _PROJECTION_STEPS)
 
     def body(carry):
-        X, k, _, factors = carry
+        X, k, c, factors = carry
         factors = jax.lax.cond(k < _PROJECTION_REFACTOR,
                                lambda: _normal_equations(disc, X, args),
                                lambda: factors)
-        _, c = _objective_and_constraints(disc, X, args)
         r = (X0 - X) * free
         _, JT = _normal_solve(*factors, r, c)
         X = X + r - JT
-        _, c = _objective_and_constraints(disc, X, args)
-        return X, k + 1, jnp.max(jnp.abs(c)), factors
+        return X, k + 1, constraints(X), factors
 
     N, nq, n = disc.N, disc.nq, disc.nq + disc.ny
     blank = (jnp.zeros((N, nq, n)), jnp.zeros((N, nq, n)), jnp.zeros((N, nq, nq)),
              jnp.zeros((N, nq, nq)))
-    X, _, _, _ = jax.lax.while_loop(cond, body, (X0, 0, jnp.inf, blank))
+    X, _, _, _ = jax.lax.while_loop(cond, body, (X0, 0, constraints(X0), blank))
     return jnp.where(jnp.all(jnp.isfinite(X)), X, X0)
 
 
-def _least_squares_multipliers(disc: _Discrete, X, M0, F0, args):
+def _least_squares_multipliers(disc: _Discrete, X, F0, args):
     """`mu` minimising `|grad f + J^T mu|` at the guess (`F0` the KKT gradient at
     `mu = 0`, zero on the fixed components): `J J^T mu = -J grad f`, by the normal
     equations (`_normal_equations`)."""
-    del M0
     g = F0[:, disc.nq :]
     mu, _ = _normal_solve(*_normal_equations(disc, X, args), -g,
                           jnp.zeros((disc.N, disc.nq)))
@@ -694,7 +693,7 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
     T0 = disc.t1 - disc.t0
     X = _project(disc, X, args)
     F, _ = _kkt_gradient(disc, X, M, args)
-    M = _least_squares_multipliers(disc, X, M, F, args)
+    M = _least_squares_multipliers(disc, X, F, args)
     F, F_T = gradient(X, M, T0)
     init = _State(X=X, M=M, F=F, T=T0, F_T=F_T, penalty=jnp.ones(()),
                   delta=jnp.zeros(()), step=jnp.zeros((), int),
@@ -793,7 +792,7 @@ def _path_from_callable(guess, ts, nq: int, ny: int):
     forward-mode autodiff) or `t -> (q, y)`: compiled once per path function, its
     output checked while tracing (so that a warm call evaluates the path without
     tracing it again). A hashable path (a function, a partial) is a static argument
-    of `jax.jit`, whose dispatch costs ~0.3 ms less per call than `eqx.filter_jit`'s,
+    of `jax.jit`, whose dispatch costs ~0.15 ms less per call than `eqx.filter_jit`'s,
     which takes the others (a Module path holding arrays)."""
     try:
         hash(guess)
@@ -846,16 +845,6 @@ def _check_regular(singular_values):
             "costates are defined. Every control must enter the cost with a "
             "non-singular Hessian."
         )
-
-
-def _end_values(end, nq: int, ny: int):
-    """An end's prescribed `(q, y)`, in numpy when concrete (no device dispatch on
-    the host path of every call)."""
-    if is_traced((end.q, end.y)):
-        return end._values(nq, ny)
-    q = np.zeros(nq) if end.q is None else np.asarray(end.q, float)
-    y = np.zeros(ny) if end.y is None else np.asarray(end.y, float)
-    return np.concatenate([q, y])
 
 
 # ---------------------------------------------------------------------------------
@@ -962,8 +951,8 @@ def direct(
         lagrangian=built_lagrangian(problem, bvp.hamiltonian),
         t0=bvp.t0,
         t1=t1,
-        values0=_end_values(bvp.start, nq, ny),
-        values1=_end_values(bvp.end, nq, ny),
+        values0=bvp.start._values(nq, ny),
+        values1=bvp.end._values(nq, ny),
         fixed0=tuple(bool(b) for b in bvp.start._masks(nq, ny, "start")),
         fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
         N=nodes,
