@@ -339,7 +339,7 @@ def node_times(bvp: BVP, segments: int, horizon=None):
     return uniform_grid(bvp.t0, horizon, segments)
 
 
-def _replaced(module, name: str, value):
+def replace_field(module, name: str, value):
     """A shallow copy of an equinox Module with the field `name` replaced, its other
     fields shared. Unlike `eqx.tree_at` it does not flatten and rebuild the tree
     (~1 ms for a BVP, its problem and Hamiltonian, on every free-time solve's host
@@ -356,10 +356,10 @@ def with_horizon(bvp: BVP, horizon) -> BVP:
     a fixed-time BVP unchanged."""
     if not bvp.free_time:
         return bvp
-    t1 = _replaced(bvp.t1, "guess", jnp.asarray(horizon, dtype=float))
-    return _replaced(bvp, "t1", t1)
+    t1 = replace_field(bvp.t1, "guess", jnp.asarray(horizon, dtype=float))
+    return replace_field(bvp, "t1", t1)
 
 
 def fixed_horizon(bvp: BVP, horizon) -> BVP:
     """The fixed-time BVP on `[t0, t0 + horizon]` (for a free final time's seed)."""
-    return _replaced(bvp, "t1", bvp.t0 + jnp.asarray(horizon, dtype=float))
+    return replace_field(bvp, "t1", bvp.t0 + jnp.asarray(horizon, dtype=float))

@@ -1704,6 +1704,7 @@ def _problem_key(problem):
     leaves, treedef = jtu.tree_flatten(problem)
     if is_traced(leaves):
         return None
+
     def leaf_key(x):
         if not eqx.is_array(x):
             return x
@@ -1720,7 +1721,8 @@ def _problem_key(problem):
 
 def _same_problem(a, b) -> bool:
     """`a is b`, or the same concrete problem rebuilt (`eqx.tree_at` on a BVP
-    rebuilds its nodes: the free final time's fixed-horizon seed does)."""
+    rebuilds its nodes: the free final time's fixed-horizon seed did, and a user's
+    or a sweep's may)."""
     if a is b:
         return True
     key = _problem_key(a)
@@ -1729,8 +1731,8 @@ def _same_problem(a, b) -> bool:
 
 # Structure caches of the problems given to `built_lagrangian` without their own
 # Hamiltonian (the unbounded seed of a bounded problem, rebuilt per call): without
-# it each call brought a new static field, and `direct` compiled again every time
-# (4 s per `tdstar.solve` of a free-time or bounded problem without a guess).
+# it each call would bring a new static field, and `direct` would compile again
+# every time (as it did, 4 s per call, for the free final time's seed).
 _PARAMETERS: dict = {}
 _PARAMETERS_MAX = 64
 

@@ -35,6 +35,7 @@ from ._bvp import (
     end_residual,
     fixed_horizon,
     node_times,
+    replace_field,
     start_unknowns,
     with_horizon,
 )
@@ -611,7 +612,7 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
         # without u has no unbounded optimum: there a guess is needed.
         # (`saturation` is a static field, which `eqx.tree_at` cannot replace.)
         unbounded = dataclasses.replace(bvp.problem, bounds=None, saturation=None)
-        bvp = eqx.tree_at(lambda b: b.problem, bvp, unbounded)
+        bvp = replace_field(bvp, "problem", unbounded)
     seed = direct(bvp, args, nodes=nodes, throw=False)
     if bvp.free_time and not bool(seed.converged):
         # The discrete problem with its horizon free did not converge from the
