@@ -103,9 +103,10 @@ def test_double_integrator_closed_form(di):
 
 
 def test_a_second_solve_from_nothing_compiles_nothing(di, caplog):
-    # The seed is `tdstar.direct` on a fixed-horizon copy of the BVP, rebuilt at
-    # every call: the second call must reuse the first one's programs (it once
-    # compiled the direct solve again at every call, 4 s each on the sleigh).
+    # The seed is `tdstar.direct` on a copy of the BVP made at every call (once a
+    # fixed-horizon copy by `eqx.tree_at`): the second call must reuse the first
+    # one's programs (it once compiled the direct solve again at every call, 4 s
+    # each on the sleigh).
     bvp, _ = di
     with jax.log_compiles(True), caplog.at_level(logging.WARNING):
         sol = tdstar.solve(bvp, {"c": 1.5}, segments=SEGMENTS, steps=STEPS)
