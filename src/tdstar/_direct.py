@@ -75,6 +75,7 @@ from jaxtyping import Array, Float
 from ._bvp import BVP
 from ._guess import guess_horizon
 from ._integrate import GaussLegendre
+from ._integrators.gauss_legendre import tableau
 from ._misc import (
     check_instance,
     check_int,
@@ -95,7 +96,9 @@ from ._solution import Solution
 
 
 class _Discrete(eqx.Module):
-    """The midpoint transcription of one BVP on N intervals (fixed during a solve)."""
+    """The transcription of one BVP on N intervals (fixed during a solve): the
+    paper's midpoint rule (`stages=1`) or s-stage Gauss collocation (module
+    docstring, "Higher order")."""
 
     problem: OptimalControlProblem
     # The problem's Lagrangian over the entries of its construction that are not zero
@@ -112,6 +115,7 @@ class _Discrete(eqx.Module):
     # A free final time: the horizon `T = t1 - t0` is an unknown too (`t1` holds the
     # current one), with the stationarity of the sum of `l_k` in `T` as its equation.
     free_time: bool = eqx.field(static=True, default=False)
+    stages: int = eqx.field(static=True, default=1)
 
     @property
     def nq(self):
@@ -120,6 +124,24 @@ class _Discrete(eqx.Module):
     @property
     def ny(self):
         return self.problem.ny
+
+    @property
+    def nz(self):
+        """The interval's own primal unknowns `z_k`: none for the midpoint rule; the
+        stage slopes `K_i` (of q) and `W_i` (of y, the stage controls) for Gauss."""
+        return 0 if self.stages == 1 else self.stages * (self.nq + self.ny)
+
+    @property
+    def nc(self):
+        """The interval's constraints (and multipliers): `nq` for the midpoint rule;
+        `s nq` collocation conditions and `nq + ny` continuity conditions for Gauss."""
+        n = self.nq + self.ny
+        return self.nq if self.stages == 1 else self.stages * self.nq + n
+
+    @property
+    def ni(self):
+        """The interval block `(z_k, mu_k)` of the unknowns `M`."""
+        return self.nz + self.nc
 
     @property
     def h(self):
@@ -131,23 +153,48 @@ class _Discrete(eqx.Module):
             t0, t1 = np.asarray(t0), np.asarray(t1)
         return uniform_grid(t0, t1 - t0, self.N)
 
-    def lagrangian_d(self, xa, xb, args):
-        """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)`."""
-        nq, h = self.nq, self.h
-        qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
-        return h * self.lagrangian(qbar, ybar, (xb[nq:] - xa[nq:]) / h, args)
+    def _gauss_stages(self, xa, z):
+        """Gauss collocation's stage values `Q_i = q_k + h sum_j a_ij K_j`,
+        `Y_i = y_k + h sum_j a_ij W_j` from the slopes in `z = (K, W)`."""
+        s, nq, ny, h = self.stages, self.nq, self.ny, self.h
+        A, _, _ = tableau(s)
+        K, W = z[: s * nq].reshape(s, nq), z[s * nq :].reshape(s, ny)
+        return K, W, xa[:nq] + h * (A @ K), xa[nq:] + h * (A @ W)
 
-    def constraint(self, xa, xb, args):
-        """`c_k = q_{k+1} - q_k - h rho(qbar) ybar` (the paper's D_d^(2), midpoint)."""
+    def lagrangian_d(self, xa, z, xb, args):
+        """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)` (midpoint), or
+        the Gauss quadrature `h sum_i b_i L(Q_i, Y_i, W_i)` at the stages."""
         nq, h = self.nq, self.h
-        qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
-        return xb[:nq] - xa[:nq] - h * self.problem.system.rho(qbar, args) @ ybar
+        if self.stages == 1:
+            qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
+            return h * self.lagrangian(qbar, ybar, (xb[nq:] - xa[nq:]) / h, args)
+        _, b, _ = tableau(self.stages)
+        _, W, Q, Y = self._gauss_stages(xa, z)
+        L = jax.vmap(self.lagrangian, (0, 0, 0, None))(Q, Y, W, args)
+        return h * (b @ L)
+
+    def constraint(self, xa, z, xb, args):
+        """`c_k = q_{k+1} - q_k - h rho(qbar) ybar` (the paper's D_d^(2), midpoint);
+        for Gauss, the collocation conditions `h (K_i - rho(Q_i) Y_i)` and the
+        continuity `x_{k+1} - x_k - h sum_i b_i (K_i, W_i)`."""
+        nq, h = self.nq, self.h
+        rho = self.problem.system.rho
+        if self.stages == 1:
+            qbar, ybar = (xa[:nq] + xb[:nq]) / 2, (xa[nq:] + xb[nq:]) / 2
+            return xb[:nq] - xa[:nq] - h * rho(qbar, args) @ ybar
+        _, b, _ = tableau(self.stages)
+        K, W, Q, Y = self._gauss_stages(xa, z)
+        R = jax.vmap(lambda q: rho(q, args))(Q)
+        collocation = h * (K - jnp.einsum("sia,sa->si", R, Y))
+        continuity = xb - xa - h * jnp.concatenate([b @ K, b @ W])
+        return jnp.concatenate([collocation.reshape(-1), continuity])
 
     def augmented(self, v, args):
-        """`l_k = L_d + mu_k . c_k` of `v = (x_k, mu_k, x_{k+1})`."""
-        n, nq = self.nq + self.ny, self.nq
-        xa, mu, xb = v[:n], v[n : n + nq], v[n + nq :]
-        return self.lagrangian_d(xa, xb, args) + mu @ self.constraint(xa, xb, args)
+        """`l_k = L_d + mu_k . c_k` of `v = (x_k, z_k, mu_k, x_{k+1})`."""
+        n, nz, ni = self.nq + self.ny, self.nz, self.ni
+        xa, z, mu, xb = v[:n], v[n : n + nz], v[n + nz : n + ni], v[n + ni :]
+        return self.lagrangian_d(xa, z, xb, args) + mu @ self.constraint(
+            xa, z, xb, args)
 
     def free(self):
         """1.0 on the free components of each node's `x`, 0.0 on the fixed ends."""
@@ -157,38 +204,50 @@ class _Discrete(eqx.Module):
         mask[-1] = ~np.asarray(self.fixed1)
         return jnp.asarray(mask)
 
+    def pivot_plan(self):
+        """The static pivots of `_gauss_jordan` for a node block (`_pivot_plan`)."""
+        m = self.ni + self.nq + self.ny
+        if self.stages == 1:
+            return _pivot_plan(self.nq, m)
+        return _gauss_pivot_plan(self.stages, self.nq, self.ny)
+
 
 def _stack(X, M):
-    """The interval variables `v_k = (x_k, mu_k, x_{k+1})`, shape `(N, 2 n + nq)`."""
+    """The interval variables `v_k = (x_k, z_k, mu_k, x_{k+1})`, shape
+    `(N, 2 n + ni)` (`M` holds `(z_k, mu_k)`)."""
     return jnp.concatenate([X[:-1], M, X[1:]], axis=1)
 
 
-def _objective_and_constraints(disc: _Discrete, X, args):
-    f = jnp.sum(jax.vmap(lambda a, b: disc.lagrangian_d(a, b, args))(X[:-1], X[1:]))
-    c = jax.vmap(lambda a, b: disc.constraint(a, b, args))(X[:-1], X[1:])
+def _objective_and_constraints(disc: _Discrete, X, M, args):
+    Z = M[:, : disc.nz]
+    f = jnp.sum(jax.vmap(lambda a, z, b: disc.lagrangian_d(a, z, b, args))(
+        X[:-1], Z, X[1:]))
+    c = jax.vmap(lambda a, z, b: disc.constraint(a, z, b, args))(X[:-1], Z, X[1:])
     return f, c
 
 
 def _kkt_gradient(disc: _Discrete, X, M, args):
     """The gradient of the Lagrangian in `(X, M)`, in node blocks `(N + 1, m)`.
 
-    Node block `k` is `w_k = (mu_{k-1}, x_k)` (`m = nq + n`; `mu_{-1}` a dummy), so
-    that its first `nq` entries are the constraint `c_{k-1}` and the rest the
-    gradient in `x_k`. Also returns the per-interval gradients `g_k = dl_k / dv_k`,
-    from which the costates are read (module docstring).
+    Node block `k` is `w_k = (z_{k-1}, mu_{k-1}, x_k)` (`m = ni + n`; `z_{-1}` and
+    `mu_{-1}` dummies), so that its `mu` entries are the constraint `c_{k-1}` and
+    the rest the gradient in `z_{k-1}` and `x_k`. Also returns the per-interval
+    gradients `g_k = dl_k / dv_k`, from which the costates are read (module
+    docstring).
     """
     g = jax.vmap(jax.grad(lambda v: disc.augmented(v, args)))(_stack(X, M))
     return _to_nodes(disc, g), g
 
 
 def _to_nodes(disc: _Discrete, g):
-    """Per-interval vectors over `v_k = (x_k, mu_k, x_{k+1})`, shape `(N, 2 n + nq)`,
-    gathered into the node blocks `w_k = (mu_{k-1}, x_k)`, shape `(N + 1, m)`, the
-    fixed components zeroed (they are not unknowns) and the dummy `mu_{-1}` zero."""
-    n, nq = disc.nq + disc.ny, disc.nq
-    gx = jnp.zeros((disc.N + 1, n)).at[:-1].add(g[:, :n]).at[1:].add(g[:, n + nq :])
+    """Per-interval vectors over `v_k = (x_k, z_k, mu_k, x_{k+1})`, shape
+    `(N, 2 n + ni)`, gathered into the node blocks `w_k = (z_{k-1}, mu_{k-1}, x_k)`,
+    shape `(N + 1, m)`, the fixed components zeroed (they are not unknowns) and the
+    dummies zero."""
+    n, ni = disc.nq + disc.ny, disc.ni
+    gx = jnp.zeros((disc.N + 1, n)).at[:-1].add(g[:, :n]).at[1:].add(g[:, n + ni :])
     gx = gx * disc.free()
-    gm = jnp.concatenate([jnp.zeros((1, nq)), g[:, n : n + nq]])
+    gm = jnp.concatenate([jnp.zeros((1, ni)), g[:, n : n + ni]])
     return jnp.concatenate([gm, gx], axis=1)
 
 
@@ -215,24 +274,26 @@ def _horizon_terms(disc: _Discrete, X, M, args):
 def _kkt_blocks(disc: _Discrete, X, M, args):
     """The KKT matrix (the Hessian of the Lagrangian in `(X, M)`) as block tridiagonal.
 
-    Ordering `w_k = (mu_{k-1}, x_k)`: interval k's `l_k(x_k, mu_k, x_{k+1})` then
-    couples the `x` part of block k with all of block k+1. (The other order,
-    `(x_k, mu_k)`, has a singular first pivot when `x_0` is fixed: `mu_0` would meet
-    only zeros.) The dummy `mu_{-1}` has diagonal `-1`, so that the block sizes
-    agree and the inertia count stays simple. Returns the diagonal blocks `D`, shape
-    `(N + 1, m, m)`, and the couplings `B`, `B[k]` the block of rows `w_{k-1}`,
-    columns `w_k` (`B[0] = 0`). The rows and columns of the fixed end components are
-    replaced by the identity (their step is zero).
+    Ordering `w_k = (z_{k-1}, mu_{k-1}, x_k)`: interval k's
+    `l_k(x_k, z_k, mu_k, x_{k+1})` then couples the `x` part of block k with all of
+    block k+1. (The other order, `(x_k, mu_k)`, has a singular first pivot when
+    `x_0` is fixed: `mu_0` would meet only zeros.) The dummies `z_{-1}` and `mu_{-1}`
+    have diagonal `+1` and `-1`, so that the block sizes agree and the inertia count
+    stays simple. Returns the diagonal blocks `D`, shape `(N + 1, m, m)`, and the
+    couplings `B`, `B[k]` the block of rows `w_{k-1}`, columns `w_k` (`B[0] = 0`).
+    The rows and columns of the fixed end components are replaced by the identity
+    (their step is zero).
     """
-    n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
-    m = n + nq
+    n, ni, N = disc.nq + disc.ny, disc.ni, disc.N
+    m = n + ni
     Hk = jax.vmap(jax.hessian(lambda v: disc.augmented(v, args)))(_stack(X, M))
     D = jnp.zeros((N + 1, m, m))
-    D = D.at[:-1, nq:, nq:].add(Hk[:, :n, :n])
+    D = D.at[:-1, ni:, ni:].add(Hk[:, :n, :n])
     D = D.at[1:].add(Hk[:, n:, n:])
-    D = D.at[0, :nq, :nq].set(-jnp.eye(nq))
-    B = jnp.zeros((N + 1, m, m)).at[1:, nq:, :].set(Hk[:, :n, n:])
-    free = jnp.concatenate([jnp.ones((N + 1, nq)), disc.free()], axis=1)  # (N+1, m)
+    dummy = np.concatenate([np.ones(disc.nz), -np.ones(disc.nc)])
+    D = D.at[0, :ni, :ni].set(jnp.diag(dummy))
+    B = jnp.zeros((N + 1, m, m)).at[1:, ni:, :].set(Hk[:, :n, n:])
+    free = jnp.concatenate([jnp.ones((N + 1, ni)), disc.free()], axis=1)  # (N+1, m)
     # Fixed components: zero row and column, one on the diagonal.
     D = D * free[:, :, None] * free[:, None, :]
     D = D + jax.vmap(jnp.diag)(1.0 - free)
@@ -256,6 +317,21 @@ def _pivot_plan(nq: int, m: int) -> tuple[tuple[int, ...], ...]:
     """
     ys = tuple((2 * nq + j,) for j in range(m - 2 * nq))
     return ys + tuple((i, nq + i) for i in range(nq))
+
+
+def _gauss_pivot_plan(s: int, nq: int, ny: int) -> tuple[tuple[int, ...], ...]:
+    """The static pivots of a Gauss node block `w_k = (K, W, muR, muE, q_k, y_k)` of
+    interval `k - 1` (`_pivot_plan`'s reasoning): each stage control `W_i` alone (its
+    diagonal `h b_i d^2L/dydot^2`: positive), then each collocation multiplier with
+    its slope (`h (K_i - rho(Q_i) Y_i)` couples them by about `h`) and each
+    continuity multiplier with its node component (coupled by 1) as 2 x 2 pivots."""
+    n = nq + ny
+    nz = s * n
+    ni = nz + s * nq + n
+    ws = tuple((s * nq + j,) for j in range(s * ny))
+    slopes = tuple((nz + t, t) for t in range(s * nq))
+    nodes = tuple((nz + s * nq + j, ni + j) for j in range(n))
+    return ws + slopes + nodes
 
 
 def _gauss_jordan(S, plan):
@@ -393,17 +469,22 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
     others.
 
     Returns the step `(dX, dM, dT)` (`dT = 0` for a fixed horizon), the shift used,
-    and whether a correct inertia was found (exactly `(N + 1) nq` negative
-    eigenvalues, none zero).
+    and whether a correct inertia was found (exactly `(N + 1) nc` negative
+    eigenvalues, one per multiplier and dummy, none zero).
     """
-    n, nq, N = disc.nq + disc.ny, disc.nq, disc.N
+    n, nz, nc, N = disc.nq + disc.ny, disc.nz, disc.nc, disc.N
+    ni = nz + nc
     D, B = _kkt_blocks(disc, X, M, args)
-    primal = jnp.concatenate([jnp.zeros((N + 1, nq)), disc.free()], axis=1)
-    dual = jnp.concatenate([jnp.ones((N + 1, nq)), jnp.zeros((N + 1, n))], axis=1)
-    want = (N + 1) * nq
+    primal = jnp.concatenate([jnp.ones((N + 1, nz)), jnp.zeros((N + 1, nc)),
+                              disc.free()], axis=1)
+    dual = jnp.concatenate([jnp.zeros((N + 1, nz)), jnp.ones((N + 1, nc)),
+                            jnp.zeros((N + 1, n))], axis=1)
+    want = (N + 1) * nc
+    plan = disc.pivot_plan()
 
     def attempt(delta, delta_c):
-        Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F, nq)
+        Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F,
+                                       disc.nq, plan=plan)
         w = _back_substitute(Sinv, rt, B)
         if horizon is None:
             return w, jnp.zeros(()), (neg == want) & ~small, small
@@ -443,12 +524,12 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
         delta_c = jnp.where(tries == 0, jnp.where(small, scale_c, 0.0), delta_c)
         return tries + 1, delta, delta_c, w, dT, ok
 
-    w0 = jnp.zeros((N + 1, n + nq))
+    w0 = jnp.zeros((N + 1, n + ni))
     _, delta, _, w, dT, ok = jax.lax.while_loop(
         cond, body, (0, jnp.zeros(()), jnp.zeros(()), w0, jnp.zeros(()),
                      jnp.asarray(False))
     )
-    return w[:, nq:], w[1:, :nq], dT, delta, ok
+    return w[:, ni:], w[1:, :ni], dT, delta, ok
 
 
 def _forward(Sinv, B, r):
@@ -476,43 +557,56 @@ _PROJECTION_REFACTOR = 5
 _PROJECTION_TOL = 1e-6
 
 
-def _normal_equations(disc: _Discrete, X, args):
-    """The constraint Jacobian at `X` in its interval blocks and the factors of the
-    normal matrix `J F J^T` (`F` the free components: the fixed ones do not move).
+def _normal_equations(disc: _Discrete, X, Z, args):
+    """The constraint Jacobian at `(X, Z)` in its interval blocks and the factors of
+    the normal matrix `J F J^T` (`F` the free components: the fixed ones do not
+    move).
 
-    `c_k` depends on `x_k` and `x_{k+1}` only: `J` has the blocks `A_k = dc_k/dx_k`
-    and `C_k = dc_k/dx_{k+1}`, and `J F J^T` is block tridiagonal with `nq x nq`
-    blocks, `A_k A_k^T + C_k C_k^T` on the diagonal and `C_k A_{k+1}^T` beside it,
-    and positive definite where the constraints are independent: its block LDL^T
-    needs no pivoting nor inertia (`_factor` with 1 x 1 pivots in any order).
-    Returns `(A, C, Sinv, U)`, `U[k]` the block of rows `k - 1`, columns `k`.
+    `c_k` depends on `x_k`, `z_k` and `x_{k+1}` only: `J` has the blocks
+    `A_k = dc_k/dx_k`, `G_k = dc_k/dz_k` and `C_k = dc_k/dx_{k+1}`, and `J F J^T` is
+    block tridiagonal with `nc x nc` blocks, `A_k A_k^T + G_k G_k^T + C_k C_k^T` on
+    the diagonal and `C_k A_{k+1}^T` beside it, and positive definite where the
+    constraints are independent: its block LDL^T needs no pivoting nor inertia
+    (`_factor` with 1 x 1 pivots in any order). Returns `(A, G, C, Sinv, U)`, `U[k]`
+    the block of rows `k - 1`, columns `k` (`G` is empty for the midpoint rule).
     """
     F = disc.free()
-    A, C = jax.vmap(jax.jacfwd(lambda a, b: disc.constraint(a, b, args), (0, 1)))(
-        X[:-1], X[1:])
+    if disc.nz:
+        A, G, C = jax.vmap(jax.jacfwd(
+            lambda a, z, b: disc.constraint(a, z, b, args), (0, 1, 2)))(
+            X[:-1], Z, X[1:])
+    else:
+        A, C = jax.vmap(jax.jacfwd(
+            lambda a, b: disc.constraint(a, None, b, args), (0, 1)))(X[:-1], X[1:])
+        G = jnp.zeros(A.shape[:2] + (0,))
     A, C = A * F[:-1, None, :], C * F[1:, None, :]
     T = jnp.einsum("kin,kjn->kij", A, A) + jnp.einsum("kin,kjn->kij", C, C)
+    if disc.nz:
+        T = T + jnp.einsum("kin,kjn->kij", G, G)
     U = jnp.concatenate([jnp.zeros_like(T[:1]),
                          jnp.einsum("kin,kjn->kij", C[:-1], A[1:])])
-    nq = disc.nq
-    plan = tuple((i,) for i in range(nq))
-    Sinv, _, _, _ = _factor(T, U, jnp.zeros(T.shape[:2]), jnp.zeros(T.shape[:2]), nq,
-                            inertia=False, plan=plan)
-    return A, C, Sinv, U
+    plan = tuple((i,) for i in range(disc.nc))
+    Sinv, _, _, _ = _factor(T, U, jnp.zeros(T.shape[:2]), jnp.zeros(T.shape[:2]),
+                            disc.nq, inertia=False, plan=plan)
+    return A, G, C, Sinv, U
 
 
-def _normal_solve(A, C, Sinv, U, v, c):
-    """`lam = (J F J^T)^{-1} (J v + c)` with the factors of `_normal_equations`, and
-    `J^T lam` at the nodes (`v` at the nodes, zero on the fixed components)."""
+def _normal_solve(A, G, C, Sinv, U, v, vz, c):
+    """`lam = (J F J^T)^{-1} (J (v, vz) + c)` with the factors of `_normal_equations`,
+    and `J^T lam` at the nodes and in the intervals' `z` (`v` at the nodes, zero on
+    the fixed components; `vz` in the intervals)."""
     rhs = jnp.einsum("kin,kn->ki", A, v[:-1]) + jnp.einsum("kin,kn->ki", C, v[1:]) + c
+    if G.shape[-1]:
+        rhs = rhs + jnp.einsum("kin,kn->ki", G, vz)
     lam = _back_substitute(Sinv, _forward(Sinv, U, rhs), U)
     JT = jnp.zeros_like(v).at[:-1].add(jnp.einsum("kin,ki->kn", A, lam))
     JT = JT.at[1:].add(jnp.einsum("kin,ki->kn", C, lam))
-    return lam, JT
+    return lam, JT, jnp.einsum("kin,ki->kn", G, lam)
 
 
-def _project(disc: _Discrete, X0, args):
-    """A point of D_d^(2) near the guess: `min |X - X0|^2` s.t. `c(X) = 0`, nearly.
+def _project(disc: _Discrete, X0, Z0, args):
+    """A point of D_d^(2) near the guess: `min |X - X0|^2 + |Z - Z0|^2` s.t.
+    `c(X, Z) = 0`, nearly.
 
     A configuration path with made-up velocities violates the constraints (a
     heading that does not follow the path); the optimisation started there takes
@@ -521,7 +615,7 @@ def _project(disc: _Discrete, X0, args):
     neglected: linear convergence, about 0.3 per step on the obstacle): each is the
     least-squares step `dX = r - J^T lam`, `J J^T lam = J r + c`, `r = X0 - X` on the
     free components (the solution of `[[I, J^T], [J, 0]] [dX; lam] = [r; -c]`, by
-    the normal equations' `nq x nq` blocks instead of that matrix's `2 nq + ny`:
+    the normal equations' `nc x nc` blocks instead of that matrix's `2 nq + ny`:
     `_normal_equations`). After the first `_PROJECTION_REFACTOR` steps `J` and its
     factors are kept and only `r` and `c` change (chord steps, at the same rate: a
     constraint evaluation and the two triangular sweeps, against a factorisation),
@@ -529,41 +623,43 @@ def _project(disc: _Discrete, X0, args):
     the size of the last refactorised step. Refactorising at every step cost
     two-thirds of the whole solve at 64 intervals; minimum-norm Newton steps
     instead, quadratic, landed on the obstacle's mirror optimum more often from the
-    bent path.
+    bent path. (For Gauss collocation, `Z` holds the stage slopes.)
     """
     free = disc.free()
 
-    def constraints(X):
-        return _objective_and_constraints(disc, X, args)[1]
+    def constraints(X, Z):
+        return _objective_and_constraints(disc, X, Z, args)[1]
 
     def cond(carry):
-        _, k, c, _ = carry
+        _, _, k, c, _ = carry
         return (jnp.max(jnp.abs(c)) > _PROJECTION_TOL) & (k < _PROJECTION_STEPS)
 
     def body(carry):
-        X, k, c, factors = carry
+        X, Z, k, c, factors = carry
         factors = jax.lax.cond(k < _PROJECTION_REFACTOR,
-                               lambda: _normal_equations(disc, X, args),
+                               lambda: _normal_equations(disc, X, Z, args),
                                lambda: factors)
-        r = (X0 - X) * free
-        _, JT = _normal_solve(*factors, r, c)
-        X = X + r - JT
-        return X, k + 1, constraints(X), factors
+        r, rz = (X0 - X) * free, Z0 - Z
+        _, JT, JTz = _normal_solve(*factors, r, rz, c)
+        X, Z = X + r - JT, Z + rz - JTz
+        return X, Z, k + 1, constraints(X, Z), factors
 
-    N, nq, n = disc.N, disc.nq, disc.nq + disc.ny
-    blank = (jnp.zeros((N, nq, n)), jnp.zeros((N, nq, n)), jnp.zeros((N, nq, nq)),
-             jnp.zeros((N, nq, nq)))
-    X, _, _, _ = jax.lax.while_loop(cond, body, (X0, 0, constraints(X0), blank))
-    return jnp.where(jnp.all(jnp.isfinite(X)), X, X0)
+    N, nc, nz, n = disc.N, disc.nc, disc.nz, disc.nq + disc.ny
+    blank = (jnp.zeros((N, nc, n)), jnp.zeros((N, nc, nz)), jnp.zeros((N, nc, n)),
+             jnp.zeros((N, nc, nc)), jnp.zeros((N, nc, nc)))
+    X, Z, _, _, _ = jax.lax.while_loop(
+        cond, body, (X0, Z0, 0, constraints(X0, Z0), blank))
+    ok = jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(Z))
+    return jnp.where(ok, X, X0), jnp.where(ok, Z, Z0)
 
 
-def _least_squares_multipliers(disc: _Discrete, X, F0, args):
+def _least_squares_multipliers(disc: _Discrete, X, Z, F0, args):
     """`mu` minimising `|grad f + J^T mu|` at the guess (`F0` the KKT gradient at
     `mu = 0`, zero on the fixed components): `J J^T mu = -J grad f`, by the normal
-    equations (`_normal_equations`)."""
-    g = F0[:, disc.nq :]
-    mu, _ = _normal_solve(*_normal_equations(disc, X, args), -g,
-                          jnp.zeros((disc.N, disc.nq)))
+    equations (`_normal_equations`); `grad f` in `X` and in `Z`."""
+    g, gz = F0[:, disc.ni :], F0[1:, : disc.nz]
+    mu, _, _ = _normal_solve(*_normal_equations(disc, X, Z, args), -g, -gz,
+                             jnp.zeros((disc.N, disc.nc)))
     return mu
 
 
@@ -602,8 +698,8 @@ _ROUNDOFF = 1e3 * float(np.finfo(np.float64).eps)
 
 
 def _merit(disc, X, M, penalty, args):
-    f, c = _objective_and_constraints(disc, X, args)
-    return f + jnp.sum(M * c) + 0.5 * penalty * jnp.sum(c**2), c
+    f, c = _objective_and_constraints(disc, X, M, args)
+    return f + jnp.sum(M[:, disc.nz :] * c) + 0.5 * penalty * jnp.sum(c**2), c
 
 
 def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
@@ -633,11 +729,12 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
         phi, c = _merit(d, s.X, s.M, s.penalty, args)
         # Directional derivative of the merit function along (dX, dT, dM): with
         # W dx + J^T dM = -grad_x Lagrangian and J dx = -c (the Newton equations, x
-        # the primal unknowns X and T), dphi = -dx^T W dx + 2 c.dM - r |c|^2, and
-        # dx^T W dx = -Fx.dx + c.dM.
-        Fx = s.F[:, disc.nq :]
-        cdm = jnp.sum(c * dM)
-        dWd = -jnp.sum(Fx * dX) - s.F_T * dT + cdm
+        # the primal unknowns X, Z and T), dphi = -dx^T W dx + 2 c.dM - r |c|^2,
+        # and dx^T W dx = -Fx.dx + c.dM.
+        nz, ni = disc.nz, disc.ni
+        cdm = jnp.sum(c * dM[:, nz:])
+        dWd = (-jnp.sum(s.F[:, ni:] * dX) - jnp.sum(s.F[1:, :nz] * dM[:, :nz])
+               - s.F_T * dT + cdm)
         c2 = jnp.sum(c**2)
         need = jnp.where(c2 > 0, 2 * (2 * cdm - dWd) / jnp.where(c2 > 0, c2, 1.0), 0.0)
         penalty = jnp.maximum(s.penalty, need + 1.0)
@@ -691,9 +788,10 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
 
     # The projection and the first multipliers on the starting horizon.
     T0 = disc.t1 - disc.t0
-    X = _project(disc, X, args)
+    X, Z = _project(disc, X, M[:, : disc.nz], args)
+    M = jnp.concatenate([Z, jnp.zeros((disc.N, disc.nc))], axis=1)
     F, _ = _kkt_gradient(disc, X, M, args)
-    M = _least_squares_multipliers(disc, X, F, args)
+    M = jnp.concatenate([Z, _least_squares_multipliers(disc, X, Z, F, args)], axis=1)
     F, F_T = gradient(X, M, T0)
     init = _State(X=X, M=M, F=F, T=T0, F_T=F_T, penalty=jnp.ones(()),
                   delta=jnp.zeros(()), step=jnp.zeros((), int),
@@ -728,6 +826,19 @@ def _initial_states(disc: _Discrete, q, qdot, y, has_y, args):
     return X
 
 
+def _initial_slopes(disc: _Discrete, X):
+    """Gauss collocation's stage slopes to start from: each interval's chord,
+    `K_i = (q_{k+1} - q_k) / h`, `W_i = (y_{k+1} - y_k) / h` (the projection then
+    puts them on the constraints). Empty for the midpoint rule."""
+    if not disc.nz:
+        return jnp.zeros((disc.N, 0))
+    nq, s = disc.nq, disc.stages
+    chord = (X[1:] - X[:-1]) / disc.h
+    K = jnp.tile(chord[:, None, :nq], (1, s, 1)).reshape(disc.N, -1)
+    W = jnp.tile(chord[:, None, nq:], (1, s, 1)).reshape(disc.N, -1)
+    return jnp.concatenate([K, W], axis=1)
+
+
 @eqx.filter_jit
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     """The solve and the arrays of its Solution, in one program (a warm call then
@@ -739,16 +850,17 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
         (X[0, :nq_] + X[1, :nq_]) / 2, (X[0, nq_:] + X[1, nq_:]) / 2,
         (X[1, nq_:] - X[0, nq_:]) / h, args)
     singular_values = jnp.linalg.svd(legendre, compute_uv=False)
-    M = jnp.zeros((disc.N, disc.nq))
+    M = jnp.concatenate([_initial_slopes(disc, X), jnp.zeros((disc.N, disc.nc))],
+                        axis=1)
     s, result = _iterate(disc, X, M, args, max_steps, tol)
     if disc.free_time:
         disc = _with_horizon(disc, s.T)
     _, g = _kkt_gradient(disc, s.X, s.M, args)
-    n, nq = disc.nq + disc.ny, disc.nq
+    n = disc.nq + disc.ny
     # The discrete Legendre transforms (module docstring): p_k = -D_1 l_k, and at the
     # last node p_N = D_2 l_{N-1}.
-    P = jnp.concatenate([-g[:, :n], g[-1:, n + nq :]])
-    f, _ = _objective_and_constraints(disc, s.X, args)
+    P = jnp.concatenate([-g[:, :n], g[-1:, n + disc.ni :]])
+    f, _ = _objective_and_constraints(disc, s.X, s.M, args)
     fields = dict(
         converged=result == RESULTS.successful,
         result=result,
@@ -860,6 +972,7 @@ def direct(
     *,
     nodes: int = DEFAULT_NODES,
     guess: Callable | Solution | None = None,
+    integrator: GaussLegendre = GaussLegendre(1),
     max_steps: int = 100,
     tol: float = 1e-11,
     throw: bool = True,
@@ -892,6 +1005,14 @@ def direct(
         autodiff of the path); a callable `t -> (q, y)`; or a `tdstar.Solution`.
         Multipliers start at zero, and the prescribed end components replace the
         path's.
+    - `integrator`: the transcription. `tdstar.GaussLegendre(1)` (the default) is
+        the paper's midpoint rule above; `tdstar.GaussLegendre(s)`, `s >= 2`, is
+        s-stage Gauss collocation on D (order `2 s`): the stage slopes of `q` and `y`
+        are unknowns, the constraint `qdot = rho(q) y` holds at the Gauss points,
+        and the cost is their quadrature. Its optimality conditions are
+        `tdstar.GaussLegendre(s)` on Hamilton's equations, so that the result is
+        the extremal of `tdstar.solve` with that integrator, one step per interval
+        (docs/direct.md, "Higher order").
     - `max_steps`: the most Newton iterations.
     - `tol`: the solve stops when the KKT residual's max norm is below `tol`.
     - `throw`: raise `tdstar.ShootingError` if the solve fails; if `False`, return the
@@ -900,14 +1021,15 @@ def direct(
     **Returns:** a `tdstar.Solution` on the `N + 1` nodes: `zs` the states and
     discrete costates `(q, y, pq, py)`, `cost` the discrete action `sum_k L_d`,
     `residual` the KKT residual, `iterations` the Newton iterations. Its `evaluate`
-    re-integrates Hamilton's equations from the nearest node with the implicit
-    midpoint rule (one step), the Hamiltonian counterpart of the transcription.
+    re-integrates Hamilton's equations from the nearest node with `integrator` (one
+    step), the Hamiltonian counterpart of the transcription.
 
     **Raises:**
 
     - `ValueError` for a BVP built from a bare Hamiltonian, with `bc` or a missing
-        end, too few `nodes`, a guess of the wrong shape, or a problem whose Legendre
-        map is singular at the guess.
+        end, too few `nodes`, a guess of the wrong shape, an `integrator` other than
+        `tdstar.GaussLegendre`, or a problem whose Legendre map is singular at the
+        guess.
     - `tdstar.ShootingError` with `throw=True` if the solve fails.
     """
     check_x64("tdstar.direct")
@@ -936,6 +1058,13 @@ def direct(
             "for a bounded problem without a guess)."
         )
     nodes = check_int("nodes", nodes, minimum=4)
+    if not isinstance(integrator, GaussLegendre):
+        raise ValueError(
+            "`integrator` must be a `tdstar.GaussLegendre(stages)` (the transcription: "
+            "1 stage is the paper's midpoint rule, more are Gauss collocation); got "
+            f"{type(integrator).__name__}. Other integrators have no discrete "
+            "Lagrangian here."
+        )
     max_steps = check_int("max_steps", max_steps)
     nq, ny = problem.nq, problem.ny
     args = traced_args(args)
@@ -957,6 +1086,7 @@ def direct(
         fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
         N=nodes,
         free_time=bvp.free_time,
+        stages=integrator.stages,
     )
     ts = disc.times()
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
@@ -965,7 +1095,7 @@ def direct(
     )
     _check_regular(singular_values)
     sol = Solution(**fields, hamiltonian=bvp.hamiltonian, args=args,
-                   integrator=GaussLegendre(1), steps=1)
+                   integrator=integrator, steps=1)
     if throw and not bool(sol.converged):
         raise ShootingError(
             f"tdstar.direct failed: {RESULTS[sol.result]}\n"
