@@ -264,6 +264,13 @@ def test_too_few_nodes():
         tdstar.direct(bvp, nodes=2)
 
 
+@pytest.mark.parametrize("integrator", [tdstar.SymplecticEuler(), "GaussLegendre"])
+def test_integrator_must_be_gauss_legendre(integrator):
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    with pytest.raises(ValueError, match="`integrator` must be a `tdstar.Gauss"):
+        tdstar.direct(bvp, integrator=integrator)
+
+
 @pytest.mark.parametrize(
     "guess, match",
     [
@@ -582,3 +589,52 @@ def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp,
     assert bool(shot.converged)
     assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
     np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs), atol=1e-10)
+
+
+# s-stage Gauss collocation (`integrator=tdstar.GaussLegendre(s)`): the same argument
+# for any symplectic Runge-Kutta method. With the stage slopes K_i, W_i of (q, y) as
+# unknowns, the constraint at the Gauss points and the cost by Gauss quadrature, the
+# transcription is GaussLegendre(s) applied to the control system; Gauss's tableau
+# satisfies b_i a_ij + b_j a_ji = b_i b_j, so Hager's adjoint scheme is Gauss again,
+# and the KKT conditions are GaussLegendre(s) on Hamilton's equations, the nodal
+# costates being the continuity multipliers (= the discrete Legendre transforms of
+# tdstar._direct).
+
+
+@pytest.mark.parametrize("stages", [2, 3])
+def test_gauss_collocation_is_exact_on_the_double_integrator(stages):
+    # The closed form: q = 3t^2 - 2t^3, y = 6t - 6t^2, pq = 12, py = u = 6 - 12t,
+    # cost 6. Hamilton's equations of H = pq y + py^2/2 are linear, z' = A z with A
+    # nilpotent (A^4 = 0), and a GaussLegendre(s) step is the (s, s) Pade
+    # approximant of exp(h A), which agrees with the exponential series through
+    # (h A)^(2s): for s >= 2, exactly. The stage values of the linear py are exact
+    # too (collocation polynomials of degree s), and so is the Gauss quadrature of
+    # u^2/2 (degree 2 <= 2s - 1). So on 4 intervals the direct solution must be the
+    # continuous one to round-off: states, costates (from the multipliers) and cost.
+    bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
+    sol = tdstar.direct(bvp, nodes=4, integrator=tdstar.GaussLegendre(stages))
+    t = np.asarray(sol.ts)
+    exact = np.stack([3 * t**2 - 2 * t**3, 6 * t - 6 * t**2, 12 + 0 * t, 6 - 12 * t],
+                     axis=1)
+    assert bool(sol.converged)
+    np.testing.assert_allclose(np.asarray(sol.zs), exact, rtol=0, atol=1e-12)
+    assert abs(float(sol.cost) - 6.0) < 1e-12
+
+
+@pytest.mark.slow
+def test_direct_equals_gauss_shooting_on_the_obstacle(obstacle_bvp):
+    """Obstacle, kappa = 0.25, 16 intervals of GaussLegendre(2) from the bent
+    configuration path: direct and shooting on 16 segments x 1 GaussLegendre(2)
+    step give the same extremal to 1e-10 in cost and in the states and costates at
+    every node (measured: 4e-14 and 3e-12), a nonlinear check of the argument
+    above. (Its cost, 16.985488, is 5.6e-3 above the README's 16.979868, the
+    midpoint rule's at 64 intervals 1.0e-2.)"""
+    N, gauss = 16, tdstar.GaussLegendre(2)
+    sol = tdstar.direct(obstacle_bvp, {"kappa": 0.25}, nodes=N, guess=bent_path,
+                        integrator=gauss)
+    shot = tdstar.solve(obstacle_bvp, {"kappa": 0.25}, guess=sol, segments=N,
+                        steps=1, integrator=gauss, root_finder=NEWTON)
+    assert bool(shot.converged)
+    assert abs(float(shot.cost) - float(sol.cost)) < 1e-10
+    np.testing.assert_allclose(np.asarray(shot.zs), np.asarray(sol.zs), rtol=0,
+                               atol=1e-10)

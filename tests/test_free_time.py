@@ -310,6 +310,19 @@ def test_direct_with_a_free_time_closed_form(di):
                                rtol=0, atol=1e-10)
 
 
+def test_direct_gauss_with_a_free_time_is_exact():
+    # With GaussLegendre(2) the fixed-horizon optimum is the continuous one
+    # (tests/test_direct.py: the Gauss step is exact on the double integrator), so
+    # E_N(T) = 6 D^2 / T^3 at any N and the free horizon is T* itself, J = 4 c T*/3:
+    # the border of the KKT matrix by T with the stage slopes among the unknowns.
+    bvp = double_integrator_bvp(tdstar.FreeTime(2.0))
+    sol = tdstar.direct(bvp, {"c": 1.0}, nodes=8, integrator=tdstar.GaussLegendre(2))
+    T = closed_form_T(1.0)
+    assert bool(sol.converged)
+    assert abs(float(sol.ts[-1] - sol.ts[0]) - T) < 1e-12
+    assert abs(float(sol.cost) - 4 * T / 3) < 1e-12
+
+
 def test_negative_horizon_is_reported(di):
     # Inside jit the FreeTime guess is traced and not checked. The equations have
     # the root T = -(18 d^2/c)^(1/4) too (they depend on T^4), no trajectory forward

@@ -159,7 +159,7 @@ class _Discrete(eqx.Module):
         s, nq, ny, h = self.stages, self.nq, self.ny, self.h
         A, _, _ = tableau(s)
         K, W = z[: s * nq].reshape(s, nq), z[s * nq :].reshape(s, ny)
-        return K, W, xa[:nq] + h * (A @ K), xa[nq:] + h * (A @ W)
+        return K, W, xa[None, :nq] + h * (A @ K), xa[None, nq:] + h * (A @ W)
 
     def lagrangian_d(self, xa, z, xb, args):
         """`L_d(x_k, x_{k+1}) = h L(qbar, ybar, (y_{k+1} - y_k) / h)` (midpoint), or
