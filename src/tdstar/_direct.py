@@ -45,6 +45,19 @@ quadrature of the cost; the midpoint rule being a symplectic Runge-Kutta method
 rule (`tdstar.GaussLegendre(1)`) on Hamilton's equations: direct and midpoint shooting
 on the same grid give the same extremal (tests/test_direct.py, to 1e-10).
 
+Higher order (beyond the paper): s-stage Gauss collocation on D (`integrator=
+tdstar.GaussLegendre(s)`). Each interval has its own unknowns `z_k = (K, W)`, the stage
+slopes of q and of y (`W_i` the stage control), with stage values `Q_i = q_k + h
+sum_j a_ij K_j`, `Y_i = y_k + h sum_j a_ij W_j`; its constraints are the collocation
+conditions `h (K_i - rho(Q_i) Y_i)` and the continuity `x_{k+1} - x_k - h sum_i b_i
+(K_i, W_i)`, and `L_d = h sum_i b_i L(Q_i, Y_i, W_i)`. The interval block of the
+unknowns is `(z_k, mu_k)` (for the midpoint rule `z_k` is empty), and everything
+below runs on it unchanged. Gauss being symplectic, Hager's adjoint scheme is Gauss
+again: the KKT conditions are `tdstar.GaussLegendre(s)` on Hamilton's equations,
+with the same costates `p_k = -D_1 l_k` (here the continuity multipliers), so
+that direct and GaussLegendre(s) shooting on the same grid agree (tests/
+test_direct.py, to 1e-10) and the cost converges at order 2s (docs/direct.md).
+
 The solver (one documented solver, written here because no optimistix solver handles
 equality constraints): Newton's method on the KKT system (exact Hessian of the
 Lagrangian by autodiff), the Hessian's inertia corrected as in IPOPT (Wachter and
