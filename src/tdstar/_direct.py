@@ -757,7 +757,8 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
             jnp.abs(dphi) <= _ROUNDOFF * (1 + jnp.abs(phi)))
         # The step limit (module docstring): the first trial step moves no node
         # component (nor the horizon) by more than `_STEP_LIMIT 2^k (1 + |X|)` at
-        # iteration k.
+        # iteration k. (Gauss's stage slopes are left out: they follow the nodes, and
+        # are rates, on another scale.)
         limit = _STEP_LIMIT * 2.0 ** s.step * (1 + jnp.max(jnp.abs(s.X)))
         size = jnp.maximum(jnp.max(jnp.abs(dX)), jnp.abs(dT))
         first = jnp.where(local | (size <= limit), 1.0,
