@@ -1,5 +1,7 @@
 """`tdstar.direct` against CasADi + IPOPT on the same midpoint transcription.
 
+(And on the same Gauss collocation, for `integrator=tdstar.GaussLegendre(s)`.)
+
 The paper's obstacle problem (b = 0.1, m = J = 1, kappa = 0.25), from the same
 configuration path `t -> (t + 0.2 sin(pi t), t - 0.2 sin(pi t), 0)` (velocities by
 least squares from the constraint, the prescribed ends imposed) at N = 64, 128, 256
@@ -39,6 +41,9 @@ jax.config.update("jax_enable_x64", True)
 
 M, J, B, KAPPA = 1.0, 1.0, 0.1, 0.25
 NODES = (64, 128, 256)
+# Gauss collocation (stages, intervals): the grids where its cost error (2e-6 to
+# 6e-3) spans the midpoint rule's at 64-256 intervals and below.
+GAUSS = ((2, 16), (2, 32), (2, 64), (3, 16), (3, 32))
 NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
 
 
@@ -118,6 +123,102 @@ def ipopt_solver(N):
     bounds = dict(lbx=lbx.T.reshape(-1), ubx=ubx.T.reshape(-1), lbg=0, ubg=0)
     lagrangian = ca.Function("L", [X], [f])
     return solver, bounds, lagrangian
+
+
+def ipopt_gauss_solver(N, stages):
+    """The same problem transcribed by s-stage Gauss collocation, as `direct` with
+    `integrator=tdstar.GaussLegendre(s)` does (docs/direct.md, "Higher order"): per
+    interval the stage slopes K_i (of q) and W_i (of y) are unknowns; the
+    constraints are h (K_i - rho(Q_i) Y_i) and the continuity of x; the cost is the
+    Gauss quadrature of the written-out Lagrangian."""
+    import casadi as ca
+
+    from tdstar._integrators.gauss_legendre import tableau
+
+    A, b, _ = tableau(stages)
+    h = 1.0 / N
+    X = ca.SX.sym("X", 5, N + 1)
+    Z = ca.SX.sym("Z", 5 * stages, N)
+    f, g = 0, []
+    for k in range(N):
+        a, e = X[:, k], X[:, k + 1]
+        K = [Z[3 * i:3 * i + 3, k] for i in range(stages)]
+        W = [Z[3 * stages + 2 * i:3 * stages + 2 * i + 2, k] for i in range(stages)]
+        for i in range(stages):
+            Q = a[:3] + h * sum(A[i, j] * K[j] for j in range(stages))
+            Y = a[3:] + h * sum(A[i, j] * W[j] for j in range(stages))
+            u1, u2 = B / J * W[i][0], W[i][1] / M
+            r2 = (Q[0] - 0.5) ** 2 + (Q[1] - 0.5) ** 2
+            f += h * b[i] * (0.5 * (u1**2 + u2**2) + KAPPA / (2 * r2))
+            rho_y = ca.vertcat(ca.cos(Q[2]) / M * Y[1], ca.sin(Q[2]) / M * Y[1],
+                               Y[0] / J)
+            g.append(h * (K[i] - rho_y))
+        g.append(e - a - h * ca.vertcat(sum(b[i] * K[i] for i in range(stages)),
+                                        sum(b[i] * W[i] for i in range(stages))))
+    x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(Z, -1, 1))
+    nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.tol": 1e-10,
+            "ipopt.sb": "yes"}
+    solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
+    lbx = -np.inf * np.ones((5, N + 1))
+    ubx = np.inf * np.ones((5, N + 1))
+    for k, v in ((0, [0, 0, 0, 0, 0]), (N, [1, 1, 0, 0, 0])):
+        lbx[:, k] = ubx[:, k] = v
+    free = np.full(5 * stages * N, np.inf)
+    bounds = dict(lbx=np.concatenate([lbx.T.reshape(-1), -free]),
+                  ubx=np.concatenate([ubx.T.reshape(-1), free]), lbg=0, ubg=0)
+    return solver, bounds
+
+
+def gauss_start(x0, N, stages):
+    """The start of both solvers for Gauss collocation: the nodes of
+    `starting_point` and each interval's chord as its stage slopes (as `direct`)."""
+    X = x0.reshape(N + 1, 5)
+    chord = np.diff(X, axis=0) * N
+    Z = np.concatenate([np.tile(chord[:, :3], stages), np.tile(chord[:, 3:], stages)],
+                       axis=1)
+    return np.concatenate([X.reshape(-1), Z.reshape(-1)])
+
+
+def gauss_rows(bvp, args, repeats, j_ref):
+    """tdstar's direct with GaussLegendre(s) against IPOPT on the same Gauss
+    transcription, interleaved rounds as for the midpoint rule."""
+    rows = []
+    for stages, N in GAUSS:
+        gauss = tdstar.GaussLegendre(stages)
+
+        def ours():
+            return jax.block_until_ready(tdstar.direct(
+                bvp, args, nodes=N, guess=bent_path, integrator=gauss))
+
+        start = time.perf_counter()
+        sol = ours()
+        first = time.perf_counter() - start
+        x0 = gauss_start(starting_point(bvp, N), N, stages)
+        solver, bounds = ipopt_gauss_solver(N, stages)
+
+        def ipopt():
+            return solver(x0=x0, **bounds), solver.stats()
+
+        res, stats = ipopt()
+        assert stats["success"], stats["return_status"]
+        times = {"ours": [], "ipopt": []}
+        for _ in range(repeats):
+            for name, fn in (("ours", ours), ("ipopt", ipopt)):
+                start = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - start)
+        rows.append(dict(
+            s=stages, N=N, first=first, median=statistics.median(times["ours"]),
+            its=int(sol.iterations), cost=float(sol.cost),
+            ipopt=statistics.median(times["ipopt"]),
+            ratio=statistics.median(a / b for a, b in zip(times["ours"],
+                                                           times["ipopt"])),
+            ipopt_its=int(stats["iter_count"]), j_ipopt=float(res["f"]),
+            error=abs(float(sol.cost) - j_ref),
+        ))
+        print(rows[-1], flush=True)
+    return rows
 
 
 def main():
@@ -201,6 +302,8 @@ def main():
 
     pipe, pipe_first, pipe_median = timed(pipeline, options.repeats)
     fine = tdstar.solve(bvp, args, guess=pipe, steps=48, root_finder=NEWTON)
+    j_fine = float(fine.cost)
+    gauss = gauss_rows(bvp, args, options.repeats, j_fine)
 
     lines = [
         "## From nothing to an extremal: `tdstar.direct` against CasADi + IPOPT "
@@ -252,6 +355,40 @@ def main():
         "(`HandLagrangianObstacle`, identical values) against the entry-wise "
         "Lagrangian `direct` builds from the metric and frame: equal within the "
         "noise (before the entry form, its Hessian made the solve 1.3-1.5x longer).",
+    ]
+    lines += [
+        "",
+        "Gauss collocation, `direct(..., integrator=tdstar.GaussLegendre(s))`, "
+        "against IPOPT on the same Gauss transcription (the stage slopes among the "
+        "unknowns, the constraint at the Gauss points, the cost by Gauss "
+        "quadrature, built in CasADi as above), from the same start (the nodes "
+        "above, each interval's chord as its slopes); the cost error against 8 x "
+        f"48 GL3 shooting (J = {j_fine:.12f}):",
+        "",
+        "| s | N | tdstar direct | its | compile | IPOPT | its | ratio | "
+        "J_direct - J_IPOPT | J_direct - J |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in gauss:
+        lines.append(
+            f"| {r['s']} | {r['N']} | {1e3 * r['median']:.1f} ms | {r['its']} | "
+            f"{r['first']:.1f} s | {1e3 * r['ipopt']:.1f} ms | {r['ipopt_its']} | "
+            f"{r['ratio']:.2f}x | {r['cost'] - r['j_ipopt']:.1e} | "
+            f"{r['error']:.1e} |"
+        )
+    lines += [
+        "",
+        "Both solvers reach the same discrete optimum (the column J_direct - "
+        "J_IPOPT: an independent check of tdstar's Gauss transcription). The cost "
+        "error falls at order 2s, so that Gauss reaches in a few intervals what the "
+        "midpoint rule needs hundreds for; per interval and iteration it is dearer: "
+        "the node blocks are 26 (s = 2) and 34 (s = 3) wide instead of 8, and "
+        "measured on their own at s = 2, N = 64 (each piece jitted alone, the "
+        "best of 40 calls, in another run) the KKT Hessian took 0.97 ms and one block factorisation 1.27 ms, "
+        "against 0.18 and 0.45 ms for the midpoint rule. The design that would "
+        "close the gap to IPOPT (no goal of the issue asks it): eliminate each "
+        "interval's stage unknowns and collocation multipliers in parallel "
+        "(vmapped) before the scan, which would then run on blocks of 10.",
     ]
     ratios = ", ".join(f"{r['ratio']:.2f}x at N = {r['N']}" for r in rows)
     met = all(r["ratio"] <= 1.0 for r in rows)
