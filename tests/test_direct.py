@@ -380,6 +380,49 @@ def test_block_factorisation_against_dense(case):
         assert int(neg) == D.shape[0] * nq
 
 
+def test_condensed_gauss_factorisation_against_dense():
+    # Gauss collocation's KKT matrix (the obstacle problem, s = 2, N = 4, at a
+    # random point with random multipliers: indefinite), solved with the stage
+    # unknowns eliminated first (`_condense`): the solution and the count of negative
+    # eigenvalues of numpy's dense solve and eigvalsh. The end is partly free (the
+    # last node's heading and first velocity are unknowns too), so that the fixed
+    # components' identity rows meet the free ones in the last block.
+    from tdstar._direct import _condense, _Discrete, _kkt_blocks
+
+    problem = obstacle_problem()
+    fixed = (True,) * 5
+    disc = _Discrete(problem=problem, lagrangian=problem.lagrangian,
+                     t0=jnp.asarray(0.0), t1=jnp.asarray(1.0),
+                     values0=jnp.zeros(5), values1=jnp.array([1.0, 1, 0, 0, 0]),
+                     fixed0=fixed, fixed1=(True, True, False, False, True), N=4,
+                     stages=2)
+    rng = np.random.default_rng(3)
+    X = jnp.asarray(np.linspace(0, 1, 5)[:, None] * np.array([1, 1, 0, 0, 0])
+                    + 0.1 * rng.normal(size=(5, 5)))
+    M = jnp.asarray(rng.normal(size=(4, disc.ni)))
+    # (Jitted: op by op, the vmapped Hessian and the scans took 10 s.)
+    D, B = jax.jit(lambda X, M: _kkt_blocks(disc, X, M, {"kappa": 0.25}))(X, M)
+    A = _dense(np.asarray(D), np.asarray(B))
+    eigenvalues = np.linalg.eigvalsh(A)
+    assert np.min(np.abs(eigenvalues)) > 1e-8
+    r = rng.normal(size=D.shape[:2])
+    local = disc.nz + disc.stages * disc.nq
+
+    @jax.jit
+    def condensed(D, B, r):
+        factors, neg, weak = _condense(D, B, jnp.zeros(D.shape[:2]), local,
+                                       *disc.condensed_plans())
+        return factors.solve(r), neg, weak
+
+    w, neg, weak = condensed(D, B, jnp.asarray(r))
+    w = np.asarray(w)
+    expected = np.linalg.solve(A, r.reshape(-1)).reshape(r.shape)
+    assert not bool(weak)
+    assert int(neg) == int(np.sum(eigenvalues < 0))
+    np.testing.assert_allclose(w, expected, rtol=0,
+                               atol=1e-9 * np.max(np.abs(expected)))
+
+
 # ---------------------------------------------------------------------------------
 # The paper's obstacle problem (b = 0.1, m = J = 1, obstacle at (0.5, 0.5)).
 # ---------------------------------------------------------------------------------

@@ -72,8 +72,10 @@ step limit" made to expire), so that the first wild Newton steps from a crude gu
 cannot jump across a barrier of the cost to another optimum. The KKT matrix is block
 tridiagonal in the node ordering `w_k = (mu_{k-1}, x_k)`: a block LDL^T elimination
 in a `lax.scan` solves it in `O(N m^3)` (`m = 2 nq + ny`) and gives the inertia for
-free (Sylvester's law on the block pivots). A free final time borders the matrix by
-the horizon's row and column (one scalar Schur complement).
+free (Sylvester's law on the block pivots). (For Gauss collocation each interval's
+stage unknowns are eliminated first, all intervals at once: `_condense`.) A free
+final time borders the matrix by the horizon's row and column (one scalar Schur
+complement).
 """
 
 import functools as ft
@@ -235,6 +237,18 @@ class _Discrete(eqx.Module):
         mask[0] = ~np.asarray(self.fixed0)
         mask[-1] = ~np.asarray(self.fixed1)
         return jnp.asarray(mask)
+
+    def condensed_plans(self):
+        """Gauss's pivots for `_condense`: of a local block `(K, W, muR)`, each stage
+        control alone and each collocation multiplier with its slope; of a reduced
+        block `(muE, x)`, each continuity multiplier with its node component (the
+        pairs of `_gauss_pivot_plan`)."""
+        s, nq, ny = self.stages, self.nq, self.ny
+        n, nz = nq + ny, self.nz
+        local = (tuple((s * nq + j,) for j in range(s * ny))
+                 + tuple((nz + t, t) for t in range(s * nq)))
+        reduced = tuple((j, n + j) for j in range(n))
+        return local, reduced
 
     def pivot_plan(self):
         """The static pivots of `_gauss_jordan` for a node block (`_pivot_plan`)."""
@@ -442,7 +456,7 @@ def _gauss_jordan(S, plan):
 _WEAK_PIVOT = 1e-8
 
 
-def _factor(D, B, shift, r, nq, inertia=True, plan=None):
+def _factor(D, B, shift, r, nq, inertia=True, plan=None, mode="both"):
     """Block LDL^T of the block-tridiagonal matrix `D + shift, B` and the forward solve.
 
     `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
@@ -457,7 +471,8 @@ def _factor(D, B, shift, r, nq, inertia=True, plan=None):
 
     Returns the pivot inverses, the forward-eliminated right-hand side, the number of
     negative eigenvalues (zero when `inertia=False`), and whether any pivot is
-    numerically singular.
+    numerically singular. `mode="fast"` runs the Gauss-Jordan scan alone (its last
+    output then says whether a pivot was weak), `"robust"` the fallback alone.
     """
     m = D.shape[-1]
     plan = _pivot_plan(nq, m) if plan is None else plan
@@ -487,14 +502,18 @@ def _factor(D, B, shift, r, nq, inertia=True, plan=None):
 
     init = (jnp.zeros((m, m)), jnp.zeros(m))
     xs = (D, B, shift, r)
-    _, (Sinv, rt, neg, weak) = jax.lax.scan(fast, init, xs)
-    fast_out = (Sinv, rt, jnp.sum(neg) if inertia else jnp.zeros((), int),
-                jnp.zeros((), bool))
 
     def redo(_):
         _, (Sinv, rt, neg, small) = jax.lax.scan(robust, init, xs)
         return Sinv, rt, jnp.sum(neg), jnp.any(small)
 
+    if mode == "robust":
+        return redo(None)
+    _, (Sinv, rt, neg, weak) = jax.lax.scan(fast, init, xs)
+    neg = jnp.sum(neg) if inertia else jnp.zeros((), int)
+    if mode == "fast":
+        return Sinv, rt, neg, jnp.any(weak)
+    fast_out = (Sinv, rt, neg, jnp.zeros((), bool))
     return jax.lax.cond(jnp.any(weak), redo, lambda _: fast_out, None)
 
 
@@ -509,6 +528,72 @@ def _back_substitute(Sinv, rt, B):
 
     _, w = jax.lax.scan(step, jnp.zeros(rt.shape[1]), (Sinv, rt, Bnext), reverse=True)
     return w
+
+
+class _Condensed(eqx.Module):
+    """The block-tridiagonal KKT matrix of Gauss collocation with each interval's
+    local unknowns `l_k = (K, W, muR)` of interval `k - 1` (the first `nl` entries of
+    node block k) eliminated first, all intervals at once, and the reduced matrix
+    on `r_k = (muE_{k-1}, x_k)` factorised by the scan (`_condense`)."""
+
+    Linv: Array  # (N + 1, nl, nl): the local blocks' inverses
+    LE: Array  # L_k^{-1} E_k, E_k = D_k[l, r]
+    LG: Array  # L_k^{-1} G_k^T, G_k = B_k[r_{k-1}, l_k]
+    E: Array
+    G: Array
+    Sinv: Array  # the reduced matrix's pivot inverses
+    Br: Array  # the reduced couplings
+    nl: int = eqx.field(static=True)
+
+    def reduce(self, f):
+        """The reduced right-hand side of `f` (node blocks) and `L^{-1} f_l`."""
+        nl = self.nl
+        Lf = jnp.einsum("kij,kj->ki", self.Linv, f[:, :nl])
+        fr = f[:, nl:] - jnp.einsum("kij,ki->kj", self.E, Lf)
+        fr = fr.at[:-1].add(-jnp.einsum("kij,kj->ki", self.G[1:], Lf[1:]))
+        return fr, Lf
+
+    def solve(self, f):
+        """`K^{-1} f` in node blocks."""
+        fr, Lf = self.reduce(f)
+        wr = _back_substitute(self.Sinv, _forward(self.Sinv, self.Br, fr), self.Br)
+        wl = Lf - jnp.einsum("kij,kj->ki", self.LE, wr)
+        prev = jnp.concatenate([jnp.zeros_like(wr[:1]), wr[:-1]])
+        wl = wl - jnp.einsum("kij,kj->ki", self.LG, prev)
+        return jnp.concatenate([wl, wr], axis=1)
+
+
+def _condense(D, B, shift, nl, local_plan, reduced_plan):
+    """Eliminate the local unknowns `l_k` of every node block first, then factorise.
+
+    `l_k` (the stage slopes and collocation multipliers of interval k - 1) meets
+    only its own block and the `x_{k-1}` rows of the coupling `B_k`: its diagonal
+    blocks `L_k` are independent of one another, so they are inverted together
+    (Gauss-Jordan with `local_plan`, vmapped) instead of one after the other inside
+    the scan, and the scan then runs on the reduced blocks `r_k = (muE, x_k)`,
+    `2 n` wide instead of `s (2 nq + ny) + 2 n`:
+
+        D'_k = D_k[r, r] - E_k^T L_k^{-1} E_k - G_{k+1} L_{k+1}^{-1} G_{k+1}^T,
+        B'_k = B_k[r, r] - G_k L_k^{-1} E_k.
+
+    By Haynsworth's inertia additivity the matrix has the negative eigenvalues of the
+    `L_k` and of the reduced matrix together. Returns the factors, that count, and
+    whether a pivot was weak (then the caller falls back to the full scan).
+    """
+    Ds = D + jax.vmap(jnp.diag)(shift)
+    L, E, Dr = Ds[:, :nl, :nl], Ds[:, :nl, nl:], Ds[:, nl:, nl:]
+    G, Br = B[:, nl:, :nl], B[:, nl:, nl:]
+    Linv, neg_l, weak_l = jax.vmap(lambda S: _gauss_jordan(S, local_plan))(L)
+    LE = Linv @ E
+    LG = Linv @ jnp.swapaxes(G, 1, 2)
+    Dr = Dr - jnp.swapaxes(E, 1, 2) @ LE
+    Dr = Dr.at[:-1].add(-(G[1:] @ LG[1:]))
+    Br = Br - G @ LE
+    zeros = jnp.zeros(Dr.shape[:2])
+    Sinv, _, neg_r, weak_r = _factor(Dr, Br, zeros, zeros, 0, plan=reduced_plan,
+                                     mode="fast")
+    factors = _Condensed(Linv=Linv, LE=LE, LG=LG, E=E, G=G, Sinv=Sinv, Br=Br, nl=nl)
+    return factors, jnp.sum(neg_l) + neg_r, jnp.any(weak_l) | weak_r
 
 
 # IPOPT's inertia correction constants (Wachter and Biegler 2006, Algorithm IC).
@@ -543,14 +628,40 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
     want = (N + 1) * nc
     plan = disc.pivot_plan()
 
+    b = None if horizon is None else horizon[1]
+
+    def solves(shift):
+        """`K^{-1} (-F)`, `K^{-1} b` (zero for a fixed horizon), the negative
+        eigenvalues, and whether a pivot was singular."""
+
+        def full(mode):
+            Sinv, rt, neg, small = _factor(D, B, shift, -F, disc.nq, plan=plan,
+                                           mode=mode)
+            w = _back_substitute(Sinv, rt, B)
+            v = (jnp.zeros_like(w) if b is None else
+                 _back_substitute(Sinv, _forward(Sinv, B, b), B))
+            return w, v, neg, small
+
+        if not disc.nz:
+            return full("both")
+        # Gauss: the stage unknowns eliminated first (`_condense`); where a pivot is
+        # weak, the full scan's fallback instead.
+        factors, neg, weak = _condense(D, B, shift, local, *disc.condensed_plans())
+
+        def condensed(_):
+            w = factors.solve(-F)
+            v = jnp.zeros_like(w) if b is None else factors.solve(b)
+            return w, v, neg, jnp.zeros((), bool)
+
+        return jax.lax.cond(weak, lambda _: full("robust"), condensed, None)
+
+    local = disc.nz + disc.stages * disc.nq if disc.nz else 0
+
     def attempt(delta, delta_c):
-        Sinv, rt, neg, small = _factor(D, B, delta * primal - delta_c * dual, -F,
-                                       disc.nq, plan=plan)
-        w = _back_substitute(Sinv, rt, B)
+        w, v, neg, small = solves(delta * primal - delta_c * dual)
         if horizon is None:
             return w, jnp.zeros(()), (neg == want) & ~small, small
-        F_T, b, d = horizon
-        v = _back_substitute(Sinv, _forward(Sinv, B, b), B)  # K^{-1} b
+        F_T, _, d = horizon
         schur = d + delta - jnp.sum(b * v)
         weak = ~(jnp.abs(schur) > 1e-13 * (1 + jnp.abs(d)))
         dT = (-F_T - jnp.sum(b * w)) / jnp.where(weak, 1.0, schur)
