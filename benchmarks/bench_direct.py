@@ -382,13 +382,15 @@ def main():
         "J_IPOPT: an independent check of tdstar's Gauss transcription). The cost "
         "error falls at order 2s, so that Gauss reaches in a few intervals what the "
         "midpoint rule needs hundreds for; per interval and iteration it is dearer: "
-        "the node blocks are 26 (s = 2) and 34 (s = 3) wide instead of 8, and "
-        "measured on their own at s = 2, N = 64 (each piece jitted alone, the "
-        "best of 40 calls, in another run) the KKT Hessian took 0.97 ms and one block factorisation 1.27 ms, "
-        "against 0.18 and 0.45 ms for the midpoint rule. The design that would "
-        "close the gap to IPOPT (no goal of the issue asks it): eliminate each "
-        "interval's stage unknowns and collocation multipliers in parallel "
-        "(vmapped) before the scan, which would then run on blocks of 10.",
+        "the interval's Hessian covers its stages (36 unknowns at s = 2 against 13), "
+        "and the KKT matrix's node blocks are 26 (s = 2) or 34 (s = 3) wide. `direct` "
+        "eliminates each interval's stage slopes and collocation multipliers first, "
+        "all intervals at once (their blocks are independent), so that its scan runs "
+        "on blocks of 10; and it takes the Hessian as the primal one bordered by the "
+        "constraint Jacobian. Measured before these two (commit 2f37e35, s = 2, "
+        "N = 64, each piece jitted alone, best of 40 calls): the Hessian 0.97 ms "
+        "and one factorisation 1.27 ms; a warm solve at N = 64 went from 31-34 to "
+        "22-23 ms (s = 2) and 39-42 to 24-35 ms (s = 3) in two alternating runs.",
     ]
     ratios = ", ".join(f"{r['ratio']:.2f}x at N = {r['N']}" for r in rows)
     met = all(r["ratio"] <= 1.0 for r in rows)
