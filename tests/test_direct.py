@@ -644,8 +644,7 @@ def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp,
 # tdstar._direct).
 
 
-@pytest.mark.parametrize("stages", [2, 3])
-def test_gauss_collocation_is_exact_on_the_double_integrator(stages):
+def test_gauss_collocation_is_exact_on_the_double_integrator():
     # The closed form: q = 3t^2 - 2t^3, y = 6t - 6t^2, pq = 12, py = u = 6 - 12t,
     # cost 6. Hamilton's equations of H = pq y + py^2/2 are linear, z' = A z with A
     # nilpotent (A^4 = 0), and a GaussLegendre(s) step is the (s, s) Pade
@@ -654,8 +653,10 @@ def test_gauss_collocation_is_exact_on_the_double_integrator(stages):
     # too (collocation polynomials of degree s), and so is the Gauss quadrature of
     # u^2/2 (degree 2 <= 2s - 1). So on 4 intervals the direct solution must be the
     # continuous one to round-off: states, costates (from the multipliers) and cost.
+    # (s = 3 here; s = 2 is checked against shooting on the obstacle below and with
+    # a free final time in tests/test_free_time.py, each its own compiled program.)
     bvp = rest_to_rest(double_integrator(), [0.0], [1.0])
-    sol = tdstar.direct(bvp, nodes=4, integrator=tdstar.GaussLegendre(stages))
+    sol = tdstar.direct(bvp, nodes=4, integrator=tdstar.GaussLegendre(3))
     t = np.asarray(sol.ts)
     exact = np.stack([3 * t**2 - 2 * t**3, 6 * t - 6 * t**2, 12 + 0 * t, 6 - 12 * t],
                      axis=1)
