@@ -36,15 +36,15 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
 # The files, heaviest first (summed test time on the 2-core machine, 2026-12-18,
-# second session: direct 76 s, sweeps 66, nonholonomic 64, symplectic 57, shooting
-# 37, free_time 35, bounds 35, conjugate 31, errors 18, arclength 16, hamiltonians
-# 3). pytest-xdist
+# third session, the machine ~1.25x slower than in the second: direct 113 s, sweeps
+# 83, nonholonomic 81, symplectic 67, free_time 49, bounds 45, shooting 44,
+# conjugate 39, errors 24, arclength 21, hamiltonians 5). pytest-xdist
 # hands whole files to the two workers in collection order (`--dist loadfile
 # --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
 # fill in, so that both workers finish together. A file not listed runs last.
 HEAVIEST_FIRST = ("test_direct.py", "test_sweeps.py", "test_nonholonomic.py",
-                  "test_symplectic.py", "test_shooting.py", "test_free_time.py",
-                  "test_bounds.py", "test_conjugate.py", "test_errors.py",
+                  "test_symplectic.py", "test_free_time.py", "test_bounds.py",
+                  "test_shooting.py", "test_conjugate.py", "test_errors.py",
                   "test_arclength.py", "test_hamiltonians.py")
 
 
