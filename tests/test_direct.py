@@ -406,11 +406,9 @@ def test_condensed_gauss_factorisation_against_dense():
     eigenvalues = np.linalg.eigvalsh(A)
     assert np.min(np.abs(eigenvalues)) > 1e-8
     r = rng.normal(size=D.shape[:2])
-    local = disc.nz + disc.stages * disc.nq
-
     @jax.jit
     def condensed(D, B, r):
-        factors, neg, weak = _condense(D, B, jnp.zeros(D.shape[:2]), local,
+        factors, neg, weak = _condense(D, B, jnp.zeros(D.shape[:2]),
                                        *disc.condensed_plans())
         return factors.solve(r), neg, weak
 

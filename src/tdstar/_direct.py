@@ -239,23 +239,19 @@ class _Discrete(eqx.Module):
         return jnp.asarray(mask)
 
     def condensed_plans(self):
-        """Gauss's pivots for `_condense`: of a local block `(K, W, muR)`, each stage
-        control alone and each collocation multiplier with its slope; of a reduced
-        block `(muE, x)`, each continuity multiplier with its node component (the
-        pairs of `_gauss_pivot_plan`)."""
+        """Gauss's node blocks for `_condense`: the size `nl` of the local part
+        `(K, W, muR)` and the static pivots (`_pivot_plan`'s reasoning) of a local
+        block, each stage control `W_i` alone (its diagonal `h b_i d^2L/dydot^2`:
+        positive) and each collocation multiplier with its slope (`h (K_i -
+        rho(Q_i) Y_i)` couples them by about `h`) as a 2 x 2 pivot, and of a reduced
+        block `(muE, x)`, each continuity multiplier with its node component
+        (coupled by 1)."""
         s, nq, ny = self.stages, self.nq, self.ny
         n, nz = nq + ny, self.nz
         local = (tuple((s * nq + j,) for j in range(s * ny))
                  + tuple((nz + t, t) for t in range(s * nq)))
         reduced = tuple((j, n + j) for j in range(n))
-        return local, reduced
-
-    def pivot_plan(self):
-        """The static pivots of `_gauss_jordan` for a node block (`_pivot_plan`)."""
-        m = self.ni + self.nq + self.ny
-        if self.stages == 1:
-            return _pivot_plan(self.nq, m)
-        return _gauss_pivot_plan(self.stages, self.nq, self.ny)
+        return nz + s * nq, local, reduced
 
 
 def _stack(X, M):
@@ -394,21 +390,6 @@ def _pivot_plan(nq: int, m: int) -> tuple[tuple[int, ...], ...]:
     return ys + tuple((i, nq + i) for i in range(nq))
 
 
-def _gauss_pivot_plan(s: int, nq: int, ny: int) -> tuple[tuple[int, ...], ...]:
-    """The static pivots of a Gauss node block `w_k = (K, W, muR, muE, q_k, y_k)` of
-    interval `k - 1` (`_pivot_plan`'s reasoning): each stage control `W_i` alone (its
-    diagonal `h b_i d^2L/dydot^2`: positive), then each collocation multiplier with
-    its slope (`h (K_i - rho(Q_i) Y_i)` couples them by about `h`) and each
-    continuity multiplier with its node component (coupled by 1) as 2 x 2 pivots."""
-    n = nq + ny
-    nz = s * n
-    ni = nz + s * nq + n
-    ws = tuple((s * nq + j,) for j in range(s * ny))
-    slopes = tuple((nz + t, t) for t in range(s * nq))
-    nodes = tuple((nz + s * nq + j, ni + j) for j in range(n))
-    return ws + slopes + nodes
-
-
 def _gauss_jordan(S, plan):
     """`S^{-1}` by Gauss-Jordan elimination on `[S | I]` with the diagonal 1 x 1 and
     2 x 2 pivots of the static `plan`; the number of negative eigenvalues; whether
@@ -475,7 +456,8 @@ def _factor(D, B, shift, r, nq, inertia=True, plan=None, mode="both"):
     output then says whether a pivot was weak), `"robust"` the fallback alone.
     """
     m = D.shape[-1]
-    plan = _pivot_plan(nq, m) if plan is None else plan
+    if plan is None and mode != "robust":
+        plan = _pivot_plan(nq, m)
     scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
 
     def schur(carry, inp):
@@ -626,8 +608,6 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
     dual = jnp.concatenate([jnp.zeros((N + 1, nz)), jnp.ones((N + 1, nc)),
                             jnp.zeros((N + 1, n))], axis=1)
     want = (N + 1) * nc
-    plan = disc.pivot_plan()
-
     b = None if horizon is None else horizon[1]
 
     def solves(shift):
@@ -635,8 +615,7 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
         eigenvalues, and whether a pivot was singular."""
 
         def full(mode):
-            Sinv, rt, neg, small = _factor(D, B, shift, -F, disc.nq, plan=plan,
-                                           mode=mode)
+            Sinv, rt, neg, small = _factor(D, B, shift, -F, disc.nq, mode=mode)
             w = _back_substitute(Sinv, rt, B)
             v = (jnp.zeros_like(w) if b is None else
                  _back_substitute(Sinv, _forward(Sinv, B, b), B))
@@ -646,7 +625,7 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
             return full("both")
         # Gauss: the stage unknowns eliminated first (`_condense`); where a pivot is
         # weak, the full scan's fallback instead.
-        factors, neg, weak = _condense(D, B, shift, local, *disc.condensed_plans())
+        factors, neg, weak = _condense(D, B, shift, *disc.condensed_plans())
 
         def condensed(_):
             w = factors.solve(-F)
@@ -654,8 +633,6 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
             return w, v, neg, jnp.zeros((), bool)
 
         return jax.lax.cond(weak, lambda _: full("robust"), condensed, None)
-
-    local = disc.nz + disc.stages * disc.nq if disc.nz else 0
 
     def attempt(delta, delta_c):
         w, v, neg, small = solves(delta * primal - delta_c * dual)
