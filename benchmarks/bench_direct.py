@@ -105,13 +105,31 @@ def ipopt_solver(N):
     for k in range(N):
         a, b = X[:, k], X[:, k + 1]
         qb, yb, yd = (a[:3] + b[:3]) / 2, (a[3:] + b[3:]) / 2, (b[3:] - a[3:]) / h
-        u1, u2 = B / J * yd[0], yd[1] / M
-        r2 = (qb[0] - 0.5) ** 2 + (qb[1] - 0.5) ** 2
-        f += h * (0.5 * (u1**2 + u2**2) + KAPPA / (2 * r2))
-        rho_y = ca.vertcat(ca.cos(qb[2]) / M * yb[1], ca.sin(qb[2]) / M * yb[1],
-                           yb[0] / J)
-        g.append(b[:3] - a[:3] - h * rho_y)
-    x = ca.reshape(X, -1, 1)  # column-major: node by node
+        f += h * written_out_lagrangian(qb, yd)
+        g.append(b[:3] - a[:3] - h * frame_times(ca, qb, yb))
+    solver, bounds = ipopt_over(ca, X, [], f, g, N)
+    lagrangian = ca.Function("L", [X], [f])
+    return solver, bounds, lagrangian
+
+
+def written_out_lagrangian(q, ydot):
+    """`L = (u1^2 + u2^2)/2 + kappa/(2 r^2)`, `u1 = (b/J) ydot1`, `u2 = ydot2/m`
+    (`ipopt_solver`'s docstring), for CasADi symbols."""
+    u1, u2 = B / J * ydot[0], ydot[1] / M
+    r2 = (q[0] - 0.5) ** 2 + (q[1] - 0.5) ** 2
+    return 0.5 * (u1**2 + u2**2) + KAPPA / (2 * r2)
+
+
+def frame_times(ca, q, y):
+    """`rho(q) y` of the sleigh's frame X1 = (1/J) d/dtheta, X2 = (cos/m, sin/m, 0)."""
+    return ca.vertcat(ca.cos(q[2]) / M * y[1], ca.sin(q[2]) / M * y[1], y[0] / J)
+
+
+def ipopt_over(ca, X, others, f, g, N):
+    """IPOPT (tol 1e-10, exact Hessian) on the nodes `X` (5 x (N + 1), both ends
+    prescribed) and the free unknowns `others`, with equality constraints `g`;
+    returns the solver and its bounds."""
+    x = ca.vertcat(ca.reshape(X, -1, 1), *(ca.reshape(o, -1, 1) for o in others))
     nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.tol": 1e-10,
             "ipopt.sb": "yes"}
@@ -120,9 +138,10 @@ def ipopt_solver(N):
     ubx = np.inf * np.ones((5, N + 1))
     for k, v in ((0, [0, 0, 0, 0, 0]), (N, [1, 1, 0, 0, 0])):
         lbx[:, k] = ubx[:, k] = v
-    bounds = dict(lbx=lbx.T.reshape(-1), ubx=ubx.T.reshape(-1), lbg=0, ubg=0)
-    lagrangian = ca.Function("L", [X], [f])
-    return solver, bounds, lagrangian
+    free = np.full(sum(o.numel() for o in others), np.inf)
+    bounds = dict(lbx=np.concatenate([lbx.T.reshape(-1), -free]),
+                  ubx=np.concatenate([ubx.T.reshape(-1), free]), lbg=0, ubg=0)
+    return solver, bounds
 
 
 def ipopt_gauss_solver(N, stages):
@@ -147,27 +166,11 @@ def ipopt_gauss_solver(N, stages):
         for i in range(stages):
             Q = a[:3] + h * sum(A[i, j] * K[j] for j in range(stages))
             Y = a[3:] + h * sum(A[i, j] * W[j] for j in range(stages))
-            u1, u2 = B / J * W[i][0], W[i][1] / M
-            r2 = (Q[0] - 0.5) ** 2 + (Q[1] - 0.5) ** 2
-            f += h * b[i] * (0.5 * (u1**2 + u2**2) + KAPPA / (2 * r2))
-            rho_y = ca.vertcat(ca.cos(Q[2]) / M * Y[1], ca.sin(Q[2]) / M * Y[1],
-                               Y[0] / J)
-            g.append(h * (K[i] - rho_y))
+            f += h * b[i] * written_out_lagrangian(Q, W[i])
+            g.append(h * (K[i] - frame_times(ca, Q, Y)))
         g.append(e - a - h * ca.vertcat(sum(b[i] * K[i] for i in range(stages)),
                                         sum(b[i] * W[i] for i in range(stages))))
-    x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(Z, -1, 1))
-    nlp = {"x": x, "f": f, "g": ca.vertcat(*g)}
-    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.tol": 1e-10,
-            "ipopt.sb": "yes"}
-    solver = ca.nlpsol("ipopt", "ipopt", nlp, opts)
-    lbx = -np.inf * np.ones((5, N + 1))
-    ubx = np.inf * np.ones((5, N + 1))
-    for k, v in ((0, [0, 0, 0, 0, 0]), (N, [1, 1, 0, 0, 0])):
-        lbx[:, k] = ubx[:, k] = v
-    free = np.full(5 * stages * N, np.inf)
-    bounds = dict(lbx=np.concatenate([lbx.T.reshape(-1), -free]),
-                  ubx=np.concatenate([ubx.T.reshape(-1), free]), lbg=0, ubg=0)
-    return solver, bounds
+    return ipopt_over(ca, X, [Z], f, g, N)
 
 
 def gauss_start(x0, N, stages):
