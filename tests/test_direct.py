@@ -335,21 +335,25 @@ def _dense(D, B):
     return A
 
 
+@pytest.mark.parametrize("blocks", [6, 7])
 @pytest.mark.parametrize("case", ["definite", "indefinite", "no q curvature",
                                   "weak pivot"])
-def test_block_factorisation_against_dense(case):
-    # `_factor`'s fast path (Gauss-Jordan in a fixed pivot order) and its fallback
-    # (eigendecompositions, taken when a pivot is weak) give the solve and the count
-    # of negative eigenvalues of the dense matrix (numpy's solve and eigvalsh).
-    from tdstar._direct import _back_substitute, _factor, _gauss_jordan, _pivot_plan
+def test_block_factorisation_against_dense(case, blocks):
+    # `_factor` (in chunks, the separators last) with its blocks inverted by
+    # Gauss-Jordan in a fixed pivot order, and with its fallback (eigendecompositions,
+    # which `direct` takes when a pivot is weak), gives the solve and the count of
+    # negative eigenvalues of the dense matrix (numpy's solve and eigvalsh). Six
+    # blocks (3 chunks of 2) and seven (4 chunks of 2, one identity block in front).
+    from tdstar._direct import _factor, _gauss_jordan, _pivot_plan
 
     nq = 3
-    D, B = _kkt_like_blocks(1, hessian_shift=-1.0 if case == "indefinite" else 4.0)
+    D, B = _kkt_like_blocks(1, blocks=blocks,
+                            hessian_shift=-1.0 if case == "indefinite" else 4.0)
     if case == "no q curvature":
         # The sleigh's structure: the cost does not depend on q (a zero q block in
         # the Hessian), the constraint couples mu_{k-1,i} and q_{k,i} by about 1.
         # No 1 x 1 pivot order works here (zero diagonals); the plan's pairs do, and
-        # need no fallback: S_1 = D_1 (nothing reaches it from block 0).
+        # need no fallback (block 1 alone, as at the first level with seven).
         for k in range(1, D.shape[0]):
             D[k, nq:2 * nq, :] = D[k, :, nq:2 * nq] = 0.0
             C = np.eye(nq) + 0.1 * np.random.default_rng(k).normal(size=(nq, nq))
@@ -367,14 +371,24 @@ def test_block_factorisation_against_dense(case):
     eigenvalues = np.linalg.eigvalsh(A)
     assert np.min(np.abs(eigenvalues)) > 1e-6
     r = np.random.default_rng(2).normal(size=D.shape[:2])
-    Sinv, rt, neg, small = _factor(jnp.asarray(D), jnp.asarray(B),
-                                   jnp.zeros(D.shape[:2]), jnp.asarray(r), nq)
-    w = np.asarray(_back_substitute(Sinv, rt, jnp.asarray(B)))
     expected = np.linalg.solve(A, r.reshape(-1)).reshape(r.shape)
-    assert not bool(small)
-    assert int(neg) == int(np.sum(eigenvalues < 0))
-    np.testing.assert_allclose(w, expected, rtol=0,
-                               atol=1e-10 * np.max(np.abs(expected)))
+    for robust in (False, True):
+        factors, neg, weak = _factor(jnp.asarray(D), jnp.asarray(B),
+                                     None if robust else _pivot_plan(nq, 8), robust)
+        # A weak static pivot sends `direct` to the robust inversions, which must
+        # not have one; with six blocks, block 0 (the zero pivot of the "weak
+        # pivot" case) is inverted alone at the first level, so that the weak pivot
+        # is seen there. Where none is reported, the solve must be right.
+        if robust or case != "weak pivot":
+            assert not bool(weak)
+        elif blocks == 6:
+            assert bool(weak)
+        if bool(weak):
+            continue
+        w = np.asarray(factors.solve(jnp.asarray(r)))
+        assert int(neg) == int(np.sum(eigenvalues < 0))
+        np.testing.assert_allclose(w, expected, rtol=0,
+                                   atol=1e-10 * np.max(np.abs(expected)))
     if case == "definite":
         # The KKT shape of the matrix: one negative eigenvalue per multiplier.
         assert int(neg) == D.shape[0] * nq

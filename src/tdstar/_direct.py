@@ -79,6 +79,7 @@ complement).
 """
 
 import functools as ft
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -98,6 +99,8 @@ from ._misc import (
     check_x64,
     is_traced,
     linear_path,
+    scheduled_jit,
+    top_level,
     traced_args,
     uniform_grid,
 )
@@ -405,6 +408,7 @@ def _gauss_jordan(S, plan):
     """
     m = S.shape[0]
     W = jnp.concatenate([S, jnp.eye(m, dtype=S.dtype)], axis=1)
+    rows = np.arange(m)[:, None]
     threshold = _WEAK_PIVOT * jnp.max(jnp.abs(S))
     neg, weak = jnp.zeros((), int), jnp.zeros((), bool)
     for pivot in plan:
@@ -412,7 +416,9 @@ def _gauss_jordan(S, plan):
             (p,) = pivot
             d = W[p, p]
             row = W[p] / d
-            W = (W - jnp.outer(W[:, p], row)).at[p].set(row)
+            # (A select, not `.at[p].set`: a scatter, which batched under `vmap`
+            # compiled several times slower and ran slower.)
+            W = jnp.where(rows == p, row[None, :], W - jnp.outer(W[:, p], row))
             neg = neg + (d < 0)
             # (Written so that a NaN pivot is weak too.)
             weak = weak | ~(jnp.abs(d) > threshold)
@@ -423,7 +429,7 @@ def _gauss_jordan(S, plan):
         ra = (p11 * W[a] - p01 * W[b]) / det
         rb = (p00 * W[b] - p10 * W[a]) / det
         W = W - jnp.outer(W[:, a], ra) - jnp.outer(W[:, b], rb)
-        W = W.at[a].set(ra).at[b].set(rb)
+        W = jnp.where(rows == a, ra[None, :], jnp.where(rows == b, rb[None, :], W))
         neg = neg + jnp.where(det < 0, 1, jnp.where(p00 + p11 < 0, 2, 0))
         weak = weak | ~(jnp.abs(det) > threshold**2)
     return W[:, m:], neg, weak
@@ -437,15 +443,16 @@ def _gauss_jordan(S, plan):
 _WEAK_PIVOT = 1e-8
 
 
-def _factor(D, B, shift, r, nq, inertia=True, plan=None, mode="both"):
-    """Block LDL^T of the block-tridiagonal matrix `D + shift, B` and the forward solve.
+def _factor_in_order(D, B, shift, r, inertia=True, plan=None, mode="both"):
+    """Block LDL^T of the block-tridiagonal matrix `D + shift, B`, the blocks
+    eliminated in order (a `lax.scan`), and the forward solve of `r`: for the normal
+    equations of the start (`_normal_equations`) and the separators of `_factor`.
 
     `S_k = D_k + shift_k - B_k^T S_{k-1}^{-1} B_k` are the block pivots; by Sylvester's
     law of inertia the matrix has as many negative eigenvalues as the `S_k` together.
     Each `S_k` is symmetric and small: inverted by Gauss-Jordan with the diagonal
-    pivots of a fixed plan (`_gauss_jordan`, `_pivot_plan`: the velocities, then
-    each multiplier with its configuration component as a 2 x 2 pivot), which also
-    counts its negative eigenvalues (or with the given `plan`). Where a pivot is
+    pivots of `plan` (`_gauss_jordan`; by default 1 x 1 pivots in order), which also
+    counts its negative eigenvalues. Where a pivot is
     weak (`_WEAK_PIVOT`), the whole scan is redone with each `S_k` inverted through
     its eigendecomposition (`inertia`: it also counts negative and near-zero
     eigenvalues) or by LU.
@@ -457,7 +464,7 @@ def _factor(D, B, shift, r, nq, inertia=True, plan=None, mode="both"):
     """
     m = D.shape[-1]
     if plan is None and mode != "robust":
-        plan = _pivot_plan(nq, m)
+        plan = tuple((i,) for i in range(m))
     scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
 
     def schur(carry, inp):
@@ -512,19 +519,185 @@ def _back_substitute(Sinv, rt, B):
     return w
 
 
+def _forward(Sinv, B, r):
+    """The forward elimination of `_factor_in_order` for another right-hand side `r`,
+    with its pivot inverses: `rt_k = r_k - B_k^T S_{k-1}^{-1} rt_{k-1}`."""
+
+    def step(carry, inp):
+        Sinv_prev, rt_prev = carry
+        Sinv_k, Bk, rk = inp
+        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
+        return (Sinv_k, rt), rt
+
+    init = (jnp.zeros_like(Sinv[0]), jnp.zeros_like(r[0]))
+    _, rt = jax.lax.scan(step, init, (Sinv, B, r))
+    return rt
+
+
+class _Factors(eqx.Module):
+    """A symmetric block-tridiagonal matrix factorised in chunks (`_factor`).
+
+    The blocks (after `pad` identity blocks in front) are split into `P` chunks of
+    `c`; the last block of each chunk is a separator. Per chunk, its interior blocks
+    `j = 0..c-2` are eliminated in order (all chunks at once): `inverses[:, j]` the
+    inverse of the pivot `S_j`, `fills[:, j]` the coupling `F_j` of block `j` to the
+    previous chunk's separator. The separators then form a block-tridiagonal system
+    of `P` blocks, eliminated in order: `separators` its pivots' inverses, `links`
+    its couplings. `couplings` are the matrix's own, in chunks.
+    """
+
+    inverses: Array  # (P, c - 1, m, m)
+    fills: Array  # (P, c - 1, m, m)
+    couplings: Array  # (P, c, m, m): B, `B[p, j]` from block j - 1 (or the
+    #   previous separator) to block j
+    separators: Array  # (P, m, m)
+    links: Array  # (P, m, m): from separator p - 1 to p
+    pad: int = eqx.field(static=True)
+
+    def solve(self, r):
+        """The matrix's inverse applied to `r`, shape `(blocks, m)`."""
+        P, c, m = self.couplings.shape[:3]
+        r = jnp.concatenate([jnp.zeros((self.pad, m), r.dtype), r]).reshape(P, c, m)
+        B = jnp.swapaxes(self.couplings, 0, 1)  # (c, P, m, m): scanned over j
+        Sinv, F = jnp.swapaxes(self.inverses, 0, 1), jnp.swapaxes(self.fills, 0, 1)
+
+        def forward(carry, inp):
+            # rt_j = r_j - B_j^T S_{j-1}^{-1} rt_{j-1}; the previous separator's
+            # right-hand side loses F_j S_j^{-1} rt_j.
+            u_prev, acc = carry  # u = S^{-1} rt of the previous block
+            Sinv_j, B_j, F_j, r_j = inp
+            rt = r_j - _bmv(_bT(B_j), u_prev)
+            u = _bmv(Sinv_j, rt)
+            return (u, acc - _bmv(F_j, u)), rt
+
+        zeros = jnp.zeros((P, m), r.dtype)
+        (u, acc), rt = jax.lax.scan(forward, (zeros, zeros),
+                                    (Sinv, B[:-1], F, jnp.swapaxes(r[:, :-1], 0, 1)))
+        rs = r[:, -1] - _bmv(_bT(B[-1]), u)
+        rs = rs.at[:-1].add(acc[1:])
+        ws = _back_substitute(self.separators,
+                              _forward(self.separators, self.links, rs), self.links)
+        left = jnp.concatenate([jnp.zeros_like(ws[:1]), ws[:-1]])
+
+        def back(w_next, inp):
+            # w_j = S_j^{-1} (rt_j - B_{j+1} w_{j+1} - F_j^T w_{s_{p-1}}).
+            Sinv_j, B_next, F_j, rt_j = inp
+            w = _bmv(Sinv_j, rt_j - _bmv(B_next, w_next) - _bmv(_bT(F_j), left))
+            return w, w
+
+        _, w = jax.lax.scan(back, ws, (Sinv, B[1:], F, rt), reverse=True)
+        w = jnp.concatenate([jnp.swapaxes(w, 0, 1), ws[:, None]], axis=1)
+        return w.reshape(P * c, m)[self.pad :]
+
+
+def _bT(A):
+    return jnp.swapaxes(A, -1, -2)
+
+
+def _bmv(A, x):
+    return jnp.einsum("...ij,...j->...i", A, x)
+
+
+def _factor(D, B, plan=None, robust=False, inertia=True):
+    """Factorise the symmetric block-tridiagonal matrix with diagonal blocks `D`
+    (`(blocks, m, m)`) and couplings `B` (`B[k]` the block of rows `k - 1`, columns
+    `k`; `B[0] = 0`): a block LDL^T in chunks.
+
+    Eliminating the blocks one after the other (a `lax.scan` over all of them) costs
+    `blocks` dependent steps of a few small operations, and on XLA:CPU each step's
+    overhead, not its arithmetic, was the time. Here the blocks are split into about
+    `sqrt(blocks)` chunks of about `sqrt(blocks)` (identity blocks in front to fill
+    them); the interior blocks of every chunk are eliminated in order, all chunks at
+    once (one scan, its steps batched over the chunks), and the chunks' last blocks,
+    the separators, then form a block-tridiagonal system of their own, eliminated in
+    order: about `2 sqrt(blocks)` dependent steps instead of `blocks`. Eliminating
+    block `j` of a chunk couples the previous separator to block `j + 1` (the fill
+    `F_{j+1} = -F_j S_j^{-1} B_{j+1}`, `F_0` the chunk's first coupling) and changes
+    that separator's block by `-F_j S_j^{-1} F_j^T`. (Odd-even reduction, with its
+    `log2(blocks)` levels, took as little time to run but, unrolled level by level,
+    several times as long to compile.) The last block is a separator, eliminated
+    last: in `direct`'s KKT matrix it is the end node's `(mu_{N-1}, x_N)`, whose
+    multiplier meets nothing else in its block when `x_N` is fixed (singular alone),
+    while the others are invertible on their own (`_pivot_plan`). The elimination
+    is a block LDL^T in a permuted order, so by Sylvester's law the matrix has as
+    many negative eigenvalues as all the pivots together.
+
+    Each pivot is inverted by Gauss-Jordan with the static pivots of `plan`
+    (`_gauss_jordan`, which also counts its negative eigenvalues and tells a weak
+    pivot; by default 1 x 1 pivots in order); with `robust=True`, through its
+    eigendecomposition (`inertia`: near-zero eigenvalues are then reported, and left
+    out of the inverse) or by LU (`inertia=False`).
+
+    Returns the `_Factors`, the number of negative eigenvalues (zero with
+    `inertia=False`), and whether a pivot was weak (or, with `robust=True`, a block
+    numerically singular).
+    """
+    n, m = D.shape[0], D.shape[-1]
+    if plan is None and not robust:
+        plan = tuple((i,) for i in range(m))
+    scale = jnp.max(jnp.abs(D)) + jnp.max(jnp.abs(B))
+
+    def invert(S):
+        S = (S + S.T) / 2
+        if not robust:
+            return _gauss_jordan(S, plan)
+        if not inertia:
+            Sinv = jnp.linalg.inv(S)
+            return Sinv, jnp.zeros((), int), ~jnp.all(jnp.isfinite(Sinv))
+        lam, V = jnp.linalg.eigh(S)
+        small = jnp.abs(lam) <= 1e-13 * scale
+        Sinv = (V / jnp.where(small, 1.0, lam)[None, :]) @ V.T
+        return Sinv, jnp.sum(lam < 0), jnp.any(small)
+
+    c = max(2, int(round(np.sqrt(n))))
+    P = -(-n // c)
+    pad = P * c - n
+    D = jnp.concatenate([jnp.broadcast_to(jnp.eye(m, dtype=D.dtype), (pad, m, m)), D])
+    B = jnp.concatenate([jnp.zeros((pad, m, m), B.dtype), B])
+    D, B = D.reshape(P, c, m, m), B.reshape(P, c, m, m)
+
+    def interior(carry, inp):
+        # G = F_{j-1} S_{j-1}^{-1}, so that F_j = -G B_j (G = -I before the first).
+        Sinv_prev, G, acc, neg, weak = carry
+        D_j, B_j = inp
+        S = D_j - _bT(B_j) @ Sinv_prev @ B_j
+        F = -(G @ B_j)
+        Sinv, neg_j, weak_j = jax.vmap(invert)(S)
+        G = F @ Sinv
+        return (Sinv, G, acc - G @ _bT(F), neg + neg_j, weak | weak_j), (Sinv, F)
+
+    eye = jnp.broadcast_to(jnp.eye(m, dtype=D.dtype), (P, m, m))
+    init = (jnp.zeros_like(eye), -eye, jnp.zeros_like(eye), jnp.zeros(P, int),
+            jnp.zeros(P, bool))
+    (Sinv, G, acc, neg, weak), (inverses, fills) = jax.lax.scan(
+        interior, init, (jnp.swapaxes(D[:, :-1], 0, 1), jnp.swapaxes(B[:, :-1], 0, 1)))
+    B_last = B[:, -1]
+    separator = D[:, -1] - _bT(B_last) @ Sinv @ B_last
+    separator = separator.at[:-1].add(acc[1:])
+    links = -(G @ B_last)
+
+    zeros = jnp.zeros(separator.shape[:2], separator.dtype)
+    separators, _, neg_s, weak_s = _factor_in_order(
+        separator, links, zeros, zeros, inertia, plan, "robust" if robust else "fast")
+    factors = _Factors(inverses=jnp.swapaxes(inverses, 0, 1),
+                       fills=jnp.swapaxes(fills, 0, 1), couplings=B,
+                       separators=separators, links=links, pad=pad)
+    neg = jnp.sum(neg) + neg_s if inertia else jnp.zeros((), int)
+    return factors, neg, jnp.any(weak) | weak_s
+
+
 class _Condensed(eqx.Module):
     """The block-tridiagonal KKT matrix of Gauss collocation with each interval's
     local unknowns `l_k = (K, W, muR)` of interval `k - 1` (the first `nl` entries of
     node block k) eliminated first, all intervals at once, and the reduced matrix
-    on `r_k = (muE_{k-1}, x_k)` factorised by the scan (`_condense`)."""
+    on `r_k = (muE_{k-1}, x_k)` factorised by `_factor` (`_condense`)."""
 
     Linv: Array  # (N + 1, nl, nl): the local blocks' inverses
     LE: Array  # L_k^{-1} E_k, E_k = D_k[l, r]
     LG: Array  # L_k^{-1} G_k^T, G_k = B_k[r_{k-1}, l_k]
     E: Array
     G: Array
-    Sinv: Array  # the reduced matrix's pivot inverses
-    Br: Array  # the reduced couplings
+    reduced: _Factors  # the reduced matrix's
     nl: int = eqx.field(static=True)
 
     def reduce(self, f):
@@ -538,7 +711,7 @@ class _Condensed(eqx.Module):
     def solve(self, f):
         """`K^{-1} f` in node blocks."""
         fr, Lf = self.reduce(f)
-        wr = _back_substitute(self.Sinv, _forward(self.Sinv, self.Br, fr), self.Br)
+        wr = self.reduced.solve(fr)
         wl = Lf - jnp.einsum("kij,kj->ki", self.LE, wr)
         prev = jnp.concatenate([jnp.zeros_like(wr[:1]), wr[:-1]])
         wl = wl - jnp.einsum("kij,kj->ki", self.LG, prev)
@@ -551,16 +724,16 @@ def _condense(D, B, shift, nl, local_plan, reduced_plan):
     `l_k` (the stage slopes and collocation multipliers of interval k - 1) meets
     only its own block and the `x_{k-1}` rows of the coupling `B_k`: its diagonal
     blocks `L_k` are independent of one another, so they are inverted together
-    (Gauss-Jordan with `local_plan`, vmapped) instead of one after the other inside
-    the scan, and the scan then runs on the reduced blocks `r_k = (muE, x_k)`,
-    `2 n` wide instead of `s (2 nq + ny) + 2 n`:
+    (Gauss-Jordan with `local_plan`, vmapped), and `_factor` then runs on the
+    reduced blocks `r_k = (muE, x_k)`, `2 n` wide instead of `s (2 nq + ny) + 2 n`:
 
         D'_k = D_k[r, r] - E_k^T L_k^{-1} E_k - G_{k+1} L_{k+1}^{-1} G_{k+1}^T,
         B'_k = B_k[r, r] - G_k L_k^{-1} E_k.
 
     By Haynsworth's inertia additivity the matrix has the negative eigenvalues of the
     `L_k` and of the reduced matrix together. Returns the factors, that count, and
-    whether a pivot was weak (then the caller falls back to the full scan).
+    whether a pivot was weak (then the caller falls back to `_factor`'s robust
+    inversions of the whole blocks).
     """
     Ds = D + jax.vmap(jnp.diag)(shift)
     L, E, Dr = Ds[:, :nl, :nl], Ds[:, :nl, nl:], Ds[:, nl:, nl:]
@@ -571,10 +744,8 @@ def _condense(D, B, shift, nl, local_plan, reduced_plan):
     Dr = Dr - jnp.swapaxes(E, 1, 2) @ LE
     Dr = Dr.at[:-1].add(-(G[1:] @ LG[1:]))
     Br = Br - G @ LE
-    zeros = jnp.zeros(Dr.shape[:2])
-    Sinv, _, neg_r, weak_r = _factor(Dr, Br, zeros, zeros, 0, plan=reduced_plan,
-                                     mode="fast")
-    factors = _Condensed(Linv=Linv, LE=LE, LG=LG, E=E, G=G, Sinv=Sinv, Br=Br, nl=nl)
+    reduced, neg_r, weak_r = _factor(Dr, Br, plan=reduced_plan)
+    factors = _Condensed(Linv=Linv, LE=LE, LG=LG, E=E, G=G, reduced=reduced, nl=nl)
     return factors, jnp.sum(neg_l) + neg_r, jnp.any(weak_l) | weak_r
 
 
@@ -614,25 +785,27 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
         """`K^{-1} (-F)`, `K^{-1} b` (zero for a fixed horizon), the negative
         eigenvalues, and whether a pivot was singular."""
 
-        def full(mode):
-            Sinv, rt, neg, small = _factor(D, B, shift, -F, disc.nq, mode=mode)
-            w = _back_substitute(Sinv, rt, B)
-            v = (jnp.zeros_like(w) if b is None else
-                 _back_substitute(Sinv, _forward(Sinv, B, b), B))
+        Ds = D + jax.vmap(jnp.diag)(shift)
+
+        def with_(factors, neg, small):
+            # (One solve for both right-hand sides: one copy of it in the program.)
+            if b is None:
+                w = factors.solve(-F)
+                return w, jnp.zeros_like(w), neg, small
+            w, v = jax.vmap(factors.solve)(jnp.stack([-F, b]))
             return w, v, neg, small
 
-        if not disc.nz:
-            return full("both")
-        # Gauss: the stage unknowns eliminated first (`_condense`); where a pivot is
-        # weak, the full scan's fallback instead.
-        factors, neg, weak = _condense(D, B, shift, *disc.condensed_plans())
-
-        def condensed(_):
-            w = factors.solve(-F)
-            v = jnp.zeros_like(w) if b is None else factors.solve(b)
-            return w, v, neg, jnp.zeros((), bool)
-
-        return jax.lax.cond(weak, lambda _: full("robust"), condensed, None)
+        # The static pivots (for Gauss, with the stage unknowns eliminated first:
+        # `_condense`); where a pivot is weak, each block's eigendecomposition.
+        if disc.nz:
+            factors, neg, weak = _condense(D, B, shift, *disc.condensed_plans())
+            return jax.lax.cond(
+                weak, lambda _: with_(*_factor(Ds, B, robust=True)),
+                lambda _: with_(factors, neg, jnp.zeros((), bool)), None)
+        factors, neg, weak = _factor(Ds, B, _pivot_plan(disc.nq, n + ni))
+        return with_(*jax.lax.cond(weak, lambda _: _factor(Ds, B, robust=True),
+                                   lambda _: (factors, neg, jnp.zeros((), bool)),
+                                   None))
 
     def attempt(delta, delta_c):
         w, v, neg, small = solves(delta * primal - delta_c * dual)
@@ -681,21 +854,6 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
     return w[:, ni:], w[1:, :ni], dT, delta, ok
 
 
-def _forward(Sinv, B, r):
-    """The forward elimination of `_factor` for another right-hand side `r`, with its
-    pivot inverses: `rt_k = r_k - B_k^T S_{k-1}^{-1} rt_{k-1}`."""
-
-    def step(carry, inp):
-        Sinv_prev, rt_prev = carry
-        Sinv_k, Bk, rk = inp
-        rt = rk - Bk.T @ (Sinv_prev @ rt_prev)
-        return (Sinv_k, rt), rt
-
-    init = (jnp.zeros_like(Sinv[0]), jnp.zeros_like(r[0]))
-    _, rt = jax.lax.scan(step, init, (Sinv, B, r))
-    return rt
-
-
 _PROJECTION_STEPS = 20
 _PROJECTION_REFACTOR = 5
 # Projected to |c| < 1e-6, not to round-off: Newton's first step removes the rest
@@ -716,8 +874,9 @@ def _normal_equations(disc: _Discrete, X, Z, args):
     block tridiagonal with `nc x nc` blocks, `A_k A_k^T + G_k G_k^T + C_k C_k^T` on
     the diagonal and `C_k A_{k+1}^T` beside it, and positive definite where the
     constraints are independent: its block LDL^T needs no pivoting nor inertia
-    (`_factor` with 1 x 1 pivots in any order). Returns `(A, G, C, Sinv, U)`, `U[k]`
-    the block of rows `k - 1`, columns `k` (`G` is empty for the midpoint rule).
+    (`_factor_in_order` with 1 x 1 pivots in any order; where one is weak, LU).
+    Returns `(A, G, C, Sinv, U)`, `U[k]` the block of rows `k - 1`, columns `k` (`G`
+    is empty for the midpoint rule).
     """
     F = disc.free()
     if disc.nz:
@@ -734,9 +893,8 @@ def _normal_equations(disc: _Discrete, X, Z, args):
         T = T + jnp.einsum("kin,kjn->kij", G, G)
     U = jnp.concatenate([jnp.zeros_like(T[:1]),
                          jnp.einsum("kin,kjn->kij", C[:-1], A[1:])])
-    plan = tuple((i,) for i in range(disc.nc))
-    Sinv, _, _, _ = _factor(T, U, jnp.zeros(T.shape[:2]), jnp.zeros(T.shape[:2]),
-                            disc.nq, inertia=False, plan=plan)
+    Sinv, _, _, _ = _factor_in_order(T, U, jnp.zeros(T.shape[:2]),
+                                     jnp.zeros(T.shape[:2]), inertia=False)
     return A, G, C, Sinv, U
 
 
@@ -793,9 +951,10 @@ def _project(disc: _Discrete, X0, Z0, args):
         X, Z = X + r - JT, Z + rz - JTz
         return X, Z, k + 1, constraints(X, Z), factors
 
-    N, nc, nz, n = disc.N, disc.nc, disc.nz, disc.nq + disc.ny
-    blank = (jnp.zeros((N, nc, n)), jnp.zeros((N, nc, nz)), jnp.zeros((N, nc, n)),
-             jnp.zeros((N, nc, nc)), jnp.zeros((N, nc, nc)))
+    # (The loop's initial factors are placeholders of the right shapes: the first
+    # step refactorises.)
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(
+        lambda: _normal_equations(disc, X0, Z0, args)))
     X, Z, _, _, _ = jax.lax.while_loop(
         cond, body, (X0, Z0, 0, constraints(X0, Z0), blank))
     ok = jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(Z))
@@ -989,7 +1148,8 @@ def _initial_slopes(disc: _Discrete, X):
     return jnp.concatenate([K, W], axis=1)
 
 
-@eqx.filter_jit
+# (Compiled to run on one thread: `tdstar._misc._CPU_ONE_THREAD`.)
+@scheduled_jit(lambda *_: True, one_thread=True)
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     """The solve and the arrays of its Solution, in one program (a warm call then
     dispatches nothing else). The Hamiltonian is not an argument: a BVP rebuilt per
@@ -1109,6 +1269,60 @@ def _check_regular(singular_values):
         )
 
 
+# The host side of a warm call, kept per BVP and transcription: the discrete problem
+# and its node times. Building them (the ends' values and masks, the Module, the
+# times) took ~0.7 ms of a ~7 ms warm `direct` at N = 64 (measured piece by piece). A
+# BVP is immutable (its arrays are JAX arrays), so its identity is the key; the entry
+# goes with the BVP (a weak reference). Not kept under a transformation (traced
+# values) nor for a horizon taken from a guess.
+_PREPARED: dict[int, tuple[weakref.ref, dict]] = {}
+
+
+def _discrete(bvp: BVP, nodes: int, stages: int, horizon_guess: Solution | None):
+    """`(disc, ts)` for `bvp` on `nodes` intervals: the `_Discrete` and its node
+    times (numpy, where concrete)."""
+    keep = horizon_guess is None and top_level()
+    key = (nodes, stages)
+    if keep:
+        entry = _PREPARED.get(id(bvp))
+        if entry is not None and entry[0]() is bvp and key in entry[1]:
+            return entry[1][key]
+    problem, nq, ny = bvp.problem, bvp.problem.nq, bvp.problem.ny
+    t1 = bvp.t1
+    if bvp.free_time:
+        # The horizon to start from: the FreeTime guess, or a Solution's own.
+        t1 = bvp.t0 + (bvp.horizon() if horizon_guess is None
+                       else guess_horizon(bvp, horizon_guess))
+    disc = _Discrete(
+        problem=problem,
+        lagrangian=built_lagrangian(problem, bvp.hamiltonian),
+        t0=bvp.t0,
+        t1=t1,
+        values0=bvp.start._values(nq, ny),
+        values1=bvp.end._values(nq, ny),
+        fixed0=tuple(bool(b) for b in bvp.start._masks(nq, ny, "start")),
+        fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
+        N=nodes,
+        free_time=bvp.free_time,
+        stages=stages,
+    )
+    ts = disc.times()
+    if not is_traced(ts):
+        ts = np.asarray(ts)
+    if keep:
+        entry = _PREPARED.get(id(bvp))
+        if entry is None or entry[0]() is not bvp:
+            ident = id(bvp)
+
+            def forget(ref):
+                if _PREPARED.get(ident, (None,))[0] is ref:
+                    del _PREPARED[ident]
+
+            entry = _PREPARED[ident] = (weakref.ref(bvp, forget), {})
+        entry[1][key] = (disc, ts)
+    return disc, ts
+
+
 # ---------------------------------------------------------------------------------
 # The entry point.
 # ---------------------------------------------------------------------------------
@@ -1216,29 +1430,11 @@ def direct(
             "Lagrangian here."
         )
     max_steps = check_int("max_steps", max_steps)
-    nq, ny = problem.nq, problem.ny
     args = traced_args(args)
-    if bvp.free_time:
-        # The horizon to start from: the FreeTime guess, or a Solution's own.
-        horizon = (guess_horizon(bvp, guess) if isinstance(guess, Solution)
-                   else bvp.horizon())
-        t1 = bvp.t0 + horizon
-    else:
-        t1 = bvp.t1
-    disc = _Discrete(
-        problem=problem,
-        lagrangian=built_lagrangian(problem, bvp.hamiltonian),
-        t0=bvp.t0,
-        t1=t1,
-        values0=bvp.start._values(nq, ny),
-        values1=bvp.end._values(nq, ny),
-        fixed0=tuple(bool(b) for b in bvp.start._masks(nq, ny, "start")),
-        fixed1=tuple(bool(b) for b in bvp.end._masks(nq, ny, "end")),
-        N=nodes,
-        free_time=bvp.free_time,
-        stages=integrator.stages,
-    )
-    ts = disc.times()
+    # (A free final time started from a Solution's own horizon depends on the guess.)
+    disc, ts = _discrete(bvp, nodes, integrator.stages,
+                         guess if bvp.free_time and isinstance(guess, Solution)
+                         else None)
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
     fields, singular_values = _compiled_direct(
         disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float)

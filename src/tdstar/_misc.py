@@ -171,22 +171,35 @@ def _jvp_where_nonzero(fn, primal, tangent):
 # (as a per-program option XLA honours only the scheduler type, not that flag). A
 # scheduler named in the user's XLA_FLAGS is left alone.
 _CPU_SCHEDULE = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+# For programs of many small kernels in loops (`tdstar.direct`'s), also Eigen's own
+# threads off (its matrix products run on the calling thread): with the sequential
+# order, the program then runs on one thread, with no hand-over between the two
+# cores for each small kernel. Measured, the direct solve of the obstacle problem
+# (N = 64 and 128, 60-100 interleaved calls each): 0.82-0.85x the time with XLA's
+# default options (the sequential order alone 0.88-0.90x, Eigen's threads off alone
+# 0.93x); the results differ from the default's at round-off (6e-14, other
+# summation orders in the products).
+_CPU_ONE_THREAD = {"xla_cpu_multi_thread_eigen": False}
 
 
 @ft.cache
-def cpu_compiler_options() -> dict:
+def cpu_compiler_options(one_thread: bool = False) -> dict:
     """The per-program XLA options tdstar compiles its programs with on a CPU:
-    `_CPU_SCHEDULE`, if this jaxlib accepts it (checked once, on a trivial program),
-    the default backend is the CPU, and XLA_FLAGS says nothing of the scheduler;
-    otherwise none."""
+    `_CPU_SCHEDULE` (and `_CPU_ONE_THREAD` if `one_thread`), if this jaxlib accepts
+    them (checked once, on a trivial program), the default backend is the CPU, and
+    XLA_FLAGS says nothing of the scheduler (nor, for the other, of Eigen's
+    threads); otherwise none."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "scheduler" in flags or jax.default_backend() != "cpu":
         return {}
+    options = dict(_CPU_SCHEDULE)
+    if one_thread and "multi_thread_eigen" not in flags:
+        options.update(_CPU_ONE_THREAD)
     try:
-        jax.jit(lambda x: x + 1, compiler_options=_CPU_SCHEDULE).lower(1.0).compile()
+        jax.jit(lambda x: x + 1, compiler_options=options).lower(1.0).compile()
     except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
-        return {}
-    return dict(_CPU_SCHEDULE)
+        return {} if not one_thread else cpu_compiler_options()
+    return options
 
 
 try:  # JAX's own test that no transformation or trace is under way (private)
@@ -196,9 +209,18 @@ except ImportError:  # pragma: no cover  (when it cannot tell, the answer is no)
         return False
 
 
-def scheduled_jit(applies: Callable[..., bool]) -> Callable[[Callable], Callable]:
-    """A decorator: `eqx.filter_jit(fn)`, compiled with `cpu_compiler_options()` when
-    called at the top level with arguments for which `applies(*args, **kwargs)`.
+def top_level() -> bool:
+    """Whether no JAX transformation or trace is under way (no value can be a
+    tracer)."""
+    return _top_level()
+
+
+def scheduled_jit(
+    applies: Callable[..., bool], one_thread: bool = False
+) -> Callable[[Callable], Callable]:
+    """A decorator: `eqx.filter_jit(fn)`, compiled with
+    `cpu_compiler_options(one_thread)` when called at the top level with arguments
+    for which `applies(*args, **kwargs)`.
 
     The options are settled at the first call, not at import (which must not start
     JAX's backends). Under a transformation (a caller's `jax.jit`, `grad`, `vmap`)
@@ -211,7 +233,7 @@ def scheduled_jit(applies: Callable[..., bool]) -> Callable[[Callable], Callable
 
         @ft.cache
         def scheduled():
-            options = cpu_compiler_options()
+            options = cpu_compiler_options(one_thread)
             return eqx.filter_jit(fn, compiler_options=options) if options else plain
 
         @ft.wraps(fn)
