@@ -71,8 +71,8 @@ of iteration k moves no component by more than `0.1 2^k (1 + |X|)`, SNOPT's "maj
 step limit" made to expire), so that the first wild Newton steps from a crude guess
 cannot jump across a barrier of the cost to another optimum. The KKT matrix is block
 tridiagonal in the node ordering `w_k = (mu_{k-1}, x_k)`: a block LDL^T elimination
-in a `lax.scan` solves it in `O(N m^3)` (`m = 2 nq + ny`) and gives the inertia for
-free (Sylvester's law on the block pivots). (For Gauss collocation each interval's
+(in chunks, `_factor`) solves it in `O(N m^3)` (`m = 2 nq + ny`) and gives the inertia
+for free (Sylvester's law on the block pivots). (For Gauss collocation each interval's
 stage unknowns are eliminated first, all intervals at once: `_condense`.) A free
 final time borders the matrix by the horizon's row and column (one scalar Schur
 complement).
@@ -402,13 +402,12 @@ def _gauss_jordan(S, plan):
     has as many negative eigenvalues as its pivot blocks together (a 2 x 2 pivot: one
     if its determinant is negative, else two or none by its trace). Written out for
     a static plan, the steps of an 8 x 8 block are elementwise operations that XLA
-    fuses: measured in the block scan of `_factor`, about a fifth of LAPACK's
+    fuses: measured in the block scan of `_factor_in_order`, about a fifth of LAPACK's
     eigendecomposition of the same blocks (syevd: ~8-15 us per 8 x 8 block on this
     CPU) and well under its LU inverse.
     """
     m = S.shape[0]
     W = jnp.concatenate([S, jnp.eye(m, dtype=S.dtype)], axis=1)
-    rows = np.arange(m)[:, None]
     threshold = _WEAK_PIVOT * jnp.max(jnp.abs(S))
     neg, weak = jnp.zeros((), int), jnp.zeros((), bool)
     for pivot in plan:
@@ -416,9 +415,7 @@ def _gauss_jordan(S, plan):
             (p,) = pivot
             d = W[p, p]
             row = W[p] / d
-            # (A select, not `.at[p].set`: a scatter, which batched under `vmap`
-            # compiled several times slower and ran slower.)
-            W = jnp.where(rows == p, row[None, :], W - jnp.outer(W[:, p], row))
+            W = (W - jnp.outer(W[:, p], row)).at[p].set(row)
             neg = neg + (d < 0)
             # (Written so that a NaN pivot is weak too.)
             weak = weak | ~(jnp.abs(d) > threshold)
@@ -429,7 +426,7 @@ def _gauss_jordan(S, plan):
         ra = (p11 * W[a] - p01 * W[b]) / det
         rb = (p00 * W[b] - p10 * W[a]) / det
         W = W - jnp.outer(W[:, a], ra) - jnp.outer(W[:, b], rb)
-        W = jnp.where(rows == a, ra[None, :], jnp.where(rows == b, rb[None, :], W))
+        W = W.at[a].set(ra).at[b].set(rb)
         neg = neg + jnp.where(det < 0, 1, jnp.where(p00 + p11 < 0, 2, 0))
         weak = weak | ~(jnp.abs(det) > threshold**2)
     return W[:, m:], neg, weak
@@ -690,14 +687,15 @@ class _Condensed(eqx.Module):
     """The block-tridiagonal KKT matrix of Gauss collocation with each interval's
     local unknowns `l_k = (K, W, muR)` of interval `k - 1` (the first `nl` entries of
     node block k) eliminated first, all intervals at once, and the reduced matrix
-    on `r_k = (muE_{k-1}, x_k)` factorised by `_factor` (`_condense`)."""
+    on `r_k = (muE_{k-1}, x_k)` factorised in order (`_condense`)."""
 
     Linv: Array  # (N + 1, nl, nl): the local blocks' inverses
     LE: Array  # L_k^{-1} E_k, E_k = D_k[l, r]
     LG: Array  # L_k^{-1} G_k^T, G_k = B_k[r_{k-1}, l_k]
     E: Array
     G: Array
-    reduced: _Factors  # the reduced matrix's
+    Sinv: Array  # the reduced matrix's pivot inverses
+    Br: Array  # the reduced couplings
     nl: int = eqx.field(static=True)
 
     def reduce(self, f):
@@ -711,7 +709,7 @@ class _Condensed(eqx.Module):
     def solve(self, f):
         """`K^{-1} f` in node blocks."""
         fr, Lf = self.reduce(f)
-        wr = self.reduced.solve(fr)
+        wr = _back_substitute(self.Sinv, _forward(self.Sinv, self.Br, fr), self.Br)
         wl = Lf - jnp.einsum("kij,kj->ki", self.LE, wr)
         prev = jnp.concatenate([jnp.zeros_like(wr[:1]), wr[:-1]])
         wl = wl - jnp.einsum("kij,kj->ki", self.LG, prev)
@@ -724,16 +722,18 @@ def _condense(D, B, shift, nl, local_plan, reduced_plan):
     `l_k` (the stage slopes and collocation multipliers of interval k - 1) meets
     only its own block and the `x_{k-1}` rows of the coupling `B_k`: its diagonal
     blocks `L_k` are independent of one another, so they are inverted together
-    (Gauss-Jordan with `local_plan`, vmapped), and `_factor` then runs on the
-    reduced blocks `r_k = (muE, x_k)`, `2 n` wide instead of `s (2 nq + ny) + 2 n`:
+    (Gauss-Jordan with `local_plan`, vmapped), and the in-order scan
+    (`_factor_in_order`) then runs on the reduced blocks `r_k = (muE, x_k)`, `2 n`
+    wide instead of `s (2 nq + ny) + 2 n` (in chunks, as `_factor`, it ran 1.2x
+    longer: the wider blocks' batched steps cost more than the steps saved):
 
         D'_k = D_k[r, r] - E_k^T L_k^{-1} E_k - G_{k+1} L_{k+1}^{-1} G_{k+1}^T,
         B'_k = B_k[r, r] - G_k L_k^{-1} E_k.
 
     By Haynsworth's inertia additivity the matrix has the negative eigenvalues of the
     `L_k` and of the reduced matrix together. Returns the factors, that count, and
-    whether a pivot was weak (then the caller falls back to `_factor`'s robust
-    inversions of the whole blocks).
+    whether a pivot was weak (then the caller falls back to the in-order scan's
+    eigendecompositions of the whole blocks).
     """
     Ds = D + jax.vmap(jnp.diag)(shift)
     L, E, Dr = Ds[:, :nl, :nl], Ds[:, :nl, nl:], Ds[:, nl:, nl:]
@@ -744,8 +744,10 @@ def _condense(D, B, shift, nl, local_plan, reduced_plan):
     Dr = Dr - jnp.swapaxes(E, 1, 2) @ LE
     Dr = Dr.at[:-1].add(-(G[1:] @ LG[1:]))
     Br = Br - G @ LE
-    reduced, neg_r, weak_r = _factor(Dr, Br, plan=reduced_plan)
-    factors = _Condensed(Linv=Linv, LE=LE, LG=LG, E=E, G=G, reduced=reduced, nl=nl)
+    zeros = jnp.zeros(Dr.shape[:2])
+    Sinv, _, neg_r, weak_r = _factor_in_order(Dr, Br, zeros, zeros, plan=reduced_plan,
+                                              mode="fast")
+    factors = _Condensed(Linv=Linv, LE=LE, LG=LG, E=E, G=G, Sinv=Sinv, Br=Br, nl=nl)
     return factors, jnp.sum(neg_l) + neg_r, jnp.any(weak_l) | weak_r
 
 
@@ -799,9 +801,16 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
         # `_condense`); where a pivot is weak, each block's eigendecomposition.
         if disc.nz:
             factors, neg, weak = _condense(D, B, shift, *disc.condensed_plans())
+
+            def robust(_):
+                Sinv, rt, neg, small = _factor_in_order(D, B, shift, -F, mode="robust")
+                w = _back_substitute(Sinv, rt, B)
+                v = (jnp.zeros_like(w) if b is None else
+                     _back_substitute(Sinv, _forward(Sinv, B, b), B))
+                return w, v, neg, small
+
             return jax.lax.cond(
-                weak, lambda _: with_(*_factor(Ds, B, robust=True)),
-                lambda _: with_(factors, neg, jnp.zeros((), bool)), None)
+                weak, robust, lambda _: with_(factors, neg, jnp.zeros((), bool)), None)
         factors, neg, weak = _factor(Ds, B, _pivot_plan(disc.nq, n + ni))
         return with_(*jax.lax.cond(weak, lambda _: _factor(Ds, B, robust=True),
                                    lambda _: (factors, neg, jnp.zeros((), bool)),
@@ -1148,8 +1157,10 @@ def _initial_slopes(disc: _Discrete, X):
     return jnp.concatenate([K, W], axis=1)
 
 
-# (Compiled to run on one thread: `tdstar._misc._CPU_ONE_THREAD`.)
-@scheduled_jit(lambda *_: True, one_thread=True)
+# The midpoint rule's program compiled to run on one thread
+# (`tdstar._misc._CPU_ONE_THREAD`); Gauss's, with its wider blocks, gained nothing
+# from it (0.99-1.1x, measured at s = 2, N = 64) and keeps XLA's defaults.
+@scheduled_jit(lambda disc, *_: disc.stages == 1, one_thread=True)
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     """The solve and the arrays of its Solution, in one program (a warm call then
     dispatches nothing else). The Hamiltonian is not an argument: a BVP rebuilt per
