@@ -425,6 +425,9 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     from tdstar import _misc
 
     assert _misc.cpu_compiler_options() == _misc._CPU_SCHEDULE  # this jax, a CPU
+    # `tdstar.direct`'s midpoint program: Eigen's own threads off as well.
+    assert _misc.cpu_compiler_options(True) == {**_misc._CPU_SCHEDULE,
+                                                **_misc._CPU_ONE_THREAD}
 
     def make():
         @_misc.scheduled_jit(lambda x, use: use)
@@ -438,7 +441,8 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     np.testing.assert_array_equal(f(x, False), top)  # the plain program
     # Which program gets the options: an option XLA refuses shows it.
     monkeypatch.setattr(_misc, "cpu_compiler_options",
-                        lambda: {"xla_cpu_scheduler_type": "NOT_A_SCHEDULER"})
+                        lambda one_thread=False: {
+                            "xla_cpu_scheduler_type": "NOT_A_SCHEDULER"})
     f = make()
     with pytest.raises(jax.errors.JaxRuntimeError, match="xla_cpu_scheduler_type"):
         f(x, True)
