@@ -29,6 +29,7 @@ import optimistix as optx
 
 import tdstar
 
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from direct_convergence import bent_path, obstacle_problem  # noqa: E402
 
