@@ -8,6 +8,8 @@ Compilation dominates: each configuration (problem, node count) is solved once, 
 module-scoped fixture, and shared.
 """
 
+import functools as ft
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -335,6 +337,16 @@ def _dense(D, B):
     return A
 
 
+@ft.partial(jax.jit, static_argnums=(3, 4))
+def _factor_solve(D, B, r, plan, robust):
+    # One program per block count and variant, shared by the cases (run op by op,
+    # every case traced and compiled its scans again: 10 s for the eight).
+    from tdstar._direct import _factor
+
+    factors, neg, weak = _factor(D, B, plan, robust)
+    return factors.solve(r), neg, weak
+
+
 @pytest.mark.parametrize("blocks", [6, 7])
 @pytest.mark.parametrize("case", ["definite", "indefinite", "no q curvature",
                                   "weak pivot"])
@@ -344,7 +356,7 @@ def test_block_factorisation_against_dense(case, blocks):
     # which `direct` takes when a pivot is weak), gives the solve and the count of
     # negative eigenvalues of the dense matrix (numpy's solve and eigvalsh). Six
     # blocks (3 chunks of 2) and seven (4 chunks of 2, one identity block in front).
-    from tdstar._direct import _factor, _gauss_jordan, _pivot_plan
+    from tdstar._direct import _gauss_jordan, _pivot_plan
 
     nq = 3
     D, B = _kkt_like_blocks(1, blocks=blocks,
@@ -373,7 +385,7 @@ def test_block_factorisation_against_dense(case, blocks):
     r = np.random.default_rng(2).normal(size=D.shape[:2])
     expected = np.linalg.solve(A, r.reshape(-1)).reshape(r.shape)
     for robust in (False, True):
-        factors, neg, weak = _factor(jnp.asarray(D), jnp.asarray(B),
+        w, neg, weak = _factor_solve(jnp.asarray(D), jnp.asarray(B), jnp.asarray(r),
                                      None if robust else _pivot_plan(nq, 8), robust)
         # A weak static pivot sends `direct` to the robust inversions, which must
         # not have one; with six blocks, block 0 (the zero pivot of the "weak
@@ -385,7 +397,7 @@ def test_block_factorisation_against_dense(case, blocks):
             assert bool(weak)
         if bool(weak):
             continue
-        w = np.asarray(factors.solve(jnp.asarray(r)))
+        w = np.asarray(w)
         assert int(neg) == int(np.sum(eigenvalues < 0))
         np.testing.assert_allclose(w, expected, rtol=0,
                                    atol=1e-10 * np.max(np.abs(expected)))
