@@ -29,6 +29,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+import chaplygin_obstacle as example  # noqa: E402
 from _common import machine, solver_table, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
@@ -37,6 +38,14 @@ from helpers import obstacle_scipy  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
+DIRECT_NODES = 64
+
+
+def bent_path(t):
+    """A configuration path only (tests/test_direct.py's): bent below-right of the
+    obstacle, heading 0; `tdstar.direct` finds velocities and costates."""
+    d = 0.2 * jnp.sin(jnp.pi * t)
+    return jnp.stack([t + d, t - d, 0.0 * t])
 
 
 def flow_jacobian_seconds(bvp, z0, rounds=5):
@@ -110,6 +119,27 @@ def main():
                                    root_finder=chord, integrator=rk)
     compile_warm_rk, t_warm_rk, sol_warm_rk = first_and_timed(warm_rk, 20)
 
+    # Another design for the cold solve: fewer shooting iterations from a better
+    # start. `tdstar.direct` (the midpoint transcription, 64 nodes) from a
+    # configuration path only (no velocities, no costates: cruder than the
+    # hand-made path above), then Newton shooting with DOP853; the two calls timed
+    # together, and the direct solve alone.
+    problem_bvp = tdstar.BVP(
+        tdstar.chaplygin_obstacle_problem(m=example.M, J=example.J, b=example.B,
+                                          x_C=example.CENTRE[0],
+                                          y_C=example.CENTRE[1]),
+        0.0, 1.0, bvp.start, bvp.end)
+    newton = optx.Newton(rtol=1e-10, atol=1e-10)
+
+    def seeded():
+        seed = tdstar.direct(problem_bvp, kappa, nodes=DIRECT_NODES, guess=bent_path)
+        return tdstar.solve(problem_bvp, kappa, guess=seed, root_finder=newton,
+                            integrator=rk)
+
+    compile_seeded, t_seeded, sol_seeded = first_and_timed(seeded, 20)
+    t_seed, seed = timed(lambda: tdstar.direct(problem_bvp, kappa, nodes=DIRECT_NODES,
+                                               guess=bent_path), 20)
+
     # After every tdstar solve, so that both see the machine as the solves did.
     c_flow_jacobian, rk_flow_jacobian = flow_jacobian_seconds(bvp, reference.zs[0])
 
@@ -135,6 +165,10 @@ def main():
         ("tdstar warm from kappa = 0.24 (ContinuationNewton, 8 x 8 DOP853 steps)",
          t_warm_rk, int(sol_warm_rk.iterations), rel(float(sol_warm_rk.cost)),
          compile_warm_rk),
+        (f"tdstar cold from a configuration path: direct ({DIRECT_NODES} nodes, "
+         f"{int(seed.iterations)} iterations, {1e3 * t_seed:.1f} ms), then Newton, "
+         "8 x 8 DOP853 steps", t_seeded, int(sol_seeded.iterations),
+         rel(float(sol_seeded.cost)), compile_seeded),
         (f"scipy solve_bvp(tol=1e-8), {ref_sol.x.size} final nodes", t_scipy,
          int(ref_sol.niter), rel(scipy_cost), float("nan")),
     ]
@@ -151,8 +185,10 @@ def main():
     lines += [
         "",
         f"Cold speed-up over scipy: {t_scipy / t_cold:.0f}x with GL3, "
-        f"{t_scipy / t_cold_rk:.0f}x with DOP853 (issue 11's goal: at least 50x; "
-        f"{'met' if t_scipy / min(t_cold, t_cold_rk) >= 50 else 'missed'}). The cold "
+        f"{t_scipy / t_cold_rk:.0f}x with DOP853, {t_scipy / t_seeded:.0f}x seeded by "
+        "`tdstar.direct` (issue 11's goal: at least 50x; "
+        f"{'met' if t_scipy / min(t_cold, t_cold_rk, t_seeded) >= 50 else 'missed'})"
+        ". The Dogleg "
         f"solve takes {int(sol_cold_rk.iterations)} trust-region iterations from the "
         "bent path, each a residual and the shooting Jacobian. The 64 steps' flow "
         f"and Jacobian take {1e3 * c_flow_jacobian:.2f} ms in CasADi-generated C "
@@ -161,8 +197,15 @@ def main():
         f"would take at least {1e3 * c_flow_jacobian * int(sol_cold_rk.iterations):.0f}"
         f" ms, {t_scipy / (c_flow_jacobian * int(sol_cold_rk.iterations)):.0f}x "
         "scipy, so "
-        "50x needs fewer iterations (a better start: `tdstar.direct`, continuation), "
-        "not faster ones. Warm "
+        "50x needs fewer iterations, not faster ones. With fewer (the direct "
+        f"seed, then {int(sol_seeded.iterations)} Newton iterations): "
+        f"{1e3 * t_seeded:.1f} ms, {t_scipy / t_seeded:.0f}x scipy, of which the "
+        f"direct solve {1e3 * t_seed:.1f} ms; the shooting part alone at the C "
+        "code's flow and Jacobian would still take "
+        f"{1e3 * c_flow_jacobian * int(sol_seeded.iterations):.1f} ms, so that even "
+        "a seed that cost nothing would leave tdstar at "
+        f"{t_scipy / (t_seeded - t_seed):.0f}x and C at "
+        f"{t_scipy / (c_flow_jacobian * int(sol_seeded.iterations)):.0f}x. Warm "
         f"solve: {1e3 * t_warm:.1f} ms with GL3 and Newton, {1e3 * t_warm_rk:.1f} ms "
         "with DOP853 and the chord (goal: under 2 ms). Compile: "
         f"{compile_cold:.1f} s cold (Dogleg), {compile_warm:.1f} s warm (Newton), "
