@@ -37,6 +37,10 @@ from cvt import END, guess, START  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 
+# The fewer-step DOP853 grids timed beside the default 8 x 8 (see main).
+FEW_STEPS = ((4, 4), (4, 2))
+
+
 def timed(fn, repeats):
     """`(median seconds, last output)` over `repeats` calls."""
     times, out = [], None
@@ -90,6 +94,21 @@ def main():
         t, sol = timed(solve, 20)
         rows.append((f"tdstar.solve from the guess, Newton, 8 x 8 {name}", t,
                      int(sol.iterations), rel(float(sol.cost)), compile_s))
+    # Fewer steps: DOP853 is accurate far beyond 1e-8 on 8 x 8 steps here (1.5e-15),
+    # and a lockstep solve's time goes by its loop iterations (the steps per segment)
+    # more than by its arithmetic. Of the grids tried (segments x steps: 8 x 8, 4 x 4,
+    # 2 x 8, 2 x 4, 4 x 2, 1 x 8, 1 x 16; single shooting did not converge from this
+    # guess), 4 x 4 and 4 x 2 were the fastest reaching 1e-8 (within the noise of
+    # each other); the faster of the two in this run is compared with scipy.
+    for segments, steps in FEW_STEPS:
+        solve = lambda segments=segments, steps=steps: tdstar.solve(  # noqa: E731
+            bvp, guess=guess, integrator=tdstar.RungeKutta(), segments=segments,
+            steps=steps)
+        compile_s, sol = first_call(solve)
+        t, sol = timed(solve, 20)
+        rows.append((f"tdstar.solve from the guess, Newton, {segments} x {steps} "
+                     "RungeKutta (DOP853)", t, int(sol.iterations),
+                     rel(float(sol.cost)), compile_s))
 
     fun, fun_jac, bc, running_cost = scipy_problem(H)
     nodes = np.linspace(0.0, 1.0, 41)
@@ -142,23 +161,30 @@ def main():
         "",
         *solver_table(rows, digits=2),
     ]
-    t_gl, t_rk = rows[0][1], rows[1][1]
-    ratios = {exact: scipy_rows[exact, equal[exact]][0] / np.array([t_gl, t_rk])
+    fastest = min(range(len(FEW_STEPS)), key=lambda i: rows[2 + i][1])
+    t_gl, t_rk, t_few = rows[0][1], rows[1][1], rows[2 + fastest][1]
+    ratios = {exact: scipy_rows[exact, equal[exact]][0] / np.array([t_gl, t_rk, t_few])
               for exact in (True, False)}
     best = max(ratios[False].max(), 0)
+    few = "{} x {}".format(*FEW_STEPS[fastest])
     lines += [
         "",
         "At equal accuracy (scipy at the loosest of its tolerances above reaching 1e-8 "
         f"in the cost: tol={equal[False]:g} with finite differences, "
         f"tol={equal[True]:g} with the exact Jacobian), tdstar is "
-        f"{ratios[False][0]:.1f}x (GL3) and {ratios[False][1]:.1f}x (DOP853) faster "
+        f"{ratios[False][0]:.1f}x (GL3), {ratios[False][1]:.1f}x (DOP853) and "
+        f"{ratios[False][2]:.1f}x (DOP853 on {few} steps) faster "
         "than scipy with finite differences, the baseline of bench_obstacle.py, and "
-        f"{ratios[True][0]:.1f}x and {ratios[True][1]:.1f}x faster than scipy with the "
-        "exact Jacobian (issue 11's goal: at least 15x; "
+        f"{ratios[True][0]:.1f}x, {ratios[True][1]:.1f}x and {ratios[True][2]:.1f}x "
+        "faster than scipy with the exact Jacobian (issue 11's goal: at least 15x; "
         f"{'met' if best >= 15 else 'missed'}). A smooth problem like this one is "
         "collocation's best case: a few hundred nodes reach 1e-8, in 2-5 Newton "
         "iterations on a banded system, while shooting pays every iteration the flows "
-        "and their Jacobian over all segments.",
+        "and their Jacobian over all segments. On "
+        f"{few} steps that is {FEW_STEPS[fastest][1]} loop iterations a Newton "
+        f"iteration, and still ~{1e3 * t_few / max(int(rows[2 + fastest][2]), 1):.1f}"
+        " ms each: what remains is the fixed cost of a compiled iteration on XLA:CPU "
+        "(its small kernels, each dispatched on its own), not the arithmetic.",
     ]
     text = "\n".join(lines)
     write_section("bench_cvt", text)
