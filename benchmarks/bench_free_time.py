@@ -12,6 +12,8 @@ run, after compilation: the median time of
 - scipy `solve_bvp` in the rescaled time s in [0, 1], z' = p f(z), with
   H(z(1)) = c, p = 1 and the bent path (consistent velocities, zero costates) on 41
   nodes, at the loosest tolerance (in decades) that reaches the accuracy below;
+- the yardstick of issue 13's goal: the same sleigh with T fixed at T*, tdstar from
+  nothing and from the bent path against scipy without the parameter;
 
 each checked to give T and the cost within 1e-8 (relative) of a tight reference
 (tdstar on 8 x 32 GL3 steps, which agrees with scipy at tol 1e-10 to 3e-13).
@@ -47,6 +49,7 @@ from helpers import lower_right_path, sleigh_H, sleigh_rhs  # noqa: E402
 
 C = 10.0
 ACCURACY = 1e-8
+ROUNDS = 11  # interleaved rounds: each solver once per round (main)
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
 START = np.zeros(5)
 END = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
@@ -95,6 +98,27 @@ def scipy_free_time(tol):
     )
 
 
+def fixed_time_bvp(T):
+    """`free_time_bvp` with the horizon fixed at `T`."""
+    free = free_time_bvp()
+    return tdstar.BVP(free.problem, 0.0, T, free.start, free.end)
+
+
+def scipy_fixed_time(tol, T):
+    """scipy on [0, T] from the bent path (time-scaled), no parameter."""
+    s, z = scipy_guess()
+    z = z.copy()
+    z[3:5] /= T
+    return scipy.integrate.solve_bvp(lambda t, z: sleigh_rhs(z), ends, T * s, z,
+                                     tol=tol, max_nodes=100000)
+
+
+def scipy_fixed_cost(ref, T):
+    return scipy.integrate.quad(
+        lambda t: (ref.sol(t)[9] ** 2 + (ref.sol(t)[8] / 0.1) ** 2) / 2 + C, 0.0, T,
+        epsabs=1e-13, epsrel=1e-13, limit=500)[0]
+
+
 def scipy_cost(ref):
     T = float(ref.p[0])
     return T * scipy.integrate.quad(
@@ -111,47 +135,49 @@ def main():
     def error(T, J):
         return max(abs(T - T_ref) / T_ref, abs(J - J_ref) / J_ref)
 
-    rows = []
+    # Every timed call is compiled and checked first, then all of them (tdstar's,
+    # free and fixed time, and scipy's) are timed in interleaved rounds, so that a
+    # slow spell of the shared machine hits each alike: the ratios below are between
+    # medians of the same rounds.
+    rows, thunks = [], {}
 
-    def measure(name, solve, repeats, first_call=True):
-        """Time `solve` (its first call separately, unless it reuses a compiled
-        program), check its accuracy, add its row; returns the median."""
+    def measure(name, solve, first_call=True):
+        """Compile `solve` (its first call, unless it reuses a compiled program),
+        check its accuracy, add its row (timed later)."""
         compile_s = "shared"
+        start = time.perf_counter()
+        sol = jax.block_until_ready(solve())
         if first_call:
-            start = time.perf_counter()
-            jax.block_until_ready(solve().cost)
             compile_s = f"{time.perf_counter() - start:.1f} s"
-        median, sol = timed(solve, repeats)
         err = error(float(sol.t1), float(sol.cost))
         assert err < ACCURACY, err
-        rows.append((name, median, int(sol.iterations), err, compile_s))
-        return median
+        rows.append([name, None, int(sol.iterations), err, compile_s])
+        thunks[name] = solve
+        return name
 
-    t_cold = measure(
+    cold = measure(
         "tdstar from nothing (direct seed, T free from 1, then Newton), 8 x 8 GL3",
-        lambda: tdstar.solve(bvp, args), 10)
+        lambda: tdstar.solve(bvp, args))
     # The same seed, then the explicit DOP853 with chord iterations (one Jacobian).
-    t_cold_rk = measure(
+    cold_rk = measure(
         "tdstar from nothing (the same seed, then ContinuationNewton), 8 x 8 DOP853",
         lambda: tdstar.solve(bvp, args, integrator=tdstar.RungeKutta(),
-                             root_finder=tdstar.ContinuationNewton()), 10)
+                             root_finder=tdstar.ContinuationNewton()))
     # From scipy's guess: the bent path, zero costates, on the FreeTime guess's
     # horizon (Dogleg: plain Newton from zero costates overshoots T).
-    t_bent = measure(
+    bent = measure(
         "tdstar from the bent path, zero costates (Dogleg), 8 x 8 GL3",
-        lambda: tdstar.solve(bvp, args, guess=lower_right_path, root_finder=DOGLEG),
-        10)
+        lambda: tdstar.solve(bvp, args, guess=lower_right_path, root_finder=DOGLEG))
     # The same with the explicit DOP853 (a lockstep integrator: no stage solves, the
     # segments stepped together).
-    t_bent_rk = measure(
+    bent_rk = measure(
         "tdstar from the bent path, zero costates (Dogleg), 8 x 8 DOP853",
         lambda: tdstar.solve(bvp, args, guess=lower_right_path, root_finder=DOGLEG,
-                             integrator=tdstar.RungeKutta()), 10)
+                             integrator=tdstar.RungeKutta()))
     previous = tdstar.solve(bvp, {"c": 9.5})
     # The same compiled program as the solve from nothing's shooting.
-    t_warm = measure("tdstar warm from c = 9.5 (Newton), 8 x 8 GL3",
-                     lambda: tdstar.solve(bvp, args, guess=previous), 20,
-                     first_call=False)
+    warm = measure("tdstar warm from c = 9.5 (Newton), 8 x 8 GL3",
+                   lambda: tdstar.solve(bvp, args, guess=previous), first_call=False)
 
     # scipy: the loosest tolerance (halving decades) whose T and cost are within
     # ACCURACY of the reference, then timed at it.
@@ -159,39 +185,118 @@ def main():
         ref = scipy_free_time(tol)
         if ref.status == 0 and error(float(ref.p[0]), scipy_cost(ref)) < ACCURACY:
             break
-    t_scipy, ref = timed(lambda: scipy_free_time(tol), 3)
     err = error(float(ref.p[0]), scipy_cost(ref))
-    rows.append((f"scipy solve_bvp(tol={tol:g}) with p = T from the bent path, "
-                 f"{ref.x.size} final nodes", t_scipy, int(ref.niter), err, "-"))
+    scipy_name = (f"scipy solve_bvp(tol={tol:g}) with p = T from the bent path, "
+                  f"{ref.x.size} final nodes")
+    rows.append([scipy_name, None, int(ref.niter), err, "-"])
+    thunks[scipy_name] = lambda: scipy_free_time(tol)
+
+    # The fixed-time counterpart in the same run: the same sleigh and cost with the
+    # horizon fixed at T*, tdstar from nothing and from the bent path (time-scaled
+    # to [0, T*]), scipy without the parameter; its ratios are the goal's yardstick.
+    fixed = fixed_time_bvp(T_ref)
+
+    def fixed_guess(t):
+        q, y = lower_right_path(t / T_ref)
+        return q, y / T_ref
+
+    fixed_rows = []
+    for name, solve in (
+            ("from nothing, 8 x 8 GL3", lambda: tdstar.solve(fixed, args)),
+            ("from nothing (ContinuationNewton), 8 x 8 DOP853",
+             lambda: tdstar.solve(fixed, args, integrator=tdstar.RungeKutta(),
+                                  root_finder=tdstar.ContinuationNewton())),
+            ("from the bent path (Dogleg), 8 x 8 GL3",
+             lambda: tdstar.solve(fixed, args, guess=fixed_guess, root_finder=DOGLEG)),
+            ("from the bent path (Dogleg), 8 x 8 DOP853",
+             lambda: tdstar.solve(fixed, args, guess=fixed_guess, root_finder=DOGLEG,
+                                  integrator=tdstar.RungeKutta()))):
+        sol = jax.block_until_ready(solve())
+        err = abs(float(sol.cost) - J_ref) / J_ref
+        assert err < ACCURACY, (name, err)
+        fixed_rows.append([name, None, int(sol.iterations), err])
+        thunks["fixed: " + name] = solve
+    for fixed_tol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
+        fixed_ref = scipy_fixed_time(fixed_tol, T_ref)
+        if fixed_ref.status == 0 and abs(
+                scipy_fixed_cost(fixed_ref, T_ref) - J_ref) / J_ref < ACCURACY:
+            break
+    thunks["fixed: scipy"] = lambda: scipy_fixed_time(fixed_tol, T_ref)
+
+    times = {name: [] for name in thunks}
+    for _ in range(ROUNDS):
+        for name, fn in thunks.items():
+            start = time.perf_counter()
+            out = fn()
+            jax.block_until_ready(getattr(out, "cost", out))
+            times[name].append(time.perf_counter() - start)
+    median = {name: statistics.median(ts) for name, ts in times.items()}
+    for row in rows:
+        row[1] = median[row[0]]
+    for row in fixed_rows:
+        row[1] = median["fixed: " + row[0]]
+    t_cold, t_cold_rk, t_bent, t_bent_rk, t_warm, t_scipy = (
+        median[k] for k in (cold, cold_rk, bent, bent_rk, warm, scipy_name))
+    t_scipy_fixed = median["fixed: scipy"]
+    fixed_ratio = {name: t_scipy_fixed / t for name, t, _, _ in fixed_rows}
 
     lines = [
         "## Free final time: the sleigh, T free (`benchmarks/bench_free_time.py`)",
         "",
         f"Machine: {machine()}; 1-minute load average {os.getloadavg()[0]:.1f} at "
-        "the end of the run (above the core count, other jobs shared the cores and "
-        "the times are noisy). Command: `python benchmarks/bench_free_time.py`.",
+        "the end of the run"
+        + (" (above the core count: other jobs shared the cores, and the times are "
+           "noisy)" if os.getloadavg()[0] > os.cpu_count() else "")
+        + ". Command: `python benchmarks/bench_free_time.py`.",
         "",
         f"Sleigh from rest at 0 to rest at (1, 1, 0), cost int (c + |u|^2/2) dt, "
         f"c = {C:g}: reference T* = {T_ref:.12f}, J* = {J_ref:.12f} (tdstar, 8 x 32 "
-        "GL3 steps). Every solver reaches T and J to 1e-8 (relative). Medians: "
-        "tdstar cold of 10 runs, warm of 20, scipy of 3 (its time excludes the "
-        "cost quadrature).",
+        "GL3 steps). Every solver reaches T and J to 1e-8 (relative). Medians of "
+        f"{ROUNDS} interleaved rounds, each solver once per round (scipy's time "
+        "excludes the cost quadrature).",
         "",
         "| solver | median time | iterations | T, J rel. error | compile |",
         "| --- | --- | --- | --- | --- |",
     ]
     for name, t, it, err, comp in rows:
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | {comp} |")
+    lines += [
+        "",
+        f"The same sleigh with T fixed at T* (scipy without the parameter, at "
+        f"tol={fixed_tol:g}, {fixed_ref.x.size} final nodes: "
+        f"{1e3 * t_scipy_fixed:.1f} ms), in this run:",
+        "",
+        "| tdstar, T fixed | median time | iterations | J rel. error | vs scipy |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, t, it, err in fixed_rows:
+        lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | "
+                     f"{t_scipy_fixed / t:.1f}x |")
+    # Like for like: each start and integrator against its fixed-time counterpart.
+    pairs = (("from nothing, GL3", t_cold, "from nothing, 8 x 8 GL3"),
+             ("from nothing, DOP853", t_cold_rk,
+              "from nothing (ContinuationNewton), 8 x 8 DOP853"),
+             ("from the bent path, GL3", t_bent,
+              "from the bent path (Dogleg), 8 x 8 GL3"),
+             ("from the bent path, DOP853", t_bent_rk,
+              "from the bent path (Dogleg), 8 x 8 DOP853"))
+    fixed_time = {name: t for name, t, _, _ in fixed_rows}
+    verdicts = [f"{label}: {t_scipy / t:.1f}x against {fixed_ratio[key]:.1f}x "
+                f"({'met' if t_scipy / t >= fixed_ratio[key] else 'missed'}; tdstar "
+                f"free / fixed {t / fixed_time[key]:.2f}, scipy "
+                f"{t_scipy / t_scipy_fixed:.2f})"
+                for label, t, key in pairs]
+    lines += [
+        "",
+        "Goal of issue 13, on the same problem in one run: the free-time solve as far "
+        "ahead of scipy as the fixed-time one (each start and integrator against its "
+        "own fixed-time counterpart). " + "; ".join(verdicts) + ".",
+    ]
     lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
               f"direct seed included; {t_scipy / t_cold_rk:.1f}x with DOP853 and the "
               f"chord), {t_scipy / t_bent:.1f}x from the same guess "
               f"({t_scipy / t_bent_rk:.1f}x with DOP853), {t_scipy / t_warm:.1f}x "
-              "warm. Goal of issue 13: as far ahead as the fixed-time solve, 5x from "
-              "the bent path in bench_obstacle "
-              f"({'met' if t_scipy / min(t_bent, t_bent_rk) >= 5 else 'missed'} "
-              "from the same guess; from nothing "
-              f"{'met' if t_scipy / min(t_cold, t_cold_rk) >= 5 else 'missed'}). "
-              "The seed is `tdstar.direct` with the horizon free (64 intervals), "
+              "warm (T free). The seed is `tdstar.direct` with the horizon free (64 intervals), "
               "after which the shooting takes 3 Newton iterations (6 from the "
               "fixed-horizon seed it replaced)."]
     text = "\n".join(lines)
