@@ -273,12 +273,12 @@ def main():
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | "
                      f"{t_scipy_fixed / t:.1f}x |")
     # Like for like: each start and integrator against its fixed-time counterpart.
-    pairs = (("from nothing, GL3", t_cold, "from nothing, 8 x 8 GL3"),
-             ("from nothing, DOP853", t_cold_rk,
+    pairs = (("From nothing, GL3", t_cold, "from nothing, 8 x 8 GL3"),
+             ("From nothing, DOP853", t_cold_rk,
               "from nothing (ContinuationNewton), 8 x 8 DOP853"),
-             ("from the bent path, GL3", t_bent,
+             ("From the bent path, GL3", t_bent,
               "from the bent path (Dogleg), 8 x 8 GL3"),
-             ("from the bent path, DOP853", t_bent_rk,
+             ("From the bent path, DOP853", t_bent_rk,
               "from the bent path (Dogleg), 8 x 8 DOP853"))
     fixed_time = {name: t for name, t, _, _ in fixed_rows}
     verdicts = [f"{label}: {t_scipy / t:.1f}x against {fixed_ratio[key]:.1f}x "
