@@ -273,12 +273,12 @@ def main():
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | "
                      f"{t_scipy_fixed / t:.1f}x |")
     # Like for like: each start and integrator against its fixed-time counterpart.
-    pairs = (("From nothing, GL3", t_cold, "from nothing, 8 x 8 GL3"),
-             ("From nothing, DOP853", t_cold_rk,
+    pairs = (("from nothing, GL3", t_cold, "from nothing, 8 x 8 GL3"),
+             ("from nothing, DOP853", t_cold_rk,
               "from nothing (ContinuationNewton), 8 x 8 DOP853"),
-             ("From the bent path, GL3", t_bent,
+             ("from the bent path, GL3", t_bent,
               "from the bent path (Dogleg), 8 x 8 GL3"),
-             ("From the bent path, DOP853", t_bent_rk,
+             ("from the bent path, DOP853", t_bent_rk,
               "from the bent path (Dogleg), 8 x 8 DOP853"))
     fixed_time = {name: t for name, t, _, _ in fixed_rows}
     verdicts = [f"{label}: {t_scipy / t:.1f}x against {fixed_ratio[key]:.1f}x "
@@ -290,7 +290,8 @@ def main():
         "",
         "Goal of issue 13, on the same problem in one run: the free-time solve as far "
         "ahead of scipy as the fixed-time one (each start and integrator against its "
-        "own fixed-time counterpart). " + "; ".join(verdicts) + ".",
+        "own fixed-time counterpart). " + "; ".join(verdicts).capitalize()[:1]
+        + "; ".join(verdicts)[1:] + ".",
     ]
     lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
               f"direct seed included; {t_scipy / t_cold_rk:.1f}x with DOP853 and the "
