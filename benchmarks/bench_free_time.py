@@ -286,12 +286,12 @@ def main():
                 f"free / fixed {t / fixed_time[key]:.2f}, scipy "
                 f"{t_scipy / t_scipy_fixed:.2f})"
                 for label, t, key in pairs]
+    verdict = "; ".join(verdicts)
     lines += [
         "",
         "Goal of issue 13, on the same problem in one run: the free-time solve as far "
         "ahead of scipy as the fixed-time one (each start and integrator against its "
-        "own fixed-time counterpart). " + "; ".join(verdicts).capitalize()[:1]
-        + "; ".join(verdicts)[1:] + ".",
+        "own fixed-time counterpart). " + verdict[:1].upper() + verdict[1:] + ".",
     ]
     lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
               f"direct seed included; {t_scipy / t_cold_rk:.1f}x with DOP853 and the "
