@@ -115,24 +115,47 @@ def test_tableaux_from_nodes_match_the_printed_ones():
 # Orders.
 # ---------------------------------------------------------------------------------
 
-# Three step counts per method (each count compiles its own flow), spanning the same
-# range as a finer fit would.
+# Three step counts per method, spanning the same range as a finer fit would, and the
+# steps of one piece, which divides them all (see `uniform_steps`).
 ORDER_STEPS = {
-    "GL1": [25, 100, 400],
-    "GL2": [8, 16, 32],
-    "GL3": [14, 28, 48],  # below 14 steps the error is not yet asymptotic
-    "SymplecticEuler": [100, 400, 1600],
+    "GL1": ([25, 100, 400], 25),
+    "GL2": ([8, 16, 32], 8),
+    "GL3": ([14, 28, 48], 2),  # below 14 steps the error is not yet asymptotic
+    "SymplecticEuler": ([100, 400, 1600], 100),
 }
+
+
+def uniform_steps(piece):
+    """`run(n)`: `piece(z, a, b) -> (z, cost)` (`base` uniform steps on [a, b]) over
+    n / base equal pieces of [0, 1] in a `fori_loop`, from Z0: n uniform steps of
+    1 / n, the same steps as one call with `steps=n`, in one compiled program for
+    every n (a program per step count compiled ~0.5-2 s each)."""
+
+    @jax.jit
+    def run(k):
+        h = 1.0 / k
+
+        def body(i, carry):
+            z, cost = carry
+            z, piece_cost = piece(z, i * h, (i + 1) * h)
+            return z, cost + piece_cost
+
+        return jax.lax.fori_loop(0, k, body, (Z0, jnp.zeros(())))
+
+    return lambda n, base: run(n // base)
 
 
 @pytest.mark.parametrize("integrator,name", list(zip(SYMPLECTIC, IDS)), ids=IDS)
 def test_empirical_order(integrator, name, reference):
-    steps = np.array(ORDER_STEPS[name])
+    steps, base = ORDER_STEPS[name]
+    assert all(n % base == 0 for n in steps)
+    run = uniform_steps(lambda z, a, b: (tdstar.flow(
+        OBSTACLE, z, a, b, KAPPA, integrator=integrator, steps=base), jnp.zeros(())))
     errors = []
     for n in steps:
-        z1 = tdstar.flow(OBSTACLE, Z0, 0.0, 1.0, KAPPA, integrator=integrator,
-                         steps=int(n))
+        z1, _ = run(n, base)
         errors.append(float(jnp.max(jnp.abs(z1 - reference))))
+    steps = np.array(steps)
     # All errors well above the reference's own accuracy (~1e-13).
     assert min(errors) > 1e-11
     slope = linregress(np.log(1.0 / steps), np.log(errors)).slope
@@ -144,23 +167,30 @@ def test_empirical_order(integrator, name, reference):
 # that the cost quadrature riding along has the same order. The reference is the same
 # independent Dopri8 flow at 1e-14 (adaptive, diffrax's own stepping), and for the
 # quadrature an adaptive Dopri8 with the cost as an extra ODE component.
-RK_ORDER_STEPS = {"Dopri8": ([12, 16, 22], 8), "Bosh3": ([100, 140, 200], 3)}
+RK_ORDER_STEPS = {"Dopri8": ([12, 16, 22], 2, 8), "Bosh3": ([100, 140, 200], 20, 3)}
 
 
 @pytest.mark.parametrize("name", list(RK_ORDER_STEPS))
 def test_runge_kutta_empirical_order_of_flow_and_quadrature(name, reference):
-    steps, expected = RK_ORDER_STEPS[name]
+    steps, base, expected = RK_ORDER_STEPS[name]
+    assert all(n % base == 0 for n in steps)
     integrator = tdstar.RungeKutta(getattr(dfx, name)())
     assert integrator.order == expected
     integrand = lambda t, z: OBSTACLE.lagrangian(z, KAPPA)  # noqa: E731
     exact = tdstar.Adaptive(dfx.Dopri8(), rtol=1e-14, atol=1e-14)
     _, _, cost_ref = exact.segment(OBSTACLE, Z0, 0.0, 1.0, KAPPA, None, integrand)
+
+    def piece(z, a, b):
+        z1, result, cost = integrator.segment(OBSTACLE, z, a, b, KAPPA, base,
+                                              integrand)
+        # A failed step poisons the state: every later piece and the error see it.
+        return jnp.where(result == tdstar.RESULTS.successful, z1, jnp.nan), cost
+
+    run = uniform_steps(piece)
     errors, cost_errors = [], []
     for n in steps:
-        z1, result, cost = integrator.segment(
-            OBSTACLE, Z0, jnp.asarray(0.0), jnp.asarray(1.0), KAPPA, n, integrand
-        )
-        assert result == tdstar.RESULTS.successful
+        z1, cost = run(n, base)
+        assert bool(jnp.all(jnp.isfinite(z1)))
         errors.append(float(jnp.max(jnp.abs(z1 - reference))))
         cost_errors.append(float(jnp.abs(cost - cost_ref)))
     assert min(errors) > 1e-11 and min(cost_errors) > 1e-12
