@@ -128,10 +128,11 @@ def test_barrier_maximiser_by_newton(quadratic):
     args = {"epsilon": eps}
     value = eqx.filter_jit(h)
     grad = eqx.filter_jit(lambda z, a: jax.grad(h)(z, a))
+    controls = eqx.filter_jit(h.optimal_controls)  # (op by op: 6 compiles of its loop)
     samples = np.linspace(-1, 1, 20003)[1:-1]
     for w in (-30.0, -0.7, 0.0, 0.4, 3.0, 200.0):
         z = jnp.array([0.3, 0.2, 0.5, w])  # (x, v, px, pv): here w = pv
-        u = float(h.optimal_controls(z, args)[0])
+        u = float(controls(z, args)[0])
         root = brentq(lambda u_: w - u_ - 2 * eps * u_ / (1 - u_**2),
                       -1 + 1e-15, 1 - 1e-15, xtol=1e-15)
         assert abs(u - root) < 1e-12
