@@ -300,7 +300,9 @@ def test_bordered_jacobian_is_plain_autodiff(bvp, integrator):
 
     n_u = shooting.unknowns(jnp.zeros((4, 4))).shape[0]
     x = jnp.concatenate([0.3 * jnp.cos(jnp.arange(n_u)), jnp.array([2.2])])
-    np.testing.assert_allclose(np.asarray(plain(x)), np.asarray(_residual(x, ctx)),
+    # (Jitted: op by op the two cases took 8.5 s, jitted 6.8 s.)
+    np.testing.assert_allclose(np.asarray(jax.jit(plain)(x)),
+                               np.asarray(eqx.filter_jit(_residual)(x, ctx)),
                                rtol=0, atol=1e-15)
     exact = np.asarray(eqx.filter_jit(lambda c, x_: c.jacobian(x_))(ctx, x))
     want = np.asarray(jax.jit(jax.jacfwd(plain))(x))
