@@ -32,6 +32,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 import chaplygin_obstacle as example  # noqa: E402
 from _common import machine, solver_table, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
+from direct_convergence import bent_path  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 
 
@@ -39,13 +40,6 @@ jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)
 DIRECT_NODES = 64
-
-
-def bent_path(t):
-    """A configuration path only (tests/test_direct.py's): bent below-right of the
-    obstacle, heading 0; `tdstar.direct` finds velocities and costates."""
-    d = 0.2 * jnp.sin(jnp.pi * t)
-    return jnp.stack([t + d, t - d, 0.0 * t])
 
 
 def flow_jacobian_seconds(bvp, z0, rounds=5):
@@ -121,8 +115,9 @@ def main():
 
     # Another design for the cold solve: fewer shooting iterations from a better
     # start. `tdstar.direct` (the midpoint transcription, 64 nodes) from a
-    # configuration path only (no velocities, no costates: cruder than the
-    # hand-made path above), then Newton shooting with DOP853; the two calls timed
+    # configuration path only (`bent_path`, bench_direct.py's start: no velocities,
+    # no costates, cruder than the hand-made path above), then Newton shooting with
+    # DOP853; the two calls timed
     # together, and the direct solve alone.
     problem_bvp = tdstar.BVP(
         tdstar.chaplygin_obstacle_problem(m=example.M, J=example.J, b=example.B,
