@@ -67,16 +67,6 @@ def free_time_bvp():
                       tdstar.Fixed(q=END[:3], y=END[3:]))
 
 
-def timed(fn, repeats):
-    times, out = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = fn()
-        jax.block_until_ready(getattr(out, "cost", out))
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), out
-
-
 def scipy_guess():
     s = np.linspace(0.0, 1.0, 41)
     q, y = jax.vmap(lower_right_path)(jnp.asarray(s))
@@ -113,17 +103,23 @@ def scipy_fixed_time(tol, T):
                                      tol=tol, max_nodes=100000)
 
 
-def scipy_fixed_cost(ref, T):
-    return scipy.integrate.quad(
-        lambda t: (ref.sol(t)[9] ** 2 + (ref.sol(t)[8] / 0.1) ** 2) / 2 + C, 0.0, T,
+def scipy_cost(ref, T=None):
+    """The cost of scipy's solution: the free-time one (`T` its parameter `p`, on
+    the rescaled s in [0, 1]), or with `T` given, the fixed-time one on [0, T]."""
+    scale, end = (float(ref.p[0]), 1.0) if T is None else (1.0, T)
+    return scale * scipy.integrate.quad(
+        lambda t: (ref.sol(t)[9] ** 2 + (ref.sol(t)[8] / 0.1) ** 2) / 2 + C, 0.0, end,
         epsabs=1e-13, epsrel=1e-13, limit=500)[0]
 
 
-def scipy_cost(ref):
-    T = float(ref.p[0])
-    return T * scipy.integrate.quad(
-        lambda s: (ref.sol(s)[9] ** 2 + (ref.sol(s)[8] / 0.1) ** 2) / 2 + C, 0.0, 1.0,
-        epsabs=1e-13, epsrel=1e-13, limit=500)[0]
+def loosest_tolerance(solve, error):
+    """The loosest tolerance (in decades) at which `solve(tol)` succeeds with
+    `error(solution) < ACCURACY`, and that solution."""
+    for tol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
+        ref = solve(tol)
+        if ref.status == 0 and error(ref) < ACCURACY:
+            break
+    return tol, ref
 
 
 def main():
@@ -179,13 +175,11 @@ def main():
     warm = measure("tdstar warm from c = 9.5 (Newton), 8 x 8 GL3",
                    lambda: tdstar.solve(bvp, args, guess=previous), first_call=False)
 
-    # scipy: the loosest tolerance (halving decades) whose T and cost are within
-    # ACCURACY of the reference, then timed at it.
-    for tol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
-        ref = scipy_free_time(tol)
-        if ref.status == 0 and error(float(ref.p[0]), scipy_cost(ref)) < ACCURACY:
-            break
-    err = error(float(ref.p[0]), scipy_cost(ref))
+    # scipy: the loosest tolerance whose T and cost are within ACCURACY of the
+    # reference, then timed at it.
+    scipy_error = lambda ref: error(float(ref.p[0]), scipy_cost(ref))  # noqa: E731
+    tol, ref = loosest_tolerance(scipy_free_time, scipy_error)
+    err = scipy_error(ref)
     scipy_name = (f"scipy solve_bvp(tol={tol:g}) with p = T from the bent path, "
                   f"{ref.x.size} final nodes")
     rows.append([scipy_name, None, int(ref.niter), err, "-"])
@@ -216,11 +210,9 @@ def main():
         assert err < ACCURACY, (name, err)
         fixed_rows.append([name, None, int(sol.iterations), err])
         thunks["fixed: " + name] = solve
-    for fixed_tol in (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
-        fixed_ref = scipy_fixed_time(fixed_tol, T_ref)
-        if fixed_ref.status == 0 and abs(
-                scipy_fixed_cost(fixed_ref, T_ref) - J_ref) / J_ref < ACCURACY:
-            break
+    fixed_tol, fixed_ref = loosest_tolerance(
+        lambda tol: scipy_fixed_time(tol, T_ref),
+        lambda ref: abs(scipy_cost(ref, T_ref) - J_ref) / J_ref)
     thunks["fixed: scipy"] = lambda: scipy_fixed_time(fixed_tol, T_ref)
 
     times = {name: [] for name in thunks}
@@ -297,9 +289,9 @@ def main():
               f"direct seed included; {t_scipy / t_cold_rk:.1f}x with DOP853 and the "
               f"chord), {t_scipy / t_bent:.1f}x from the same guess "
               f"({t_scipy / t_bent_rk:.1f}x with DOP853), {t_scipy / t_warm:.1f}x "
-              "warm (T free). The seed is `tdstar.direct` with the horizon free (64 intervals), "
-              "after which the shooting takes 3 Newton iterations (6 from the "
-              "fixed-horizon seed it replaced)."]
+              "warm (T free). The seed is `tdstar.direct` with the horizon free (64 "
+              "intervals), after which the shooting takes 3 Newton iterations (6 "
+              "from the fixed-horizon seed it replaced)."]
     text = "\n".join(lines)
     print(text)
     write_section("bench_free_time", text)
