@@ -14,6 +14,7 @@ least 15x faster than scipy at equal accuracy. Writes its section of BENCHMARKS.
 Run: `python benchmarks/bench_cvt.py`.
 """
 
+import functools as ft
 import os
 import statistics
 import sys
@@ -85,30 +86,25 @@ def main():
     ref_cost = float(reference.cost)
     rel = lambda c: abs(c - ref_cost) / abs(ref_cost)  # noqa: E731
 
-    rows = []
-    for name, integrator in (("GaussLegendre(3) (default)", tdstar.GaussLegendre(3)),
-                             ("RungeKutta (DOP853)", tdstar.RungeKutta())):
-        solve = lambda integrator=integrator: tdstar.solve(  # noqa: E731
-            bvp, guess=guess, integrator=integrator)
-        compile_s, sol = first_call(solve)
-        t, sol = timed(solve, 20)
-        rows.append((f"tdstar.solve from the guess, Newton, 8 x 8 {name}", t,
-                     int(sol.iterations), rel(float(sol.cost)), compile_s))
-    # Fewer steps: DOP853 is accurate far beyond 1e-8 on 8 x 8 steps here (1.5e-15),
-    # and a lockstep solve's time goes by its loop iterations (the steps per segment)
-    # more than by its arithmetic. Of the grids tried (segments x steps: 8 x 8, 4 x 4,
-    # 2 x 8, 2 x 4, 4 x 2, 1 x 8, 1 x 16; single shooting did not converge from this
+    # The defaults (8 x 8 steps) with each integrator, then DOP853 on fewer steps:
+    # it is accurate far beyond 1e-8 on 8 x 8 steps here (1.5e-15), and a lockstep
+    # solve's time goes by its loop iterations (the steps per segment) more than by
+    # its arithmetic. Of the grids tried (segments x steps: 8 x 8, 4 x 4, 2 x 8,
+    # 2 x 4, 4 x 2, 1 x 8, 1 x 16; single shooting did not converge from this
     # guess), 4 x 4 and 4 x 2 were the fastest reaching 1e-8 (within the noise of
     # each other); the faster of the two in this run is compared with scipy.
-    for segments, steps in FEW_STEPS:
-        solve = lambda segments=segments, steps=steps: tdstar.solve(  # noqa: E731
-            bvp, guess=guess, integrator=tdstar.RungeKutta(), segments=segments,
-            steps=steps)
+    rk = ("RungeKutta (DOP853)", tdstar.RungeKutta())
+    configurations = [(("GaussLegendre(3) (default)", tdstar.GaussLegendre(3)), 8, 8),
+                      (rk, 8, 8)] + [(rk, *grid) for grid in FEW_STEPS]
+    rows = []
+    for (name, integrator), segments, steps in configurations:
+        solve = ft.partial(tdstar.solve, bvp, guess=guess, integrator=integrator,
+                           segments=segments, steps=steps)
         compile_s, sol = first_call(solve)
         t, sol = timed(solve, 20)
         rows.append((f"tdstar.solve from the guess, Newton, {segments} x {steps} "
-                     "RungeKutta (DOP853)", t, int(sol.iterations),
-                     rel(float(sol.cost)), compile_s))
+                     f"{name}", t, int(sol.iterations), rel(float(sol.cost)),
+                     compile_s))
 
     fun, fun_jac, bc, running_cost = scipy_problem(H)
     nodes = np.linspace(0.0, 1.0, 41)
