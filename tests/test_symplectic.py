@@ -125,7 +125,7 @@ ORDER_STEPS = {
 }
 
 
-def uniform_steps(piece):
+def uniform_steps(piece, base):
     """`run(n)`: `piece(z, a, b) -> (z, cost)` (`base` uniform steps on [a, b]) over
     n / base equal pieces of [0, 1] in a `fori_loop`, from Z0: n uniform steps of
     1 / n, the same steps as one call with `steps=n`, in one compiled program for
@@ -142,18 +142,22 @@ def uniform_steps(piece):
 
         return jax.lax.fori_loop(0, k, body, (Z0, jnp.zeros(())))
 
-    return lambda n, base: run(n // base)
+    def steps(n):
+        assert n % base == 0, (n, base)
+        return run(n // base)
+
+    return steps
 
 
 @pytest.mark.parametrize("integrator,name", list(zip(SYMPLECTIC, IDS)), ids=IDS)
 def test_empirical_order(integrator, name, reference):
     steps, base = ORDER_STEPS[name]
-    assert all(n % base == 0 for n in steps)
     run = uniform_steps(lambda z, a, b: (tdstar.flow(
-        OBSTACLE, z, a, b, KAPPA, integrator=integrator, steps=base), jnp.zeros(())))
+        OBSTACLE, z, a, b, KAPPA, integrator=integrator, steps=base), jnp.zeros(())),
+        base)
     errors = []
     for n in steps:
-        z1, _ = run(n, base)
+        z1, _ = run(n)
         errors.append(float(jnp.max(jnp.abs(z1 - reference))))
     steps = np.array(steps)
     # All errors well above the reference's own accuracy (~1e-13).
@@ -173,7 +177,6 @@ RK_ORDER_STEPS = {"Dopri8": ([12, 16, 22], 2, 8), "Bosh3": ([100, 140, 200], 20,
 @pytest.mark.parametrize("name", list(RK_ORDER_STEPS))
 def test_runge_kutta_empirical_order_of_flow_and_quadrature(name, reference):
     steps, base, expected = RK_ORDER_STEPS[name]
-    assert all(n % base == 0 for n in steps)
     integrator = tdstar.RungeKutta(getattr(dfx, name)())
     assert integrator.order == expected
     integrand = lambda t, z: OBSTACLE.lagrangian(z, KAPPA)  # noqa: E731
@@ -186,10 +189,10 @@ def test_runge_kutta_empirical_order_of_flow_and_quadrature(name, reference):
         # A failed step poisons the state: every later piece and the error see it.
         return jnp.where(result == tdstar.RESULTS.successful, z1, jnp.nan), cost
 
-    run = uniform_steps(piece)
+    run = uniform_steps(piece, base)
     errors, cost_errors = [], []
     for n in steps:
-        z1, cost = run(n, base)
+        z1, cost = run(n)
         assert bool(jnp.all(jnp.isfinite(z1)))
         errors.append(float(jnp.max(jnp.abs(z1 - reference))))
         cost_errors.append(float(jnp.abs(cost - cost_ref)))
