@@ -84,7 +84,9 @@ def pad(tree, size):
 
 
 def slice_tree(tree, start, stop):
-    return jtu.tree_map(lambda x: x[start:stop], tree)
+    # The whole leaf as it is (one chunk, the usual case): no device op to dispatch.
+    return jtu.tree_map(
+        lambda x: x if start == 0 and stop >= x.shape[0] else x[start:stop], tree)
 
 
 def _stack(chunks):

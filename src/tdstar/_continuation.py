@@ -221,7 +221,11 @@ def _continuation(shooting, root_finder, fixed, targets, path, max_halvings, *,
     return points, path
 
 
-def _initial_path(u_guess, a_first) -> _Path:
+@eqx.filter_jit
+def _initial_path(u_guess, dyn) -> _Path:
+    """The path before the first point, whose parameter value is the first of
+    `dyn`'s. (Compiled: op by op it cost ~2 ms.)"""
+    a_first = jtu.tree_map(lambda x: x[0], dyn)
     nu = u_guess.shape[0]
     lu, piv = identity_lu(nu)
     return _Path(
@@ -235,7 +239,7 @@ def run_continuation(mode: Continuation, shooting, root_finder, fixed, dyn, u0, 
                      chunk_size, progress_meter, max_steps) -> Point:
     """The points of a continuation along `dyn` (the swept leaves of `args`), in
     chunks of `chunk_size` compiled calls, the path carried from one to the next."""
-    path = _initial_path(u0, jtu.tree_map(lambda x: x[0], dyn))
+    path = _initial_path(u0, dyn)
     # An array, so that another `max_halvings` does not recompile.
     max_halvings = jnp.asarray(int(mode.max_halvings))
 

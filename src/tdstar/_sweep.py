@@ -253,12 +253,22 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool)
             horizons = jnp.broadcast_to(bvp.horizon(), (batch,))
         return jax.vmap(shooting.unknowns)(guesses[:, :-1], horizons)
     nodes = guess_nodes(bvp, prepare_guess(bvp, guess, segments), ts)
+    return _unknowns_of_nodes(shooting, nodes, None if continuation else batch)
+
+
+@eqx.filter_jit
+def _unknowns_of_nodes(shooting: Shooting, nodes, batch: int | None):
+    """The unknowns of the node states `nodes`, broadcast to `batch` copies unless
+    `None`. (Compiled: op by op, the slicing and reshaping cost a sweep of a few
+    points more than its compiled solves, ~3 ms on the double integrator.)"""
     u0 = shooting.unknowns(nodes[:-1])
-    if continuation:
-        return u0
-    return jnp.broadcast_to(u0, (batch,) + u0.shape)
+    return u0 if batch is None else jnp.broadcast_to(u0, (batch,) + u0.shape)
 
 
+# Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
+# broadcast) it cost ~10 ms, more than a sweep's compiled solves of 9 points on the
+# double integrator (BENCHMARKS.md, bench_bounds).
+@eqx.filter_jit
 def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     nodes = jax.vmap(shooting.nodes)(points.u)
     zs = jnp.concatenate([nodes, points.end[:, None]], axis=1)
