@@ -318,3 +318,46 @@ def test_bound_whole_changes_no_derivative():
     _, tangent = jax.jvp(lambda y: fn(y, a), (x,), (x,))
     np.testing.assert_array_equal(np.asarray(out), np.asarray(fn(x, a)))
     np.testing.assert_array_equal(np.asarray(lin(x)), np.asarray(tangent))
+
+
+# ---------------------------------------------------------------------------------
+# Trust regions at the round-off floor (src/tdstar/_round_off.py).
+# ---------------------------------------------------------------------------------
+
+
+def test_trust_region_stops_on_a_rejection_at_round_off():
+    from tdstar._round_off import stop_at_round_off
+
+    dogleg = optx.Dogleg(rtol=1e-10, atol=1e-10)
+    solver = stop_at_round_off(dogleg)
+    # Other root finders are passed through as they are.
+    for other in (optx.Newton(rtol=1e-8, atol=1e-8), tdstar.ContinuationNewton()):
+        assert stop_at_round_off(other) is other
+
+    def fn(y, args):
+        return y**2 - 2.0, None
+
+    y = jnp.array([1.0, 3.0])
+    f_struct = jax.ShapeDtypeStruct((2,), y.dtype)
+    state = solver.init(fn, y, None, {}, f_struct, None, frozenset())
+
+    def at(rejected_steps, residual):
+        s = eqx.tree_at(lambda s: s.num_steps_since_acceptance, state,
+                        jnp.asarray(rejected_steps))
+        return eqx.tree_at(lambda s: s.f_info.residual, s, jnp.asarray(residual))
+
+    def stops(s):
+        done, _ = solver.terminate(fn, y, None, {}, s, frozenset())
+        return bool(done)
+
+    # A rejected step with the accepted point's residual below atol (1e-10, max
+    # norm) ends the solve; not with a residual above it, nor after an accepted
+    # step (Dogleg's own Cauchy test decides then: not yet, at its initial state).
+    assert stops(at(1, [3e-15, -1e-14]))
+    assert not stops(at(1, [3e-15, 2e-10]))
+    assert not stops(at(0, [3e-15, -1e-14]))
+    # And the wrapped solver finds the same root as Dogleg itself.
+    ours = optx.root_find(fn, solver, y, has_aux=True)
+    theirs = optx.root_find(fn, dogleg, y, has_aux=True)
+    np.testing.assert_allclose(ours.value, np.sqrt(2.0) * np.ones(2), rtol=1e-12)
+    np.testing.assert_allclose(ours.value, theirs.value, rtol=1e-12)

@@ -34,6 +34,7 @@ from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from ._misc import check_instance, check_int, check_x64, throw_if_failed, traced_args
 from ._nonholonomic import cost_is_affine, OptimalControlProblem
 from ._results import RESULTS, ShootingError
+from ._round_off import stop_at_round_off
 from ._shooting import first_cause, flows_result
 from ._solution import Solution
 
@@ -379,8 +380,8 @@ class _MultiArc(eqx.Module):
 
 @eqx.filter_jit
 def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
-    root = optx.root_find(shooting.residual, root_finder, x0, args,
-                          max_steps=max_steps, throw=False)
+    root = optx.root_find(shooting.residual, stop_at_round_off(root_finder), x0,
+                          args, max_steps=max_steps, throw=False)
     x = root.value
     nodes, durations, ends, results, cost = shooting.flows(x, args, integrand=True)
     # From the same flows (the integrand changes no state): one copy of the arcs'

@@ -65,6 +65,7 @@ from ._misc import (
     traced_once,
 )
 from ._results import first_failure_among, RESULTS, ShootingError
+from ._round_off import stop_at_round_off
 from ._solution import Solution
 
 
@@ -377,8 +378,10 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
     # non-finite iterate from which the flows say nothing; the final pass then looks
     # at that last point instead, where the cause is.
     fn = lambda u, args: (shooting_residual(u, args, shooting), u)  # noqa: E731
+    # (A trust region's rejections at the round-off floor end the solve there.)
     root = optx.root_find(
-        fn, root_finder, u0, args, max_steps=max_steps, throw=False, has_aux=True
+        fn, stop_at_round_off(root_finder), u0, args, max_steps=max_steps,
+        throw=False, has_aux=True,
     )
     u = jnp.where(
         jnp.all(jnp.isfinite(root.value)), root.value, jax.lax.stop_gradient(root.aux)
@@ -514,7 +517,10 @@ def solve(
         `optimistix.Newton(rtol=1e-8, atol=1e-8)` (on its steps: the solution is then
         accurate to ~1e-16 by quadratic convergence; `residual` reports it). For
         hard starts try
-        `optimistix.LevenbergMarquardt(rtol, atol)` or `optimistix.Dogleg(rtol, atol)`.
+        `optimistix.LevenbergMarquardt(rtol, atol)` or `optimistix.Dogleg(rtol, atol)`
+        (these trust-region solvers also stop at a rejected step once the residual
+        is below their `atol`: at round-off their acceptance test is noise, and
+        they would otherwise shrink the region for several more iterations).
         For warm starts with `tdstar.RungeKutta()`, `tdstar.ContinuationNewton()`
         (chord iterations: one Jacobian, then residuals, each about an eighth of a
         Jacobian there) is about twice as fast as Newton.
