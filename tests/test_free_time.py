@@ -315,12 +315,56 @@ def test_direct_gauss_with_a_free_time_is_exact():
     # (tests/test_direct.py: the Gauss step is exact on the double integrator), so
     # E_N(T) = 6 D^2 / T^3 at any N and the free horizon is T* itself, J = 4 c T*/3:
     # the border of the KKT matrix by T with the stage slopes among the unknowns.
+    # (At the default tol, 1e-11 on the KKT residual, T stops 1.7e-11 off: the
+    # tolerance asked for here takes one more step, to round-off.)
     bvp = double_integrator_bvp(tdstar.FreeTime(2.0))
-    sol = tdstar.direct(bvp, {"c": 1.0}, nodes=8, integrator=tdstar.GaussLegendre(2))
+    sol = tdstar.direct(bvp, {"c": 1.0}, nodes=8, integrator=tdstar.GaussLegendre(2),
+                        tol=1e-13)
     T = closed_form_T(1.0)
     assert bool(sol.converged)
     assert abs(float(sol.ts[-1] - sol.ts[0]) - T) < 1e-12
     assert abs(float(sol.cost) - 4 * T / 3) < 1e-12
+
+
+@pytest.mark.parametrize("stages", [1, 2])
+def test_direct_searches_the_horizon_along_the_path(stages):
+    # `direct` with a free final time first moves the FreeTime guess to the best
+    # horizon for the path it starts from (src/tdstar/_direct.py, _search_horizon).
+    # Along the cubic rest-to-rest path the cost is J(T) = c T + 6 D^2 / T^3 (up to
+    # the transcription's O(h^2)), minimal at the closed form T* itself: from a
+    # guess 3.2x too short, the search lands within 1% of T* (measured 0.72% with
+    # either transcription on 16 intervals: the parabola's error on the grid of
+    # ratio 2^(1/4), whose points nearest T* are 6-10% off; without the parabola
+    # the test fails). With a fixed end velocity that is not zero the
+    # rescaled path would leave it: the guess is kept.
+    from tdstar import _direct
+
+    def cubic(t, T0=0.8):
+        s = t / T0
+        return jnp.array([D * (3 * s**2 - 2 * s**3)])
+
+    def searched(end_velocity):
+        system = tdstar.NonholonomicSystem(metric, basis, nq=1, ny=1)
+        problem = tdstar.OptimalControlProblem(system, energy_time_cost,
+                                               quadratic=True)
+        bvp = tdstar.BVP(problem, 0.0, tdstar.FreeTime(0.8),
+                         tdstar.Fixed(q=[0.0], y=[0.0]),
+                         tdstar.Fixed(q=[D], y=[end_velocity]))
+        args = {"c": jnp.asarray(1.0)}
+        disc, ts = _direct._discrete(bvp, 16, stages, None)
+        X = _direct._initial_states(disc, *_direct._path_arrays(disc, cubic, ts, args),
+                                    args)
+        Z = _direct._initial_slopes(disc, X)
+
+        @jax.jit
+        def run(X, Z):
+            X, Z = _direct._project(disc, X, Z, args)
+            return _direct._search_horizon(disc, X, Z, args)[2]
+
+        return float(run(X, Z))
+
+    assert abs(searched(0.0) / closed_form_T(1.0) - 1) < 1e-2
+    assert searched(0.5) == 0.8
 
 
 def test_negative_horizon_is_reported(di):

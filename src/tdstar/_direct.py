@@ -1019,7 +1019,68 @@ def _merit(disc, X, M, penalty, args):
     return f + jnp.sum(M[:, disc.nz :] * c) + 0.5 * penalty * jnp.sum(c**2), c
 
 
-def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
+# The horizons a free final time's search tries from the starting one `T0`:
+# `T0 2^(j/4)`, j = -8..8 (a factor 4 each way, 19% apart), then a parabola in j
+# through the best and its neighbours.
+_HORIZON_GRID = 2.0 ** (np.arange(-8, 9) / 4)
+
+
+def _rescaled(disc: _Discrete, X, Z, r):
+    """The same path traversed in `r` times the time: velocities `y` and Gauss's
+    q-slopes `K` over `r`, its y-slopes `W` over `r^2`. On the horizon `r T` it
+    satisfies the constraints exactly as the path did on `T` (`h K`, `h rho y` and
+    `h W` against `y` are invariant)."""
+    nq, nqs = disc.nq, disc.stages * disc.nq
+    X = jnp.concatenate([X[:, :nq], X[:, nq:] / r], axis=1)
+    if disc.nz:
+        Z = jnp.concatenate([Z[:, :nqs] / r, Z[:, nqs:] / r**2], axis=1)
+    return X, Z
+
+
+def _search_horizon(disc: _Discrete, X, Z, args):
+    """The horizon to start a free final time's iteration from, for a path `(X, Z)`
+    on the constraints at the starting horizon `T0` (not a converged Solution's): the
+    minimiser of the discrete objective over `_HORIZON_GRID T0` along the path
+    traversed faster or slower (`_rescaled`), refined by a parabola in the grid's
+    exponent. Returns `(X, Z, T)` rescaled to it.
+
+    Why: the Newton iteration moves `T` slowly from a poor guess (the sleigh from
+    rest to rest from T = 1, T* = 1.445: 1.0, 1.02, 1.10, 1.31, 1.43, 1.445 over
+    seven iterations, against six for the fixed horizon at T*), while the path's own
+    best horizon costs one vectorised evaluation of the objective at 17 horizons.
+    Only where the ends stay satisfied: every fixed end velocity is zero (rest), or
+    the rescaled path would leave them; else `T0` as it is.
+    """
+    T0 = disc.t1 - disc.t0
+    nq = disc.nq
+    fixed_y = np.concatenate([disc.fixed0[nq:], disc.fixed1[nq:]]).astype(bool)
+    values_y = jnp.concatenate([disc.values0[nq:], disc.values1[nq:]])
+    at_rest = jnp.all(jnp.where(fixed_y, values_y == 0, True))
+
+    def objective(r):
+        Xr, Zr = _rescaled(disc, X, Z, r)
+        f, _ = _objective_and_constraints(_with_horizon(disc, r * T0), Xr, Zr, args)
+        return jnp.where(jnp.isfinite(f), f, jnp.inf)
+
+    grid = jnp.asarray(_HORIZON_GRID)
+    f = jax.vmap(objective)(grid)
+    k = jnp.argmin(f)
+    j = jnp.clip(k, 1, grid.shape[0] - 2)
+    fm, f0, fp = f[j - 1], f[j], f[j + 1]
+    curvature = fm - 2 * f0 + fp
+    # The parabola's vertex, within half a grid step of the best point; none where
+    # the three values are not convex and finite (then the best point itself).
+    convex = jnp.isfinite(curvature) & (curvature > 0)
+    vertex = 0.5 * (fm - fp) / jnp.where(convex, curvature, 1.0)
+    shift = jnp.where(convex, jnp.clip(vertex, -0.5, 0.5), 0.0)
+    # (At either end of the grid, its end: the iteration goes on from there.)
+    r = jnp.where(k == j, 2.0 ** ((j - (grid.shape[0] - 1) // 2 + shift) / 4), grid[k])
+    r = jnp.where(at_rest & jnp.isfinite(f[k]), r, 1.0)
+    Xr, Zr = _rescaled(disc, X, Z, r)
+    return Xr, Zr, r * T0
+
+
+def _iterate(disc: _Discrete, X, M, args, max_steps, tol, search_horizon=False):
     free_time = disc.free_time
 
     def at(T):
@@ -1104,12 +1165,16 @@ def _iterate(disc: _Discrete, X, M, args, max_steps, tol):
             step=s.step + 1, result=result,
         )
 
-    # The projection and the first multipliers on the starting horizon.
+    # The projection, the horizon of a free final time searched along the path
+    # (`_search_horizon`), and the first multipliers on it.
     T0 = disc.t1 - disc.t0
     X, Z = _project(disc, X, M[:, : disc.nz], args)
+    if free_time and search_horizon:
+        X, Z, T0 = _search_horizon(disc, X, Z, args)
     M = jnp.concatenate([Z, jnp.zeros((disc.N, disc.nc))], axis=1)
-    F, _ = _kkt_gradient(disc, X, M, args)
-    M = jnp.concatenate([Z, _least_squares_multipliers(disc, X, Z, F, args)], axis=1)
+    F, _ = _kkt_gradient(at(T0), X, M, args)
+    M = jnp.concatenate([Z, _least_squares_multipliers(at(T0), X, Z, F, args)],
+                        axis=1)
     F, F_T = gradient(X, M, T0)
     init = _State(X=X, M=M, F=F, T=T0, F_T=F_T, penalty=jnp.ones(()),
                   delta=jnp.zeros(()), step=jnp.zeros((), int),
@@ -1161,7 +1226,8 @@ def _initial_slopes(disc: _Discrete, X):
 # (`tdstar._misc._CPU_ONE_THREAD`); Gauss's, with its wider blocks, gained nothing
 # from it (0.99-1.1x, measured at s = 2, N = 64) and keeps XLA's defaults.
 @scheduled_jit(lambda disc, *_: disc.stages == 1, one_thread=True)
-def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
+def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol,
+                     search_horizon=False):
     """The solve and the arrays of its Solution, in one program (a warm call then
     dispatches nothing else). The Hamiltonian is not an argument: a BVP rebuilt per
     call (as for a free final time's seed) would bring a new one and recompile."""
@@ -1173,7 +1239,7 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol):
     singular_values = jnp.linalg.svd(legendre, compute_uv=False)
     M = jnp.concatenate([_initial_slopes(disc, X), jnp.zeros((disc.N, disc.nc))],
                         axis=1)
-    s, result = _iterate(disc, X, M, args, max_steps, tol)
+    s, result = _iterate(disc, X, M, args, max_steps, tol, search_horizon)
     if disc.free_time:
         disc = _with_horizon(disc, s.T)
     _, g = _kkt_gradient(disc, s.X, s.M, args)
@@ -1447,8 +1513,11 @@ def direct(
                          guess if bvp.free_time and isinstance(guess, Solution)
                          else None)
     q, qdot, y, has_y = _path_arrays(disc, guess, ts, args)
+    # A free final time's horizon is searched along the path first, unless the
+    # guess is a Solution, whose horizon is taken as it is (a warm start).
     fields, singular_values = _compiled_direct(
-        disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float)
+        disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float),
+        bvp.free_time and not isinstance(guess, Solution),
     )
     _check_regular(singular_values)
     sol = Solution(**fields, hamiltonian=bvp.hamiltonian, args=args,
