@@ -6,17 +6,21 @@ box's log-barrier b(u) = -log(1 - u^2) and the closed-form maximiser
 u = pv / (epsilon + sqrt(epsilon^2 + pv^2)); epsilon from 1 to 1e-4 over 9 values
 (half-decades). In one run, after compilation, the median time of
 
-- tdstar: one `tdstar.sweep` (Continuation) from the epsilon = 1 solution, 8 segments
-  x 16 GL3 steps (compiled once for all epsilons);
+- tdstar: one `tdstar.sweep` (Continuation) from the epsilon = 1 solution, compiled
+  once for all epsilons: 8 segments x 16 GL3 steps and 8 x 8 DOP853 steps at the
+  defaults, and 8 x 4 DOP853 steps with looser corrections and the tangent
+  predictor, set for the accuracy asked;
 - scipy: `solve_bvp` in s in [0, 1] with p = T, the same epsilons in order, each
   started from the previous solution (scipy's own continuation), at the loosest
   tolerance (in decades) that reaches the accuracy below on every epsilon;
+- the yardstick of issue 13's goal: the fixed-time sleigh of bench_free_time.py,
+  tdstar from nothing against scipy, timed in the same rounds;
 
 each checked to give T(epsilon) within 3e-7 (relative) of a tight reference (scipy
 at tol 1e-9; tdstar's fixed steps converge slowly at the sharp switch of small
-epsilon: 8 x 16 GL3 steps are 2.3e-7 off at epsilon = 1e-4). Then the exact limit by `tdstar.multi_arc` from the last point:
-its time and its error against T* = 2. Compile times separately. Writes its section
-of BENCHMARKS.md.
+epsilon: 8 x 16 GL3 steps are 2.3e-7 off at epsilon = 1e-4). Then the exact limit
+by `tdstar.multi_arc` from the last point: its time and its error against T* = 2.
+Compile times separately. Writes its section of BENCHMARKS.md.
 
 Run: `python benchmarks/bench_bounds.py`.
 """
@@ -42,13 +46,17 @@ import tdstar  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _common import machine, write_section  # noqa: E402
+from bench_free_time import (  # noqa: E402
+    fixed_time_from_nothing,
+    reference as free_time_reference,
+)
 
 
 D = 1.0
 EPSILONS = np.geomspace(1.0, 1e-4, 9)
 ACCURACY = 3e-7
-REPEATS = 7
-RK_STEPS = 8
+REPEATS = 7  # multi-arc calls
+ROUNDS = 11  # interleaved rounds of the sweeps, scipy and the yardstick
 
 
 def problem():
@@ -108,23 +116,35 @@ def main():
     # slowly there: 8 x 16, 32, 64 GL3 steps are 2.3e-7, 5.2e-8, 1.5e-8 off).
     reference = scipy_homotopy(first, 1e-9)
 
-    def run_tdstar():
-        return tdstar.sweep(bvp, args, guess=first, steps=16)
-
-    # The explicit DOP853 (a lockstep integrator: the segments stepped together, no
-    # stage solves): 8 x 8 steps reach 5e-8 here, more than 8 x 16 GL3 steps.
-    def run_rk():
-        return tdstar.sweep(bvp, args, guess=first, steps=RK_STEPS,
-                            integrator=tdstar.RungeKutta())
-
-    start = time.perf_counter()
-    sweep = jax.block_until_ready(run_tdstar())
-    compile_td = time.perf_counter() - start
-    err_td = np.max(np.abs(np.asarray(sweep.t1) - reference) / reference)
-    start = time.perf_counter()
-    sweep_rk = jax.block_until_ready(run_rk())
-    compile_rk = time.perf_counter() - start
-    err_rk = np.max(np.abs(np.asarray(sweep_rk.t1) - reference) / reference)
+    # The sweeps: Gauss-Legendre and DOP853 at the defaults, and DOP853 set for the
+    # accuracy asked (as scipy's tolerance is below): 8 segments x 4 steps (the
+    # segments are stepped together, so 4 steps in sequence; 2.0e-7 off, against
+    # 5.2e-8 for 8 x 8), the corrections to 1e-8 instead of 1e-12, the tangent
+    # predictor.
+    sweeps = {
+        "tdstar.sweep, 8 x 16 GL3 (defaults)":
+            lambda: tdstar.sweep(bvp, args, guess=first, steps=16),
+        "tdstar.sweep, 8 x 8 DOP853 (defaults)":
+            lambda: tdstar.sweep(bvp, args, guess=first, steps=8,
+                                 integrator=tdstar.RungeKutta()),
+        "tdstar.sweep, 8 x 4 DOP853, tangent predictor, corrections to 1e-8":
+            lambda: tdstar.sweep(bvp, args, guess=first, steps=4,
+                                 integrator=tdstar.RungeKutta(),
+                                 mode=tdstar.Continuation(predictor="tangent"),
+                                 root_finder=tdstar.ContinuationNewton(rtol=1e-8,
+                                                                       atol=1e-8)),
+    }
+    rows, thunks = [], {}
+    for name, run in sweeps.items():
+        start = time.perf_counter()
+        sweep = jax.block_until_ready(run())
+        compile_s = time.perf_counter() - start
+        err = np.max(np.abs(np.asarray(sweep.t1) - reference) / reference)
+        assert bool(np.all(sweep.converged)) and err < ACCURACY, (name, err)
+        rows.append([name, None, err, f"{compile_s:.1f} s",
+                     int(np.sum(sweep.iterations))])
+        thunks[name] = run
+    last = sweep[-1]
 
     tol, err_sp = None, None
     for tol_try in 10.0 ** -np.arange(3, 11):
@@ -135,59 +155,89 @@ def main():
             if err < ACCURACY:
                 tol, err_sp = tol_try, err
                 break
-    rows_td, rows_rk, rows_sp = [], [], []
-    for _ in range(REPEATS):  # interleaved
-        t = time.perf_counter()
-        jax.block_until_ready(run_tdstar())
-        rows_td.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        jax.block_until_ready(run_rk())
-        rows_rk.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        scipy_homotopy(first, tol)
-        rows_sp.append(time.perf_counter() - t)
-    td, sp = statistics.median(rows_td), statistics.median(rows_sp)
-    rk = statistics.median(rows_rk)
+    scipy_name = f"scipy solve_bvp, continuation in epsilon, tol {tol:g}"
+    rows.append([scipy_name, None, err_sp, "", "-"])
+    thunks[scipy_name] = lambda: scipy_homotopy(first, tol)
+
+    # The yardstick of the goal, in the same rounds: the fixed-time sleigh solve
+    # from nothing against scipy (bench_free_time.py's fixed-time rows).
+    T_ref, J_ref = free_time_reference()
+    yardstick, fixed_tol, _ = fixed_time_from_nothing(T_ref, J_ref)
+    thunks.update({"fixed: " + name: f for name, f in yardstick.items()})
+
+    times = {name: [] for name in thunks}
+    for _ in range(ROUNDS):
+        for name, fn in thunks.items():
+            t = time.perf_counter()
+            out = fn()
+            jax.block_until_ready(getattr(out, "t1", getattr(out, "cost", out)))
+            times[name].append(time.perf_counter() - t)
+    median = {name: statistics.median(ts) for name, ts in times.items()}
+    for row in rows:
+        row[1] = median[row[0]]
+    sp = median[scipy_name]
+    lead = {name: sp / median[name] for name in sweeps}
+    fixed_lead = {name: median["fixed: scipy"] / median["fixed: " + name]
+                  for name in yardstick if name != "scipy"}
 
     start = time.perf_counter()
-    arcs = tdstar.multi_arc(bvp, sweep[-1])
+    arcs = tdstar.multi_arc(bvp, last)
     compile_ma = time.perf_counter() - start
     rows_ma = []
     for _ in range(REPEATS):
         t = time.perf_counter()
-        jax.block_until_ready(tdstar.multi_arc(bvp, sweep[-1]).t1)
+        jax.block_until_ready(tdstar.multi_arc(bvp, last).t1)
         rows_ma.append(time.perf_counter() - t)
-
     ma = statistics.median(rows_ma)
-    rows = "\n".join([
-        f"| tdstar.sweep (8 x 16 GL3, one compiled sweep) | {1e3 * td:.1f} ms | "
-        f"{err_td:.1e} | {compile_td:.1f} s |",
-        f"| tdstar.sweep (8 x {RK_STEPS} RungeKutta, DOP853) | {1e3 * rk:.1f} ms | "
-        f"{err_rk:.1e} | {compile_rk:.1f} s |",
-        f"| scipy solve_bvp, continuation in epsilon, tol {tol:g} | {1e3 * sp:.1f} ms "
-        f"| {err_sp:.1e} | |",
-        f"| tdstar.multi_arc from the epsilon = 1e-4 point (exact limit) | "
-        f"{1e3 * ma:.1f} ms | T - T* = {abs(float(arcs.t1) - 2):.1e} | "
-        f"{compile_ma:.1f} s |",
-    ])
+
+    table = "\n".join(
+        f"| {name} | {1e3 * t:.1f} ms | {its} | {err:.1e} | {comp} |"
+        for name, t, err, comp, its in rows)
+    table += (f"\n| tdstar.multi_arc from the epsilon = 1e-4 point (exact limit) | "
+              f"{1e3 * ma:.1f} ms | - | T - T* = {abs(float(arcs.t1) - 2):.1e} | "
+              f"{compile_ma:.1f} s |")
+    gl3, rk_default, rk_set = sweeps
+    fixed_gl3, fixed_rk = (name for name in yardstick if name != "scipy")
+
+    def verdict(ours, theirs):
+        return "met" if ours >= theirs else "missed"
+
     load = os.getloadavg()[0]
     text = f"""## Bounded controls: the barrier homotopy against scipy (bench_bounds.py)
 
 `python benchmarks/bench_bounds.py` on {machine()}, load average {load:.1f}.
 Minimum time for the double integrator (d = 1, |u| <= 1, T* = 2), the log-barrier
 homotopy over 9 values of epsilon from 1 to 1e-4, free final time, every T(epsilon)
-within {ACCURACY:g} (relative) of a tight reference; medians of {REPEATS} interleaved
-runs after compilation.
+within {ACCURACY:g} (relative) of a tight reference (scipy at tol 1e-9). Medians of
+{ROUNDS} interleaved rounds after compilation (multi-arc: {REPEATS} calls after
+them). Iterations: the corrections summed over the 9 points.
 
-| what | median | accuracy reached | compile |
-| --- | --- | --- | --- |
-{rows}
+| what | median | iterations | accuracy reached | compile |
+| --- | --- | --- | --- | --- |
+{table}
 
-The homotopy: tdstar takes {td / sp:.2f}x scipy's time with Gauss-Legendre and
-{rk / sp:.2f}x with DOP853 (goal of issue 13: at least as far ahead of scipy as the
-fixed-time solve, 5x in bench_obstacle; {'met' if sp / min(td, rk) >= 5 else 'missed'} here). The barrier's limit T(1e-4) -
-T* = {float(sweep.t1[-1]) - 2:.2e} (O(epsilon)); multi-arc shooting gives the exact
-limit and the switch at T*/2 (error {abs(float(arcs.switching_times[0]) - 1):.1e}).
+The yardstick of issue 13's goal, in the same rounds: the sleigh with T fixed at T*
+(bench_free_time.py), tdstar from nothing against scipy at tol {fixed_tol:g}:
+{fixed_lead[fixed_gl3]:.1f}x with GL3, {fixed_lead[fixed_rk]:.1f}x with DOP853.
+
+The homotopy's lead over scipy, against the yardstick with the same integrator:
+GL3 at the defaults {lead[gl3]:.2f}x against {fixed_lead[fixed_gl3]:.1f}x
+({verdict(lead[gl3], fixed_lead[fixed_gl3])}); DOP853 at the defaults
+{lead[rk_default]:.2f}x and set for the accuracy asked {lead[rk_set]:.2f}x, against
+{fixed_lead[fixed_rk]:.1f}x ({verdict(max(lead[rk_default], lead[rk_set]),
+fixed_lead[fixed_rk])}). The barrier's limit T(1e-4) - T* = {float(last.t1) - 2:.2e}
+(O(epsilon)); multi-arc shooting gives the exact limit and the switch at T*/2
+(error {abs(float(arcs.switching_times[0]) - 1):.1e}).
+
+Where the DOP853 sweep's time goes (2026-12-22, measured apart on the 8 x 4
+configuration): a sweep of one point costs ~5-6 ms (the guess's unknowns, the
+compiled continuation's dispatch and its first residual, the Solution), each
+further point ~1.9 ms, of which its computation is ~0.6 ms (one Jacobian, 0.33
+ms; ~5 residuals, 0.05 ms each); the rest is the per-iteration cost of XLA:CPU's
+nested loops (issue 11). Gauss-Legendre's segments one after another cost 2.7 ms
+per correction here; stepped together (lockstep, as DOP853 is), the same sweep
+took 68 instead of 124 ms, bit for bit the same numbers (not adopted: on the
+obstacle, 10 states, lockstep GL3 was measured slower than the loop).
 """
     print(text)
     write_section("bench_bounds", text)

@@ -122,11 +122,39 @@ def loosest_tolerance(solve, error):
     return tol, ref
 
 
+def fixed_time_from_nothing(T_ref, J_ref):
+    """The yardstick of issue 13's goal: the sleigh with T fixed at `T_ref`, tdstar
+    from nothing (GL3 with Newton; DOP853 with ContinuationNewton) and scipy from
+    the bent path at the loosest tolerance reaching `ACCURACY` on the cost `J_ref`:
+    `({name: thunk}, scipy tolerance, scipy's solution)`, every thunk compiled and
+    checked."""
+    fixed, args = fixed_time_bvp(T_ref), {"c": C}
+    thunks = {
+        "from nothing, 8 x 8 GL3": lambda: tdstar.solve(fixed, args),
+        "from nothing (ContinuationNewton), 8 x 8 DOP853":
+            lambda: tdstar.solve(fixed, args, integrator=tdstar.RungeKutta(),
+                                 root_finder=tdstar.ContinuationNewton()),
+    }
+    for name, solve in thunks.items():
+        err = abs(float(jax.block_until_ready(solve()).cost) - J_ref) / J_ref
+        assert err < ACCURACY, (name, err)
+    tol, ref = loosest_tolerance(
+        lambda tol: scipy_fixed_time(tol, T_ref),
+        lambda ref: abs(scipy_cost(ref, T_ref) - J_ref) / J_ref)
+    thunks["scipy"] = lambda: scipy_fixed_time(tol, T_ref)
+    return thunks, tol, ref
+
+
+def reference():
+    """The free-time sleigh on 8 x 32 GL3 steps: `(T*, J*)`."""
+    sol = tdstar.solve(free_time_bvp(), {"c": C}, steps=32)
+    return float(sol.t1), float(sol.cost)
+
+
 def main():
     bvp = free_time_bvp()
     args = {"c": C}
-    reference = tdstar.solve(bvp, args, steps=32)
-    T_ref, J_ref = float(reference.t1), float(reference.cost)
+    T_ref, J_ref = reference()
 
     def error(T, J):
         return max(abs(T - T_ref) / T_ref, abs(J - J_ref) / J_ref)
@@ -194,26 +222,24 @@ def main():
         q, y = lower_right_path(t / T_ref)
         return q, y / T_ref
 
+    yardstick, fixed_tol, fixed_ref = fixed_time_from_nothing(T_ref, J_ref)
+    fixed_solves = {name: solve for name, solve in yardstick.items()
+                    if name != "scipy"}
+    fixed_solves.update({
+        "from the bent path (Dogleg), 8 x 8 GL3":
+            lambda: tdstar.solve(fixed, args, guess=fixed_guess, root_finder=DOGLEG),
+        "from the bent path (Dogleg), 8 x 8 DOP853":
+            lambda: tdstar.solve(fixed, args, guess=fixed_guess, root_finder=DOGLEG,
+                                 integrator=tdstar.RungeKutta()),
+    })
     fixed_rows = []
-    for name, solve in (
-            ("from nothing, 8 x 8 GL3", lambda: tdstar.solve(fixed, args)),
-            ("from nothing (ContinuationNewton), 8 x 8 DOP853",
-             lambda: tdstar.solve(fixed, args, integrator=tdstar.RungeKutta(),
-                                  root_finder=tdstar.ContinuationNewton())),
-            ("from the bent path (Dogleg), 8 x 8 GL3",
-             lambda: tdstar.solve(fixed, args, guess=fixed_guess, root_finder=DOGLEG)),
-            ("from the bent path (Dogleg), 8 x 8 DOP853",
-             lambda: tdstar.solve(fixed, args, guess=fixed_guess, root_finder=DOGLEG,
-                                  integrator=tdstar.RungeKutta()))):
+    for name, solve in fixed_solves.items():
         sol = jax.block_until_ready(solve())
         err = abs(float(sol.cost) - J_ref) / J_ref
         assert err < ACCURACY, (name, err)
         fixed_rows.append([name, None, int(sol.iterations), err])
         thunks["fixed: " + name] = solve
-    fixed_tol, fixed_ref = loosest_tolerance(
-        lambda tol: scipy_fixed_time(tol, T_ref),
-        lambda ref: abs(scipy_cost(ref, T_ref) - J_ref) / J_ref)
-    thunks["fixed: scipy"] = lambda: scipy_fixed_time(fixed_tol, T_ref)
+    thunks["fixed: scipy"] = yardstick["scipy"]
 
     times = {name: [] for name in thunks}
     for _ in range(ROUNDS):
@@ -290,8 +316,9 @@ def main():
               f"chord), {t_scipy / t_bent:.1f}x from the same guess "
               f"({t_scipy / t_bent_rk:.1f}x with DOP853), {t_scipy / t_warm:.1f}x "
               "warm (T free). The seed is `tdstar.direct` with the horizon free (64 "
-              "intervals), after which the shooting takes 3 Newton iterations (6 "
-              "from the fixed-horizon seed it replaced)."]
+              "intervals; 6 iterations, its horizon searched along the straight line "
+              "first: 7 without the search), after which the shooting takes 3 "
+              "Newton iterations (6 from the fixed-horizon seed it replaced)."]
     text = "\n".join(lines)
     print(text)
     write_section("bench_free_time", text)
