@@ -47,10 +47,13 @@ class _StopAtRoundOff(optx.AbstractLeastSquaresSolver):
     def terminate(self, fn, y, args, options, state, tags):
         done, result = self.solver.terminate(fn, y, args, options, state, tags)
         # `f_info` is the accepted point's (the `y` the solver returns); the count
-        # is nonzero after a rejected step.
-        floor = (state.num_steps_since_acceptance > 0) & (
-            self.solver.norm(state.f_info.residual) < self.solver.atol
-        )
+        # is nonzero after a rejected step. (Fields of optimistix's own state: were
+        # a later version to rename them, the solver runs as it is.)
+        rejected = getattr(state, "num_steps_since_acceptance", None)
+        f_info = getattr(state, "f_info", None)
+        if rejected is None or not hasattr(f_info, "residual"):
+            return done, result
+        floor = (rejected > 0) & (self.solver.norm(f_info.residual) < self.solver.atol)
         return done | floor, result
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
@@ -60,8 +63,8 @@ class _StopAtRoundOff(optx.AbstractLeastSquaresSolver):
 
 def stop_at_round_off(root_finder: Any) -> Any:
     """`root_finder` wrapped by `_StopAtRoundOff` if it is of optimistix's
-    Gauss-Newton family and its state has what the test reads; any other root finder
-    (Newton, `tdstar.ContinuationNewton`, a user's own) unchanged."""
+    Gauss-Newton family with the `atol` and `norm` that the test reads; any other
+    root finder (Newton, `tdstar.ContinuationNewton`, a user's own) unchanged."""
     if isinstance(root_finder, optx.AbstractGaussNewton) and all(
         hasattr(root_finder, name) for name in ("atol", "norm")
     ):
