@@ -144,7 +144,7 @@ def main():
         rows.append([name, None, err, f"{compile_s:.1f} s",
                      int(np.sum(sweep.iterations))])
         thunks[name] = run
-    last = sweep[-1]
+    last = sweep[-1]  # the last sweep's (8 x 4 DOP853): multi-arc starts there
 
     tol, err_sp = None, None
     for tol_try in 10.0 ** -np.arange(3, 11):
@@ -193,7 +193,8 @@ def main():
     table = "\n".join(
         f"| {name} | {1e3 * t:.1f} ms | {its} | {err:.1e} | {comp} |"
         for name, t, err, comp, its in rows)
-    table += (f"\n| tdstar.multi_arc from the epsilon = 1e-4 point (exact limit) | "
+    table += ("\n| tdstar.multi_arc from the epsilon = 1e-4 point of the last sweep "
+              f"(exact limit) | "
               f"{1e3 * ma:.1f} ms | - | T - T* = {abs(float(arcs.t1) - 2):.1e} | "
               f"{compile_ma:.1f} s |")
     gl3, rk_default, rk_set = sweeps
