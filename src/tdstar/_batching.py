@@ -18,7 +18,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._continuation_newton import ContinuationNewton, identity_lu, solve_point
 from ._misc import is_traced
 from ._point import Point
-from ._progress import AbstractProgressMeter
+from ._progress import AbstractProgressMeter, NoProgressMeter
 from ._results import RESULTS
 
 
@@ -106,8 +106,9 @@ def in_chunks(run, batch: int, chunk_size: int,
             points = slice_tree(points, 0, stop - start)
         chunks.append(points)
         # Inside a user's `jax.jit` the points are traced: a meter runs on the host
-        # between compiled chunks, so there it reports nothing.
-        if not is_traced(points):
+        # between compiled chunks, so there it reports nothing. (Nor is anything
+        # counted for the default meter: the count waits for the chunk's results.)
+        if not is_traced(points) and not isinstance(progress_meter, NoProgressMeter):
             state = progress_meter.update(
                 state, stop - start,
                 int(np.sum(np.asarray(points.result != RESULTS.successful))),

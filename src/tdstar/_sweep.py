@@ -24,7 +24,12 @@ import numpy as np
 from ._arclength import Arclength, Branch, run_arclength
 from ._batching import Independent, run_independent
 from ._bvp import BVP, node_times, with_horizon
-from ._continuation import Continuation, run_continuation
+from ._continuation import (
+    _continuation,
+    _initial_path,
+    Continuation,
+    run_continuation,
+)
 from ._continuation_newton import ContinuationNewton
 from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
@@ -161,14 +166,23 @@ def sweep(
     # A free final time starts from the FreeTime guess, or a Solution's own horizon.
     bvp = with_horizon(bvp, guess_horizon(bvp, guess))
     shooting = Shooting(bvp, integrator, steps, segments)
-    u0 = _initial_unknowns(shooting, guess, batch, continuation)
     if chunk_size is None:
         chunk_size = progress_meter.chunk_size(batch)
     chunk_size = min(chunk_size, batch)
-    run = run_continuation if continuation else run_independent
-    points = run(mode, shooting, root_finder, fixed, dyn, u0, batch, chunk_size,
-                 progress_meter, max_steps)
-    sol = to_solution(shooting, points, dyn, fixed, batch)
+    if (continuation and chunk_size == batch
+            and isinstance(progress_meter, NoProgressMeter)):
+        # Nothing to report between chunks: the whole continuation in one program.
+        nodes = _initial_unknowns(shooting, guess, batch, True, nodes_only=True)
+        sol = _continuation_in_one_call(
+            shooting, root_finder, fixed, dyn, nodes,
+            jnp.asarray(int(mode.max_halvings)), batch, predictor=mode.predictor,
+            max_steps=max_steps)
+    else:
+        u0 = _initial_unknowns(shooting, guess, batch, continuation)
+        run = run_continuation if continuation else run_independent
+        points = run(mode, shooting, root_finder, fixed, dyn, u0, batch, chunk_size,
+                     progress_meter, max_steps)
+        sol = to_solution(shooting, points, dyn, fixed, batch)
     if throw:
         sol = _raise_if_any_failed(sol)
     return sol
@@ -234,9 +248,11 @@ def _check_progress_meter(progress_meter, traced: bool) -> None:
         )
 
 
-def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool):
+def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool,
+                      nodes_only: bool = False):
     """The shooting unknowns to start from: one vector in continuation, a batch of
-    them (one guess broadcast, or a batch of guesses) for independent solves."""
+    them (one guess broadcast, or a batch of guesses) for independent solves. With
+    `nodes_only` (continuation), the guess's node states instead."""
     bvp, segments = shooting.bvp, shooting.segments
     ts = node_times(bvp, segments)
     guesses = batched_guess(bvp, guess, ts, segments, batch)
@@ -253,7 +269,22 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool)
             horizons = jnp.broadcast_to(bvp.horizon(), (batch,))
         return jax.vmap(shooting.unknowns)(guesses[:, :-1], horizons)
     nodes = guess_nodes(bvp, prepare_guess(bvp, guess, segments), ts)
+    if nodes_only:
+        return nodes
     return _unknowns_of_nodes(shooting, nodes, None if continuation else batch)
+
+
+@eqx.filter_jit
+def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes,
+                              max_halvings, batch: int, *, predictor, max_steps):
+    """A continuation in one chunk and its Solution, as one program: the guess's
+    unknowns, the path, the points (`_continuation`) and `to_solution`. (As four
+    programs with the host between them, a 9-point sweep of the double integrator
+    spent ~3 ms of its ~14 outside its compiled solves.)"""
+    path = _initial_path(shooting.unknowns(nodes[:-1]), dyn)
+    points, _ = _continuation(shooting, root_finder, fixed, dyn, path, max_halvings,
+                              predictor=predictor, max_steps=max_steps)
+    return to_solution(shooting, points, dyn, fixed, batch)
 
 
 @eqx.filter_jit
