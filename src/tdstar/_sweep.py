@@ -290,15 +290,15 @@ def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes
 @eqx.filter_jit
 def _unknowns_of_nodes(shooting: Shooting, nodes, batch: int | None):
     """The unknowns of the node states `nodes`, broadcast to `batch` copies unless
-    `None`. (Compiled: op by op, the slicing and reshaping cost a sweep of a few
-    points more than its compiled solves, ~3 ms on the double integrator.)"""
+    `None`. (Compiled: op by op, the slicing and reshaping cost ~3 ms per sweep on
+    the double integrator.)"""
     u0 = shooting.unknowns(nodes[:-1])
     return u0 if batch is None else jnp.broadcast_to(u0, (batch,) + u0.shape)
 
 
 # Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
-# broadcast) it cost ~10 ms, more than a sweep's compiled solves of 9 points on the
-# double integrator (BENCHMARKS.md, bench_bounds).
+# broadcast) it cost ~10 ms per sweep, against ~25 ms for the compiled solves of the
+# 9-point homotopy of the double integrator (BENCHMARKS.md, bench_bounds).
 @eqx.filter_jit
 def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     nodes = jax.vmap(shooting.nodes)(points.u)
