@@ -231,9 +231,9 @@ fixed_lead[fixed_rk])}). The barrier's limit T(1e-4) - T* = {float(last.t1) - 2:
 (error {abs(float(arcs.switching_times[0]) - 1):.1e}).
 
 Where the DOP853 sweep's time goes (2026-12-22, measured apart on the 8 x 4
-configuration): a sweep of one point costs ~5-6 ms (the guess's unknowns, the
-compiled continuation's dispatch and its first residual, the Solution), each
-further point ~1.9 ms, of which its computation is ~0.6 ms (one Jacobian, 0.33
+configuration): a sweep of one point costs ~4.8 ms (the guess, the dispatch of
+the one compiled program, its first residual and Jacobian, the Solution; 6.0 ms
+when these were four programs), each further point ~1.5-1.9 ms, of which its computation is ~0.6 ms (one Jacobian, 0.33
 ms; ~5 residuals, 0.05 ms each); the rest is the per-iteration cost of XLA:CPU's
 nested loops (issue 11). Gauss-Legendre's segments one after another cost 2.7 ms
 per correction here; stepped together (lockstep, as DOP853 is), the same sweep
