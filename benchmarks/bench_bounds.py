@@ -162,7 +162,7 @@ def main():
     # The yardstick of the goal, in the same rounds: the fixed-time sleigh solve
     # from nothing against scipy (bench_free_time.py's fixed-time rows).
     T_ref, J_ref = free_time_reference()
-    yardstick, fixed_tol, _ = fixed_time_from_nothing(T_ref, J_ref)
+    yardstick, _, fixed_tol, _ = fixed_time_from_nothing(T_ref, J_ref)
     thunks.update({"fixed: " + name: f for name, f in yardstick.items()})
 
     times = {name: [] for name in thunks}

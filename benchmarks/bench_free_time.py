@@ -126,8 +126,8 @@ def fixed_time_from_nothing(T_ref, J_ref):
     """The yardstick of issue 13's goal: the sleigh with T fixed at `T_ref`, tdstar
     from nothing (GL3 with Newton; DOP853 with ContinuationNewton) and scipy from
     the bent path at the loosest tolerance reaching `ACCURACY` on the cost `J_ref`:
-    `({name: thunk}, scipy tolerance, scipy's solution)`, every thunk compiled and
-    checked."""
+    `({name: thunk}, {name: (iterations, cost error)}, scipy tolerance, scipy's
+    solution)`, every tdstar thunk compiled and checked (the second dict)."""
     fixed, args = fixed_time_bvp(T_ref), {"c": C}
     thunks = {
         "from nothing, 8 x 8 GL3": lambda: tdstar.solve(fixed, args),
@@ -135,14 +135,22 @@ def fixed_time_from_nothing(T_ref, J_ref):
             lambda: tdstar.solve(fixed, args, integrator=tdstar.RungeKutta(),
                                  root_finder=tdstar.ContinuationNewton()),
     }
-    for name, solve in thunks.items():
-        err = abs(float(jax.block_until_ready(solve()).cost) - J_ref) / J_ref
-        assert err < ACCURACY, (name, err)
+    checked = {name: fixed_time_check(name, solve, J_ref)
+               for name, solve in thunks.items()}
     tol, ref = loosest_tolerance(
         lambda tol: scipy_fixed_time(tol, T_ref),
         lambda ref: abs(scipy_cost(ref, T_ref) - J_ref) / J_ref)
     thunks["scipy"] = lambda: scipy_fixed_time(tol, T_ref)
-    return thunks, tol, ref
+    return thunks, checked, tol, ref
+
+
+def fixed_time_check(name, solve, J_ref):
+    """Compile `solve` (a fixed-time solve), check its cost against `J_ref`:
+    `(iterations, relative cost error)`."""
+    sol = jax.block_until_ready(solve())
+    err = abs(float(sol.cost) - J_ref) / J_ref
+    assert err < ACCURACY, (name, err)
+    return int(sol.iterations), err
 
 
 def reference():
@@ -222,7 +230,7 @@ def main():
         q, y = lower_right_path(t / T_ref)
         return q, y / T_ref
 
-    yardstick, fixed_tol, fixed_ref = fixed_time_from_nothing(T_ref, J_ref)
+    yardstick, checked, fixed_tol, fixed_ref = fixed_time_from_nothing(T_ref, J_ref)
     fixed_solves = {name: solve for name, solve in yardstick.items()
                     if name != "scipy"}
     fixed_solves.update({
@@ -234,10 +242,9 @@ def main():
     })
     fixed_rows = []
     for name, solve in fixed_solves.items():
-        sol = jax.block_until_ready(solve())
-        err = abs(float(sol.cost) - J_ref) / J_ref
-        assert err < ACCURACY, (name, err)
-        fixed_rows.append([name, None, int(sol.iterations), err])
+        if name not in checked:  # (the yardstick's were compiled and checked)
+            checked[name] = fixed_time_check(name, solve, J_ref)
+        fixed_rows.append([name, None, *checked[name]])
         thunks["fixed: " + name] = solve
     thunks["fixed: scipy"] = yardstick["scipy"]
 

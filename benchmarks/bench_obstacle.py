@@ -126,14 +126,15 @@ def main():
         0.0, 1.0, bvp.start, bvp.end)
     newton = optx.Newton(rtol=1e-10, atol=1e-10)
 
+    def direct_seed():
+        return tdstar.direct(problem_bvp, kappa, nodes=DIRECT_NODES, guess=bent_path)
+
     def seeded():
-        seed = tdstar.direct(problem_bvp, kappa, nodes=DIRECT_NODES, guess=bent_path)
-        return tdstar.solve(problem_bvp, kappa, guess=seed, root_finder=newton,
+        return tdstar.solve(problem_bvp, kappa, guess=direct_seed(), root_finder=newton,
                             integrator=rk)
 
     compile_seeded, t_seeded, sol_seeded = first_and_timed(seeded, 20)
-    t_seed, seed = timed(lambda: tdstar.direct(problem_bvp, kappa, nodes=DIRECT_NODES,
-                                               guess=bent_path), 20)
+    t_seed, seed = timed(direct_seed, 20)
 
     # After every tdstar solve, so that both see the machine as the solves did.
     c_flow_jacobian, rk_flow_jacobian = flow_jacobian_seconds(bvp, reference.zs[0])
