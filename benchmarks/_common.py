@@ -71,3 +71,26 @@ def write_section(name: str, text: str) -> None:
         content = content.rstrip() + "\n\n" + block
     with open(BENCHMARKS_MD, "w") as f:
         f.write(content)
+
+
+# XLA's small-while-loop threshold: loops run inline rather than through the thunk
+# executor (README, "The first call, and the execution settings"). XLA reads its flags
+# once per process and refuses this one as a per-program option (its
+# `xla_backend_extra_options` is a map, which `compiler_options` cannot set: "not a
+# valid message value", jax 0.10.2), so the rows under it run in a child process.
+SMALL_LOOPS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+
+
+def run_small_loops_child(script: str, *argv: str):
+    """Run `python script *argv` in a child process with `SMALL_LOOPS` added to
+    XLA_FLAGS; returns the JSON its last line of output holds."""
+    import json
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " "
+                                      + SMALL_LOOPS).strip())
+    child = subprocess.run([sys.executable, os.path.abspath(script), *argv], env=env,
+                           capture_output=True, text=True)
+    if child.returncode:
+        raise RuntimeError(f"{script} {' '.join(argv)} failed:\n{child.stderr}")
+    return json.loads(child.stdout.strip().splitlines()[-1])

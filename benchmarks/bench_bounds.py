@@ -20,11 +20,14 @@ each checked to give T(epsilon) within 3e-7 (relative) of a tight reference (sci
 at tol 1e-9; tdstar's fixed steps converge slowly at the sharp switch of small
 epsilon: 8 x 16 GL3 steps are 2.3e-7 off at epsilon = 1e-4). Then the exact limit
 by `tdstar.multi_arc` from the last point: its time and its error against T* = 2.
-Compile times separately. Writes its section of BENCHMARKS.md.
+Compile times separately. All of it again in a child process with XLA's small loops
+inline (`_common.SMALL_LOOPS`, a process-wide execution setting), each setting's
+ratios from its own rounds. Writes its section of BENCHMARKS.md.
 
 Run: `python benchmarks/bench_bounds.py`.
 """
 
+import json
 import os
 import statistics
 import sys
@@ -45,7 +48,12 @@ import tdstar  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from _common import machine, write_section  # noqa: E402
+from _common import (  # noqa: E402
+    machine,
+    run_small_loops_child,
+    SMALL_LOOPS,
+    write_section,
+)
 from bench_free_time import (  # noqa: E402
     fixed_time_from_nothing,
     reference as free_time_reference,
@@ -104,7 +112,10 @@ def scipy_homotopy(first, tol):
     return np.array(times)
 
 
-def main():
+def measure():
+    """Everything timed in this process: `{"rows", "lead", "fixed_lead",
+    "fixed_tol", "multi_arc", "limit", "switch_error", "names"}`, as JSON-able
+    values (the child process under SMALL_LOOPS prints them)."""
     prob = problem()
     bvp = tdstar.BVP(prob, 0.0, tdstar.FreeTime(2.5), tdstar.Fixed([0.0], [0.0]),
                      tdstar.Fixed([D], [0.0]))
@@ -190,55 +201,107 @@ def main():
         rows_ma.append(time.perf_counter() - t)
     ma = statistics.median(rows_ma)
 
-    table = "\n".join(
-        f"| {name} | {1e3 * t:.1f} ms | {its} | {err:.1e} | {comp} |"
-        for name, t, err, comp, its in rows)
-    table += ("\n| tdstar.multi_arc from the epsilon = 1e-4 point of the last sweep "
-              f"(exact limit) | "
-              f"{1e3 * ma:.1f} ms | - | T - T* = {abs(float(arcs.t1) - 2):.1e} | "
-              f"{compile_ma:.1f} s |")
     gl3, rk_default, rk_set = sweeps
-    fixed_gl3, fixed_rk = (name for name in yardstick if name != "scipy")
+    return dict(
+        rows=rows, lead=lead, fixed_lead=fixed_lead, fixed_tol=fixed_tol,
+        multi_arc=[ma, abs(float(arcs.t1) - 2), compile_ma],
+        limit=float(last.t1) - 2,
+        switch_error=abs(float(arcs.switching_times[0]) - 1),
+        names=dict(gl3=gl3, rk_default=rk_default, rk_set=rk_set,
+                   fixed_gl3=next(n for n in yardstick if "GL3" in n),
+                   fixed_rk=next(n for n in yardstick if "DOP853" in n)),
+        load=os.getloadavg()[0],
+    )
+
+
+def table(m):
+    """The markdown table of one setting's `measure()`."""
+    lines = [f"| {name} | {1e3 * t:.1f} ms | {its} | {err:.1e} | {comp} |"
+             for name, t, err, comp, its in m["rows"]]
+    ma, ma_err, ma_compile = m["multi_arc"]
+    lines.append("| tdstar.multi_arc from the epsilon = 1e-4 point of the last sweep "
+                 f"(exact limit) | {1e3 * ma:.1f} ms | - | T - T* = {ma_err:.1e} | "
+                 f"{ma_compile:.1f} s |")
+    return "\n".join(lines)
+
+
+def verdicts(m):
+    """One setting's leads over scipy against its yardstick, in words."""
+    n, lead, fixed = m["names"], m["lead"], m["fixed_lead"]
 
     def verdict(ours, theirs):
         return "met" if ours >= theirs else "missed"
 
-    load = os.getloadavg()[0]
+    rk = max(lead[n["rk_default"]], lead[n["rk_set"]])
+    return (f"GL3 at the defaults {lead[n['gl3']]:.2f}x against "
+            f"{fixed[n['fixed_gl3']]:.1f}x "
+            f"({verdict(lead[n['gl3']], fixed[n['fixed_gl3']])}); DOP853 at the "
+            f"defaults {lead[n['rk_default']]:.2f}x and set for the accuracy asked "
+            f"{lead[n['rk_set']]:.2f}x, against {fixed[n['fixed_rk']]:.1f}x "
+            f"({verdict(rk, fixed[n['fixed_rk']])})")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--child-small-loops"]:  # the child process, see SMALL_LOOPS
+        print(json.dumps(measure()))
+        return
+    here = measure()
+    child = run_small_loops_child(__file__, "--child-small-loops")
+    n = here["names"]
     text = f"""## Bounded controls: the barrier homotopy against scipy (bench_bounds.py)
 
-`python benchmarks/bench_bounds.py` on {machine()}, load average {load:.1f}.
+`python benchmarks/bench_bounds.py` on {machine()}, load average {here["load"]:.1f}
+(and {child["load"]:.1f} at the end of the child process).
 Minimum time for the double integrator (d = 1, |u| <= 1, T* = 2), the log-barrier
 homotopy over 9 values of epsilon from 1 to 1e-4, free final time, every T(epsilon)
 within {ACCURACY:g} (relative) of a tight reference (scipy at tol 1e-9). Medians of
 {ROUNDS} interleaved rounds after compilation (multi-arc: {REPEATS} calls after
-them). Iterations: the corrections summed over the 9 points.
+them). Iterations: the corrections summed over the 9 points. Everything is measured
+twice: at XLA's defaults, and again in a child process with small loops inline
+(`XLA_FLAGS` with `{SMALL_LOOPS}`, the execution setting of the README's "The first
+call, and the execution settings": process-wide, so a user's choice, not tdstar's
+default), each setting with its own yardstick and scipy in its own rounds.
+
+At XLA's defaults:
 
 | what | median | iterations | accuracy reached | compile |
 | --- | --- | --- | --- | --- |
-{table}
+{table(here)}
+
+With small loops inline (the child process):
+
+| what | median | iterations | accuracy reached | compile |
+| --- | --- | --- | --- | --- |
+{table(child)}
 
 The yardstick of issue 13's goal, in the same rounds: the sleigh with T fixed at T*
-(bench_free_time.py), tdstar from nothing against scipy at tol {fixed_tol:g}:
-{fixed_lead[fixed_gl3]:.1f}x with GL3, {fixed_lead[fixed_rk]:.1f}x with DOP853.
+(bench_free_time.py), tdstar from nothing against scipy at tol {here["fixed_tol"]:g}:
+{here["fixed_lead"][n["fixed_gl3"]]:.1f}x with GL3,
+{here["fixed_lead"][n["fixed_rk"]]:.1f}x with DOP853 at XLA's defaults;
+{child["fixed_lead"][n["fixed_gl3"]]:.1f}x and {child["fixed_lead"][n["fixed_rk"]]:.1f}x
+with small loops inline.
 
-The homotopy's lead over scipy, against the yardstick with the same integrator:
-GL3 at the defaults {lead[gl3]:.2f}x against {fixed_lead[fixed_gl3]:.1f}x
-({verdict(lead[gl3], fixed_lead[fixed_gl3])}); DOP853 at the defaults
-{lead[rk_default]:.2f}x and set for the accuracy asked {lead[rk_set]:.2f}x, against
-{fixed_lead[fixed_rk]:.1f}x ({verdict(max(lead[rk_default], lead[rk_set]),
-fixed_lead[fixed_rk])}). The barrier's limit T(1e-4) - T* = {float(last.t1) - 2:.2e}
+The homotopy's lead over scipy, against the yardstick with the same integrator and
+setting. At XLA's defaults: {verdicts(here)}. With small loops inline:
+{verdicts(child)}. The barrier's limit T(1e-4) - T* = {here["limit"]:.2e}
 (O(epsilon)); multi-arc shooting gives the exact limit and the switch at T*/2
-(error {abs(float(arcs.switching_times[0]) - 1):.1e}).
+(error {here["switch_error"]:.1e}).
 
-Where the DOP853 sweep's time goes (2026-12-22, measured apart on the 8 x 4
-configuration): a sweep of one point costs ~4.8 ms (the guess, the dispatch of
-the one compiled program, its first residual and Jacobian, the Solution; 6.0 ms
-when these were four programs), each further point ~1.5-1.9 ms, of which its computation is ~0.6 ms (one Jacobian, 0.33
-ms; ~5 residuals, 0.05 ms each); the rest is the per-iteration cost of XLA:CPU's
-nested loops (issue 11). Gauss-Legendre's segments one after another cost 2.7 ms
-per correction here; stepped together (lockstep, as DOP853 is), the same sweep
-took 68 instead of 124 ms, bit for bit the same numbers (not adopted: on the
-obstacle, 10 states, lockstep GL3 was measured slower than the loop).
+Where the DOP853 sweep's time goes at XLA's defaults (2026-12-22, measured apart on
+the 8 x 4 configuration): a sweep of one point costs ~3.8-4.8 ms (the guess, the
+dispatch of the one compiled program, its first residual and Jacobian, the
+Solution), each further point ~1.1-1.9 ms, of which its computation is ~0.6 ms (one
+Jacobian, 0.33 ms; ~5 residuals, 0.05 ms each); the rest is the per-iteration cost
+of XLA:CPU's nested loops (issue 11), which the small-loops setting removes. Neither
+more segments with fewer steps (16 x 2: 13.4 ms, 32 x 1: 16.9 ms, against 12.6 ms
+for 8 x 4 in the same run) nor other corrections (tolerances 3e-8 and 1e-7, 28-29
+corrections, and a Jacobian refreshed less often, `refresh` 0.3 and 0.5, 41-52
+corrections: 16.7-19.1 ms against 17.3 ms) made the sweep faster.
+Gauss-Legendre's segments one after another cost 2.7 ms per correction here;
+stepped together (lockstep, as DOP853 is), the same sweep took 68 instead of 124 ms,
+bit for bit the same numbers (not adopted: on the obstacle, 10 states, lockstep GL3
+was measured slower than the loop).
 """
     print(text)
     write_section("bench_bounds", text)
