@@ -17,11 +17,14 @@ run, after compilation: the median time of
 
 each checked to give T and the cost within 1e-8 (relative) of a tight reference
 (tdstar on 8 x 32 GL3 steps, which agrees with scipy at tol 1e-10 to 3e-13).
-Compile times separately. Writes its section of BENCHMARKS.md.
+Compile times separately. The goal's ratios again in a child process with XLA's
+small loops inline (`_common.SMALL_LOOPS`, a process-wide execution setting), from
+its own rounds. Writes its section of BENCHMARKS.md.
 
 Run: `python benchmarks/bench_free_time.py`.
 """
 
+import json
 import os
 import statistics
 import sys
@@ -43,7 +46,12 @@ import tdstar  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
-from _common import machine, write_section  # noqa: E402
+from _common import (  # noqa: E402
+    machine,
+    run_small_loops_child,
+    SMALL_LOOPS,
+    write_section,
+)
 from helpers import lower_right_path, sleigh_H, sleigh_rhs  # noqa: E402
 
 
@@ -159,7 +167,10 @@ def reference():
     return float(sol.t1), float(sol.cost)
 
 
-def main():
+def measure():
+    """Everything timed in this process, as JSON-able values: the rows of both
+    tables, the medians of the goal's pairs and the fixed-time scipy run (the child
+    process under SMALL_LOOPS prints them)."""
     bvp = free_time_bvp()
     args = {"c": C}
     T_ref, J_ref = reference()
@@ -263,15 +274,57 @@ def main():
     t_cold, t_cold_rk, t_bent, t_bent_rk, t_warm, t_scipy = (
         median[k] for k in (cold, cold_rk, bent, bent_rk, warm, scipy_name))
     t_scipy_fixed = median["fixed: scipy"]
-    fixed_ratio = {name: t_scipy_fixed / t for name, t, _, _ in fixed_rows}
+    return dict(
+        rows=rows, fixed_rows=fixed_rows, T_ref=T_ref, J_ref=J_ref,
+        fixed_tol=fixed_tol, fixed_nodes=int(fixed_ref.x.size),
+        t_cold=t_cold, t_cold_rk=t_cold_rk, t_bent=t_bent, t_bent_rk=t_bent_rk,
+        t_warm=t_warm, t_scipy=t_scipy, t_scipy_fixed=t_scipy_fixed,
+        load=os.getloadavg()[0],
+    )
+
+
+def goal(m):
+    """The goal's verdicts of one setting's `measure()`, in words."""
+    fixed_time = {name: t for name, t, _, _ in m["fixed_rows"]}
+    t_scipy, t_scipy_fixed = m["t_scipy"], m["t_scipy_fixed"]
+    # Like for like: each start and integrator against its fixed-time counterpart.
+    pairs = (("from nothing, GL3", m["t_cold"], "from nothing, 8 x 8 GL3"),
+             ("from nothing, DOP853", m["t_cold_rk"],
+              "from nothing (ContinuationNewton), 8 x 8 DOP853"),
+             ("from the bent path, GL3", m["t_bent"],
+              "from the bent path (Dogleg), 8 x 8 GL3"),
+             ("from the bent path, DOP853", m["t_bent_rk"],
+              "from the bent path (Dogleg), 8 x 8 DOP853"))
+    verdicts = []
+    for label, t, key in pairs:
+        fixed_ratio = t_scipy_fixed / fixed_time[key]
+        verdicts.append(
+            f"{label}: {t_scipy / t:.1f}x against {fixed_ratio:.1f}x "
+            f"({'met' if t_scipy / t >= fixed_ratio else 'missed'}; tdstar free / "
+            f"fixed {t / fixed_time[key]:.2f}, scipy {t_scipy / t_scipy_fixed:.2f})")
+    return "; ".join(verdicts)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--child-small-loops"]:  # the child process, see SMALL_LOOPS
+        print(json.dumps(measure()))
+        return
+    m = measure()
+    child = run_small_loops_child(__file__, "--child-small-loops")
+    rows, fixed_rows, T_ref, J_ref = m["rows"], m["fixed_rows"], m["T_ref"], m["J_ref"]
+    fixed_tol, t_scipy_fixed = m["fixed_tol"], m["t_scipy_fixed"]
+    t_cold, t_cold_rk, t_bent, t_bent_rk, t_warm, t_scipy = (
+        m[k] for k in ("t_cold", "t_cold_rk", "t_bent", "t_bent_rk", "t_warm",
+                       "t_scipy"))
 
     lines = [
         "## Free final time: the sleigh, T free (`benchmarks/bench_free_time.py`)",
         "",
-        f"Machine: {machine()}; 1-minute load average {os.getloadavg()[0]:.1f} at "
+        f"Machine: {machine()}; 1-minute load average {m['load']:.1f} at "
         "the end of the run"
         + (" (above the core count: other jobs shared the cores, and the times are "
-           "noisy)" if os.getloadavg()[0] > os.cpu_count() else "")
+           "noisy)" if m["load"] > os.cpu_count() else "")
         + ". Command: `python benchmarks/bench_free_time.py`.",
         "",
         f"Sleigh from rest at 0 to rest at (1, 1, 0), cost int (c + |u|^2/2) dt, "
@@ -288,7 +341,7 @@ def main():
     lines += [
         "",
         f"The same sleigh with T fixed at T* (scipy without the parameter, at "
-        f"tol={fixed_tol:g}, {fixed_ref.x.size} final nodes: "
+        f"tol={fixed_tol:g}, {m['fixed_nodes']} final nodes: "
         f"{1e3 * t_scipy_fixed:.1f} ms), in this run:",
         "",
         "| tdstar, T fixed | median time | iterations | J rel. error | vs scipy |",
@@ -297,26 +350,16 @@ def main():
     for name, t, it, err in fixed_rows:
         lines.append(f"| {name} | {1e3 * t:.1f} ms | {it} | {err:.1e} | "
                      f"{t_scipy_fixed / t:.1f}x |")
-    # Like for like: each start and integrator against its fixed-time counterpart.
-    pairs = (("from nothing, GL3", t_cold, "from nothing, 8 x 8 GL3"),
-             ("from nothing, DOP853", t_cold_rk,
-              "from nothing (ContinuationNewton), 8 x 8 DOP853"),
-             ("from the bent path, GL3", t_bent,
-              "from the bent path (Dogleg), 8 x 8 GL3"),
-             ("from the bent path, DOP853", t_bent_rk,
-              "from the bent path (Dogleg), 8 x 8 DOP853"))
-    fixed_time = {name: t for name, t, _, _ in fixed_rows}
-    verdicts = [f"{label}: {t_scipy / t:.1f}x against {fixed_ratio[key]:.1f}x "
-                f"({'met' if t_scipy / t >= fixed_ratio[key] else 'missed'}; tdstar "
-                f"free / fixed {t / fixed_time[key]:.2f}, scipy "
-                f"{t_scipy / t_scipy_fixed:.2f})"
-                for label, t, key in pairs]
-    verdict = "; ".join(verdicts)
+    verdict, verdict_small = goal(m), goal(child)
     lines += [
         "",
         "Goal of issue 13, on the same problem in one run: the free-time solve as far "
         "ahead of scipy as the fixed-time one (each start and integrator against its "
-        "own fixed-time counterpart). " + verdict[:1].upper() + verdict[1:] + ".",
+        "own fixed-time counterpart). At XLA's defaults: " + verdict + ". With small "
+        "loops inline (a child process of this run, `XLA_FLAGS` with "
+        f"`{SMALL_LOOPS}`, the README's execution setting: process-wide, so a user's "
+        "choice, not tdstar's default; its own rounds, load average "
+        f"{child['load']:.1f}): " + verdict_small + ".",
     ]
     lines += ["", f"Speed-up over scipy: {t_scipy / t_cold:.1f}x from nothing (the "
               f"direct seed included; {t_scipy / t_cold_rk:.1f}x with DOP853 and the "
