@@ -15,12 +15,18 @@ import os
 #   "execution");
 # - LLVM at -O0 (XLA's HLO optimisations are unchanged, and without fast-math the
 #   machine code computes the same IEEE operations): half the backend compile, for
-#   slower runs (README, "The first call, and the execution settings").
+#   slower runs (README, "The first call, and the execution settings");
+# - the LLVM module of a program generated in one piece rather than split into parts
+#   for parallel code generation: with two workers on two cores there are no idle
+#   threads to take the parts, and at -O0 the splitting costs more than it saves
+#   (tests/test_free_time.py alone, two runs each: backend compile 27.1 and 25.6 s
+#   split, 22.7 and 22.9 s whole; the file 59.2 and 55.7 s against 53.2 and 52.8 s).
 # XLA reads its flags once, when the backend starts, so this comes before anything
 # runs on it. The benchmarks and the examples run at XLA's defaults.
 os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "")
     + " --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+    + " --xla_cpu_parallel_codegen_split_count=1"
 ).strip()
 
 import jax  # noqa: E402
