@@ -11,7 +11,7 @@ compile time is the first call minus that median):
   solution) and from per-point guesses (each point from its neighbour's solution: the
   same work per point as continuation, without the loop-carried state);
 - the RungeKutta (DOP853) continuations again in a child process under XLA's
-  small-while-loop flag (`SMALL_LOOPS`: process-wide, so not tdstar's default);
+  small-while-loop flag (`_common.SMALL_LOOPS`: process-wide, so not tdstar's default);
 - scipy's collocation solver in a loop, each solve started from the previous point's
   solution, at the loosest tolerance whose costs are within 1e-8 (absolute) of the
   reference (checked on every 50th point; its time excludes the cost quadrature).
@@ -30,7 +30,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 import types
@@ -46,7 +45,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
-from _common import machine, write_section  # noqa: E402
+from _common import machine, run_small_loops_child, write_section  # noqa: E402
 from chaplygin_obstacle import obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 from kappa_sweep import KAPPA_FIRST, KAPPA_LAST, start_solution  # noqa: E402
@@ -100,13 +99,6 @@ def scipy_cost_errors(kappas, sols, reference, every, tol):
         _, cost = obstacle_scipy(float(kappas[i]), sols[i].x, sols[i].y, tol=tol)
         errors.append(abs(cost - float(reference.cost[i])))
     return np.asarray(errors)
-
-
-# XLA's small-while-loop threshold: loops run inline rather than through the thunk
-# executor (README, "The first call, and the execution settings"). XLA reads its flags
-# once per process and refuses this one as a per-program option, so the RungeKutta
-# rows under it run in a child process of this run.
-SMALL_LOOPS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
 
 
 def rk_loose_sweeps(bvp, start, args):
@@ -231,14 +223,10 @@ def main(argv=None):
                median, median, sol, index=index)
 
     # The same RungeKutta rows in a child process under SMALL_LOOPS.
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " "
-                                      + SMALL_LOOPS).strip())
-    child = subprocess.run(
-        [sys.executable, os.path.abspath(__file__), "--points", str(n), "--repeats",
-         str(options.repeats), "--child-small-loops"],
-        env=env, capture_output=True, text=True, check=True)
+    child = run_small_loops_child(__file__, "--points", str(n), "--repeats",
+                                  str(options.repeats), "--child-small-loops")
     small_loop_rows = []
-    for r in json.loads(child.stdout.strip().splitlines()[-1]):
+    for r in child:
         sol = types.SimpleNamespace(cost=np.asarray(r["cost"]),
                                     converged=np.asarray(r["converged"]))
         record(f"continuation, RungeKutta (DOP853), 8 x {r['steps']} steps"
