@@ -20,9 +20,10 @@ each checked to give T(epsilon) within 3e-7 (relative) of a tight reference (sci
 at tol 1e-9; tdstar's fixed steps converge slowly at the sharp switch of small
 epsilon: 8 x 16 GL3 steps are 2.3e-7 off at epsilon = 1e-4). Then the exact limit
 by `tdstar.multi_arc` from the last point: its time and its error against T* = 2.
-Compile times separately. All of it again in a child process with XLA's small loops
-inline (`_common.SMALL_LOOPS`, a process-wide execution setting), each setting's
-ratios from its own rounds. Writes its section of BENCHMARKS.md.
+The compiled reference: the same shooting and continuation as CasADi-generated C
+(_casadi_homotopy.py), in the same rounds. Compile times separately. All of it again
+in a child process with XLA's small loops inline (`_common.SMALL_LOOPS`, a
+process-wide execution setting), each setting's ratios from its own rounds. Writes its section of BENCHMARKS.md.
 
 Run: `python benchmarks/bench_bounds.py`.
 """
@@ -48,6 +49,7 @@ import tdstar  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+from _casadi_homotopy import CasadiHomotopy  # noqa: E402
 from _common import (  # noqa: E402
     machine,
     run_small_loops_child,
@@ -170,6 +172,22 @@ def measure():
     rows.append([scipy_name, None, err_sp, "", "-"])
     thunks[scipy_name] = lambda: scipy_homotopy(first, tol)
 
+    # The compiled reference: the same 8 x 4 DOP853 multiple shooting and
+    # continuation as CasADi-generated C (_casadi_homotopy.py), from the same first
+    # solution, timed in the same rounds.
+    start = time.perf_counter()
+    compiled = CasadiHomotopy(D, tol=1e-8)
+    compile_c = time.perf_counter() - start
+    u0 = compiled.unknowns(first.zs, first.t1)
+    T_c, iters_c = compiled(u0, EPSILONS)
+    err_c = np.max(np.abs(T_c - reference) / reference)
+    assert err_c < ACCURACY, err_c
+    c_name = ("CasADi-generated C (gcc -O3): the same 8 x 4 DOP853 shooting, Newton "
+              "with a fresh Jacobian each iteration from the previous epsilon's "
+              "solution, to 1e-8")
+    rows.append([c_name, None, err_c, f"{compile_c:.1f} s", int(np.sum(iters_c))])
+    thunks[c_name] = lambda: compiled(u0, EPSILONS)[0]
+
     # The yardstick of the goal, in the same rounds: the fixed-time sleigh solve
     # from nothing against scipy (bench_free_time.py's fixed-time rows).
     T_ref, J_ref = free_time_reference()
@@ -188,6 +206,7 @@ def measure():
         row[1] = median[row[0]]
     sp = median[scipy_name]
     lead = {name: sp / median[name] for name in sweeps}
+    lead[c_name] = sp / median[c_name]
     fixed_lead = {name: median["fixed: scipy"] / median["fixed: " + name]
                   for name in yardstick if name != "scipy"}
 
@@ -207,7 +226,7 @@ def measure():
         multi_arc=[ma, abs(float(arcs.t1) - 2), compile_ma],
         limit=float(last.t1) - 2,
         switch_error=abs(float(arcs.switching_times[0]) - 1),
-        names=dict(gl3=gl3, rk_default=rk_default, rk_set=rk_set,
+        names=dict(gl3=gl3, rk_default=rk_default, rk_set=rk_set, c=c_name,
                    fixed_gl3=next(n for n in yardstick if "GL3" in n),
                    fixed_rk=next(n for n in yardstick if "DOP853" in n)),
         load=os.getloadavg()[0],
@@ -239,6 +258,23 @@ def verdicts(m):
             f"defaults {lead[n['rk_default']]:.2f}x and set for the accuracy asked "
             f"{lead[n['rk_set']]:.2f}x, against {fixed[n['fixed_rk']]:.1f}x "
             f"({verdict(rk, fixed[n['fixed_rk']])})")
+
+
+def c_ms(m):
+    """The C homotopy's median, in ms, from one setting's `measure()`."""
+    return f"{1e3 * next(t for name, t, *_ in m['rows'] if name == m['names']['c']):.2f} ms"
+
+
+def c_per_iteration(m):
+    """The C homotopy's median over its Newton iterations, in us."""
+    row = next(r for r in m["rows"] if r[0] == m["names"]["c"])
+    return f"{1e6 * row[1] / row[4]:.0f}"
+
+
+def distance(m, key):
+    """A tdstar row's time over the C homotopy's, in one setting's rounds."""
+    times = {name: t for name, t, *_ in m["rows"]}
+    return f"{times[m['names'][key]] / times[m['names']['c']]:.0f}"
 
 
 def main(argv=None):
@@ -287,6 +323,17 @@ setting. At XLA's defaults: {verdicts(here)}. With small loops inline:
 {verdicts(child)}. The barrier's limit T(1e-4) - T* = {here["limit"]:.2e}
 (O(epsilon)); multi-arc shooting gives the exact limit and the switch at T*/2
 (error {here["switch_error"]:.1e}).
+
+The distance to compiled code, in the same rounds: the CasADi-generated C of the same
+shooting and continuation (_casadi_homotopy.py) takes {c_ms(here)} at XLA's defaults
+({c_ms(child)} in the child), {here["lead"][n["c"]]:.0f}x ahead of scipy; tdstar's
+DOP853 sweep set for the accuracy is {distance(here, "rk_set")}x its time at XLA's
+defaults and {distance(child, "rk_set")}x with small loops inline (at the defaults
+{distance(here, "rk_default")}x and {distance(child, "rk_default")}x). C spends
+{c_per_iteration(here)} us per Newton iteration (8 segments x 4 steps with their
+Jacobians, the 31 x 31 elimination); tdstar's
+programs, made of XLA:CPU kernels each run on arrays of 4 to 40 numbers, spend most
+of theirs on launching kernels and loop iterations rather than on arithmetic.
 
 Where the DOP853 sweep's time goes at XLA's defaults (2026-12-22, measured apart on
 the 8 x 4 configuration): a sweep of one point costs ~3.8-4.8 ms (the guess, the
