@@ -69,7 +69,8 @@ def _programs(workdir, d):
         os.chdir(cwd)
     driver = os.path.join(workdir, "driver.c")
     with open(driver, "w") as f:
-        f.write(DRIVER_C % {"segments": SEGMENTS, "steps": STEPS, "d": repr(float(d))})
+        f.write(DRIVER_C % {"segments": SEGMENTS, "steps": STEPS, "d": repr(float(d)),
+                           "lu_solve": LU_SOLVE_C})
     so_file = os.path.join(workdir, "homotopy.so")
     subprocess.run(["gcc", "-O3", "-march=native", "-fPIC", "-shared",
                     os.path.join(workdir, "homotopy.c"), driver, "-o", so_file, "-lm"],
@@ -82,23 +83,9 @@ def _programs(workdir, d):
     return lib
 
 
-DRIVER_C = r"""
-/* Multiple shooting in s in [0, 1] around the generated `segment` and `hamiltonian`,
-   and the continuation over epsilon; the unknowns: (px, pv) at s = 0, the states at
-   the interior nodes, T. */
-#include <math.h>
-#include <string.h>
-typedef long long int casadi_int;
-int segment(const double** arg, double** res, casadi_int* iw, double* w, int mem);
-int hamiltonian(const double** arg, double** res, casadi_int* iw, double* w, int mem);
-#define SEG %(segments)d
-#define STEPS %(steps)d
-#define NU (2 + 4 * (SEG - 1) + 1)
-static double work[100000];
-static casadi_int iwork[10000];
-static const double* arg[1000];
-static double* res[1000];
-
+LU_SOLVE_C = r"""
+/* Solves A x = b in place (b becomes x): Gaussian elimination with partial
+   pivoting, A row-major n x n. Returns 1 if A is singular. */
 static int lu_solve(double* A, double* b, int n) {
   for (int k = 0; k < n; k++) {
     int p = k; double best = fabs(A[k * n + k]);
@@ -122,7 +109,27 @@ static int lu_solve(double* A, double* b, int n) {
   }
   return 0;
 }
+"""
 
+
+DRIVER_C = r"""
+/* Multiple shooting in s in [0, 1] around the generated `segment` and `hamiltonian`,
+   and the continuation over epsilon; the unknowns: (px, pv) at s = 0, the states at
+   the interior nodes, T. */
+#include <math.h>
+#include <string.h>
+typedef long long int casadi_int;
+int segment(const double** arg, double** res, casadi_int* iw, double* w, int mem);
+int hamiltonian(const double** arg, double** res, casadi_int* iw, double* w, int mem);
+#define SEG %(segments)d
+#define STEPS %(steps)d
+#define NU (2 + 4 * (SEG - 1) + 1)
+static double work[100000];
+static casadi_int iwork[10000];
+static const double* arg[1000];
+static double* res[1000];
+
+%(lu_solve)s
 /* Newton at one epsilon from u; returns the iterations, or -1 (singular), or
    max_iter + 1 (not converged). */
 static int newton(double* u, double eps, double tol, int max_iter) {

@@ -94,3 +94,21 @@ def run_small_loops_child(script: str, *argv: str):
     if child.returncode:
         raise RuntimeError(f"{script} {' '.join(argv)} failed:\n{child.stderr}")
     return json.loads(child.stdout.strip().splitlines()[-1])
+
+
+CHILD_FLAG = "--child-small-loops"
+
+
+def here_and_with_small_loops(measure, script: str, argv=None):
+    """`measure()` in this process and again in a child process under `SMALL_LOOPS`:
+    `(here, child)`, both JSON-able. Called as that child (`CHILD_FLAG` the only
+    argument), it prints its own `measure()` as JSON and returns `None`."""
+    import json
+    import sys
+
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == [CHILD_FLAG]:
+        print(json.dumps(measure()))
+        return None
+    here = measure()
+    return here, run_small_loops_child(script, CHILD_FLAG)

@@ -28,7 +28,6 @@ process-wide execution setting), each setting's ratios from its own rounds. Writ
 Run: `python benchmarks/bench_bounds.py`.
 """
 
-import json
 import os
 import statistics
 import sys
@@ -51,8 +50,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _casadi_homotopy import CasadiHomotopy  # noqa: E402
 from _common import (  # noqa: E402
+    here_and_with_small_loops,
     machine,
-    run_small_loops_child,
     SMALL_LOOPS,
     write_section,
 )
@@ -116,7 +115,7 @@ def scipy_homotopy(first, tol):
 
 def measure():
     """Everything timed in this process: `{"rows", "lead", "fixed_lead",
-    "fixed_tol", "multi_arc", "limit", "switch_error", "names"}`, as JSON-able
+    "fixed_tol", "multi_arc", "limit", "switch_error", "names", "load"}`, as JSON-able
     values (the child process under SMALL_LOOPS prints them)."""
     prob = problem()
     bvp = tdstar.BVP(prob, 0.0, tdstar.FreeTime(2.5), tdstar.Fixed([0.0], [0.0]),
@@ -278,12 +277,10 @@ def distance(m, key):
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if argv == ["--child-small-loops"]:  # the child process, see SMALL_LOOPS
-        print(json.dumps(measure()))
-        return
-    here = measure()
-    child = run_small_loops_child(__file__, "--child-small-loops")
+    measured = here_and_with_small_loops(measure, __file__, argv)
+    if measured is None:
+        return  # (the child process: it printed its numbers)
+    here, child = measured
     n = here["names"]
     text = f"""## Bounded controls: the barrier homotopy against scipy (bench_bounds.py)
 

@@ -43,6 +43,7 @@ import tdstar
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
+from _casadi_homotopy import LU_SOLVE_C  # noqa: E402
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 
@@ -174,30 +175,7 @@ static int segment_flow(const double* z, double kappa, double t0, double t1,
   return segment(arg, res, iwork, work, 0);
 }
 
-static int lu_solve(double* A, double* b, int n) {
-  for (int k = 0; k < n; k++) {
-    int p = k; double best = fabs(A[k * n + k]);
-    for (int i = k + 1; i < n; i++) if (fabs(A[i * n + k]) > best) { best = fabs(A[i * n + k]); p = i; }
-    if (best == 0) return 1;
-    if (p != k) {
-      for (int j = 0; j < n; j++) { double t = A[k * n + j]; A[k * n + j] = A[p * n + j]; A[p * n + j] = t; }
-      double t = b[k]; b[k] = b[p]; b[p] = t;
-    }
-    for (int i = k + 1; i < n; i++) {
-      double f = A[i * n + k] / A[k * n + k];
-      if (f == 0) continue;
-      for (int j = k; j < n; j++) A[i * n + j] -= f * A[k * n + j];
-      b[i] -= f * b[k];
-    }
-  }
-  for (int i = n - 1; i >= 0; i--) {
-    double s = b[i];
-    for (int j = i + 1; j < n; j++) s -= A[i * n + j] * b[j];
-    b[i] = s / A[i * n + i];
-  }
-  return 0;
-}
-
+%(lu_solve)s
 int newton(double* u, double kappa, double tol, int max_iter) {
   static double A[NU * NU], r[NU], z[10], z1[10], jac[100];
   const double end[5] = {1.0, 1.0, 0.0, 0.0, 0.0};
@@ -224,7 +202,7 @@ int newton(double* u, double kappa, double tol, int max_iter) {
   }
   return max_iter;
 }
-""" % {"segments": SEGMENTS}  # noqa: UP031 (C code: braces)
+""" % {"segments": SEGMENTS, "lu_solve": LU_SOLVE_C}  # noqa: UP031 (C code: braces)
 
 
 def median_seconds(fn, repeats=REPEATS):

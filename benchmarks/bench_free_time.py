@@ -24,7 +24,6 @@ its own rounds. Writes its section of BENCHMARKS.md.
 Run: `python benchmarks/bench_free_time.py`.
 """
 
-import json
 import os
 import statistics
 import sys
@@ -47,8 +46,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from _common import (  # noqa: E402
+    here_and_with_small_loops,
     machine,
-    run_small_loops_child,
     SMALL_LOOPS,
     write_section,
 )
@@ -306,12 +305,10 @@ def goal(m):
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if argv == ["--child-small-loops"]:  # the child process, see SMALL_LOOPS
-        print(json.dumps(measure()))
-        return
-    m = measure()
-    child = run_small_loops_child(__file__, "--child-small-loops")
+    measured = here_and_with_small_loops(measure, __file__, argv)
+    if measured is None:
+        return  # (the child process: it printed its numbers)
+    m, child = measured
     rows, fixed_rows, T_ref, J_ref = m["rows"], m["fixed_rows"], m["T_ref"], m["J_ref"]
     fixed_tol, t_scipy_fixed = m["fixed_tol"], m["t_scipy_fixed"]
     t_cold, t_cold_rk, t_bent, t_bent_rk, t_warm, t_scipy = (
