@@ -29,6 +29,23 @@ SEGMENTS, STEPS = 8, 4
 NU = 2 + 4 * (SEGMENTS - 1) + 1
 
 
+def generate_c(workdir, filename, *functions):
+    """CasADi's C code of `functions` in `workdir/filename` (its code generator
+    writes into the current directory)."""
+    import casadi as ca
+
+    gen = ca.CodeGenerator(filename, {"with_header": False})
+    for fn in functions:
+        gen.add(fn)
+    cwd = os.getcwd()
+    os.chdir(workdir)
+    try:
+        gen.generate()
+    finally:
+        os.chdir(cwd)
+    return os.path.join(workdir, filename)
+
+
 def _programs(workdir, d):
     import casadi as ca
     import diffrax as dfx
@@ -58,15 +75,7 @@ def _programs(workdir, d):
                           [zz, ca.densify(ca.jacobian(zz, wrt))])
     hamiltonian = ca.Function("hamiltonian", [z, eps],
                               [H, ca.densify(ca.gradient(H, z))])
-    gen = ca.CodeGenerator("homotopy.c", {"with_header": False})
-    gen.add(segment)
-    gen.add(hamiltonian)
-    cwd = os.getcwd()
-    os.chdir(workdir)
-    try:
-        gen.generate()
-    finally:
-        os.chdir(cwd)
+    generate_c(workdir, "homotopy.c", segment, hamiltonian)
     driver = os.path.join(workdir, "driver.c")
     with open(driver, "w") as f:
         f.write(DRIVER_C % {"segments": SEGMENTS, "steps": STEPS, "d": repr(float(d)),

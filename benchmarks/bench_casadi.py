@@ -43,7 +43,7 @@ import tdstar
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
-from _casadi_homotopy import LU_SOLVE_C  # noqa: E402
+from _casadi_homotopy import generate_c, LU_SOLVE_C  # noqa: E402
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 
@@ -113,16 +113,8 @@ def casadi_programs(workdir):
     programs = {"flow": flow_fn, "flow_jac": flow_jac, "segment": segment}
     compiled, compile_seconds = {}, {}
     for name, fn in programs.items():
-        c_file = os.path.join(workdir, f"{name}.c")
+        c_file = generate_c(workdir, f"{name}.c", fn)
         so_file = os.path.join(workdir, f"{name}.so")
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fn)
-        cwd = os.getcwd()
-        os.chdir(workdir)
-        try:
-            gen.generate()
-        finally:
-            os.chdir(cwd)
         start_t = time.perf_counter()
         sources = [c_file]
         if name == "segment":
