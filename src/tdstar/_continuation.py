@@ -235,6 +235,17 @@ def _initial_path(u_guess, dyn) -> _Path:
     )
 
 
+def continuation_points(shooting, root_finder, fixed, dyn, u0, max_halvings, *,
+                        predictor, max_steps) -> Point:
+    """Every point of a continuation along `dyn` from the unknowns `u0`, in one call
+    (one chunk, nothing reported between the points): traced into its caller's
+    program by `tdstar.sweep`, which compiles it with the guess's unknowns and the
+    Solution around it."""
+    points, _ = _continuation(shooting, root_finder, fixed, dyn, _initial_path(u0, dyn),
+                              max_halvings, predictor=predictor, max_steps=max_steps)
+    return points
+
+
 def run_continuation(mode: Continuation, shooting, root_finder, fixed, dyn, u0, batch,
                      chunk_size, progress_meter, max_steps) -> Point:
     """The points of a continuation along `dyn` (the swept leaves of `args`), in

@@ -24,12 +24,7 @@ import numpy as np
 from ._arclength import Arclength, Branch, run_arclength
 from ._batching import Independent, run_independent
 from ._bvp import BVP, node_times, with_horizon
-from ._continuation import (
-    _continuation,
-    _initial_path,
-    Continuation,
-    run_continuation,
-)
+from ._continuation import Continuation, continuation_points, run_continuation
 from ._continuation_newton import ContinuationNewton
 from ._custom_types import Args
 from ._guess import guess_horizon, guess_nodes, prepare_guess
@@ -278,12 +273,12 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool,
 def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes,
                               max_halvings, batch: int, *, predictor, max_steps):
     """A continuation in one chunk and its Solution, as one program: the guess's
-    unknowns, the path, the points (`_continuation`) and `to_solution`. (As four
-    programs with the host between them, a 9-point sweep of the double integrator
-    spent ~3 ms of its ~14 outside its compiled solves.)"""
-    path = _initial_path(shooting.unknowns(nodes[:-1]), dyn)
-    points, _ = _continuation(shooting, root_finder, fixed, dyn, path, max_halvings,
-                              predictor=predictor, max_steps=max_steps)
+    unknowns, the path and the points (`continuation_points`), and `to_solution`.
+    (As four programs with the host between them, a 9-point sweep of the double
+    integrator spent ~3 ms of its ~14 outside its compiled solves.)"""
+    points = continuation_points(shooting, root_finder, fixed, dyn,
+                                 shooting.unknowns(nodes[:-1]), max_halvings,
+                                 predictor=predictor, max_steps=max_steps)
     return to_solution(shooting, points, dyn, fixed, batch)
 
 
