@@ -46,11 +46,18 @@ def generate_c(workdir, filename, *functions):
     return os.path.join(workdir, filename)
 
 
-def _programs(workdir, d):
-    import casadi as ca
+def dop853_tableau():
+    """DOP853's (c, a, b) from diffrax, with the stages a fixed step needs (those of
+    tdstar's `RungeKutta`)."""
     import diffrax as dfx
 
     from tdstar._integrators.runge_kutta import _stages
+
+    return _stages(dfx.Dopri8)
+
+
+def _programs(workdir, d):
+    import casadi as ca
 
     z = ca.SX.sym("z", 4)
     eps, T, sigma = ca.SX.sym("eps"), ca.SX.sym("T"), ca.SX.sym("sigma")
@@ -59,7 +66,7 @@ def _programs(workdir, d):
     H = px * v + pv * u - 1 + eps * ca.log(1 - u**2)
     # The vector field in s, scaled by T (u maximises H: dH/dpv = u exactly).
     field = ca.Function("field", [z, eps, T], [T * ca.vertcat(v, u, 0, -px)])
-    c, a, b = _stages(dfx.Dopri8)
+    c, a, b = dop853_tableau()
     zz = z
     for _ in range(STEPS):
         ks = []

@@ -43,7 +43,7 @@ import tdstar
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
-from _casadi_homotopy import generate_c, LU_SOLVE_C  # noqa: E402
+from _casadi_homotopy import dop853_tableau, generate_c, LU_SOLVE_C  # noqa: E402
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 
@@ -54,13 +54,6 @@ M, J, B, XC, YC = 1.0, 1.0, 0.1, 0.5, 0.5
 STEPS = 64
 SEGMENTS, SEGMENT_STEPS = 8, 8
 REPEATS = 200
-
-
-def dop853_tableau():
-    """DOP853's (c, a, b) from diffrax, with the stages a fixed step needs."""
-    from tdstar._integrators.runge_kutta import _stages
-
-    return _stages(dfx.Dopri8)
 
 
 def casadi_programs(workdir):
