@@ -147,6 +147,43 @@ def test_barrier_maximiser_by_newton(quadratic):
         assert np.max(np.abs(np.asarray(grad(z, args)) - fd)) < 1e-7 * (1 + abs(w))
 
 
+@pytest.mark.parametrize("route", ["newton", "closed form", "clip"])
+def test_field_and_its_jacobian_at_the_maximiser(route):
+    # The maximised Hamiltonian's derivative holds u at the maximiser (the envelope
+    # theorem, `_nonholonomic._maximum`); its second derivatives must still see the
+    # maximiser move (d ydot / d pv = du/dpv, not 0). Both against central
+    # differences (steps 1e-6: errors ~1e-9 here), with costs that depend on q and y
+    # so that the held-u derivative in them is exercised too: the barrier by Newton
+    # (C = (1 + q^2) u^2 / 2 + y u), its closed form for an affine cost
+    # (C = 1 + q u / 2), clipping (C = (1 + q^2) u^2 / 2 + y u, bound active at the
+    # largest pv).
+    costs = {
+        "newton": lambda q, y, u, a: 0.5 * (1 + q[0]**2) * u[0]**2 + y[0] * u[0],
+        "closed form": lambda q, y, u, a: 1.0 + 0.5 * q[0] * u[0],
+        "clip": lambda q, y, u, a: 0.5 * (1 + q[0]**2) * u[0]**2 + y[0] * u[0],
+    }
+    problem = tdstar.OptimalControlProblem(
+        _system(), costs[route], quadratic=route != "newton", bounds=(-1.0, 1.0),
+        saturation="clip" if route == "clip" else "barrier")
+    h = problem.hamiltonian()
+    args = {"epsilon": 0.1}
+    value = eqx.filter_jit(h)
+    field = eqx.filter_jit(lambda z, a: h.vector_field(0.0, z, a))
+    jac = eqx.filter_jit(lambda z, a: jax.jacfwd(h.vector_field, argnums=1)(0.0, z, a))
+    d = 1e-6 * np.eye(4)
+    for pv in (-3.0, -0.4, 0.2, 0.9, 5.0):
+        z = jnp.array([0.7, -0.3, 0.5, pv])
+        dH = np.array([float(value(z + e, args)) - float(value(z - e, args))
+                       for e in d]) / 2e-6
+        expected = np.concatenate([dH[2:], -dH[:2]])  # (dH/dp, -dH/dq)
+        assert np.max(np.abs(np.asarray(field(z, args)) - expected)) < 1e-7
+        fd = np.stack([np.asarray(field(z + e, args)) - np.asarray(field(z - e, args))
+                       for e in d], axis=1) / 2e-6
+        J = np.asarray(jac(z, args))
+        assert np.max(np.abs(J - fd)) < 1e-6, (pv, J, fd)
+        assert abs(J[1, 3]) > 1e-3 or route == "clip" and abs(pv) > 1
+
+
 def test_affine_cost_closed_forms():
     # A cost without u (minimum time, C = 1): clipping gives bang-bang u = U sign(w);
     # the barrier its closed form, which solves w - 2 eps u / (1 - u^2) = 0 (U = 1).

@@ -142,11 +142,12 @@ def jvp_nonzero(fn, primal, tangent):
 
     Only the leaves with a tangent are differentiated; the rest are held fixed.
     """
-    return _jvp_where_nonzero(fn, primal, tangent)[1]
+    return jvp_where_nonzero(fn, primal, tangent)[1]
 
 
-def _jvp_where_nonzero(fn, primal, tangent):
-    # `jax.jvp` of `fn` in the leaves of `primal` whose tangent is not `None`.
+def jvp_where_nonzero(fn, primal, tangent):
+    """`jax.jvp(fn, (primal,), (tangent,))`, `(out, tangent_out)`, with `None` leaves of
+    `tangent` held fixed (symbolic zeros, as `jvp_nonzero`)."""
     is_none = lambda t: t is None  # noqa: E731
     diff = jtu.tree_map(
         lambda t, p: None if t is None else p, tangent, primal, is_leaf=is_none
@@ -314,7 +315,7 @@ def bound_whole(fn, *xs):
 def _bound_whole_jvp(primals, tangents):
     fn, *xs = primals
     _, *t_xs = tangents
-    return _jvp_where_nonzero(lambda ys: fn(*ys), tuple(xs), tuple(t_xs))
+    return jvp_where_nonzero(lambda ys: fn(*ys), tuple(xs), tuple(t_xs))
 
 
 def evaluate_now(jitted, *args):

@@ -88,7 +88,14 @@ from ._bounds import (
 from ._custom_types import Args, Scalar
 from ._hamiltonian import Hamiltonian
 from ._implicit import implicit_solve
-from ._misc import check_float, check_int, evaluate_now, is_traced, traced_once
+from ._misc import (
+    check_float,
+    check_int,
+    evaluate_now,
+    is_traced,
+    jvp_where_nonzero,
+    traced_once,
+)
 
 
 _CONVENTIONS = ("force", "acceleration")
@@ -636,22 +643,22 @@ def _stand_in(tree, rng, *, keep_concrete: bool):
     """`tree` with its floating leaves replaced by random values in (0.5, 1.5); with
     `keep_concrete`, only its traced ones."""
 
+    # numpy arrays: concrete also while a caller is being traced (`jnp.asarray` would
+    # be staged into that trace, and inside a custom derivative rule being linearised
+    # it is, even under `jax.ensure_compile_time_eval`).
     def leaf(x):
         kept = _concrete_leaf(x)
         if keep_concrete and kept is not None and eqx.is_array(x):
-            return jnp.asarray(kept)
+            return kept
         if isinstance(x, float) or (
             eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating)
         ):
-            return jnp.asarray(rng.uniform(0.5, 1.5, np.shape(x)), jnp.result_type(x))
+            return np.asarray(rng.uniform(0.5, 1.5, np.shape(x)), jnp.result_type(x))
         if eqx.is_array(x):
-            return jnp.ones(x.shape, x.dtype) if kept is None else jnp.asarray(kept)
+            return np.ones(x.shape, x.dtype) if kept is None else kept
         return x
 
-    # Concrete stand-ins also while a caller is being traced (`jnp.asarray` of a
-    # numpy array would otherwise be staged into that trace).
-    with jax.ensure_compile_time_eval():
-        return jtu.tree_map(leaf, tree)
+    return jtu.tree_map(leaf, tree)
 
 
 class _Parameters:
@@ -1042,9 +1049,36 @@ def _hamiltonian_on_entries(problem, S: _Structure, q, y, pq, py, args) -> Scala
                 "`saturation='barrier'`."
             )
         # max_u (w.u - C(q, y, u)) at the maximiser u (Newton, or clipped).
-        u = problem._controls_from_w(q, y, _dense(w, py[0]), args)
-        max_term = _dot(w, list(u)) - problem._maximised_cost()(q, y, u, args)
+        max_term = _maximum(problem, q, y, _dense(w, py[0]), args)
     return _sum([max_term, _sub(pq_qdot, w_b)])
+
+
+def _maximand(problem, q, y, w, u, args) -> Scalar:
+    return jnp.dot(w, u) - problem._maximised_cost()(q, y, u, args)
+
+
+@eqx.filter_custom_jvp
+def _maximum(problem, q, y, w, args) -> Scalar:
+    """`max_u (w.u - C(q, y, u))` over the box (with the barrier for
+    `saturation="barrier"`), at the maximiser of `_controls_from_w`.
+
+    Its derivative is that of `w.u - C(q, y, u)` with `u` held at the maximiser: the
+    envelope theorem (the derivative in `u` vanishes there, or `u` sits on a bound
+    that does not move), so that the Hamiltonian's gradient, the vector field, does
+    not differentiate the maximiser: neither the Newton solve and its implicit
+    derivative nor a closed form through the barrier's logarithms. (Differentiated
+    through the closed form of the minimum-time barrier, the double integrator's
+    field stepped by DOP853 was 183 kernels a step against 53; BENCHMARKS.md,
+    bench_bounds.) The second derivatives still see the maximiser move: the
+    derivative of this rule differentiates `u = u(q, y, w)` inside it."""
+    return _maximand(problem, q, y, w, problem._controls_from_w(q, y, w, args), args)
+
+
+@_maximum.def_jvp
+def _maximum_jvp(primals, tangents):
+    problem, q, y, w, args = primals
+    u = problem._controls_from_w(q, y, w, args)
+    return jvp_where_nonzero(lambda p: _maximand(*p[:4], u, p[4]), primals, tangents)
 
 
 def _drift_on_entries(system, S: _Structure, q, ys, args):
@@ -1602,13 +1636,12 @@ class OptimalControlProblem(eqx.Module):
             # w = (G^D)^{-1} py that the maximum condition needs (G^D symmetric):
             # one solve instead of two.
             w = _spd_solve(GD, py)
-            u = self._controls_from_w(q, y, w, args)
-            py_ydot = _vdot(w, u - b)
+            w_b = _vdot(w, b)
         else:
             # ydot = u - (G^D)^{-1} b, w = py.
-            u = self._controls_from_w(q, y, py, args)
-            py_ydot = _vdot(py, u) - _vdot(_spd_solve(GD, py), b)
-        return py_ydot + _vdot(pq, qdot) - self._maximised_cost()(q, y, u, args)
+            w = py
+            w_b = _vdot(_spd_solve(GD, py), b)
+        return _maximum(self, q, y, w, args) - w_b + _vdot(pq, qdot)
 
     def hamiltonian(self) -> Hamiltonian:
         """The Hamiltonian on T*D as a `tdstar.Hamiltonian` (section 4.4).
