@@ -113,8 +113,11 @@ class Hamiltonian(eqx.Module):
 
         **Raises:** `ValueError` at trace time if `H` does not return a real scalar.
         """
-        value = self.H(*self.split(z), args)
-        value = jnp.asarray(value)
+        return self._value(*self.split(z), args)
+
+    def _value(self, q, y, pq, py, args: Args) -> Scalar:
+        # `H` on the parts, checked to be a real scalar.
+        value = jnp.asarray(self.H(q, y, pq, py, args))
         if value.shape != ():
             raise ValueError(
                 f"`H` must return a scalar; it returned shape {value.shape}. Sum or "
@@ -155,9 +158,12 @@ class Hamiltonian(eqx.Module):
         it is `(u1^2 + u2^2)/2 + kappa / (2 r^2)`; its integral over [0, T] is the
         paper's cost `J`.
         """
-        value, grad = jax.value_and_grad(self.__call__)(z, args)
-        half = self.nq + self.ny
-        return jnp.dot(z[half:], grad[half:]) - value
+        q, y, pq, py = self.split(z)
+        # Differentiated in the parts, as the vector field is (`_field`).
+        value, (gpq, gpy) = jax.value_and_grad(
+            lambda pq_, py_: self._value(q, y, pq_, py_, args), argnums=(0, 1)
+        )(pq, py)
+        return jnp.dot(pq, gpq) + jnp.dot(py, gpy) - value
 
     def optimal_controls(self, z: State, args: Args = None) -> Array:
         """The optimal controls `u` recovered from the state and costate.
@@ -364,11 +370,16 @@ def chaplygin_obstacle(
 
 
 def _field(hamiltonian: Hamiltonian, z: State, args: Args) -> State:
-    grad = jax.grad(hamiltonian.__call__)(z, args)
-    half = hamiltonian.nq + hamiltonian.ny
     # In the flat ordering z = (Q, P) with Q = (q, y), P = (pq, py):
-    # zdot = Omega^{-1} dH = (dH/dP, -dH/dQ).
-    return jnp.concatenate([grad[half:], -grad[:half]])
+    # zdot = Omega^{-1} dH = (dH/dP, -dH/dQ). The gradient is taken in the four parts,
+    # split before differentiating: the gradient in the flat z transposes the split's
+    # slices into four zero-padded cotangents that are then added and sliced again,
+    # which XLA:CPU left as four kernels per evaluation next to the Hamiltonian's own
+    # (the double integrator's field, stepped by DOP853: 53 kernels a step against
+    # 14, BENCHMARKS.md, bench_bounds); the sum of the parts is the same.
+    gq, gy, gpq, gpy = jax.grad(lambda parts: hamiltonian._value(*parts, args))(
+        hamiltonian.split(z))
+    return jnp.concatenate([gpq, gpy, -gq, -gy])
 
 
 _jitted_field = traced_once(_field)
