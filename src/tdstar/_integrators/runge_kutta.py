@@ -89,20 +89,32 @@ class RungeKutta(AbstractFixedStep):
         c, a, b = _stages(type(self.solver))
         ks, zs = [], []
         for ci, row in zip(c, a):
-            zi = z
-            for j, aij in row:
-                zi = zi + (h * aij) * ks[j]
-            zs.append(zi)
-            ks.append(hamiltonian.vector_field(t + ci * h, zi, args))
-        z_next = z
-        for i, bi in b:
-            z_next = z_next + (h * bi) * ks[i]
+            zs.append(z if not row else z + h * _combination(row, ks))
+            ks.append(hamiltonian.vector_field(t + ci * h, zs[-1], args))
+        z_next = z + h * _combination(b, ks)
         if integrand is None:
             quad = jnp.zeros((), z.dtype)
         else:
             # The method applied to the augmented component c' = integrand(t, z): the
             # same weights on the stage states (same order).
-            quad = sum((h * bi) * integrand(t + c[i] * h, zs[i]) for i, bi in b)
+            quad = h * _combination(
+                b, {i: integrand(t + c[i] * h, zs[i]) for i, _ in b})
         return z_next, RESULTS.successful, quad, state
 
 
+
+
+def _combination(coefficients, values):
+    """`sum_j a_j values[j]` over the `(j, a_j)` in `coefficients`, the numbers `a_j`
+    constants of the tableau.
+
+    The step `h` multiplies the sum, not each coefficient: with `(h a_j) k_j` the
+    products `h a_j`, the same in every step, were hoisted out of the loop by XLA as
+    one small kernel each (68 for DOP853, per flow call, as many as a step's own), and
+    with the coefficients constant the sum is one fused expression.
+    """
+    total = None
+    for j, aj in coefficients:
+        term = aj * values[j]
+        total = term if total is None else total + term
+    return total
