@@ -333,19 +333,22 @@ programs, made of XLA:CPU kernels each run on arrays of 4 to 40 numbers, spend m
 of theirs on launching kernels and loop iterations rather than on arithmetic.
 
 Where the DOP853 sweep's time goes at XLA's defaults (2026-12-22, measured apart on
-the 8 x 4 configuration): a sweep of one point costs ~3.8-4.8 ms (the guess, the
-dispatch of the one compiled program, its first residual and Jacobian, the
-Solution), each further point ~1.1-1.9 ms, of which its computation is ~0.6 ms (one
-Jacobian, 0.33 ms; ~5 residuals, 0.05 ms each); the rest is the per-iteration cost
-of XLA:CPU's nested loops (issue 11), which the small-loops setting removes. Neither
-more segments with fewer steps (16 x 2: 13.4 ms, 32 x 1: 16.9 ms, against 12.6 ms
-for 8 x 4 in the same run) nor other corrections (tolerances 3e-8 and 1e-7, 28-29
-corrections, and a Jacobian refreshed less often, `refresh` 0.3 and 0.5, 41-52
-corrections: 16.7-19.1 ms against 17.3 ms) made the sweep faster.
-Gauss-Legendre's segments one after another cost 2.7 ms per correction here;
-stepped together (lockstep, as DOP853 is), the same sweep took 68 instead of 124 ms,
-bit for bit the same numbers (not adopted: on the obstacle, 10 states, lockstep GL3
-was measured slower than the loop).
+the 8 x 4 configuration at commit 91d169a): a sweep of one point costs ~1.9 ms (the
+guess, the dispatch of the one compiled program, its first residual and Jacobian,
+the Solution), each further point ~0.2 ms (at 68a28e6: ~3.8-4.8 ms and ~1.1-1.9 ms).
+On XLA:CPU at its defaults such programs cost about the number of kernels they run
+(~145 ns each, one after another, on arrays this small), and three changes cut that
+number: the maximised Hamiltonian's derivative holds u at the maximiser (the
+envelope theorem, a custom JVP) instead of differentiating through the solve of the
+maximum condition, the vector field differentiates H in its four parts instead of
+the flat state, and the DOP853 step multiplies each stage's combination by h once:
+183 -> 53 -> 14 kernels per step (counted in the optimised HLO). Tried and not kept:
+unrolling the lockstep loop (compile 75-86 s, the sweep 28-40 ms against 13-15 ms
+before these changes). Before them, neither more segments with fewer steps (16 x 2,
+32 x 1) nor looser corrections or a Jacobian refreshed less often made the sweep
+faster, and Gauss-Legendre's segments stepped together (lockstep, as DOP853 is) took
+68 instead of 124 ms, bit for bit the same numbers (not adopted: on the obstacle, 10
+states, lockstep GL3 was measured slower than the loop).
 """
     print(text)
     write_section("bench_bounds", text)
