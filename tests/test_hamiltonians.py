@@ -164,6 +164,24 @@ def test_vector_field_equals_finite_differences_of_H(example):
         np.testing.assert_allclose(np.asarray(vf(z)), want, rtol=1e-8, atol=1e-8)
 
 
+@pytest.mark.parametrize("example", ["cvt", "obstacle"])
+def test_field_jacobian_equals_finite_differences_of_the_field(example):
+    # `field_jacobian` (forward over the flat gradient) against 4th-order central
+    # differences of `vector_field` (step 1e-3, as above), column by column.
+    if example == "cvt":
+        H, args, states = tdstar.cvt(1.3, 0.7, 1.1), None, CVT_STATES[:3]
+    else:
+        H = tdstar.chaplygin_obstacle(1.2, 0.8, 0.3)
+        args, states = {"kappa": 0.4}, STATES[:3]
+    vf = jax.jit(lambda z: H.vector_field(0.0, z, args))
+    jac = jax.jit(lambda z: H.field_jacobian(0.0, z, args))
+    for z in states:
+        want = np.stack([
+            central_difference_gradient(lambda x: float(vf(x)[i]), z, step=1e-3)
+            for i in range(z.size)])
+        np.testing.assert_allclose(np.asarray(jac(z)), want, rtol=1e-7, atol=1e-7)
+
+
 def test_lagrangian_is_running_cost_and_controls():
     # `lagrangian` is the inverse Legendre transform; for the paper's problems it must
     # equal the integrand (u1^2 + u2^2)/2 [+ kappa/(2 r^2)] with the controls of

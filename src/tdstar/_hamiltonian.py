@@ -141,6 +141,16 @@ class Hamiltonian(eqx.Module):
         # many times, under jvp and vmap (`tdstar._misc.traced_once`).
         return _jitted_field(self, z, args)
 
+    def field_jacobian(self, t, z: State, args: Args = None) -> Array:
+        """The Jacobian of `vector_field` in `z`, `Omega^{-1} d^2H`, shape `(2n, 2n)`.
+
+        The same numbers as `jax.jacfwd(self.vector_field, argnums=1)`, computed from
+        the gradient in the flat state instead of the parts (Gauss-Legendre's
+        implicit derivative calls it at every step).
+        """
+        del t
+        return _jitted_field_jacobian(self, z, args)
+
     @property
     def term(self):
         """The vector field as a `diffrax.ODETerm`."""
@@ -383,3 +393,20 @@ def _field(hamiltonian: Hamiltonian, z: State, args: Args) -> State:
 
 
 _jitted_field = traced_once(_field)
+
+
+def _field_jacobian(hamiltonian: Hamiltonian, z: State, args: Args):
+    # Forward over the gradient in the flat z, not over `_field`'s four parts: as the
+    # stage Jacobians of Gauss-Legendre's implicit derivative it was faster (numbers
+    # there; the same numbers bit for bit), while the field alone and its JVPs are
+    # faster split (`_field`).
+    half = hamiltonian.nq + hamiltonian.ny
+
+    def flat(z):
+        grad = jax.grad(hamiltonian.__call__)(z, args)
+        return jnp.concatenate([grad[half:], -grad[:half]])
+
+    return jax.jacfwd(flat)(z)
+
+
+_jitted_field_jacobian = traced_once(_field_jacobian)
