@@ -102,8 +102,6 @@ class RungeKutta(AbstractFixedStep):
         return z_next, RESULTS.successful, quad, state
 
 
-
-
 def _combination(coefficients, values):
     """`sum_j a_j values[j]` over the `(j, a_j)` in `coefficients`, the numbers `a_j`
     constants of the tableau.
