@@ -23,7 +23,8 @@ by `tdstar.multi_arc` from the last point: its time and its error against T* = 2
 The compiled reference: the same shooting and continuation as CasADi-generated C
 (_casadi_homotopy.py), in the same rounds. Compile times separately. All of it again
 in a child process with XLA's small loops inline (`_common.SMALL_LOOPS`, a
-process-wide execution setting), each setting's ratios from its own rounds. Writes its section of BENCHMARKS.md.
+process-wide execution setting), each setting's ratios from its own rounds. Writes
+its section of BENCHMARKS.md.
 
 Run: `python benchmarks/bench_bounds.py`.
 """

@@ -45,7 +45,12 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
-from _common import machine, run_small_loops_child, write_section  # noqa: E402
+from _common import (  # noqa: E402
+    CHILD_FLAG,
+    machine,
+    run_small_loops_child,
+    write_section,
+)
 from chaplygin_obstacle import obstacle_problem  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
 from kappa_sweep import KAPPA_FIRST, KAPPA_LAST, start_solution  # noqa: E402
@@ -132,7 +137,7 @@ def main(argv=None):
     parser.add_argument("--vmap-points", type=int, default=100,
                         help="vmap runs on every (points / vmap-points)-th value only")
     parser.add_argument("--benchmarks-md", action="store_true")
-    parser.add_argument("--child-small-loops", action="store_true",
+    parser.add_argument(CHILD_FLAG, action="store_true",
                         help=argparse.SUPPRESS)  # the child process, see SMALL_LOOPS
     options = parser.parse_args(argv)
     n = options.points
@@ -224,7 +229,7 @@ def main(argv=None):
 
     # The same RungeKutta rows in a child process under SMALL_LOOPS.
     child = run_small_loops_child(__file__, "--points", str(n), "--repeats",
-                                  str(options.repeats), "--child-small-loops")
+                                  str(options.repeats), CHILD_FLAG)
     small_loop_rows = []
     for r in child:
         sol = types.SimpleNamespace(cost=np.asarray(r["cost"]),
