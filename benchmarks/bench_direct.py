@@ -27,7 +27,7 @@ import numpy as np
 import optimistix as optx
 
 import tdstar
-from tdstar import _direct
+from tdstar._direct import direct as _direct
 
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -52,7 +52,7 @@ class HandLagrangianObstacle(tdstar.OptimalControlProblem):
     `ipopt_solver`): what `direct` costs when the Lagrangian's Hessian is cheap.
 
     `direct` differentiates the problem's Lagrangian over the non-zero entries of
-    the metric and frame (`tdstar._nonholonomic._lagrangian_on_entries`); the matrix
+    the metric and frame (`tdstar._model.nonholonomic._lagrangian_on_entries`); the matrix
     form `OptimalControlProblem.lagrangian`, whose forces come from autodiff of the
     metric and frame, had a Hessian ~15-50x dearer than this formula's. A subclass
     that overrides `lagrangian` is used as written.

@@ -283,8 +283,8 @@ def test_bordered_jacobian_is_plain_autodiff(bvp, integrator):
     # parameter column from one forward pass; for the explicit, lockstep method 2n + 1
     # tangents pushed through all segments at once) against plain forward-mode
     # autodiff of the same residual through every flow: equal to round-off.
-    from tdstar._arclength import _as_path, _Context, _residual
-    from tdstar._shooting import Shooting
+    from tdstar._shooting.shooting import Shooting
+    from tdstar._sweeps.arclength import _as_path, _Context, _residual
 
     shooting = Shooting(bvp, integrator, 4, 4)
     args = {"lam": jnp.asarray(2.0), "c": jnp.asarray(0.3), "wall": jnp.asarray(9.0)}

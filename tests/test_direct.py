@@ -238,7 +238,7 @@ def test_solve_without_guess_seeds_itself_with_direct():
 def test_a_written_out_lagrangian_is_used_as_written():
     """`direct` differentiates the entry-wise form of `OptimalControlProblem.
     lagrangian`, except where a subclass overrides the method: then the override."""
-    from tdstar._nonholonomic import _BuiltLagrangian, built_lagrangian
+    from tdstar._model.nonholonomic import _BuiltLagrangian, built_lagrangian
 
     class Written(tdstar.OptimalControlProblem):
         def lagrangian(self, q, y, ydot, args=None):
@@ -304,7 +304,7 @@ def test_singular_legendre_map():
 
 def _kkt_like_blocks(seed, blocks=6, nq=3, n=5, hessian_shift=2.0):
     """A block-tridiagonal symmetric matrix shaped like `direct`'s KKT matrix
-    (`tdstar._direct._kkt_blocks`): node blocks `(mu_{k-1}, x_k)`, no multiplier
+    (`tdstar._direct.direct._kkt_blocks`): node blocks `(mu_{k-1}, x_k)`, no multiplier
     block on the diagonal (the dummy `mu_{-1}` has -1), couplings from `x_{k-1}` to
     block `k` only, `x_0` fixed (identity rows, no coupling: block 1's multiplier
     part of the Schur complement starts at zero)."""
@@ -341,7 +341,7 @@ def _dense(D, B):
 def _factor_solve(D, B, r, plan, robust):
     # One program per block count and variant, shared by the cases (run op by op,
     # every case traced and compiled its scans again: 10 s for the eight).
-    from tdstar._direct import _factor
+    from tdstar._direct.direct import _factor
 
     factors, neg, weak = _factor(D, B, plan, robust)
     return factors.solve(r), neg, weak
@@ -356,7 +356,7 @@ def test_block_factorisation_against_dense(case, blocks):
     # which `direct` takes when a pivot is weak), gives the solve and the count of
     # negative eigenvalues of the dense matrix (numpy's solve and eigvalsh). Six
     # blocks (3 chunks of 2) and seven (4 chunks of 2, one identity block in front).
-    from tdstar._direct import _gauss_jordan, _pivot_plan
+    from tdstar._direct.direct import _gauss_jordan, _pivot_plan
 
     nq = 3
     D, B = _kkt_like_blocks(1, blocks=blocks,
@@ -413,7 +413,7 @@ def test_condensed_gauss_factorisation_against_dense():
     # eigenvalues of numpy's dense solve and eigvalsh. The end is partly free (the
     # last node's heading and first velocity are unknowns too), so that the fixed
     # components' identity rows meet the free ones in the last block.
-    from tdstar._direct import _condense, _Discrete, _kkt_blocks
+    from tdstar._direct.direct import _condense, _Discrete, _kkt_blocks
 
     problem = obstacle_problem()
     fixed = (True,) * 5
@@ -623,7 +623,7 @@ def test_rolling_disk_from_nothing():
 # (q, y)' = (rho(q) y, v) with v = ydot constant on each interval, the cost by the
 # midpoint quadrature. The midpoint rule is a symplectic Runge-Kutta method, so
 # (Hager 2000; Sanz-Serna 2016) the KKT conditions of the discrete problem, with the
-# multipliers read as the discrete costates of tdstar._direct, are the same midpoint
+# multipliers read as the discrete costates of `tdstar.direct`, are the same midpoint
 # rule on Hamilton's equations: direct and shooting with GaussLegendre(1), one step
 # per segment and one segment per interval, must agree to round-off. The double
 # integrator shows it by hand: from py_k = u_k + h mu/2, py_{k+1} = u_k - h mu/2
@@ -665,7 +665,7 @@ def test_direct_equals_midpoint_shooting_on_the_obstacle(obstacle_bvp,
 # satisfies b_i a_ij + b_j a_ji = b_i b_j, so Hager's adjoint scheme is Gauss again,
 # and the KKT conditions are GaussLegendre(s) on Hamilton's equations, the nodal
 # costates being the continuity multipliers (= the discrete Legendre transforms of
-# tdstar._direct).
+# tdstar._direct.direct).
 
 
 def test_gauss_collocation_is_exact_on_the_double_integrator():

@@ -21,8 +21,8 @@ import pytest
 from helpers import CountingH, sleigh_closed_form_bvp
 
 import tdstar
-from tdstar._integrate import check_integrator
-from tdstar._misc import traced_args
+from tdstar._core.misc import traced_args
+from tdstar._integrators.integrate import check_integrator
 
 
 # The double integrator with a control weight: H = pq v + kappa py^2 / 2, so that
@@ -422,7 +422,7 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     the non-lockstep integrators): the option only where JAX takes it, a top-level
     program on the CPU, and never over a scheduler the user named in XLA_FLAGS; under
     a transformation the plain program, with the same numbers."""
-    from tdstar import _misc
+    from tdstar._core import misc as _misc
 
     assert _misc.cpu_compiler_options() == _misc._CPU_SCHEDULE  # this jax, a CPU
     # `tdstar.direct`'s midpoint program: Eigen's own threads off as well.

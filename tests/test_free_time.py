@@ -29,8 +29,8 @@ import scipy.integrate
 from helpers import lower_right_path, sleigh_H, sleigh_rhs
 
 import tdstar
-from tdstar._guess import prepare_guess
-from tdstar._shooting import plain_residual, Shooting, shooting_residual
+from tdstar._bvp.guess import prepare_guess
+from tdstar._shooting.shooting import plain_residual, Shooting, shooting_residual
 
 
 D = 1.5
@@ -337,7 +337,7 @@ def test_direct_searches_the_horizon_along_the_path(stages):
     # ratio 2^(1/4), whose points nearest T* are 6-10% off; without the parabola
     # the test fails). With a fixed end velocity that is not zero the
     # rescaled path would leave it: the guess is kept.
-    from tdstar import _direct
+    from tdstar._direct import direct as _direct
 
     def cubic(t, T0=0.8):
         s = t / T0

@@ -293,10 +293,10 @@ def test_save_load_roundtrip(obstacle, tmp_path):
 
 
 def test_bound_whole_changes_no_derivative():
-    """`tdstar._misc.bound_whole` only changes how `jax.linearize` traces: every
+    """`tdstar._core.misc.bound_whole` only changes how `jax.linearize` traces: every
     derivative of a wrapped function with a loop (first and second order, forward and
     reverse, linearize, in both arguments) is that of the function itself, exactly."""
-    from tdstar._misc import bound_whole
+    from tdstar._core.misc import bound_whole
 
     def fn(x, a):
         def body(c, _):
@@ -326,7 +326,7 @@ def test_bound_whole_changes_no_derivative():
 
 
 def test_trust_region_stops_on_a_rejection_at_round_off():
-    from tdstar._round_off import stop_at_round_off
+    from tdstar._core.round_off import stop_at_round_off
 
     dogleg = optx.Dogleg(rtol=1e-10, atol=1e-10)
     solver = stop_at_round_off(dogleg)

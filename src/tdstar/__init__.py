@@ -11,23 +11,19 @@ from . import (
     shooting as shooting,
     symplectic as symplectic,
 )
-from ._arclength import Arclength as Arclength, Branch as Branch
-from ._batching import Independent as Independent
-from ._bvp import BVP as BVP, Fixed as Fixed, FreeTime as FreeTime
-from ._conjugate import (
+from ._analysis.conjugate import (
     conjugate_points as conjugate_points,
     ConjugatePoints as ConjugatePoints,
 )
-from ._continuation import Continuation as Continuation
-from ._continuation_newton import ContinuationNewton as ContinuationNewton
-from ._direct import direct as direct
-from ._hamiltonian import (
-    chaplygin_obstacle as chaplygin_obstacle,
-    chaplygin_sleigh as chaplygin_sleigh,
-    cvt as cvt,
-    Hamiltonian as Hamiltonian,
+from ._bvp.bvp import BVP as BVP, Fixed as Fixed, FreeTime as FreeTime
+from ._bvp.solution import load as load, Solution as Solution
+from ._core.results import (
+    IntegrationError as IntegrationError,
+    RESULTS as RESULTS,
+    ShootingError as ShootingError,
 )
-from ._integrate import (
+from ._direct.direct import direct as direct
+from ._integrators.integrate import (
     AbstractFixedStep as AbstractFixedStep,
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,
@@ -39,33 +35,40 @@ from ._integrate import (
     SymplecticEuler as SymplecticEuler,
     Trajectory as Trajectory,
 )
-from ._multi_arc import (
-    Arcs as Arcs,
-    multi_arc as multi_arc,
-    structure_of as structure_of,
+from ._model.hamiltonian import (
+    chaplygin_obstacle as chaplygin_obstacle,
+    chaplygin_sleigh as chaplygin_sleigh,
+    cvt as cvt,
+    Hamiltonian as Hamiltonian,
 )
-from ._nonholonomic import (
+from ._model.nonholonomic import (
     chaplygin_obstacle_problem as chaplygin_obstacle_problem,
     chaplygin_sleigh_problem as chaplygin_sleigh_problem,
     cvt_problem as cvt_problem,
     NonholonomicSystem as NonholonomicSystem,
     OptimalControlProblem as OptimalControlProblem,
 )
-from ._progress import (
+from ._shooting.continuation_newton import ContinuationNewton as ContinuationNewton
+from ._shooting.multi_arc import (
+    Arcs as Arcs,
+    multi_arc as multi_arc,
+    structure_of as structure_of,
+)
+from ._shooting.sensitivity import (
+    Sensitivity as Sensitivity,
+    sensitivity as sensitivity,
+)
+from ._shooting.shooting import solve as solve
+from ._sweeps.arclength import Arclength as Arclength, Branch as Branch
+from ._sweeps.batching import Independent as Independent
+from ._sweeps.continuation import Continuation as Continuation
+from ._sweeps.progress import (
     AbstractProgressMeter as AbstractProgressMeter,
     NoProgressMeter as NoProgressMeter,
     TextProgressMeter as TextProgressMeter,
     TqdmProgressMeter as TqdmProgressMeter,
 )
-from ._results import (
-    IntegrationError as IntegrationError,
-    RESULTS as RESULTS,
-    ShootingError as ShootingError,
-)
-from ._sensitivity import Sensitivity as Sensitivity, sensitivity as sensitivity
-from ._shooting import solve as solve
-from ._solution import load as load, Solution as Solution
-from ._sweep import sweep as sweep
+from ._sweeps.sweep import sweep as sweep
 
 
 __version__ = "0.1.0"

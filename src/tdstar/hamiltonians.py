@@ -4,7 +4,7 @@ The implementation lives in the private module `tdstar._hamiltonian`; everything
 public is also exported from `tdstar` itself, which is the one API.
 """
 
-from ._hamiltonian import (
+from ._model.hamiltonian import (
     chaplygin_obstacle as chaplygin_obstacle,
     chaplygin_sleigh as chaplygin_sleigh,
     cvt as cvt,

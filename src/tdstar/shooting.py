@@ -4,7 +4,7 @@ The implementation lives in the private module `tdstar._shooting`; everything pu
 is also exported from `tdstar` itself, which is the one API.
 """
 
-from ._bvp import BVP as BVP, Fixed as Fixed
-from ._results import ShootingError as ShootingError
-from ._shooting import solve as solve
-from ._solution import load as load, Solution as Solution
+from ._bvp.bvp import BVP as BVP, Fixed as Fixed
+from ._bvp.solution import load as load, Solution as Solution
+from ._core.results import ShootingError as ShootingError
+from ._shooting.shooting import solve as solve

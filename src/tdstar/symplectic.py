@@ -4,7 +4,7 @@ The implementation lives in private modules (`tdstar._integrate`); everything pu
 is also exported from `tdstar` itself, which is the one API.
 """
 
-from ._integrate import (
+from ._integrators.integrate import (
     AbstractFixedStep as AbstractFixedStep,
     AbstractIntegrator as AbstractIntegrator,
     AbstractSymplectic as AbstractSymplectic,

@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .._custom_types import Args, State
-from .._hamiltonian import Hamiltonian
-from .._results import RESULTS
+from .._core.custom_types import Args, State
+from .._core.results import RESULTS
+from .._model.hamiltonian import Hamiltonian
 
 
 def first_failure(result: RESULTS, new: RESULTS) -> RESULTS:

@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from .._implicit import dense_linear_solve, implicit_solve
-from .._results import RESULTS
+from .._core.implicit import dense_linear_solve, implicit_solve
+from .._core.results import RESULTS
 from .base import AbstractFixedStep
 
 

@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._hamiltonian import Hamiltonian
-from ._integrate import AbstractIntegrator, GaussLegendre
-from ._results import result_code, result_from_code, RESULTS
+from .._core.results import result_code, result_from_code, RESULTS
+from .._integrators.integrate import AbstractIntegrator, GaussLegendre
+from .._model.hamiltonian import Hamiltonian
 
 
 class Solution(eqx.Module):
@@ -216,7 +216,7 @@ def _decode_args(tree, data):
 def _integrator_name(integrator) -> str:
     if isinstance(integrator, GaussLegendre):
         return f"GaussLegendre:{integrator.stages}:{integrator.max_newton}"
-    from ._integrate import SymplecticEuler
+    from .._integrators.integrate import SymplecticEuler
 
     if isinstance(integrator, SymplecticEuler):
         return f"SymplecticEuler:{integrator.max_newton}"
@@ -225,7 +225,7 @@ def _integrator_name(integrator) -> str:
 
 
 def _integrator_from_name(name: str):
-    from ._integrate import SymplecticEuler
+    from .._integrators.integrate import SymplecticEuler
 
     kind, *rest = name.split(":")
     if kind == "GaussLegendre":

@@ -27,16 +27,22 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._bvp import BVP, embed_start, end_residual, start_unknowns
-from ._custom_types import Args
-from ._hamiltonian import Hamiltonian
-from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import check_instance, check_int, check_x64, throw_if_failed, traced_args
-from ._nonholonomic import cost_is_affine, OptimalControlProblem
-from ._results import RESULTS, ShootingError
-from ._round_off import stop_at_round_off
-from ._shooting import first_cause, flows_result
-from ._solution import Solution
+from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
+from .._bvp.solution import Solution
+from .._core.custom_types import Args
+from .._core.misc import (
+    check_instance,
+    check_int,
+    check_x64,
+    throw_if_failed,
+    traced_args,
+)
+from .._core.results import RESULTS, ShootingError
+from .._core.round_off import stop_at_round_off
+from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from .._model.hamiltonian import Hamiltonian
+from .._model.nonholonomic import cost_is_affine, OptimalControlProblem
+from .shooting import first_cause, flows_result
 
 
 # The fraction of the box's width within which a control of the guess counts as at

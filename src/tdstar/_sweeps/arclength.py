@@ -30,12 +30,12 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batching import slice_tree
-from ._continuation_newton import ContinuationNewton
-from ._misc import block_jacobian, check_int, is_traced, traced_args
-from ._point import Point, tree_select
-from ._results import RESULTS
-from ._shooting import final_pass
+from .._core.misc import block_jacobian, check_int, is_traced, traced_args
+from .._core.results import RESULTS
+from .._shooting.continuation_newton import ContinuationNewton
+from .._shooting.point import Point, tree_select
+from .._shooting.shooting import final_pass
+from .batching import slice_tree
 
 
 # The most secant (Illinois) evaluations spent locating one event.
@@ -820,7 +820,7 @@ def _arclength_chunk(ctx: _Context, cfg: _Config, carry: _Carry, *, length, enab
 def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
                   progress_meter, max_steps) -> Branch:
     """The branch from `u0` at the parameter's starting value in `args`."""
-    from ._sweep import to_solution  # sweep builds on this module
+    from .sweep import to_solution  # sweep builds on this module
 
     if not isinstance(root_finder, ContinuationNewton):
         raise ValueError(

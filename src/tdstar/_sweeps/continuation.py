@@ -13,12 +13,12 @@ import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 from jaxtyping import Array, Float, Int, PyTree
 
-from ._batching import in_chunks, pad, slice_tree
-from ._continuation_newton import identity_lu, solve_point
-from ._misc import check_int
-from ._point import empty_point, Point, tree_select
-from ._results import RESULTS
-from ._shooting import plain_residual
+from .._core.misc import check_int
+from .._core.results import RESULTS
+from .._shooting.continuation_newton import identity_lu, solve_point
+from .._shooting.point import empty_point, Point, tree_select
+from .._shooting.shooting import plain_residual
+from .batching import in_chunks, pad, slice_tree
 
 
 # The degree of each predictor's polynomial extrapolation (the tangent is apart).

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS
-from ._shooting import compiled_solve, Shooting
-from ._solution import Solution
+from .._bvp.solution import Solution
+from .._core.results import RESULTS
+from .shooting import compiled_solve, Shooting
 
 
 class Point(eqx.Module):

@@ -16,14 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._hamiltonian import Hamiltonian
-from ._misc import (
+from .._core.misc import (
     check_float,
     check_x64,
     is_traced,
     uniform_grid,
 )
-from ._nonholonomic import OptimalControlProblem
+from .._model.hamiltonian import Hamiltonian
+from .._model.nonholonomic import OptimalControlProblem
 
 
 def _index_tuple(name, value):

@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._bvp import BVP
-from ._custom_types import Args
-from ._integrators.base import AbstractFixedStep, first_failure, mark_nonfinite
-from ._misc import (
+from .._bvp.bvp import BVP
+from .._bvp.solution import Solution
+from .._core.custom_types import Args
+from .._core.misc import (
     block_jacobian,
     check_float,
     check_instance,
@@ -33,8 +33,8 @@ from ._misc import (
     scheduled_jit,
     traced_args,
 )
-from ._results import first_failure_among, result_code, RESULTS
-from ._solution import Solution
+from .._core.results import first_failure_among, result_code, RESULTS
+from .._integrators.base import AbstractFixedStep, first_failure, mark_nonfinite
 
 
 class ConjugatePoints(eqx.Module):

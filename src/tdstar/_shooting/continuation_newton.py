@@ -16,10 +16,10 @@ import jax.scipy.linalg as jsl
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._integrators.base import first_failure
-from ._point import Point, point_from_solution, solve_from
-from ._results import RESULTS
-from ._shooting import final_pass, horizon_result, Shooting, shooting_residual
+from .._core.results import RESULTS
+from .._integrators.base import first_failure
+from .point import Point, point_from_solution, solve_from
+from .shooting import final_pass, horizon_result, Shooting, shooting_residual
 
 
 class _NewtonState(eqx.Module):

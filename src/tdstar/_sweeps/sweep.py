@@ -21,21 +21,27 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
-from ._arclength import Arclength, Branch, run_arclength
-from ._batching import Independent, run_independent
-from ._bvp import BVP, node_times, with_horizon
-from ._continuation import Continuation, continuation_points, run_continuation
-from ._continuation_newton import ContinuationNewton
-from ._custom_types import Args
-from ._guess import guess_horizon, guess_nodes, prepare_guess
-from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import check_instance, check_int, check_x64, is_traced, throw_if_failed
-from ._point import Point
-from ._progress import AbstractProgressMeter, NoProgressMeter
-from ._results import result_at, RESULTS, ShootingError
-from ._shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
-from ._solution import Solution
-from ._sweep_args import batched_guess, split_args
+from .._bvp.bvp import BVP, node_times, with_horizon
+from .._bvp.guess import guess_horizon, guess_nodes, prepare_guess
+from .._bvp.solution import Solution
+from .._core.custom_types import Args
+from .._core.misc import (
+    check_instance,
+    check_int,
+    check_x64,
+    is_traced,
+    throw_if_failed,
+)
+from .._core.results import result_at, RESULTS, ShootingError
+from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from .._shooting.continuation_newton import ContinuationNewton
+from .._shooting.point import Point
+from .._shooting.shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
+from .arclength import Arclength, Branch, run_arclength
+from .args import batched_guess, split_args
+from .batching import Independent, run_independent
+from .continuation import Continuation, continuation_points, run_continuation
+from .progress import AbstractProgressMeter, NoProgressMeter
 
 
 # The string shorthands of `mode`, for code written before the mode objects.

@@ -28,7 +28,15 @@ import jax.tree_util as jtu
 import numpy as np
 import optimistix as optx
 
-from ._bvp import (
+from .._analysis.conjugate import (
+    _start_directions,
+    check_second_order_bvp,
+    conjugate_verdict,
+    grid_spacing,
+    jacobi_analysis,
+    nothing_to_search,
+)
+from .._bvp.bvp import (
     BVP,
     check_bc_count,
     embed_start,
@@ -39,18 +47,10 @@ from ._bvp import (
     start_unknowns,
     with_horizon,
 )
-from ._conjugate import (
-    _start_directions,
-    check_second_order_bvp,
-    conjugate_verdict,
-    grid_spacing,
-    jacobi_analysis,
-    nothing_to_search,
-)
-from ._custom_types import Args
-from ._guess import guess_horizon, guess_nodes, prepare_guess
-from ._integrate import AbstractIntegrator, check_integrator, GaussLegendre
-from ._misc import (
+from .._bvp.guess import guess_horizon, guess_nodes, prepare_guess
+from .._bvp.solution import Solution
+from .._core.custom_types import Args
+from .._core.misc import (
     block_jacobian,
     bound_whole,
     check_instance,
@@ -64,9 +64,9 @@ from ._misc import (
     traced_args,
     traced_once,
 )
-from ._results import first_failure_among, RESULTS, ShootingError
-from ._round_off import stop_at_round_off
-from ._solution import Solution
+from .._core.results import first_failure_among, RESULTS, ShootingError
+from .._core.round_off import stop_at_round_off
+from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 
 
 # ---------------------------------------------------------------------------------
@@ -609,7 +609,7 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
     if (guess is not None or bvp.problem is None or bvp.bc is not None
             or bvp.start is None or bvp.end is None or is_traced(args)):
         return guess
-    from ._direct import direct  # direct builds on this module
+    from .._direct.direct import direct  # direct builds on this module
 
     nodes = segments * -(-DIRECT_SEED_NODES // segments)
     if bvp.problem.bounds is not None:

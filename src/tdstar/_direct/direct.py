@@ -89,11 +89,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._bvp import BVP
-from ._guess import guess_horizon
-from ._integrate import GaussLegendre
-from ._integrators.gauss_legendre import tableau
-from ._misc import (
+from .._bvp.bvp import BVP
+from .._bvp.guess import guess_horizon
+from .._bvp.solution import Solution
+from .._core.misc import (
     check_instance,
     check_int,
     check_x64,
@@ -104,9 +103,10 @@ from ._misc import (
     traced_args,
     uniform_grid,
 )
-from ._nonholonomic import built_lagrangian, OptimalControlProblem
-from ._results import RESULTS, ShootingError
-from ._solution import Solution
+from .._core.results import RESULTS, ShootingError
+from .._integrators.gauss_legendre import tableau
+from .._integrators.integrate import GaussLegendre
+from .._model.nonholonomic import built_lagrangian, OptimalControlProblem
 
 
 # ---------------------------------------------------------------------------------

@@ -22,16 +22,16 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._custom_types import Args, State
-from ._hamiltonian import Hamiltonian
-from ._integrators.adaptive import Adaptive
-from ._integrators.base import AbstractFixedStep, AbstractIntegrator
-from ._integrators.gauss_legendre import GaussLegendre
-from ._integrators.implicit import AbstractSymplectic
-from ._integrators.runge_kutta import RungeKutta
-from ._integrators.symplectic_euler import SymplecticEuler
-from ._misc import check_float, check_int, check_x64, throw_if_failed, traced_args
-from ._results import IntegrationError, RESULTS
+from .._core.custom_types import Args, State
+from .._core.misc import check_float, check_int, check_x64, throw_if_failed, traced_args
+from .._core.results import IntegrationError, RESULTS
+from .._model.hamiltonian import Hamiltonian
+from .adaptive import Adaptive
+from .base import AbstractFixedStep, AbstractIntegrator
+from .gauss_legendre import GaussLegendre
+from .implicit import AbstractSymplectic
+from .runge_kutta import RungeKutta
+from .symplectic_euler import SymplecticEuler
 
 
 __all__ = [

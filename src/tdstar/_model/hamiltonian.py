@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._custom_types import Args, Scalar, State
-from ._misc import check_float, check_int, check_x64, traced_once
+from .._core.custom_types import Args, Scalar, State
+from .._core.misc import check_float, check_int, check_x64, traced_once
 
 
 class Hamiltonian(eqx.Module):

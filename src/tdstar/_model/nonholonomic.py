@@ -75,7 +75,17 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
-from ._bounds import (
+from .._core.custom_types import Args, Scalar
+from .._core.implicit import implicit_solve
+from .._core.misc import (
+    check_float,
+    check_int,
+    evaluate_now,
+    is_traced,
+    jvp_where_nonzero,
+    traced_once,
+)
+from .bounds import (
     affine_barrier_maximiser,
     bang,
     BarrierCost,
@@ -85,17 +95,7 @@ from ._bounds import (
     interior_point,
     SATURATIONS,
 )
-from ._custom_types import Args, Scalar
-from ._hamiltonian import Hamiltonian
-from ._implicit import implicit_solve
-from ._misc import (
-    check_float,
-    check_int,
-    evaluate_now,
-    is_traced,
-    jvp_where_nonzero,
-    traced_once,
-)
+from .hamiltonian import Hamiltonian
 
 
 _CONVENTIONS = ("force", "acceleration")

@@ -15,11 +15,11 @@ import jax.tree_util as jtu
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._continuation_newton import ContinuationNewton, identity_lu, solve_point
-from ._misc import is_traced
-from ._point import Point
-from ._progress import AbstractProgressMeter, NoProgressMeter
-from ._results import RESULTS
+from .._core.misc import is_traced
+from .._core.results import RESULTS
+from .._shooting.continuation_newton import ContinuationNewton, identity_lu, solve_point
+from .._shooting.point import Point
+from .progress import AbstractProgressMeter, NoProgressMeter
 
 
 _BATCH = "batch"  # the mesh axis the sweep is sharded over

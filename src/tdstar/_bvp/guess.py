@@ -12,9 +12,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._bvp import BVP, node_times
-from ._misc import check_float, is_traced, linear_path, uniform_grid
-from ._solution import Solution
+from .._core.misc import check_float, is_traced, linear_path, uniform_grid
+from .bvp import BVP, node_times
+from .solution import Solution
 
 
 def _default_guess(bvp: BVP, ts):

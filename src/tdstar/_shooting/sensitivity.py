@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 from jaxtyping import PyTree
 
-from ._bvp import BVP
-from ._misc import check_instance, check_x64
-from ._point import solve_from
-from ._shooting import DEFAULT_ROOT_FINDER, Shooting
-from ._solution import Solution
+from .._bvp.bvp import BVP
+from .._bvp.solution import Solution
+from .._core.misc import check_instance, check_x64
+from .point import solve_from
+from .shooting import DEFAULT_ROOT_FINDER, Shooting
 
 
 class Sensitivity(eqx.Module):

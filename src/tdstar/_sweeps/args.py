@@ -5,8 +5,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import jax.tree_util as jtu
 
-from ._misc import traced_args
-from ._solution import Solution
+from .._bvp.solution import Solution
+from .._core.misc import traced_args
 
 
 def split_args(args, in_axes, interpolated: bool):
