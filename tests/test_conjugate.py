@@ -13,7 +13,7 @@ import scipy.optimize
 from helpers import lower_right_path, obstacle_problem
 
 import tdstar
-from tdstar._analysis.conjugate import _jacobi_grid
+from tdstar._shooting.conjugate import _jacobi_grid
 
 
 DOGLEG = optx.Dogleg(rtol=1e-10, atol=1e-10)

@@ -11,10 +11,6 @@ from . import (
     shooting as shooting,
     symplectic as symplectic,
 )
-from ._analysis.conjugate import (
-    conjugate_points as conjugate_points,
-    ConjugatePoints as ConjugatePoints,
-)
 from ._bvp.bvp import BVP as BVP, Fixed as Fixed, FreeTime as FreeTime
 from ._bvp.solution import load as load, Solution as Solution
 from ._core.results import (
@@ -47,6 +43,10 @@ from ._model.nonholonomic import (
     cvt_problem as cvt_problem,
     NonholonomicSystem as NonholonomicSystem,
     OptimalControlProblem as OptimalControlProblem,
+)
+from ._shooting.conjugate import (
+    conjugate_points as conjugate_points,
+    ConjugatePoints as ConjugatePoints,
 )
 from ._shooting.continuation_newton import ContinuationNewton as ContinuationNewton
 from ._shooting.multi_arc import (

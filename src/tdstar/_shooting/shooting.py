@@ -28,14 +28,6 @@ import jax.tree_util as jtu
 import numpy as np
 import optimistix as optx
 
-from .._analysis.conjugate import (
-    _start_directions,
-    check_second_order_bvp,
-    conjugate_verdict,
-    grid_spacing,
-    jacobi_analysis,
-    nothing_to_search,
-)
 from .._bvp.bvp import (
     BVP,
     check_bc_count,
@@ -67,6 +59,14 @@ from .._core.misc import (
 from .._core.results import first_failure_among, RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from .conjugate import (
+    _start_directions,
+    check_second_order_bvp,
+    conjugate_verdict,
+    grid_spacing,
+    jacobi_analysis,
+    nothing_to_search,
+)
 
 
 # ---------------------------------------------------------------------------------

@@ -1,0 +1,141 @@
+"""The package's layers, read from its source (README, "Architecture").
+
+Each folder of `src/tdstar` is a layer and imports only from the layers below it;
+`_core` is the ground and imports from none. These tests read every module's import
+statements (those inside functions too) with `ast`, so they need no compilation.
+"""
+
+import ast
+import pathlib
+
+import pytest
+
+
+PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "src" / "tdstar"
+# Bottom to top.
+LAYERS = ("_core", "_model", "_integrators", "_bvp", "_direct", "_shooting", "_sweeps")
+FACES = ("__init__", "hamiltonians", "shooting", "symplectic")
+MAX_LINES = 800
+MAX_ENTRIES = 12
+
+
+def _modules() -> dict[str, pathlib.Path]:
+    """Every module of the package by dotted name within it (`_core.misc`)."""
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(PACKAGE).with_suffix("").parts
+        out[".".join(parts)] = path
+    return out
+
+
+def _imports(name: str, path: pathlib.Path):
+    """`(target module, imported names, line)` of each import from within tdstar, and
+    the dotted names of every other module imported."""
+    tree = ast.parse(path.read_text())
+    package = name.split(".")[:-1]
+    inner, outer = [], []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                module = node.module or ""
+                if module == "tdstar" or module.startswith("tdstar."):
+                    inner.append((module[len("tdstar."):], [a.name for a in node.names],
+                                  node.lineno))
+                else:
+                    outer.append((module, node.lineno))
+                continue
+            base = package[: len(package) - (node.level - 1)]
+            module = ".".join(base + ([node.module] if node.module else []))
+            names = [a.name for a in node.names]
+            if node.module is None:  # `from . import x`: x is a module
+                for n in names:
+                    inner.append((".".join(base + [n]), [], node.lineno))
+            else:
+                inner.append((module, names, node.lineno))
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                outer.append((a.name, node.lineno))
+    return inner, outer
+
+
+def _layer(name: str) -> str | None:
+    head = name.split(".")[0]
+    return head if head in LAYERS else None
+
+
+MODULES = _modules()
+IMPORTS = {name: _imports(name, path) for name, path in MODULES.items()}
+
+
+def test_the_package_shows_its_layers():
+    entries = sorted(p.name for p in PACKAGE.iterdir() if p.name != "__pycache__")
+    assert len(entries) <= MAX_ENTRIES, entries
+    folders = sorted(p.name for p in PACKAGE.iterdir()
+                     if p.is_dir() and p.name != "__pycache__")
+    assert folders == sorted(LAYERS)
+    faces = sorted(p.stem for p in PACKAGE.glob("*.py"))
+    assert faces == sorted(FACES)
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_no_module_holds_two_ideas(name):
+    lines = len(MODULES[name].read_text().splitlines())
+    assert lines <= MAX_LINES, f"{name}: {lines} lines"
+
+
+@pytest.mark.parametrize("name", sorted(n for n in MODULES if _layer(n)))
+def test_a_layer_imports_only_from_below(name):
+    here = LAYERS.index(_layer(name))
+    for target, names, line in IMPORTS[name][0]:
+        layer = _layer(target)
+        assert layer is not None, f"{name}:{line} imports the face {target!r}"
+        assert LAYERS.index(layer) <= here, (
+            f"{name}:{line} imports {target} from a layer above its own")
+        if layer != _layer(name) and layer != "_core":
+            private = [n for n in names if n.startswith("_")]
+            assert not private, (
+                f"{name}:{line} takes the private {private} from the layer {layer}")
+
+
+def test_no_import_cycle():
+    graph = {name: {t for t, _, _ in IMPORTS[name][0] if t in MODULES and t != name}
+             for name in MODULES if _layer(name)}
+    state: dict[str, int] = {}
+
+    def visit(node, stack):
+        state[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                cycle = stack[stack.index(nxt):] + [nxt]
+                raise AssertionError("import cycle: " + " -> ".join(cycle))
+            if nxt not in state:
+                visit(nxt, stack + [nxt])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [node])
+
+
+@pytest.mark.parametrize("name", sorted(MODULES))
+def test_no_private_module_of_a_dependency(name):
+    for module, line in IMPORTS[name][1]:
+        assert "._src" not in module and not module.startswith("jax.extend"), (
+            f"{name}:{line} imports {module}")
+    text = MODULES[name].read_text()
+    assert "jax._src" not in text and "jax.extend.core" not in text, name
+
+
+def test_the_faces_reexport_only():
+    for face in FACES:
+        tree = ast.parse(MODULES[face].read_text())
+        for node in tree.body:
+            if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
+                continue  # the docstring
+            if isinstance(node, ast.ImportFrom):
+                assert all(a.asname == a.name or node.module is None
+                           for a in node.names), (face, node.lineno)
+                continue
+            if face == "__init__" and isinstance(node, ast.Assign):
+                continue  # __version__
+            raise AssertionError(f"{face}.py:{node.lineno} holds code, not re-exports")
