@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 from _common import machine, write_section  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 
-from tdstar._analysis.conjugate import _analyse_grid, _start_directions  # noqa: E402
+from tdstar._shooting.conjugate import _analyse_grid, _start_directions  # noqa: E402
 
 
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64

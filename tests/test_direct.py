@@ -238,7 +238,7 @@ def test_solve_without_guess_seeds_itself_with_direct():
 def test_a_written_out_lagrangian_is_used_as_written():
     """`direct` differentiates the entry-wise form of `OptimalControlProblem.
     lagrangian`, except where a subclass overrides the method: then the override."""
-    from tdstar._model.nonholonomic import _BuiltLagrangian, built_lagrangian
+    from tdstar._model.problem import _BuiltLagrangian, built_lagrangian
 
     class Written(tdstar.OptimalControlProblem):
         def lagrangian(self, q, y, ydot, args=None):

@@ -898,7 +898,7 @@ def test_structure_of_the_paper_systems():
     and no free motion), so the spray vanishes. CVT: G^D = diag(1/m, B(x)) depends on
     x, and the only non-zero symbol Gamma^2_12 (test_cvt_christoffel_closed_form)
     leaves the spray's second component alone. A generic system keeps everything."""
-    from tdstar._model.nonholonomic import _find_structure
+    from tdstar._model.structure import _find_structure
 
     sleigh = _find_structure(tdstar.chaplygin_obstacle_problem(**SLEIGH_P),
                              {"kappa": 0.25})
@@ -955,7 +955,8 @@ def test_entry_form_is_the_matrix_form_generic(controls):
         return eqx.filter_jit(jax.vmap(lambda z_: (
             H(z_, RANDOM_ARGS), jax.grad(H)(z_, RANDOM_ARGS))))(z)
 
-    from tdstar._model.nonholonomic import _find_structure, built_lagrangian
+    from tdstar._model.problem import built_lagrangian
+    from tdstar._model.structure import _find_structure
 
     assert _find_structure(problem, RANDOM_ARGS).folds(3, 2)
     close(evaluate(built), evaluate(matrix))
@@ -993,7 +994,8 @@ def test_entry_derivatives_are_autodiff_of_the_entries(name):
     every order of forward and reverse mode (the generic system: the orders tdstar
     composes, and pure forward mode), and in derivatives in a parameter that comes
     through `args` (closed over), at 20 random points."""
-    from tdstar._model.nonholonomic import _find_structure, _lean_entries
+    from tdstar._model.entries import _lean_entries
+    from tdstar._model.structure import _find_structure
 
     if name == "generic":
         dense = random_system(seed=14, n=3, k=2)

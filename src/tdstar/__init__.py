@@ -37,13 +37,13 @@ from ._model.hamiltonian import (
     cvt as cvt,
     Hamiltonian as Hamiltonian,
 )
-from ._model.nonholonomic import (
+from ._model.nonholonomic import NonholonomicSystem as NonholonomicSystem
+from ._model.paper import (
     chaplygin_obstacle_problem as chaplygin_obstacle_problem,
     chaplygin_sleigh_problem as chaplygin_sleigh_problem,
     cvt_problem as cvt_problem,
-    NonholonomicSystem as NonholonomicSystem,
-    OptimalControlProblem as OptimalControlProblem,
 )
+from ._model.problem import OptimalControlProblem as OptimalControlProblem
 from ._shooting.conjugate import (
     conjugate_points as conjugate_points,
     ConjugatePoints as ConjugatePoints,

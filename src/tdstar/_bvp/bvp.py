@@ -16,14 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .._core.misc import (
-    check_float,
-    check_x64,
-    is_traced,
-    uniform_grid,
-)
+from .._core.misc import check_float, check_x64, is_traced, uniform_grid
 from .._model.hamiltonian import Hamiltonian
-from .._model.nonholonomic import OptimalControlProblem
+from .._model.problem import OptimalControlProblem
 
 
 def _index_tuple(name, value):

@@ -106,7 +106,7 @@ from .._core.misc import (
 from .._core.results import RESULTS, ShootingError
 from .._integrators.gauss_legendre import tableau
 from .._integrators.integrate import GaussLegendre
-from .._model.nonholonomic import built_lagrangian, OptimalControlProblem
+from .._model.problem import built_lagrangian, OptimalControlProblem
 
 
 # ---------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ from .._core.results import RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._model.hamiltonian import Hamiltonian
-from .._model.nonholonomic import cost_is_affine, OptimalControlProblem
+from .._model.problem import cost_is_affine, OptimalControlProblem
 from .shooting import first_cause, flows_result
 
 
