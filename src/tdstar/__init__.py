@@ -31,16 +31,14 @@ from ._integrators.integrate import (
     SymplecticEuler as SymplecticEuler,
     Trajectory as Trajectory,
 )
-from ._model.hamiltonian import (
-    chaplygin_obstacle as chaplygin_obstacle,
-    chaplygin_sleigh as chaplygin_sleigh,
-    cvt as cvt,
-    Hamiltonian as Hamiltonian,
-)
+from ._model.hamiltonian import Hamiltonian as Hamiltonian
 from ._model.nonholonomic import NonholonomicSystem as NonholonomicSystem
 from ._model.paper import (
+    chaplygin_obstacle as chaplygin_obstacle,
     chaplygin_obstacle_problem as chaplygin_obstacle_problem,
+    chaplygin_sleigh as chaplygin_sleigh,
     chaplygin_sleigh_problem as chaplygin_sleigh_problem,
+    cvt as cvt,
     cvt_problem as cvt_problem,
 )
 from ._model.problem import OptimalControlProblem as OptimalControlProblem

@@ -1,6 +1,6 @@
 """The public face of the shooting layer: boundary-value problems and `solve`.
 
-The implementation lives in the private module `tdstar._shooting`; everything public
+The implementation lives in `tdstar._bvp` and `tdstar._shooting`; everything public
 is also exported from `tdstar` itself, which is the one API.
 """
 

@@ -1,6 +1,6 @@
 """The public face of the integrator layer: the integrators, `flow` and `integrate`.
 
-The implementation lives in private modules (`tdstar._integrate`); everything public
+The implementation lives in `tdstar._integrators`; everything public
 is also exported from `tdstar` itself, which is the one API.
 """
 
