@@ -341,7 +341,7 @@ def _dense(D, B):
 def _factor_solve(D, B, r, plan, robust):
     # One program per block count and variant, shared by the cases (run op by op,
     # every case traced and compiled its scans again: 10 s for the eight).
-    from tdstar._direct.direct import _factor
+    from tdstar._direct.linalg import _factor
 
     factors, neg, weak = _factor(D, B, plan, robust)
     return factors.solve(r), neg, weak
@@ -356,7 +356,7 @@ def test_block_factorisation_against_dense(case, blocks):
     # which `direct` takes when a pivot is weak), gives the solve and the count of
     # negative eigenvalues of the dense matrix (numpy's solve and eigvalsh). Six
     # blocks (3 chunks of 2) and seven (4 chunks of 2, one identity block in front).
-    from tdstar._direct.direct import _gauss_jordan, _pivot_plan
+    from tdstar._direct.linalg import _gauss_jordan, _pivot_plan
 
     nq = 3
     D, B = _kkt_like_blocks(1, blocks=blocks,
@@ -413,7 +413,8 @@ def test_condensed_gauss_factorisation_against_dense():
     # eigenvalues of numpy's dense solve and eigvalsh. The end is partly free (the
     # last node's heading and first velocity are unknowns too), so that the fixed
     # components' identity rows meet the free ones in the last block.
-    from tdstar._direct.direct import _condense, _Discrete, _kkt_blocks
+    from tdstar._direct.discrete import _Discrete, _kkt_blocks
+    from tdstar._direct.linalg import _condense
 
     problem = obstacle_problem()
     fixed = (True,) * 5

@@ -329,7 +329,7 @@ def test_direct_gauss_with_a_free_time_is_exact():
 @pytest.mark.parametrize("stages", [1, 2])
 def test_direct_searches_the_horizon_along_the_path(stages):
     # `direct` with a free final time first moves the FreeTime guess to the best
-    # horizon for the path it starts from (src/tdstar/_direct.py, _search_horizon).
+    # horizon for the path it starts from (`_search_horizon`, src/tdstar/_direct/).
     # Along the cubic rest-to-rest path the cost is J(T) = c T + 6 D^2 / T^3 (up to
     # the transcription's O(h^2)), minimal at the closed form T* itself: from a
     # guess 3.2x too short, the search lands within 1% of T* (measured 0.72% with
@@ -337,7 +337,7 @@ def test_direct_searches_the_horizon_along_the_path(stages):
     # ratio 2^(1/4), whose points nearest T* are 6-10% off; without the parabola
     # the test fails). With a fixed end velocity that is not zero the
     # rescaled path would leave it: the guess is kept.
-    from tdstar._direct import direct as _direct
+    from tdstar._direct import direct as _direct, iteration as _iteration
 
     def cubic(t, T0=0.8):
         s = t / T0
@@ -358,8 +358,8 @@ def test_direct_searches_the_horizon_along_the_path(stages):
 
         @jax.jit
         def run(X, Z):
-            X, Z = _direct._project(disc, X, Z, args)
-            return _direct._search_horizon(disc, X, Z, args)[2]
+            X, Z = _iteration._project(disc, X, Z, args)
+            return _iteration._search_horizon(disc, X, Z, args)[2]
 
         return float(run(X, Z))
 
