@@ -284,7 +284,8 @@ def test_bordered_jacobian_is_plain_autodiff(bvp, integrator):
     # tangents pushed through all segments at once) against plain forward-mode
     # autodiff of the same residual through every flow: equal to round-off.
     from tdstar._shooting.shooting import Shooting
-    from tdstar._sweeps.arclength import _as_path, _Context, _residual
+    from tdstar._sweeps.corrector import _Context, _residual
+    from tdstar._sweeps.parameter import _as_path
 
     shooting = Shooting(bvp, integrator, 4, 4)
     args = {"lam": jnp.asarray(2.0), "c": jnp.asarray(0.3), "wall": jnp.asarray(9.0)}

@@ -1,12 +1,15 @@
-"""The arguments of `tdstar.sweep`: which leaves of `args` are swept, and a batch of
-guesses for independent solves."""
+"""The batch of `tdstar.sweep`: which leaves of `args` are swept, a batch of guesses
+for independent solves, and the points solved, back as one batched `Solution`."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 
 from .._bvp.solution import Solution
 from .._core.misc import traced_args
+from .._core.results import RESULTS
+from .._shooting.point import Point
 
 
 def split_args(args, in_axes, interpolated: bool):
@@ -104,3 +107,38 @@ def batched_guess(bvp, guess, ts, segments, batch):
             "values."
         )
     return zs
+
+
+# Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
+# broadcast) it cost ~10 ms per sweep, against ~25 ms for the compiled solves of the
+# 9-point homotopy of the double integrator (BENCHMARKS.md, bench_bounds).
+@eqx.filter_jit
+def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
+    nodes = jax.vmap(shooting.nodes)(points.u)
+    zs = jnp.concatenate([nodes, points.end[:, None]], axis=1)
+    # Per point: for a free final time each has its own horizon.
+    ts = jax.vmap(shooting.node_times)(points.u)
+
+    def broadcast(x):
+        if not eqx.is_array_like(x):
+            return x  # a function inside a user's Hamiltonian
+        return jnp.broadcast_to(jnp.asarray(x), (batch,) + jnp.shape(x))
+
+    # Every array gets the leading batch axis, as `jax.vmap` would give: then
+    # `jax.tree.map(lambda x: x[i], sol)` is point i's Solution, and the batch can
+    # itself be vmapped over.
+    ham = jtu.tree_map(broadcast, shooting.bvp.hamiltonian)
+    fixed_b = jtu.tree_map(broadcast, fixed)
+    return Solution(
+        converged=points.result == RESULTS.successful,
+        result=points.result,
+        iterations=points.iterations,
+        residual=points.residual,
+        cost=points.cost,
+        ts=ts,
+        zs=zs,
+        hamiltonian=ham,
+        args=eqx.combine(dyn, fixed_b),
+        integrator=shooting.integrator,
+        steps=shooting.steps,
+    )

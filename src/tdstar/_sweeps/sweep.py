@@ -18,7 +18,6 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.tree_util as jtu
 import numpy as np
 
 from .._bvp.bvp import BVP, node_times, with_horizon
@@ -35,10 +34,9 @@ from .._core.misc import (
 from .._core.results import result_at, RESULTS, ShootingError
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._shooting.continuation_newton import ContinuationNewton
-from .._shooting.point import Point
 from .._shooting.shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
 from .arclength import Arclength, Branch, run_arclength
-from .args import batched_guess, split_args
+from .args import batched_guess, split_args, to_solution
 from .batching import Independent, run_independent
 from .continuation import Continuation, continuation_points, run_continuation
 from .progress import AbstractProgressMeter, NoProgressMeter
@@ -295,41 +293,6 @@ def _unknowns_of_nodes(shooting: Shooting, nodes, batch: int | None):
     the double integrator.)"""
     u0 = shooting.unknowns(nodes[:-1])
     return u0 if batch is None else jnp.broadcast_to(u0, (batch,) + u0.shape)
-
-
-# Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
-# broadcast) it cost ~10 ms per sweep, against ~25 ms for the compiled solves of the
-# 9-point homotopy of the double integrator (BENCHMARKS.md, bench_bounds).
-@eqx.filter_jit
-def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
-    nodes = jax.vmap(shooting.nodes)(points.u)
-    zs = jnp.concatenate([nodes, points.end[:, None]], axis=1)
-    # Per point: for a free final time each has its own horizon.
-    ts = jax.vmap(shooting.node_times)(points.u)
-
-    def broadcast(x):
-        if not eqx.is_array_like(x):
-            return x  # a function inside a user's Hamiltonian
-        return jnp.broadcast_to(jnp.asarray(x), (batch,) + jnp.shape(x))
-
-    # Every array gets the leading batch axis, as `jax.vmap` would give: then
-    # `jax.tree.map(lambda x: x[i], sol)` is point i's Solution, and the batch can
-    # itself be vmapped over.
-    ham = jtu.tree_map(broadcast, shooting.bvp.hamiltonian)
-    fixed_b = jtu.tree_map(broadcast, fixed)
-    return Solution(
-        converged=points.result == RESULTS.successful,
-        result=points.result,
-        iterations=points.iterations,
-        residual=points.residual,
-        cost=points.cost,
-        ts=ts,
-        zs=zs,
-        hamiltonian=ham,
-        args=eqx.combine(dyn, fixed_b),
-        integrator=shooting.integrator,
-        steps=shooting.steps,
-    )
 
 
 def _raise_if_any_failed(sol: Solution) -> Solution:
