@@ -227,7 +227,7 @@ Gauss-Legendre program ran 2-3x slower on two threads than on one core in some r
 (2026-12-18, five runs: 0.89-2.61x with two threads, 0.78-0.89x on one core). tdstar
 now compiles the solve and the conjugate-point programs of the integrators that are
 not lockstep with the memory-optimised (sequential) order, per program
-(`xla_cpu_scheduler_type`; `_CPU_SCHEDULE` in src/tdstar/_misc.py): the same numbers
+(`xla_cpu_scheduler_type`; `SEQUENTIAL` in src/tdstar/_core/misc.py): the same numbers
 bit for bit, and over six runs since, GL3 gave 0.76-0.95x with two threads and
 0.82-0.93x on one core. DOP853 keeps the default order, which is the faster for its
 wide lockstep kernels (in-process, the check's extra 2.1-2.4 ms against 2.8 ms with

@@ -420,14 +420,35 @@ def test_new_lambdas_and_python_ints_do_not_recompile(weighted):
 def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     """`_misc.scheduled_jit` (XLA:CPU's sequential kernel order for tdstar's solve on
     the non-lockstep integrators): the option only where JAX takes it, a top-level
-    program on the CPU, and never over a scheduler the user named in XLA_FLAGS; under
-    a transformation the plain program, with the same numbers."""
+    program on the CPU, on a machine of at most two usable cores unless
+    TDSTAR_CPU_SCHEDULE says otherwise, and never over a scheduler the user named in
+    XLA_FLAGS; under a transformation the plain program, with the same numbers."""
     from tdstar._core import misc as _misc
 
-    assert _misc.cpu_compiler_options() == _misc._CPU_SCHEDULE  # this jax, a CPU
+    def options(cores=None, schedule=None, one_thread=False):
+        with monkeypatch.context() as m:
+            if cores is not None:
+                m.setattr(_misc, "_usable_cores", lambda: cores)
+            if schedule is None:
+                m.delenv(_misc.SCHEDULE_VARIABLE, raising=False)
+            else:
+                m.setenv(_misc.SCHEDULE_VARIABLE, schedule)
+            _misc.cpu_compiler_options.cache_clear()
+            try:
+                return _misc.cpu_compiler_options(one_thread)
+            finally:
+                _misc.cpu_compiler_options.cache_clear()
+
+    assert options(cores=2) == _misc.SEQUENTIAL  # this jax, a CPU
+    assert options(cores=1) == _misc.SEQUENTIAL
+    assert options(cores=16) == {}  # XLA's own order where more cores are free
+    assert options(cores=16, schedule="sequential") == _misc.SEQUENTIAL
+    assert options(cores=2, schedule="default") == {}
+    with pytest.raises(ValueError, match="TDSTAR_CPU_SCHEDULE must be one of"):
+        options(schedule="fast")
     # `tdstar.direct`'s midpoint program: Eigen's own threads off as well.
-    assert _misc.cpu_compiler_options(True) == {**_misc._CPU_SCHEDULE,
-                                                **_misc._CPU_ONE_THREAD}
+    assert options(cores=2, one_thread=True) == {**_misc.SEQUENTIAL,
+                                                 **_misc.ONE_THREAD}
 
     def make():
         @_misc.scheduled_jit(lambda x, use: use)
@@ -451,6 +472,10 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     np.testing.assert_array_equal(jax.jit(lambda x: f(x, True))(x), top)
     jax.grad(lambda x: jnp.sum(f(x, True)))(x)
     np.testing.assert_array_equal(jax.vmap(lambda x: f(x, True))(x), top)
+    # Under vmap with constant arguments the call is a program of its own, which
+    # JAX compiles at the top level: the refused option shows that it is given.
+    with pytest.raises(jax.errors.JaxRuntimeError, match="xla_cpu_scheduler_type"):
+        jax.vmap(lambda y: f(x, True) * y)(x)
     monkeypatch.undo()
     # A scheduler in the user's XLA_FLAGS wins: no option of tdstar's.
     monkeypatch.setenv("XLA_FLAGS",

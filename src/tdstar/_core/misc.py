@@ -158,44 +158,63 @@ def jvp_where_nonzero(fn, primal, tangent):
     return jax.jvp(lambda d: fn(eqx.combine(d, rest)), (diff,), (tangent,))
 
 
-# XLA:CPU orders a program's kernels ("thunks") for concurrency by default, so that
-# independent ones may run side by side on its thread pool. In the Gauss-Legendre
-# solve whose final pass computes the Jacobi fields next to the flows and the cost,
-# that order made the program 2x slower on this 2-core machine (pinned to one core it
-# was not): `check_second_order=True` added 7.3 ms to a 20 ms warm solve with the
-# concurrency order, 3.4 ms with the memory-optimised (sequential) one, the same
-# numbers bit for bit, the solve without the check unchanged. With the lockstep
-# `RungeKutta`, whose segments are stepped together in wide kernels, the concurrency
-# order is the faster (the check's extra 2.1-2.4 ms against 2.8 ms, three runs), so
-# it is kept there (BENCHMARKS.md, bench_conjugate). This is the XLA flag
-# `--xla_cpu_enable_concurrency_optimized_scheduler=false`, given here per program
-# (as a per-program option XLA honours only the scheduler type, not that flag). A
-# scheduler named in the user's XLA_FLAGS is left alone.
-_CPU_SCHEDULE = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
-# For programs of many small kernels in loops (`tdstar.direct`'s), also Eigen's own
-# threads off (its matrix products run on the calling thread): with the sequential
-# order, the program then runs on one thread, with no hand-over between the two
-# cores for each small kernel. Measured, the direct solve of the obstacle problem
-# (N = 64 and 128, 60-100 interleaved calls each): 0.82-0.85x the time with XLA's
-# default options (the sequential order alone 0.88-0.90x, Eigen's threads off alone
-# 0.93x); the results differ from the default's at round-off (6e-14, other
-# summation orders in the products).
-_CPU_ONE_THREAD = {"xla_cpu_multi_thread_eigen": False}
+# Per-program XLA:CPU options for tdstar's solves with many small kernels in loops.
+# XLA orders a program's kernels ("thunks") for concurrency by default, so that
+# independent ones may run side by side on its thread pool; `SEQUENTIAL` asks for the
+# memory-optimised (sequential) order instead. On a machine of two cores that order
+# halved the time that `check_second_order=True` adds to a Gauss-Legendre solve, and
+# with Eigen's own threads off as well (`ONE_THREAD`, for `tdstar.direct`'s midpoint
+# program) the direct solve took 0.82-0.85x the time (BENCHMARKS.md, bench_schedule).
+# Where more cores are free the concurrency order may pay, and it was not measured
+# to lose there, so the options are chosen from the machine at run time: applied
+# where the process may run on at most two cores, XLA's defaults elsewhere. The
+# numbers differ at round-off (~6e-14) between the two. TDSTAR_CPU_SCHEDULE in the
+# environment overrides the choice ("sequential" or "default"), and a scheduler named
+# in the user's XLA_FLAGS is left alone.
+SEQUENTIAL = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+ONE_THREAD = {"xla_cpu_multi_thread_eigen": False}
+SCHEDULE_VARIABLE = "TDSTAR_CPU_SCHEDULE"
+_SCHEDULES = ("auto", "sequential", "default")
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def sequential_schedule() -> bool:
+    """Whether tdstar's programs get the sequential kernel order on this machine:
+    `TDSTAR_CPU_SCHEDULE` if set, else whether at most two cores are usable.
+
+    **Raises:** `ValueError` if `TDSTAR_CPU_SCHEDULE` is not one of its values.
+    """
+    choice = os.environ.get(SCHEDULE_VARIABLE, "auto").strip().lower() or "auto"
+    if choice not in _SCHEDULES:
+        raise ValueError(
+            f"The environment variable {SCHEDULE_VARIABLE} must be one of "
+            f"{', '.join(_SCHEDULES)}; it is {choice!r}."
+        )
+    if choice == "auto":
+        return _usable_cores() <= 2
+    return choice == "sequential"
 
 
 @ft.cache
 def cpu_compiler_options(one_thread: bool = False) -> dict:
     """The per-program XLA options tdstar compiles its programs with on a CPU:
-    `_CPU_SCHEDULE` (and `_CPU_ONE_THREAD` if `one_thread`), if this jaxlib accepts
-    them (checked once, on a trivial program), the default backend is the CPU, and
-    XLA_FLAGS says nothing of the scheduler (nor, for the other, of Eigen's
-    threads); otherwise none."""
+    `SEQUENTIAL` (and `ONE_THREAD` if `one_thread`) where `sequential_schedule()`,
+    this jaxlib accepts them (checked once, on a trivial program), the default
+    backend is the CPU, and XLA_FLAGS says nothing of the scheduler (nor, for the
+    other, of Eigen's threads); otherwise none."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if "scheduler" in flags or jax.default_backend() != "cpu":
+    if ("scheduler" in flags or jax.default_backend() != "cpu"
+            or not sequential_schedule()):
         return {}
-    options = dict(_CPU_SCHEDULE)
+    options = dict(SEQUENTIAL)
     if one_thread and "multi_thread_eigen" not in flags:
-        options.update(_CPU_ONE_THREAD)
+        options.update(ONE_THREAD)
     try:
         jax.jit(lambda x: x + 1, compiler_options=options).lower(1.0).compile()
     except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
@@ -203,17 +222,16 @@ def cpu_compiler_options(one_thread: bool = False) -> dict:
     return options
 
 
-try:  # JAX's own test that no transformation or trace is under way (private)
-    from jax._src.core import trace_state_clean as _top_level
-except ImportError:  # pragma: no cover  (when it cannot tell, the answer is no)
-    def _top_level() -> bool:
-        return False
+_PROBE = np.zeros(())
 
 
-def top_level() -> bool:
-    """Whether no JAX transformation or trace is under way (no value can be a
-    tracer)."""
-    return _top_level()
+def top_level(*trees) -> bool:
+    """Whether a call with the arguments `trees` is a top-level program: none of
+    them is traced, and no program is being staged (where one is, an operation even
+    on a constant returns a tracer; under `grad` or `vmap` it does not, and a call
+    whose arguments are all constants there is compiled as a program of its own)."""
+    return not is_traced(trees) and not isinstance(jax.lax.neg(_PROBE),
+                                                   jax.core.Tracer)
 
 
 def scheduled_jit(
@@ -239,7 +257,7 @@ def scheduled_jit(
 
         @ft.wraps(fn)
         def call(*args, **kwargs):
-            use = _top_level() and applies(*args, **kwargs)
+            use = applies(*args, **kwargs) and top_level(args, kwargs)
             return (scheduled() if use else plain)(*args, **kwargs)
 
         return call
@@ -249,7 +267,7 @@ def scheduled_jit(
 
 def not_lockstep(integrator) -> bool:
     """For `scheduled_jit`: the memory-optimised order for the integrators that are
-    not `lockstep` (`_CPU_SCHEDULE`)."""
+    not `lockstep` (`SEQUENTIAL`)."""
     return not getattr(integrator, "lockstep", False)
 
 

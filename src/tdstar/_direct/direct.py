@@ -144,9 +144,9 @@ def _initial_slopes(disc: _Discrete, X):
     return jnp.concatenate([K, W], axis=1)
 
 
-# The midpoint rule's program compiled to run on one thread
-# (`tdstar._misc._CPU_ONE_THREAD`); Gauss's, with its wider blocks, gained nothing
-# from it (0.99-1.1x, measured at s = 2, N = 64) and keeps XLA's defaults.
+# The midpoint rule's program compiled to run on one thread where the machine's
+# schedule says so (`tdstar._core.misc.ONE_THREAD`); Gauss's, with its wider blocks,
+# gained nothing from it and keeps XLA's defaults.
 @scheduled_jit(lambda disc, *_: disc.stages == 1, one_thread=True)
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol,
                      search_horizon=False):
@@ -280,7 +280,7 @@ _PREPARED: dict[int, tuple[weakref.ref, dict]] = {}
 def _discrete(bvp: BVP, nodes: int, stages: int, horizon_guess: Solution | None):
     """`(disc, ts)` for `bvp` on `nodes` intervals: the `_Discrete` and its node
     times (numpy, where concrete)."""
-    keep = horizon_guess is None and top_level()
+    keep = horizon_guess is None and top_level(bvp)
     key = (nodes, stages)
     if keep:
         entry = _PREPARED.get(id(bvp))

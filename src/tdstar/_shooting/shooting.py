@@ -357,7 +357,7 @@ def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
 
 
 # (The kernel order of XLA:CPU for the `check_second_order` final pass:
-# `_misc._CPU_SCHEDULE`.)
+# `tdstar._core.misc.SEQUENTIAL`.)
 @scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
 def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
                    second_order=None):
