@@ -321,7 +321,7 @@ def test_bound_whole_changes_no_derivative():
 
 
 # ---------------------------------------------------------------------------------
-# Trust regions at the round-off floor (src/tdstar/_round_off.py).
+# Trust regions at the round-off floor (src/tdstar/_core/round_off.py).
 # ---------------------------------------------------------------------------------
 
 
