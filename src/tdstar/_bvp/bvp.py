@@ -244,14 +244,10 @@ class BVP(eqx.Module):
         return isinstance(self.t1, FreeTime)
 
     def horizon(self) -> Float[Array, ""]:
-        """`t1 - t0`; for a free final time, the guess of it."""
+        """`t1 - t0` (a JAX array); for a free final time, the guess of it."""
         if self.free_time:
             return self.t1.guess
-        if is_traced((self.t0, self.t1)):
-            return self.t1 - self.t0
-        # Concrete times on the host: the same subtraction without a device op
-        # (~0.1 ms of dispatch per call, on every solve's host path).
-        return np.asarray(self.t1) - np.asarray(self.t0)
+        return self.t1 - self.t0
 
     def valid_interval(self, horizon=None) -> Bool[Array, ""]:
         """Whether `t0` and the horizon are finite and the horizon `> 0` (for traced

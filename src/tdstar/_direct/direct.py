@@ -208,21 +208,12 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
     return _path_from_callable(guess, ts, nq, ny)
 
 
+@eqx.filter_jit
 def _path_from_callable(guess, ts, nq: int, ny: int):
     """`(q, qdot, y, has_y)` from a callable `t -> q` (the rates `qdot` by
-    forward-mode autodiff) or `t -> (q, y)`: compiled once per path function, its
-    output checked while tracing (so that a warm call evaluates the path without
-    tracing it again). A hashable path (a function, a partial) is a static argument
-    of `jax.jit`, whose dispatch costs ~0.15 ms less per call than `eqx.filter_jit`'s,
-    which takes the others (a Module path holding arrays)."""
-    try:
-        hash(guess)
-    except TypeError:
-        return _path_filtered(guess, ts, nq, ny)
-    return _path_static(guess, ts, nq, ny)
-
-
-def _path_impl(guess, ts, nq: int, ny: int):
+    forward-mode autodiff) or `t -> (q, y)`: compiled once per path function (a
+    Module path's arrays are traced), its output checked while tracing, so that a
+    warm call evaluates the path without tracing it again."""
     out = jax.eval_shape(guess, ts[0])
     if isinstance(out, tuple) and len(out) == 2:
         for name, part, shape in zip(("q", "y"), out, [(nq,), (ny,)]):
@@ -245,9 +236,6 @@ def _path_impl(guess, ts, nq: int, ny: int):
     return (jnp.asarray(q, float), jnp.asarray(qdot, float),
             jnp.zeros((ts.shape[0], ny)), jnp.asarray(False))
 
-
-_path_static = jax.jit(_path_impl, static_argnums=(0, 2, 3))
-_path_filtered = eqx.filter_jit(_path_impl)
 
 
 def _check_regular(singular_values):

@@ -356,18 +356,13 @@ def flows_result(seg_results: RESULTS, residual, cost) -> RESULTS:
     )
 
 
-# (The kernel order of XLA:CPU for the `check_second_order` final pass:
-# `tdstar._core.misc.SEQUENTIAL`.)
-@scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
-def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
-                   second_order=None):
-    """The jitted solve from `guess`, the node states (`prepare_guess`'s output).
-    With `second_order = (per_segment, sub_steps)`, the final pass carries the
-    Jacobi fields (`final_pass_with_fields`) and `(Solution, grid, quiet)` is
-    returned, `quiet` the flag `nothing_to_search(grid)`.
+def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
+    """The solve from `guess`, the node states (`prepare_guess`'s output), with
+    `final(shooting, u, args)` as the pass at the root: `(Solution, extra)`, `extra`
+    what `final` returns after the flows' result.
 
-    (Other kinds of guess are accepted for compatibility, but a callable or Solution
-    here becomes part of the compiled program: `tdstar.solve` never passes one.)
+    (Other kinds of guess are accepted, but a callable or Solution here becomes part
+    of the compiled program: `tdstar.solve` never passes one.)
     """
     bvp = shooting.bvp
     nodes = guess_nodes(bvp, guess, node_times(bvp, shooting.segments))
@@ -387,11 +382,7 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
         jnp.all(jnp.isfinite(root.value)), root.value, jax.lax.stop_gradient(root.aux)
     )
     nodes = shooting.nodes(u)
-    if second_order is None:
-        R, cost, ends, flows_result = final_pass(shooting, u, args)
-    else:
-        R, cost, ends, flows_result, grid = final_pass_with_fields(
-            shooting, u, args, second_order)
+    R, cost, ends, flows_result, *extra = final(shooting, u, args)
     residual = jnp.max(jnp.abs(R))
     result = _first_cause(shooting, u, flows_result, RESULTS.promote(root.result))
     sol = Solution(
@@ -407,7 +398,29 @@ def compiled_solve(shooting: Shooting, guess, args, root_finder, max_steps,
         integrator=shooting.integrator,
         steps=shooting.steps,
     )
-    return sol if second_order is None else (sol, grid, nothing_to_search(grid))
+    return sol, extra
+
+
+@scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
+def compiled_solve(shooting: Shooting, guess, args, root_finder,
+                   max_steps) -> Solution:
+    """The compiled solve from the node states `guess` (`_solve_from`)."""
+    return _solve_from(shooting, guess, args, root_finder, max_steps, final_pass)[0]
+
+
+# (The kernel order of XLA:CPU for the final pass with the Jacobi fields:
+# `tdstar._core.misc.SEQUENTIAL`.)
+@scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
+def compiled_solve_with_fields(shooting: Shooting, guess, args, root_finder,
+                               max_steps, second_order):
+    """The compiled solve whose final pass also carries the Jacobi fields
+    (`final_pass_with_fields`, `second_order = (per_segment, sub_steps)`, static):
+    `(Solution, grid, quiet)`, `quiet` the flag `nothing_to_search(grid)`."""
+    sol, (grid,) = _solve_from(
+        shooting, guess, args, root_finder, max_steps,
+        lambda shooting_, u, args_: final_pass_with_fields(shooting_, u, args_,
+                                                           second_order))
+    return sol, grid, nothing_to_search(grid)
 
 
 def _first_cause(shooting: Shooting, u, flows_result: RESULTS,
@@ -562,8 +575,8 @@ def solve(
         return raise_if_failed(sol) if throw else sol
     _check_second_order(bvp, nodes, args)
     per_segment, sub_steps = grid_spacing(shooting.steps)
-    sol, grid, quiet = compiled_solve(shooting, nodes, args, root_finder, max_steps,
-                                      (per_segment, sub_steps))
+    sol, grid, quiet = compiled_solve_with_fields(
+        shooting, nodes, args, root_finder, max_steps, (per_segment, sub_steps))
     if throw:
         sol = raise_if_failed(sol)
     if not bool(np.asarray(sol.converged)):
