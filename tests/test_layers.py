@@ -8,8 +8,6 @@ statements (those inside functions too) with `ast`, so they need no compilation.
 import ast
 import pathlib
 
-import pytest
-
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "src" / "tdstar"
 # Bottom to top.
@@ -77,24 +75,30 @@ def test_the_package_shows_its_layers():
     assert faces == sorted(FACES)
 
 
-@pytest.mark.parametrize("name", sorted(MODULES))
-def test_no_module_holds_two_ideas(name):
-    lines = len(MODULES[name].read_text().splitlines())
-    assert lines <= MAX_LINES, f"{name}: {lines} lines"
+def test_no_module_holds_two_ideas():
+    long = {name: n for name, path in MODULES.items()
+            if (n := len(path.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"modules over {MAX_LINES} lines: {long}"
 
 
-@pytest.mark.parametrize("name", sorted(n for n in MODULES if _layer(n)))
-def test_a_layer_imports_only_from_below(name):
+def _layer_violations(name):
     here = LAYERS.index(_layer(name))
     for target, names, line in IMPORTS[name][0]:
         layer = _layer(target)
-        assert layer is not None, f"{name}:{line} imports the face {target!r}"
-        assert LAYERS.index(layer) <= here, (
-            f"{name}:{line} imports {target} from a layer above its own")
-        if layer != _layer(name) and layer != "_core":
+        if layer is None:
+            yield f"{name}:{line} imports the face {target!r}"
+        elif LAYERS.index(layer) > here:
+            yield f"{name}:{line} imports {target} from a layer above its own"
+        elif layer != _layer(name) and layer != "_core":
             private = [n for n in names if n.startswith("_")]
-            assert not private, (
-                f"{name}:{line} takes the private {private} from the layer {layer}")
+            if private:
+                yield f"{name}:{line} takes the private {private} from {layer}"
+
+
+def test_a_layer_imports_only_from_below():
+    found = [v for name in sorted(MODULES) if _layer(name)
+             for v in _layer_violations(name)]
+    assert not found, "\n".join(found)
 
 
 def test_no_import_cycle():
@@ -117,13 +121,13 @@ def test_no_import_cycle():
             visit(node, [node])
 
 
-@pytest.mark.parametrize("name", sorted(MODULES))
-def test_no_private_module_of_a_dependency(name):
-    for module, line in IMPORTS[name][1]:
-        assert "._src" not in module and not module.startswith("jax.extend"), (
-            f"{name}:{line} imports {module}")
-    text = MODULES[name].read_text()
-    assert "jax._src" not in text and "jax.extend.core" not in text, name
+def test_no_private_module_of_a_dependency():
+    found = [f"{name}:{line} imports {module}" for name in sorted(MODULES)
+             for module, line in IMPORTS[name][1]
+             if "._src" in module or module.startswith("jax.extend")]
+    found += [name for name, path in MODULES.items()
+              if "jax._src" in path.read_text() or "jax.extend" in path.read_text()]
+    assert not found, found
 
 
 def test_the_faces_reexport_only():
