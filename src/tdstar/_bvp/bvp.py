@@ -332,10 +332,10 @@ def node_times(bvp: BVP, segments: int, horizon=None):
 
 def replace_field(module, name: str, value):
     """A shallow copy of an equinox Module with the field `name` replaced, its other
-    fields shared. Unlike `eqx.tree_at` it does not flatten and rebuild the tree
-    (~1 ms for a BVP, its problem and Hamiltonian, on every free-time solve's host
-    path; this takes ~30 us); no converter or check runs, so it is for values of
-    the field's type already checked."""
+    fields shared. Unlike `eqx.tree_at` it does not flatten and rebuild the tree (a
+    BVP, its problem and Hamiltonian), which is costly on every free-time solve's
+    host path; no converter or check runs, so it is for values of the field's type
+    already checked."""
     new = copy.copy(module)
     object.__setattr__(new, name, value)
     return new

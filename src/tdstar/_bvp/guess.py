@@ -135,9 +135,9 @@ def _nodes_at(sol: Solution, ts):
 
     The usual warm starts ask for exactly that: a direct solution seeding shooting (its
     nodes a multiple of the segments), a Solution on a finer grid. Read off the nodes,
-    the guess needs no dense output, whose compilation (a vmapped segment flow) cost
-    more than the solve it seeds (~2-4 s against ~0.05 s). Dense output at a node
-    returns the node state, so the guess is the same. Traced values: `None`.
+    the guess needs no dense output, whose compilation (a vmapped segment flow) costs
+    far more than the solve it seeds. Dense output at a node returns the node state,
+    so the guess is the same. Traced values: `None`.
     """
     try:
         ts = np.asarray(ts, dtype=float)
@@ -164,7 +164,7 @@ def _jitted_path(path, ts):
 def _path_on_nodes(path, ts):
     """A path evaluated on the node times, as one small compiled program cached per
     path function: evaluated op by op, a path written with `jax.jacfwd` or
-    `jax.grad` costs tens of milliseconds of dispatch on every solve (and compiles
+    `jax.grad` dispatches each of its many operations on every solve (and compiles
     each of its primitives on the first). A new function compiles only this small
     program, never the solve. Paths that cannot be hashed are evaluated op by op."""
     try:

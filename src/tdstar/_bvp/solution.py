@@ -246,7 +246,7 @@ def _split_batch(hamiltonian, zs):
 @eqx.filter_jit
 def _along(sol: Solution, method: str, t):
     # One compiled program for the states and the Hamiltonian's `method` at them (an
-    # eager vmap dispatched op by op cost ~0.1 s for a few thousand times).
+    # eager vmap would be dispatched op by op).
     z = _evaluate(sol, t)
     return jax.vmap(lambda z_: getattr(sol.hamiltonian, method)(z_, sol.args))(z)
 

@@ -161,12 +161,11 @@ def jvp_where_nonzero(fn, primal, tangent):
 # Per-program XLA:CPU options for tdstar's solves with many small kernels in loops.
 # XLA orders a program's kernels ("thunks") for concurrency by default, so that
 # independent ones may run side by side on its thread pool; `SEQUENTIAL` asks for the
-# memory-optimised (sequential) order instead. On a machine of two cores that order
-# halved the time that `check_second_order=True` adds to a Gauss-Legendre solve, and
-# with Eigen's own threads off as well (`ONE_THREAD`, for `tdstar.direct`'s midpoint
-# program) the direct solve took 0.82-0.85x the time (BENCHMARKS.md, bench_schedule).
-# Where more cores are free the concurrency order may pay, and it was not measured
-# to lose there, so the options are chosen from the machine at run time: applied
+# memory-optimised (sequential) order instead, and `ONE_THREAD` Eigen's own threads
+# off as well (for `tdstar.direct`'s midpoint program, whose small kernels then run
+# on the calling thread). On a machine of two cores both made these programs faster
+# (BENCHMARKS.md, bench_schedule); where more cores are free the concurrency order
+# may pay, so the options are chosen from the machine at run time: applied
 # where the process may run on at most two cores, XLA's defaults elsewhere. The
 # numbers differ at round-off (~6e-14) between the two. TDSTAR_CPU_SCHEDULE in the
 # environment overrides the choice ("sequential" or "default"), and a scheduler named
@@ -289,7 +288,7 @@ def traced_once(fn: Callable) -> Callable:
     of them under jvp and vmap, is then traced once: JAX transforms the cached
     jaxpr of the call instead of running the user's Python again. `inline=True`
     puts the call's operations into the caller's program, as without it (a call left
-    in the program stops XLA fusing across it, measured 1.6x slower flows). Where a
+    in the program stops XLA fusing across it, which makes flows slower). Where a
     non-array argument cannot be hashed, `fn` is called directly.
     """
 

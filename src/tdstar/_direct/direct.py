@@ -258,10 +258,10 @@ def _check_regular(singular_values):
 
 # The host side of a warm call, kept per BVP and transcription: the discrete problem
 # and its node times. Building them (the ends' values and masks, the Module, the
-# times) took ~0.7 ms of a ~7 ms warm `direct` at N = 64 (measured piece by piece). A
-# BVP is immutable (its arrays are JAX arrays), so its identity is the key; the entry
-# goes with the BVP (a weak reference). Not kept under a transformation (traced
-# values) nor for a horizon taken from a guess.
+# times) is a noticeable part of a warm `direct`. A BVP is immutable (its arrays are
+# JAX arrays), so its identity is the key; the entry goes with the BVP (a weak
+# reference). Not kept under a transformation (traced values) nor for a horizon taken
+# from a guess.
 _PREPARED: dict[int, tuple[weakref.ref, dict]] = {}
 
 

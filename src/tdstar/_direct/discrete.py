@@ -26,9 +26,8 @@ def _traced_once(f, *inputs):
     problem's Lagrangian and frame in a dozen places (the merit function, the
     gradients, the Hessian, the projection), each of which would otherwise run the
     Python of the entry-wise construction again (`tdstar._nonholonomic`); as a
-    nested `jit` each later call reuses the first trace (XLA inlines it). Measured,
-    the midpoint program on the obstacle (N = 62, two runs each): tracing and
-    lowering 2.4-2.5 s -> 1.9-2.0 s; XLA's compile (~4 s) unchanged."""
+    nested `jit` each later call reuses the first trace (XLA inlines it). This
+    shortens tracing and lowering; XLA's compile is unchanged."""
     return f(*inputs)
 
 
@@ -256,10 +255,9 @@ def _kkt_blocks(disc: _Discrete, X, M, args):
 def _interval_hessian(disc: _Discrete, v, args):
     """The Hessian of `l_k` in `v = (x_k, z_k, mu_k, x_{k+1})`, from its parts: `l_k`
     is linear in `mu_k`, so the Hessian is the primal one (in `(x_k, z_k,
-    x_{k+1})`), bordered by the constraint Jacobian, with a zero `mu` block. Measured
-    (obstacle, N = 64, vmapped, one run): 0.22 -> 0.16 ms for the midpoint rule,
-    1.22 -> 0.61 ms for Gauss with s = 2, against `jax.hessian` in all of `v`, whose
-    forward sweeps over the multipliers only rebuild the Jacobian."""
+    x_{k+1})`), bordered by the constraint Jacobian, with a zero `mu` block: faster
+    than `jax.hessian` in all of `v`, whose forward sweeps over the multipliers only
+    rebuild the Jacobian (most for Gauss collocation; BENCHMARKS.md, bench_direct)."""
     n, nz, nc = disc.nq + disc.ny, disc.nz, disc.nc
     ni = nz + nc
     primal = np.concatenate([np.arange(n + nz), np.arange(n + ni, 2 * n + ni)])

@@ -108,7 +108,7 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
 
     # One `attempt` in the loop, the first try at no shift, so that the program holds
     # one copy of the factorisation (with two, one before the loop, the direct solve
-    # compiled in 10-11 s instead of 8.2 at N = 64, measured in one run).
+    # took longer to compile).
     scale_c = _DELTA_C * jnp.max(jnp.abs(D))
 
     def cond(state):
@@ -144,10 +144,10 @@ def _newton_step(disc: _Discrete, X, M, F, delta_last, args, horizon=None):
 _PROJECTION_STEPS = 20
 _PROJECTION_REFACTOR = 5
 # Projected to |c| < 1e-6, not to round-off: Newton's first step removes the rest
-# (quadratically), and the eight last chord steps, to 1e-12, were a third of the
-# whole solve at 64 intervals (measured; the iterations and the optimum reached, in
-# the branch study of tests/test_direct.py's kappas and N = 32..256, unchanged). At
-# 1e-3 one of the sixteen went to the mirror optimum.
+# (quadratically), and the last chord steps, to 1e-12, were a large part of the
+# whole solve (the iterations and the optimum reached, in the branch study of
+# tests/test_direct.py's kappas and N = 32..256, unchanged). At 1e-3 one of the
+# sixteen went to the mirror optimum.
 _PROJECTION_TOL = 1e-6
 
 

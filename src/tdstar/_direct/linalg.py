@@ -37,9 +37,8 @@ def _gauss_jordan(S, plan):
     has as many negative eigenvalues as its pivot blocks together (a 2 x 2 pivot: one
     if its determinant is negative, else two or none by its trace). Written out for
     a static plan, the steps of an 8 x 8 block are elementwise operations that XLA
-    fuses: measured in the block scan of `_factor_in_order`, about a fifth of LAPACK's
-    eigendecomposition of the same blocks (syevd: ~8-15 us per 8 x 8 block on this
-    CPU) and well under its LU inverse.
+    fuses, which in the block scan of `_factor_in_order` cost far less than LAPACK's
+    eigendecomposition of the same blocks (syevd) or its LU inverse.
     """
     m = S.shape[0]
     W = jnp.concatenate([S, jnp.eye(m, dtype=S.dtype)], axis=1)
@@ -359,8 +358,8 @@ def _condense(D, B, shift, nl, local_plan, reduced_plan):
     blocks `L_k` are independent of one another, so they are inverted together
     (Gauss-Jordan with `local_plan`, vmapped), and the in-order scan
     (`_factor_in_order`) then runs on the reduced blocks `r_k = (muE, x_k)`, `2 n`
-    wide instead of `s (2 nq + ny) + 2 n` (in chunks, as `_factor`, it ran 1.2x
-    longer: the wider blocks' batched steps cost more than the steps saved):
+    wide instead of `s (2 nq + ny) + 2 n` (in chunks, as `_factor`, it ran longer:
+    the wider blocks' batched steps cost more than the steps saved):
 
         D'_k = D_k[r, r] - E_k^T L_k^{-1} E_k - G_{k+1} L_{k+1}^{-1} G_{k+1}^T,
         B'_k = B_k[r, r] - G_k L_k^{-1} E_k.

@@ -89,8 +89,8 @@ class AbstractIntegrator(eqx.Module):
 
         One after another (`lax.map`) by default: on a CPU, vmap of small implicit
         steps gives no speed-up and turns their early-exit `while_loop`s and `cond`s
-        into run-every-branch `select`s (measured: vmap of Gauss-Legendre over 8
-        segments 1.5-2x slower than the loop); see `lockstep`.
+        into run-every-branch `select`s, so that it is slower than the loop; see
+        `lockstep`.
         """
         return jax.lax.map(
             lambda x: self.segment(hamiltonian, *x, args, steps, integrand),
@@ -176,7 +176,7 @@ class AbstractFixedStep(AbstractIntegrator):
     def _lockstep(self, hamiltonian, z0s, t0s, t1s, args, steps, integrand, keep):
         # All the intervals in one loop of `steps` iterations, the step vmapped over
         # them: 8 segments of 8 steps are 8 loop iterations, not 8 + 64 (on a CPU
-        # each iteration of a compiled loop costs microseconds of its own, as much as
+        # each iteration of a compiled loop has a fixed cost of its own, as much as
         # a step of a small problem), and the step's arithmetic runs on all of them
         # at once. Only the step is vmapped, not the whole loop, which is cheaper to
         # trace. Bit for bit the same numbers as `segment` on each.

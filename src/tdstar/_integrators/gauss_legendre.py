@@ -156,17 +156,16 @@ class GaussLegendre(AbstractSymplectic):
         # M = I - h A (x) J, with J = f'(z) frozen at the step's start.
         A = tableau(self.stages)[0]
         # (`jacfwd` of the field itself, not `field_jacobian`: its primal is the
-        # field at z that the stage guess evaluates too; measured, the flat form here
-        # made GaussLegendre(4)'s flow 1.41 instead of 1.24 ms, obstacle, 64 steps.)
+        # field at z that the stage guess evaluates too; the flat form here made the
+        # flow slower.)
         J = jax.jacfwd(hamiltonian.vector_field, argnums=1)(t, z, args)
         return jnp.kron(h * jnp.asarray(A), J)
 
     def stage_jacobian(self, hamiltonian, t, z, h, args, Z):
         # dF/dZ at the solution, T -> T - h A @ [J_j T_j]_j, from the s stage
         # Jacobians J_j = f'(z + Z_j) (s n Hessian-vector products, not s^2 n), by
-        # `field_jacobian` (obstacle, 64 steps, one run: GaussLegendre(4)'s flow with
-        # its Jacobian 2.66 against 3.39 ms by `jacfwd` of the field, GL3's warm
-        # solve 10.8 against 12.6 ms).
+        # `field_jacobian`, which made the flow with its Jacobian and a warm solve
+        # faster than `jacfwd` of the field did (BENCHMARKS.md, bench_nonholonomic).
         A, _, c = tableau(self.stages)
         Js = jax.vmap(hamiltonian.field_jacobian, in_axes=(0, 0, None))(
             t + jnp.asarray(c) * h, z[None, :] + Z, args)

@@ -261,9 +261,8 @@ def _maximum(problem, q, y, w, args) -> Scalar:
     that does not move), so that the Hamiltonian's gradient, the vector field, does
     not differentiate the maximiser: neither the Newton solve and its implicit
     derivative nor a closed form through the barrier's logarithms. (Differentiated
-    through the closed form of the minimum-time barrier, the double integrator's
-    field stepped by DOP853 was 183 kernels a step against 53; BENCHMARKS.md,
-    bench_bounds.) The second derivatives still see the maximiser move: the
+    through the closed form of the minimum-time barrier, a step compiles to several
+    times as many kernels.) The second derivatives still see the maximiser move: the
     derivative of this rule differentiates `u = u(q, y, w)` inside it."""
     return _maximand(problem, q, y, w, problem._controls_from_w(q, y, w, args), args)
 
@@ -300,7 +299,7 @@ def _lagrangian_on_entries(problem, S: _Structure, q, y, ydot, args) -> Scalar:
     motion (`NonholonomicSystem.controls_from_motion`), written over the entries in
     `S`: what `tdstar.direct` differentiates twice in every interval, at about the
     cost of a hand-written Lagrangian (the matrix form's forces, built by autodiff of
-    the metric and frame, make its Hessian ~20 times dearer)."""
+    the metric and frame, make its Hessian many times dearer)."""
     system = problem.system
     q, y = system._q(q), system._y(y)
     ydot = _check_vector("ydot", ydot, system.ny)

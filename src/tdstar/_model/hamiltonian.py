@@ -208,9 +208,8 @@ def _field(hamiltonian: Hamiltonian, z: State, args: Args) -> State:
     # zdot = Omega^{-1} dH = (dH/dP, -dH/dQ). The gradient is taken in the four parts,
     # split before differentiating: the gradient in the flat z transposes the split's
     # slices into four zero-padded cotangents that are then added and sliced again,
-    # which XLA:CPU left as four kernels per evaluation next to the Hamiltonian's own
-    # (the double integrator's field, stepped by DOP853: 53 kernels a step against
-    # 14, BENCHMARKS.md, bench_bounds); the sum of the parts is the same.
+    # which XLA:CPU left as four kernels per evaluation next to the Hamiltonian's
+    # own; the sum of the parts is the same.
     gq, gy, gpq, gpy = jax.grad(lambda parts: hamiltonian._value(*parts, args))(
         hamiltonian.split(z))
     return jnp.concatenate([gpq, gpy, -gq, -gy])
@@ -221,9 +220,9 @@ _jitted_field = traced_once(_field)
 
 def _field_jacobian(hamiltonian: Hamiltonian, z: State, args: Args):
     # Forward over the gradient in the flat z, not over `_field`'s four parts: as the
-    # stage Jacobians of Gauss-Legendre's implicit derivative it was faster (numbers
-    # there; the same numbers bit for bit), while the field alone and its JVPs are
-    # faster split (`_field`).
+    # stage Jacobians of Gauss-Legendre's implicit derivative it was faster
+    # (`GaussLegendre.stage_jacobian`; the same numbers bit for bit), while the field
+    # alone and its JVPs are faster split (`_field`).
     half = hamiltonian.nq + hamiltonian.ny
 
     def flat(z):

@@ -599,7 +599,7 @@ def _same_problem(a, b) -> bool:
 # Structure caches of the problems given to `built_lagrangian` without their own
 # Hamiltonian (the unbounded seed of a bounded problem, rebuilt per call): without
 # it each call would bring a new static field, and `direct` would compile again
-# every time (as it did, 4 s per call, for the free final time's seed).
+# every time (as it did for the free final time's seed).
 _PARAMETERS: dict = {}
 _PARAMETERS_MAX = 64
 

@@ -262,7 +262,7 @@ def _analyse_at(problem, sol, args, grid, ts, sub_steps):
 # zero and golden-section search on it finds the minimum. Each loop evaluates the test
 # function in one place only (the ends' values come in, golden section's first two
 # points are its first two iterations): every copy of the integrator's step with its
-# derivatives in a program is compiled anew, seconds each.
+# derivatives in a program is compiled anew, and each is costly to compile.
 _MAX_ITERATIONS = 200
 
 

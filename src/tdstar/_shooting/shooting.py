@@ -520,7 +520,7 @@ def solve(
         segments tame the exponential sensitivity of the costates.
     - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
         `tdstar.RungeKutta()` (explicit DOP853 with fixed steps: on short horizons
-        the fastest once compiled, but three times longer to compile),
+        the fastest once compiled, but longer to compile; BENCHMARKS.md),
         `tdstar.SymplecticEuler()` or `tdstar.Adaptive(diffrax_solver, ...)`.
     - `steps`: for fixed-step integrators, the steps per segment (`None`, the
         default, means 8). For `tdstar.Adaptive` (or a bare diffrax solver, which
@@ -535,8 +535,8 @@ def solve(
         is below their `atol`: at round-off their acceptance test is noise, and
         they would otherwise shrink the region for several more iterations).
         For warm starts with `tdstar.RungeKutta()`, `tdstar.ContinuationNewton()`
-        (chord iterations: one Jacobian, then residuals, each about an eighth of a
-        Jacobian there) is about twice as fast as Newton.
+        (chord iterations: one Jacobian, then residuals, each much cheaper than a
+        Jacobian there) is faster than Newton.
     - `max_steps`: the most root-finder iterations.
     - `throw`: raise `tdstar.ShootingError` (or, inside `jax.jit`, an equinox runtime
         error) if the solve fails; if `False`, return the Solution with

@@ -110,8 +110,8 @@ def batched_guess(bvp, guess, ts, segments, batch):
 
 
 # Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
-# broadcast) it cost ~10 ms per sweep, against ~25 ms for the compiled solves of the
-# 9-point homotopy of the double integrator (BENCHMARKS.md, bench_bounds).
+# broadcast) it cost a sizeable fraction of a short sweep's compiled solves
+# (BENCHMARKS.md, bench_bounds).
 @eqx.filter_jit
 def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     nodes = jax.vmap(shooting.nodes)(points.u)

@@ -37,8 +37,8 @@ class Independent(eqx.Module):
     - `vmap`: `False` (default): the points one after another on each device
         (`lax.map`). `True`: vectorised with `jax.vmap`. A vmapped loop runs until
         its slowest lane ends and turns early exits into run-every-branch selects:
-        on a CPU it was measured several times slower (BENCHMARKS.md); it is meant
-        for accelerators.
+        on a CPU it is several times slower (BENCHMARKS.md); it is meant for
+        accelerators.
     - `devices`: the devices to shard the batch over; default (`None`) all of
         `jax.devices()` (every local device, and every host's under
         `jax.distributed`). Each device solves its share with no communication

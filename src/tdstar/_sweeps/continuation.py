@@ -42,7 +42,7 @@ class Continuation(eqx.Module):
 
     - `predictor`: the starting point of each solve, extrapolated from the newest
         converged points in the arc length of the path of parameter values:
-        `"quartic"` (default, through the last five; the fastest measured,
+        `"quartic"` (default, through the last five; the fastest in
         BENCHMARKS.md), `"cubic"`, `"quadratic"`, `"secant"` (through the last
         two), `"none"` (the previous solution); or `"tangent"` (the implicit
         derivative `du = -J^{-1} dR/da da` with the carried Jacobian; needs the
@@ -224,7 +224,7 @@ def _continuation(shooting, root_finder, fixed, targets, path, max_halvings, *,
 @eqx.filter_jit
 def _initial_path(u_guess, dyn) -> _Path:
     """The path before the first point, whose parameter value is the first of
-    `dyn`'s. (Compiled: op by op it cost ~2 ms.)"""
+    `dyn`'s. (Compiled: op by op it would dispatch each of its small operations.)"""
     a_first = jtu.tree_map(lambda x: x[0], dyn)
     nu = u_guess.shape[0]
     lu, piv = identity_lu(nu)

@@ -42,7 +42,7 @@ from .continuation import Continuation, continuation_points, run_continuation
 from .progress import AbstractProgressMeter, NoProgressMeter
 
 
-# The string shorthands of `mode`, for code written before the mode objects.
+# The string shorthands of `mode`, kept so that callers passing a string still work.
 _MODE_SHORTHANDS = {
     "continuation": Continuation(),
     "map": Independent(),
@@ -278,8 +278,8 @@ def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes
                               max_halvings, batch: int, *, predictor, max_steps):
     """A continuation in one chunk and its Solution, as one program: the guess's
     unknowns, the path and the points (`continuation_points`), and `to_solution`.
-    (As four programs with the host between them, a 9-point sweep of the double
-    integrator spent ~3 ms of its ~14 outside its compiled solves.)"""
+    (As four programs with the host between them, a short sweep spent a noticeable
+    part of its time outside its compiled solves.)"""
     points = continuation_points(shooting, root_finder, fixed, dyn,
                                  shooting.unknowns(nodes[:-1]), max_halvings,
                                  predictor=predictor, max_steps=max_steps)
@@ -289,8 +289,8 @@ def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes
 @eqx.filter_jit
 def _unknowns_of_nodes(shooting: Shooting, nodes, batch: int | None):
     """The unknowns of the node states `nodes`, broadcast to `batch` copies unless
-    `None`. (Compiled: op by op, the slicing and reshaping cost ~3 ms per sweep on
-    the double integrator.)"""
+    `None`. (Compiled: op by op, the slicing and reshaping would dispatch many small
+    operations per sweep.)"""
     u0 = shooting.unknowns(nodes[:-1])
     return u0 if batch is None else jnp.broadcast_to(u0, (batch,) + u0.shape)
 
