@@ -158,15 +158,17 @@ def jvp_where_nonzero(fn, primal, tangent):
     return jax.jvp(lambda d: fn(eqx.combine(d, rest)), (diff,), (tangent,))
 
 
-# Per-program XLA:CPU options for tdstar's solves with many small kernels in loops.
-# XLA orders a program's kernels ("thunks") for concurrency by default, so that
-# independent ones may run side by side on its thread pool; `SEQUENTIAL` asks for the
-# memory-optimised (sequential) order instead, and `ONE_THREAD` Eigen's own threads
-# off as well (for `tdstar.direct`'s midpoint program, whose small kernels then run
-# on the calling thread). On a machine of two cores both made these programs faster
-# (BENCHMARKS.md, bench_schedule); where more cores are free the concurrency order
-# may pay, so the options are chosen from the machine at run time: applied
-# where the process may run on at most two cores, XLA's defaults elsewhere. The
+# Per-program XLA:CPU options for `tdstar.direct`'s midpoint program, many small
+# kernels in loops. XLA orders a program's kernels ("thunks") for concurrency by
+# default, so that independent ones may run side by side on its thread pool;
+# `SEQUENTIAL` asks for the memory-optimised (sequential) order instead, and
+# `ONE_THREAD` turns Eigen's own threads off as well, so that the small kernels run
+# on the calling thread. On a machine of two cores that made the program faster
+# (BENCHMARKS.md, bench_schedule; the shooting solves, which had the sequential order
+# too, gained nothing from it any more and compile with XLA's defaults); where more
+# cores are free the concurrency order may pay, so the options are chosen from the
+# machine at run time: applied where the process may run on at most two cores, XLA's
+# defaults elsewhere. The
 # numbers differ at round-off (~6e-14) between the two. TDSTAR_CPU_SCHEDULE in the
 # environment overrides the choice ("sequential" or "default"), and a scheduler named
 # in the user's XLA_FLAGS is left alone.
@@ -262,12 +264,6 @@ def scheduled_jit(
         return call
 
     return decorator
-
-
-def not_lockstep(integrator) -> bool:
-    """For `scheduled_jit`: the memory-optimised order for the integrators that are
-    not `lockstep` (`SEQUENTIAL`)."""
-    return not getattr(integrator, "lockstep", False)
 
 
 class _Static(eqx.Module):

@@ -29,8 +29,6 @@ from .._core.misc import (
     check_instance,
     check_x64,
     is_traced,
-    not_lockstep,
-    scheduled_jit,
     traced_args,
 )
 from .._core.results import first_failure_among, result_code, RESULTS
@@ -236,14 +234,14 @@ def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
     return grid, results, quads
 
 
-@scheduled_jit(lambda problem, sol, *_: not_lockstep(sol.integrator))
+@eqx.filter_jit
 def _analyse_grid(problem, sol, args, E, per_segment, sub_steps):
     grid, _, _ = jacobi_analysis(problem, sol.hamiltonian, sol.integrator, sol.ts,
                                  sol.zs[:-1], args, E, per_segment, sub_steps)
     return grid, nothing_to_search(grid)
 
 
-@scheduled_jit(lambda problem, sol, *_: not_lockstep(sol.integrator))
+@eqx.filter_jit
 def _analyse_at(problem, sol, args, grid, ts, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
     zs, Js, results = jax.vmap(

@@ -50,8 +50,6 @@ from .._core.misc import (
     check_x64,
     is_traced,
     jvp_nonzero,
-    not_lockstep,
-    scheduled_jit,
     throw_if_failed,
     traced_args,
     traced_once,
@@ -401,16 +399,14 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     return sol, extra
 
 
-@scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
+@eqx.filter_jit
 def compiled_solve(shooting: Shooting, guess, args, root_finder,
                    max_steps) -> Solution:
     """The compiled solve from the node states `guess` (`_solve_from`)."""
     return _solve_from(shooting, guess, args, root_finder, max_steps, final_pass)[0]
 
 
-# (The kernel order of XLA:CPU for the final pass with the Jacobi fields:
-# `tdstar._core.misc.SEQUENTIAL`.)
-@scheduled_jit(lambda shooting, *_, **__: not_lockstep(shooting.integrator))
+@eqx.filter_jit
 def compiled_solve_with_fields(shooting: Shooting, guess, args, root_finder,
                                max_steps, second_order):
     """The compiled solve whose final pass also carries the Jacobi fields
