@@ -221,18 +221,10 @@ fundamental matrix at its step points (10 tangents pushed through all the segmen
 once; with DOP853 all the segments are stepped together), chained from segment to
 segment, then the test function and the Legendre condition on the grid, and a flag
 for whether the grid brackets anything; with nothing bracketed the host reads three
-numbers and locates nothing. The order in which XLA:CPU runs a program's kernels
-matters here. Its default orders them for concurrency, and with it the fused
-Gauss-Legendre program ran 2-3x slower on two threads than on one core in some runs
-(2026-12-18, five runs: 0.89-2.61x with two threads, 0.78-0.89x on one core). tdstar
-now compiles the solve and the conjugate-point programs of the integrators that are
-not lockstep with the memory-optimised (sequential) order, per program
-(`xla_cpu_scheduler_type`; `SEQUENTIAL` in src/tdstar/_core/misc.py): the same numbers
-bit for bit, and over six runs since, GL3 gave 0.76-0.95x with two threads and
-0.82-0.93x on one core. DOP853 keeps the default order, which is the faster for its
-wide lockstep kernels (in-process, the check's extra 2.1-2.4 ms against 2.8 ms with
-the sequential order): over three runs 0.88-0.92x with two threads, 0.91-0.93x on
-one core. `conjugate_points` on the extremal afterwards costs {m['t_cp'] / m['t_flow']:.2f}x one flow with its
+numbers and locates nothing. These programs compile with XLA:CPU's default kernel
+order: the sequential order they once had (it halved the check's cost on two threads
+when the Gauss-Legendre program had many more kernels) no longer helps
+(`bench_schedule`: the checked warm solve 0.98-1.06x with it). `conjugate_points` on the extremal afterwards costs {m['t_cp'] / m['t_flow']:.2f}x one flow with its
 Jacobian (its compiled program {m['t_core'] / m['t_flow']:.2f}x: it must flow the extremal again; the rest
 is the input checks and the dispatch on the host): {m['t_cp'] / m['t_warm']:.2f}x the warm solve,
 {m['t_cp'] / m['t_cold']:.2f}x the cold one. (On this shared machine repeated runs differ by up to 2x in

@@ -17,8 +17,9 @@ the modules the walk passes through and the distinct climbing steps (caller func
 
 `--source DIR` measures another checkout (its `src` put first on `sys.path`), with
 `--layout flat` for the flat layout before the layers (its modules assigned to the
-layers they moved to). Run: `python benchmarks/bench_layers.py [--source DIR
---layout flat]`.
+layers they moved to); `--write --compare DIR` writes the section of BENCHMARKS.md
+with such a checkout measured in a child process. Run: `python
+benchmarks/bench_layers.py [--write --compare DIR]`.
 """
 
 import argparse
@@ -163,20 +164,50 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--source", default=str(pathlib.Path(__file__).parents[1]))
     parser.add_argument("--layout", choices=("layers", "flat"), default="layers")
+    parser.add_argument("--write", action="store_true",
+                        help="write the section of BENCHMARKS.md")
+    parser.add_argument("--compare", default=None,
+                        help="a checkout of the flat layout, measured in a child")
     options = parser.parse_args()
     src = pathlib.Path(options.source).resolve() / "src"
     sys.path.insert(0, str(src))
     s = static(src / "tdstar")
     w = walk(options.layout)
-    print(f"entries of src/tdstar: {s['entries']}")
-    print(f"longest module: {s['longest'][0]} ({s['longest'][1]} lines); "
-          f"over 800 lines: {s['over_800'] or 'none'}")
-    print(f"import cycles: {s['cycles'] or 'none'}")
-    print(f"imports of a dependency's private modules: {s['private'] or 'none'}")
-    print(f"the walk of args from solve: {len(w['modules'])} modules, "
-          f"{len(w['climbs'])} climbs back")
-    for caller, callee in w["climbs"]:
-        print(f"  {caller} -> {callee}")
+    lines = [
+        f"- entries of src/tdstar: {s['entries']}",
+        f"- longest module: {s['longest'][0]} ({s['longest'][1]} lines); over 800 "
+        f"lines: {', '.join(s['over_800']) or 'none'}",
+        f"- import cycles: {'; '.join(s['cycles']) or 'none'}",
+        f"- imports of a dependency's private modules: "
+        f"{', '.join(s['private']) or 'none'}",
+        f"- the walk of `args` from `solve`: {len(w['modules'])} modules, "
+        f"{len(w['climbs'])} climbs back",
+    ] + [f"  - `{caller}` -> `{callee}`" for caller, callee in w["climbs"]]
+    text = "\n".join(lines)
+    print(text)
+    if options.write:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from _common import machine, write_section
+
+        before = ""
+        if options.compare:
+            import subprocess
+
+            rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
+                                 cwd=options.compare, capture_output=True,
+                                 text=True).stdout.strip()
+            out = subprocess.run(
+                [sys.executable, __file__, "--source", options.compare, "--layout",
+                 "flat"], capture_output=True, text=True, check=True).stdout
+            before = f"\nThe flat layout before, at {rev}:\n\n{out.strip()}\n"
+        write_section("bench_layers", f"""## The layers (`benchmarks/bench_layers.py`)
+
+Machine: {machine()}.
+Command: `python benchmarks/bench_layers.py --write --compare DIR`, DIR a checkout
+of the last commit of the flat layout (604ea7c).
+
+{text}
+{before}""")
 
 
 if __name__ == "__main__":

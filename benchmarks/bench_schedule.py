@@ -93,23 +93,41 @@ def main():
             out = subprocess.run(cmd, env=env, capture_output=True, text=True,
                                  check=True).stdout
             runs[setting].append(json.loads(out.strip().splitlines()[-1]))
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _common import machine, write_section
+
     where = f"pinned to cores {options.cores}" if options.cores else (
         f"{len(os.sched_getaffinity(0))} usable cores")
-    print(f"## Per-program XLA options (`benchmarks/bench_schedule.py`, {where})\n")
-    print("Medians after compilation over the rounds' processes (ms); the ratio is "
-          "sequential / default.\n")
-    print("| case | sequential (ms) | default (ms) | ratio |")
-    print("|---|---|---|---|")
+    rows = []
     for key, name in (("solve", "warm GL3 solve"),
                       ("second_order", "warm GL3 solve, check_second_order"),
                       ("direct", "warm direct, midpoint, N = 64")):
         a = statistics.median(r[key] for r in runs["sequential"])
         b = statistics.median(r[key] for r in runs["default"])
-        print(f"| {name} | {a:.2f} | {b:.2f} | {a / b:.2f} |")
+        rows.append(f"| {name} | {a:.2f} | {b:.2f} | {a / b:.2f} |")
     costs = [r["cost"] for s in settings for r in runs[s]]
-    print(f"\nOptions in force: sequential {runs['sequential'][0]['options']}, "
-          f"default {runs['default'][0]['options']}; the costs agree to "
-          f"{max(costs) - min(costs):.1e}.")
+    table = "\n".join(rows)
+    text = f"""## Per-program XLA options, with and without (`benchmarks/bench_schedule.py`)
+
+Machine: {machine()}; {where}.
+Command: `python benchmarks/bench_schedule.py --rounds {options.rounds}`.
+
+Each setting in fresh processes (`TDSTAR_CPU_SCHEDULE=sequential` or `=default`),
+{options.rounds} interleaved rounds; medians after compilation over the rounds (ms),
+each process's own median of {options.repeats} calls; the ratio is sequential /
+default. tdstar gives the options (the sequential kernel order; for the midpoint
+program also Eigen's threads off) only to `direct`'s midpoint program, and only
+where at most two cores are usable, so the two solve rows check that nothing else
+changes.
+
+| case | sequential (ms) | default (ms) | ratio |
+|---|---|---|---|
+{table}
+
+The costs of all processes agree to {max(costs) - min(costs):.1e}.
+"""
+    print(text)
+    write_section("bench_schedule", text)
 
 
 if __name__ == "__main__":
