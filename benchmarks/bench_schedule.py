@@ -1,6 +1,6 @@
 """The per-program XLA:CPU options tdstar chooses from the machine, with and without.
 
-`tdstar._core.misc.cpu_compiler_options`: on a machine of at most two usable cores
+`tdstar._core.tracing.cpu_compiler_options`: on a machine of at most two usable cores
 tdstar compiles its Gauss-Legendre solves with the sequential kernel order and
 `tdstar.direct`'s midpoint program with Eigen's threads off as well; elsewhere XLA's
 defaults. `TDSTAR_CPU_SCHEDULE=sequential|default` forces either. This benchmark
@@ -32,7 +32,7 @@ def measure(repeats: int) -> dict:
     import jax.numpy as jnp
 
     import tdstar
-    from tdstar._core.misc import cpu_compiler_options
+    from tdstar._core.tracing import cpu_compiler_options
 
     problem = tdstar.chaplygin_obstacle_problem(m=1.0, J=1.0, b=0.1, x_C=0.5, y_C=0.5)
     bvp = tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),

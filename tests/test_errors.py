@@ -21,7 +21,7 @@ import pytest
 from helpers import CountingH, sleigh_closed_form_bvp
 
 import tdstar
-from tdstar._core.misc import traced_args
+from tdstar._core.checks import traced_args
 from tdstar._integrators.integrate import check_integrator
 
 
@@ -418,40 +418,40 @@ def test_new_lambdas_and_python_ints_do_not_recompile(weighted):
 
 
 def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
-    """`_misc.scheduled_jit` (XLA:CPU's sequential kernel order for tdstar's solve on
+    """`_tracing.scheduled_jit` (XLA:CPU's sequential kernel order for tdstar's solve on
     the non-lockstep integrators): the option only where JAX takes it, a top-level
     program on the CPU, on a machine of at most two usable cores unless
     TDSTAR_CPU_SCHEDULE says otherwise, and never over a scheduler the user named in
     XLA_FLAGS; under a transformation the plain program, with the same numbers."""
-    from tdstar._core import misc as _misc
+    from tdstar._core import tracing as _tracing
 
     def options(cores=None, schedule=None, one_thread=False):
         with monkeypatch.context() as m:
             if cores is not None:
-                m.setattr(_misc, "_usable_cores", lambda: cores)
+                m.setattr(_tracing, "_usable_cores", lambda: cores)
             if schedule is None:
-                m.delenv(_misc.SCHEDULE_VARIABLE, raising=False)
+                m.delenv(_tracing.SCHEDULE_VARIABLE, raising=False)
             else:
-                m.setenv(_misc.SCHEDULE_VARIABLE, schedule)
-            _misc.cpu_compiler_options.cache_clear()
+                m.setenv(_tracing.SCHEDULE_VARIABLE, schedule)
+            _tracing.cpu_compiler_options.cache_clear()
             try:
-                return _misc.cpu_compiler_options(one_thread)
+                return _tracing.cpu_compiler_options(one_thread)
             finally:
-                _misc.cpu_compiler_options.cache_clear()
+                _tracing.cpu_compiler_options.cache_clear()
 
-    assert options(cores=2) == _misc.SEQUENTIAL  # this jax, a CPU
-    assert options(cores=1) == _misc.SEQUENTIAL
+    assert options(cores=2) == _tracing.SEQUENTIAL  # this jax, a CPU
+    assert options(cores=1) == _tracing.SEQUENTIAL
     assert options(cores=16) == {}  # XLA's own order where more cores are free
-    assert options(cores=16, schedule="sequential") == _misc.SEQUENTIAL
+    assert options(cores=16, schedule="sequential") == _tracing.SEQUENTIAL
     assert options(cores=2, schedule="default") == {}
     with pytest.raises(ValueError, match="TDSTAR_CPU_SCHEDULE must be one of"):
         options(schedule="fast")
     # `tdstar.direct`'s midpoint program: Eigen's own threads off as well.
-    assert options(cores=2, one_thread=True) == {**_misc.SEQUENTIAL,
-                                                 **_misc.ONE_THREAD}
+    assert options(cores=2, one_thread=True) == {**_tracing.SEQUENTIAL,
+                                                 **_tracing.ONE_THREAD}
 
     def make():
-        @_misc.scheduled_jit(lambda x, use: use)
+        @_tracing.scheduled_jit(lambda x, use: use)
         def f(x, use):
             return jnp.sin(x) * jnp.cos(x) + x**2
         return f
@@ -461,7 +461,7 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     top = f(x, True)
     np.testing.assert_array_equal(f(x, False), top)  # the plain program
     # Which program gets the options: an option XLA refuses shows it.
-    monkeypatch.setattr(_misc, "cpu_compiler_options",
+    monkeypatch.setattr(_tracing, "cpu_compiler_options",
                         lambda one_thread=False: {
                             "xla_cpu_scheduler_type": "NOT_A_SCHEDULER"})
     f = make()
@@ -480,9 +480,9 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     # A scheduler in the user's XLA_FLAGS wins: no option of tdstar's.
     monkeypatch.setenv("XLA_FLAGS",
                        "--xla_cpu_enable_concurrency_optimized_scheduler=true")
-    _misc.cpu_compiler_options.cache_clear()
+    _tracing.cpu_compiler_options.cache_clear()
     try:
-        assert _misc.cpu_compiler_options() == {}
+        assert _tracing.cpu_compiler_options() == {}
     finally:
         monkeypatch.undo()
-        _misc.cpu_compiler_options.cache_clear()
+        _tracing.cpu_compiler_options.cache_clear()

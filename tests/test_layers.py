@@ -18,7 +18,7 @@ MAX_ENTRIES = 12
 
 
 def _modules() -> dict[str, pathlib.Path]:
-    """Every module of the package by dotted name within it (`_core.misc`)."""
+    """Every module of the package by dotted name within it (`_core.checks`)."""
     out = {}
     for path in sorted(PACKAGE.rglob("*.py")):
         parts = path.relative_to(PACKAGE).with_suffix("").parts

@@ -293,10 +293,10 @@ def test_save_load_roundtrip(obstacle, tmp_path):
 
 
 def test_bound_whole_changes_no_derivative():
-    """`tdstar._core.misc.bound_whole` only changes how `jax.linearize` traces: every
+    """`tdstar._core.tracing.bound_whole` only changes how `jax.linearize` traces: every
     derivative of a wrapped function with a loop (first and second order, forward and
     reverse, linearize, in both arguments) is that of the function itself, exactly."""
-    from tdstar._core.misc import bound_whole
+    from tdstar._core.tracing import bound_whole
 
     def fn(x, a):
         def body(c, _):

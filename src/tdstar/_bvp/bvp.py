@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .._core.misc import check_float, check_x64, is_traced, uniform_grid
+from .._core.checks import check_float, check_x64, is_traced
+from .._core.grids import uniform_grid
 from .._model.hamiltonian import Hamiltonian
 from .._model.problem import OptimalControlProblem
 

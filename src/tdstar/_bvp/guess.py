@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core.misc import check_float, is_traced, linear_path, uniform_grid
+from .._core.checks import check_float, is_traced
+from .._core.grids import linear_path, uniform_grid
 from .bvp import BVP, node_times
 from .solution import Solution
 

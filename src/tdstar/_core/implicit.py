@@ -14,7 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import jax.tree_util as jtu
 
-from .misc import jvp_nonzero
+from .tracing import jvp_nonzero
 
 
 @eqx.filter_custom_jvp

@@ -91,17 +91,10 @@ import numpy as np
 from .._bvp.bvp import BVP
 from .._bvp.guess import guess_horizon
 from .._bvp.solution import Solution
-from .._core.misc import (
-    check_instance,
-    check_int,
-    check_x64,
-    is_traced,
-    linear_path,
-    scheduled_jit,
-    top_level,
-    traced_args,
-)
+from .._core.checks import check_instance, check_int, check_x64, is_traced, traced_args
+from .._core.grids import linear_path
 from .._core.results import RESULTS, ShootingError
+from .._core.tracing import scheduled_jit, top_level
 from .._integrators.integrate import GaussLegendre
 from .._model.problem import built_lagrangian
 from .discrete import (
@@ -145,7 +138,7 @@ def _initial_slopes(disc: _Discrete, X):
 
 
 # The midpoint rule's program compiled to run on one thread where the machine's
-# schedule says so (`tdstar._core.misc.ONE_THREAD`); Gauss's, with its wider blocks,
+# schedule says so (`tdstar._core.tracing.ONE_THREAD`); Gauss's, with its wider blocks,
 # gained nothing from it and keeps XLA's defaults.
 @scheduled_jit(lambda disc, *_: disc.stages == 1, one_thread=True)
 def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol,

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._core.misc import is_traced, uniform_grid
+from .._core.checks import is_traced
+from .._core.grids import uniform_grid
 from .._integrators.gauss_legendre import tableau
 from .._model.problem import OptimalControlProblem
 

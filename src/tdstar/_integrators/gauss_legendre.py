@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core.misc import check_int
+from .._core.checks import check_int
 from .implicit import AbstractSymplectic
 
 

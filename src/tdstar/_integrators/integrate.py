@@ -22,8 +22,14 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from .._core.checks import (
+    check_float,
+    check_int,
+    check_x64,
+    throw_if_failed,
+    traced_args,
+)
 from .._core.custom_types import Args, State
-from .._core.misc import check_float, check_int, check_x64, throw_if_failed, traced_args
 from .._core.results import IntegrationError, RESULTS
 from .._model.hamiltonian import Hamiltonian
 from .adaptive import Adaptive

@@ -7,7 +7,7 @@ import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._core.misc import check_int
+from .._core.checks import check_int
 from .._core.results import RESULTS
 from .base import AbstractFixedStep
 

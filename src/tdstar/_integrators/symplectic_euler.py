@@ -6,7 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core.misc import check_int
+from .._core.checks import check_int
 from .implicit import AbstractSymplectic
 
 

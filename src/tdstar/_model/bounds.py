@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._core.misc import is_traced
+from .._core.checks import is_traced
 
 
 SATURATIONS = ("clip", "barrier")

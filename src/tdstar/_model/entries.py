@@ -15,7 +15,7 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array
 
 from .._core.custom_types import Scalar
-from .._core.misc import jvp_where_nonzero
+from .._core.tracing import jvp_where_nonzero
 from .nonholonomic import _check_vector
 from .structure import _Partials, _Structure
 

@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from .._core.checks import check_float, check_int, check_x64
 from .._core.custom_types import Args, Scalar, State
-from .._core.misc import check_float, check_int, check_x64, traced_once
+from .._core.tracing import traced_once
 
 
 class Hamiltonian(eqx.Module):
@@ -138,7 +139,7 @@ class Hamiltonian(eqx.Module):
         """
         del t
         # Traced once per Hamiltonian and argument shapes: integrators call the field
-        # many times, under jvp and vmap (`tdstar._misc.traced_once`).
+        # many times, under jvp and vmap (`tdstar._core.tracing.traced_once`).
         return _jitted_field(self, z, args)
 
     def field_jacobian(self, t, z: State, args: Args = None) -> Array:

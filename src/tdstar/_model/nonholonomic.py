@@ -70,8 +70,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._core.checks import check_float, check_int
 from .._core.custom_types import Args, Scalar
-from .._core.misc import check_float, check_int
 from .linalg import _mm, _spd_inverse, _spd_solve, _vdot
 
 

@@ -17,9 +17,10 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._core.checks import check_int, is_traced
 from .._core.custom_types import Args, Scalar
 from .._core.implicit import implicit_solve
-from .._core.misc import check_int, evaluate_now, is_traced, traced_once
+from .._core.tracing import evaluate_now, traced_once
 from .bounds import (
     affine_barrier_maximiser,
     bang,
@@ -297,7 +298,7 @@ class OptimalControlProblem(eqx.Module):
     def lagrangian(self, q, y, ydot, args: Args = None) -> Scalar:
         """`L(q, y, ydot) = C(q, y, u(q, y, ydot))` on `D^(2)` (lagrangiancontrol)."""
         # Traced once per problem and argument shapes: the direct method differentiates
-        # it in every block of its KKT system (`tdstar._misc.traced_once`).
+        # it in every block of its KKT system (`tdstar._core.tracing.traced_once`).
         return _traced_lagrangian(self, q, y, ydot, args)
 
     def regularity_matrix(self, q, y, ydot, args: Args = None) -> Float[Array, "k k"]:

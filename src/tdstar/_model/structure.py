@@ -14,7 +14,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array
 
-from .._core.misc import evaluate_now
+from .._core.tracing import evaluate_now
 
 
 # ---------------------------------------------------------------------------------

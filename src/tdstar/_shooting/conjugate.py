@@ -22,16 +22,16 @@ from jaxtyping import Array, Bool, Float
 
 from .._bvp.bvp import BVP
 from .._bvp.solution import Solution
-from .._core.custom_types import Args
-from .._core.misc import (
-    block_jacobian,
+from .._core.checks import (
     check_float,
     check_instance,
     check_x64,
     is_traced,
     traced_args,
 )
+from .._core.custom_types import Args
 from .._core.results import first_failure_among, result_code, RESULTS
+from .._core.tracing import block_jacobian
 from .._integrators.base import AbstractFixedStep, first_failure, mark_nonfinite
 
 

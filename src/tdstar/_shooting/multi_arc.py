@@ -29,14 +29,14 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
 from .._bvp.solution import Solution
-from .._core.custom_types import Args
-from .._core.misc import (
+from .._core.checks import (
     check_instance,
     check_int,
     check_x64,
     throw_if_failed,
     traced_args,
 )
+from .._core.custom_types import Args
 from .._core.results import RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre

@@ -12,7 +12,7 @@ from jaxtyping import PyTree
 
 from .._bvp.bvp import BVP
 from .._bvp.solution import Solution
-from .._core.misc import check_instance, check_x64
+from .._core.checks import check_instance, check_x64
 from .point import solve_from
 from .shooting import DEFAULT_ROOT_FINDER, Shooting
 

@@ -41,21 +41,18 @@ from .._bvp.bvp import (
 )
 from .._bvp.guess import guess_horizon, guess_nodes, prepare_guess
 from .._bvp.solution import Solution
-from .._core.custom_types import Args
-from .._core.misc import (
-    block_jacobian,
-    bound_whole,
+from .._core.checks import (
     check_instance,
     check_int,
     check_x64,
     is_traced,
-    jvp_nonzero,
     throw_if_failed,
     traced_args,
-    traced_once,
 )
+from .._core.custom_types import Args
 from .._core.results import first_failure_among, RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
+from .._core.tracing import block_jacobian, bound_whole, jvp_nonzero, traced_once
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .conjugate import (
     _start_directions,

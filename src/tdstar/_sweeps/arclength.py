@@ -28,7 +28,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from .._core.misc import check_int, is_traced, traced_args
+from .._core.checks import check_int, is_traced, traced_args
 from .._core.results import RESULTS
 from .._shooting.continuation_newton import ContinuationNewton
 from .args import to_solution

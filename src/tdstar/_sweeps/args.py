@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 
 from .._bvp.solution import Solution
-from .._core.misc import traced_args
+from .._core.checks import traced_args
 from .._core.results import RESULTS
 from .._shooting.point import Point
 

@@ -15,7 +15,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._core.misc import is_traced
+from .._core.checks import is_traced
 from .._core.results import RESULTS
 from .._shooting.continuation_newton import ContinuationNewton, identity_lu, solve_point
 from .._shooting.point import Point

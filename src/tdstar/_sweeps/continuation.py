@@ -13,7 +13,7 @@ import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 from jaxtyping import Array, Float, Int, PyTree
 
-from .._core.misc import check_int
+from .._core.checks import check_int
 from .._core.results import RESULTS
 from .._shooting.continuation_newton import identity_lu, solve_point
 from .._shooting.point import empty_point, Point, tree_select

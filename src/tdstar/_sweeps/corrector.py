@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Bool, Float, Int
 
-from .._core.misc import block_jacobian
 from .._core.results import RESULTS
+from .._core.tracing import block_jacobian
 from .._shooting.continuation_newton import ContinuationNewton
 from .._shooting.point import Point
 from .._shooting.shooting import final_pass

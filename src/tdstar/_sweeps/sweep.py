@@ -23,14 +23,14 @@ import numpy as np
 from .._bvp.bvp import BVP, node_times, with_horizon
 from .._bvp.guess import guess_horizon, guess_nodes, prepare_guess
 from .._bvp.solution import Solution
-from .._core.custom_types import Args
-from .._core.misc import (
+from .._core.checks import (
     check_instance,
     check_int,
     check_x64,
     is_traced,
     throw_if_failed,
 )
+from .._core.custom_types import Args
 from .._core.results import result_at, RESULTS, ShootingError
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._shooting.continuation_newton import ContinuationNewton
