@@ -1,9 +1,10 @@
 """The per-program XLA:CPU options tdstar chooses from the machine, with and without.
 
 `tdstar._core.tracing.cpu_compiler_options`: on a machine of at most two usable cores
-tdstar compiles its Gauss-Legendre solves with the sequential kernel order and
-`tdstar.direct`'s midpoint program with Eigen's threads off as well; elsewhere XLA's
-defaults. `TDSTAR_CPU_SCHEDULE=sequential|default` forces either. This benchmark
+tdstar compiles `tdstar.direct`'s midpoint program with the sequential kernel order
+and Eigen's threads off; elsewhere, and for every other program, XLA's defaults (the
+Gauss-Legendre solves had the sequential order too until this benchmark showed it no
+longer helps them; its solve rows now check that they are unchanged). `TDSTAR_CPU_SCHEDULE=sequential|default` forces either. This benchmark
 runs both settings in fresh processes (the options are settled once per process),
 interleaved over rounds, each measuring on the obstacle problem (kappa = 0.25,
 m = J = 1, b = 0.1), medians after compilation:

@@ -418,8 +418,8 @@ def test_new_lambdas_and_python_ints_do_not_recompile(weighted):
 
 
 def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
-    """`_tracing.scheduled_jit` (XLA:CPU's sequential kernel order for tdstar's solve on
-    the non-lockstep integrators): the option only where JAX takes it, a top-level
+    """`_tracing.scheduled_jit` (XLA:CPU's sequential kernel order, for `direct`'s
+    midpoint program): the option only where JAX takes it, a top-level
     program on the CPU, on a machine of at most two usable cores unless
     TDSTAR_CPU_SCHEDULE says otherwise, and never over a scheduler the user named in
     XLA_FLAGS; under a transformation the plain program, with the same numbers."""

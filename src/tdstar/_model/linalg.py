@@ -19,9 +19,9 @@ from jaxtyping import Array, Float
 # Cholesky factorisation `A = L D L^T` is a handful of scalar operations instead, and
 # for a diagonal `A` (a frame orthogonal for the metric, as in all of the paper's
 # examples) it reduces to one division per entry when written over the non-zero
-# entries (`_spd_solve_entries` below). Both matrices solved with, the restricted metric
-# and the cost's Hessian in u, are symmetric, and positive definite where the
-# construction is valid (`NonholonomicSystem.check`,
+# entries (`_spd_solve_entries`, `tdstar._model.entries`). Both matrices solved
+# with, the restricted metric and the cost's Hessian in u, are symmetric, and
+# positive definite where the construction is valid (`NonholonomicSystem.check`,
 # `OptimalControlProblem.check_regularity`).
 # ---------------------------------------------------------------------------------
 

@@ -52,7 +52,7 @@ floating-point code. The Hamiltonian that `OptimalControlProblem.hamiltonian` re
 is therefore written over the entries that are not: those of the frame, the metric
 and their derivatives, of the restricted metric (and whether it depends on `q`), of
 the spray and of the cost's quadratic form, found by evaluating the mechanics at a
-few random points (see `_find_structure`). Zeros never enter a product or a
+few random points (`tdstar._model.structure`). Zeros never enter a product or a
 derivative, and the sleigh's vanishing connection (`cos^2 + sin^2 = 1`) is dropped as
 a hand derivation drops it. The matrix form, `OptimalControlProblem.hamiltonian_value`,
 is the same function.

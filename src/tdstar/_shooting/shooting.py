@@ -20,6 +20,7 @@ map with respect to its end times, one more tangent in the same forward pass.
 
 
 import dataclasses
+import functools as ft
 
 import equinox as eqx
 import jax
@@ -411,8 +412,7 @@ def compiled_solve_with_fields(shooting: Shooting, guess, args, root_finder,
     `(Solution, grid, quiet)`, `quiet` the flag `nothing_to_search(grid)`."""
     sol, (grid,) = _solve_from(
         shooting, guess, args, root_finder, max_steps,
-        lambda shooting_, u, args_: final_pass_with_fields(shooting_, u, args_,
-                                                           second_order))
+        ft.partial(final_pass_with_fields, second_order=second_order))
     return sol, grid, nothing_to_search(grid)
 
 
