@@ -90,6 +90,13 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "(the parameter left [p_min, p_max], or a step failed down to `ds_min`). "
         "Outside `jax.jit`, `tdstar.sweep` returns only the branch's points."
     )
+    sweep_interrupted = (
+        "Not solved: the sweep was interrupted (Ctrl-C, a `KeyboardInterrupt`) "
+        "before this point's chunk finished. The finished points are those of "
+        "`tdstar.SweepInterrupted`'s `solution` before it (`error.finished` of "
+        "them): sweep the remaining values, in continuation from the last converged "
+        "point as `guess`."
+    )
 
 
 class IntegrationError(RuntimeError):
