@@ -9,9 +9,10 @@ each control at `u_max`, at `u_min`, or interior) and solves the exact problem:
 Hamilton's equations of the arc's own Hamiltonian (the control fixed at its bound,
 or the unconstrained maximiser for an interior control) on each arc, the state and
 costate continuous at the junctions, and the junction times unknowns fixed by the
-switching conditions `sigma_c = 0` for the control `c` that changes there. Each arc
-is smooth, so the integrator keeps its order: the switching times come out to
-round-off.
+switching conditions `sigma_c = 0` for the control `c` that changes there, taken on
+the side of the junction where `c` is at a bound (on an interior arc `sigma_c`
+vanishes identically: `junction_side`). Each arc is smooth, so the integrator keeps
+its order: the switching times come out to round-off.
 
 Unknowns: the `n` shooting unknowns at `t0` (as `tdstar.solve`), the full state at
 each of the `K - 1` junctions, and the `K` durations of the arcs. Conditions:
@@ -236,7 +237,9 @@ def multi_arc(
     - `root_finder`: default `optimistix.Newton(rtol=1e-10, atol=1e-10)`.
     - `max_steps`, `throw`: as for `tdstar.solve`.
 
-    **Returns:** a `tdstar.Arcs`.
+    **Returns:** a `tdstar.Arcs`. Its `result` is `arc_order_lost` only for a solve
+    that matched every condition with an arc of non-positive duration; a solve that
+    failed otherwise (a singular Jacobian, non-finite numbers) reports that cause.
 
     **Raises:** `ValueError` for a BVP not built from a bounded problem, a guess
     that is not a `tdstar.Solution`, or a malformed structure;
@@ -315,6 +318,25 @@ def _check_structure(structure, ny):
     return structure
 
 
+def junction_side(before, after) -> tuple[int, int]:
+    """The control `c` that changes at a junction between arcs of patterns `before`
+    and `after`, and the side (`0`: the arc before, `1`: the arc after) on whose
+    controls its switching condition `sigma_c = 0` is taken.
+
+    On an interior arc the control is the unconstrained maximiser, at which
+    `sigma_c = w_c - dC/du_c` vanishes identically: a condition taken there is
+    `0 = 0`, a zero row of the shooting Jacobian that fixes no junction time. On a
+    bounded arc `sigma_c` (at the bound) is the multiplier of the box, which
+    crosses zero where the unconstrained maximiser reaches the bound: that is the
+    junction's condition. So it is taken on the bounded side, the arc before for a
+    bound-to-interior junction or a switch between bounds (where, for a cost affine
+    in `u`, `sigma` does not depend on `u` and either side gives the same), the arc
+    after for an interior-to-bound one.
+    """
+    c = int(np.nonzero(np.asarray(before) != np.asarray(after))[0][0])
+    return c, int(before[c] == 0)
+
+
 class _MultiArc(eqx.Module):
     """The multi-arc shooting residual for one structure (a pytree: a new `args` or
     new boundary values reuse the compiled solve)."""
@@ -369,12 +391,14 @@ class _MultiArc(eqx.Module):
         ham = self.ham()
         parts = [(ends[:-1] - nodes[1:]).reshape(-1)]
         for k in range(self.K - 1):
-            # The switching condition of the one control that changes here.
-            c = int(np.nonzero(np.asarray(structure[k])
-                               != np.asarray(structure[k + 1]))[0][0])
+            # The switching condition of the one control that changes here, taken
+            # at the junction with the controls of the side on which that control is
+            # at a bound (`junction_side`).
+            c, side = junction_side(structure[k], structure[k + 1])
+            pattern = structure[k + side]
             q, y, _, py = ham.split(ends[k])
-            u = _arc_controls(problem, np.asarray(structure[k]), q, y, py, args,
-                              0 in structure[k])
+            u = _arc_controls(problem, np.asarray(pattern), q, y, py, args,
+                              0 in pattern)
             parts.append(problem.switching_at(q, y, py, u, args)[c][None])
         parts.append(end_residual(bvp, ends[-1]))
         if bvp.free_time:
@@ -382,6 +406,15 @@ class _MultiArc(eqx.Module):
         else:
             parts.append((jnp.sum(durations) - (bvp.t1 - bvp.t0))[None])
         return jnp.concatenate(parts)
+
+
+def arcs_result(result: RESULTS, durations) -> RESULTS:
+    """`result`, or `arc_order_lost` where the solve succeeded (finite durations
+    that match every condition) but some arc's duration is not positive. A failed
+    solve keeps its own code: its durations may be NaN, which says nothing about
+    the order of the junctions."""
+    lost = (result == RESULTS.successful) & jnp.any(durations <= 0)
+    return RESULTS.where(lost, RESULTS.arc_order_lost, result)
 
 
 @eqx.filter_jit
@@ -397,7 +430,7 @@ def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
     # The codes as `tdstar.solve` reports them, then the arcs' own failure.
     result = first_cause(flows_result(results, R, cost),
                          RESULTS.promote(root.result))
-    result = RESULTS.where(jnp.all(durations > 0), result, RESULTS.arc_order_lost)
+    result = arcs_result(result, durations)
     return nodes, durations, ends, cost, res, result, root.stats["num_steps"]
 
 
