@@ -1,9 +1,11 @@
 """`tdstar.direct`: the paper's discrete variational problem on D_d^(2) (section 6).
 
 Expected values come from closed forms derived in the comments (the double
-integrator's continuous and discrete solutions), from the README's table (shooting on
-8 segments x 16 GL3 steps), or from independent computations (shooting from the
-example's hand-made guess), never from `direct` itself. Float64 (conftest.py).
+integrator's continuous and discrete solutions), from scipy's `solve_bvp` on the
+hand-written equations (tests/scipy_references.py: the obstacle problem at the
+README table's kappa values) or from shooting, never from `direct` itself; where
+`direct`'s O(h^2) error is asserted, its size is a Richardson estimate (the comment
+says which pair). Float64 (conftest.py).
 Compilation dominates: each configuration (problem, node count) is solved once, in a
 module-scoped fixture, and shared.
 """
@@ -16,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+import scipy_references
 
 import tdstar
 from tdstar import NonholonomicSystem, OptimalControlProblem
@@ -452,10 +455,23 @@ def test_condensed_gauss_factorisation_against_dense():
 # The paper's obstacle problem (b = 0.1, m = J = 1, obstacle at (0.5, 0.5)).
 # ---------------------------------------------------------------------------------
 
-# README.md, "The paper's experiment, reproduced": shooting on 8 segments x 16 GL3
-# steps, from the example's hand-made path and continuation in kappa.
-README_COSTS = {0.01: 14.831830, 0.1: 15.865700, 0.25: 16.979868, 0.5: 18.418186}
+# The kappa values of README.md's table ("The paper's experiment, reproduced").
+KAPPAS = (0.01, 0.1, 0.25, 0.5)
 OBSTACLE_START, OBSTACLE_END = [0.0, 0.0, 0.0], [1.0, 1.0, 0.0]
+# GL3 shooting on 8 segments x 16 steps (`obstacle_direct`), against scipy
+# (tests/scipy_references.py, error below 1e-12): the relative cost error and the
+# absolute initial-costate error. They are GL3's discretisation error: the same
+# solves on 32 steps (order 6: the 16-step error is 64/63 of the difference) differ
+# from the 16-step ones by 4.8e-10 in the cost and 2.3e-6 in the costates at kappa =
+# 0.01 (the path passes closest to the obstacle there), by below 4e-13 and 1e-10 at
+# the others, and agree with scipy to 1e-12. Tolerances: 4-10x the measured errors.
+SHOT_ERROR = {0.01: (3e-9, 1e-5), 0.1: (2e-12, 5e-10), 0.25: (2e-12, 5e-10),
+              0.5: (2e-12, 5e-10)}
+# `direct`'s discretisation error in the cost at 64 intervals, estimated by
+# Richardson extrapolation from direct's own pair at 64 and 128 intervals (order 2:
+# the 64-interval error is 4/3 of the difference; 2026-12 code). The errors against
+# scipy are 1.024, 1.000, 1.000 and 1.000 times these.
+DIRECT_ERROR_64 = {0.01: 6.2459e-3, 0.1: 8.5039e-3, 0.25: 1.02475e-2, 0.5: 1.24543e-2}
 
 
 def bent_path(t):
@@ -464,21 +480,12 @@ def bent_path(t):
     return jnp.stack([t + d, t - d, 0.0 * t])
 
 
-def lower_right_path(t, offset=0.3):
-    """examples/chaplygin_obstacle.py's hand-made guess (heading and velocities
-    consistent with the constraint), for the independent reference."""
-
-    def position(t):
-        d = offset * jnp.sin(jnp.pi * t)
-        return jnp.array([t + d, t - d])
-
-    def heading(t):
-        v = jax.jacfwd(position)(t)
-        return jnp.arctan2(v[1], v[0])
-
-    v = jax.jacfwd(position)(t)
-    q = jnp.array([*position(t), heading(t)])
-    return q, jnp.array([jax.grad(heading)(t), jnp.linalg.norm(v)])
+@pytest.fixture(scope="module")
+def scipy_obstacle():
+    """scipy's `solve_bvp` on the hand-written equations, along the README's
+    continuation in kappa (tests/scipy_references.py; about 3 s):
+    `{kappa: (cost, p0)}`."""
+    return scipy_references.obstacle()
 
 
 @pytest.fixture(scope="module")
@@ -491,7 +498,7 @@ def obstacle_direct(obstacle_bvp):
     """`direct` (64 intervals) from the bent configuration path, and shooting seeded
     by it with plain Newton, for each kappa."""
     out = {}
-    for kappa in README_COSTS:
+    for kappa in KAPPAS:
         args = {"kappa": kappa}
         sol = tdstar.direct(obstacle_bvp, args, guess=bent_path, throw=False)
         shot = tdstar.solve(obstacle_bvp, args, guess=sol, steps=16,
@@ -515,47 +522,33 @@ def obstacle_at_nodes(obstacle_bvp, obstacle_direct):
     return at
 
 
-@pytest.fixture(scope="module")
-def obstacle_reference(obstacle_bvp):
-    """The README's procedure, independent of `direct`: Dogleg from the hand-made
-    path at kappa = 0.5, then Newton continuation down in halving steps."""
-    out, previous = {}, None
-    for kappa in (0.5, 0.25, 0.1, 0.05, 0.025, 0.01):
-        if previous is None:
-            dogleg = optx.Dogleg(rtol=1e-10, atol=1e-10)
-            sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=lower_right_path,
-                               steps=16, root_finder=dogleg)
-        else:
-            sol = tdstar.solve(obstacle_bvp, {"kappa": kappa}, guess=previous,
-                               steps=16, root_finder=NEWTON)
-        out[kappa] = previous = sol
-    return out
-
-
-@pytest.mark.parametrize("kappa", list(README_COSTS))
-def test_obstacle_direct_seeds_newton(obstacle_direct, kappa):
+@pytest.mark.parametrize("kappa", KAPPAS)
+def test_obstacle_direct_seeds_newton(obstacle_direct, scipy_obstacle, kappa):
     sol, shot = obstacle_direct[kappa]
+    cost, _ = scipy_obstacle[kappa]
     assert bool(sol.converged), tdstar.RESULTS[sol.result]
     assert float(sol.residual) < 1e-10
     assert bool(shot.converged), tdstar.RESULTS[shot.result]
     assert int(shot.iterations) <= 6
-    assert abs(float(shot.cost) - README_COSTS[kappa]) < 1e-6  # the table's digits
-    # the direct cost is the O(h^2) discretisation of the same optimum
-    assert abs(float(sol.cost) - float(shot.cost)) < 0.05
+    np.testing.assert_allclose(float(shot.cost), cost, rtol=SHOT_ERROR[kappa][0])
+    # The direct cost is the O(h^2) discretisation of the same optimum: its error is
+    # the Richardson estimate's, to 5% (measured: within 2.4%).
+    np.testing.assert_allclose(float(sol.cost) - cost, DIRECT_ERROR_64[kappa],
+                               rtol=0.05)
 
 
-@pytest.mark.parametrize("kappa", list(README_COSTS))
-def test_obstacle_branch_is_the_readme_one(obstacle_direct, obstacle_reference, kappa):
+@pytest.mark.parametrize("kappa", KAPPAS)
+def test_obstacle_branch_is_the_readme_one(obstacle_direct, scipy_obstacle, kappa):
     """The kappa > 0 optima come in pairs of equal cost (docs/direct.md: the point
     reflection through the obstacle's centre with time reversed): the seeded solve
-    must be the README's (the same costates as the independent continuation), and
-    its cost equal to the reference's to 1e-8. (Before direct's step limit, kappa =
-    0.01 landed on the mirror optimum at 64 intervals.)"""
+    must be the README's, the one scipy reaches by continuation in kappa from the
+    path below-right of the obstacle, with the same initial costates to GL3's
+    discretisation error (`SHOT_ERROR`). (Before direct's step limit, kappa = 0.01
+    landed on the mirror optimum at 64 intervals.)"""
     _, shot = obstacle_direct[kappa]
-    ref = obstacle_reference[kappa]
-    assert abs(float(shot.cost) - float(ref.cost)) < 1e-8
-    np.testing.assert_allclose(np.asarray(shot.zs[0, 5:]), np.asarray(ref.zs[0, 5:]),
-                               atol=1e-6)
+    _, p0 = scipy_obstacle[kappa]
+    np.testing.assert_allclose(np.asarray(shot.zs[0, 5:]), p0, rtol=0,
+                               atol=SHOT_ERROR[kappa][1])
 
 
 # Three node counts in the asymptotic range (fitted slopes 2.00 in the cost and 2.02 in
@@ -592,7 +585,11 @@ def test_cvt_from_nothing():
     shot = tdstar.solve(bvp, guess=sol, root_finder=NEWTON)
     assert bool(shot.converged) and float(shot.residual) < 1e-10
     assert int(shot.iterations) <= 6
-    assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
+    # direct's O(h^2) error at 64 intervals: 6.1830e-3 against shooting (whose own
+    # error, 8 x 8 GL3 steps against 8 x 16, is 6e-12), the Richardson estimate from
+    # direct at 64 and 128 intervals 6.1847e-3 (4/3 of their difference).
+    np.testing.assert_allclose(float(sol.cost) - float(shot.cost), 6.1847e-3,
+                               rtol=0.05)
     # p_theta1, p_theta2 are constant along the extremal (theta1, theta2 cyclic):
     # at the direct nodes, exactly (the q-stationarity of a cyclic coordinate).
     pq = np.asarray(sol.zs[:, 5:7])
@@ -613,7 +610,11 @@ def test_rolling_disk_from_nothing():
     assert abs(float(sol.zs[-1, 6 + 2])) < 1e-10  # transversality at the free end
     shot = tdstar.solve(bvp, args, guess=sol, segments=6, steps=10, root_finder=NEWTON)
     assert bool(shot.converged) and float(shot.residual) < 1e-10
-    assert abs(float(sol.cost) - float(shot.cost)) < 1e-2 * float(shot.cost)
+    # direct's O(h^2) error at 64 intervals: 2.7805e-4 against shooting (whose own
+    # error, 6 x 10 GL3 steps against 6 x 20, is 4e-11), the Richardson estimate from
+    # direct at 64 and 128 intervals 2.7796e-4 (4/3 of their difference).
+    np.testing.assert_allclose(float(sol.cost) - float(shot.cost), 2.7796e-4,
+                               rtol=0.05)
 
 
 # ---------------------------------------------------------------------------------
