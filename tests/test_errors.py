@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 import pytest
+import scipy_references
 from helpers import CountingH, sleigh_closed_form_bvp
 
 import tdstar
@@ -77,7 +78,7 @@ def test_double_integrator_closed_form(weighted):
 def test_bc_count_is_checked_at_trace_time():
     # The issue's case: the sleigh with its start fixed (5 conditions) and a `bc`
     # giving 4: before, a least-squares step "converged" to cost 6.65 (the optimum is
-    # 14.5486).
+    # 14.548608, tests/scipy_references.py).
     bvp = tdstar.BVP(
         SLEIGH, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]), None,
         bc=lambda z0, z1, args: z1[:4] - jnp.array([1.0, 1.0, 0.0, 0.0]),
@@ -287,8 +288,14 @@ def test_at_rest_guess_gives_singular_jacobian(sleigh_from_rest):
     sol = sleigh_from_rest
     assert sol.result == tdstar.RESULTS.singular_jacobian
     assert "velocities consistent with the path" in tdstar.RESULTS[sol.result]
-    # The residual and nodes reported are those where the linear solve failed.
-    assert np.isfinite(float(sol.residual))
+    # The residual and nodes reported are those where the linear solve failed: the
+    # first iterate, the straight-line guess at rest with zero costates, along which
+    # the flow stays put (every right-hand side vanishes), so each of the 8 segments
+    # ends 1/8 short in x and y of the next node (the end's conditions likewise).
+    np.testing.assert_allclose(float(sol.residual), 0.125, rtol=0, atol=1e-15)
+    nodes = np.linspace(0.0, 1.0, 9)[:8, None]
+    np.testing.assert_allclose(np.asarray(sol.zs[:8, :2]), np.hstack([nodes, nodes]),
+                               rtol=0, atol=1e-15)
     with pytest.raises(tdstar.ShootingError, match="shooting Jacobian is singular"):
         tdstar.solve(sleigh_rest_to_rest())
 
@@ -299,9 +306,15 @@ def test_guess_with_velocities_follows_the_advice(sleigh_from_rest):
     sol = tdstar.solve(sleigh_rest_to_rest(), guess=sleigh_path, throw=False)
     assert SLEIGH_H.calls == calls
     assert bool(sol.converged), tdstar.RESULTS[sol.result]
-    # The optimum the issue quotes (Levenberg-Marquardt from the at-rest guess finds
-    # the same extremal: measured 14.54860858 at its tolerance).
-    np.testing.assert_allclose(sol.cost, 14.5486, rtol=1e-5)
+    # The optimum against scipy's solve_bvp on the hand-written equations from the
+    # same diagonal path (tests/scipy_references.py: cost 14.548607921975, error below
+    # 1e-12). GL3 on 8 x 8 steps is off by its discretisation error: 1.0e-11 relative
+    # in the cost and 4.5e-10 in the initial costates (8 x 16 steps: 8e-13 and 1e-11;
+    # the 8-step cost error is 64/63 of the difference of the pair, order 6).
+    # Tolerances: about 5x those.
+    cost, p0 = scipy_references.sleigh()
+    np.testing.assert_allclose(float(sol.cost), cost, rtol=5e-11)
+    np.testing.assert_allclose(np.asarray(sol.zs[0, 5:]), p0, rtol=0, atol=2e-9)
 
 
 # ---------------------------------------------------------------------------------
