@@ -97,3 +97,97 @@ def test_failed_arcs_keep_their_own_result():
             == RESULTS.arc_order_lost)
     assert (arcs_result(RESULTS.shooting_max_steps, jnp.array([1.2, -0.2]))
             == RESULTS.shooting_max_steps)
+
+
+# ---------------------------------------------------------------------------------
+# Item 7: the conjugate-point test where its hypotheses fail.
+# ---------------------------------------------------------------------------------
+
+
+def _dummy_velocity_H(q, y, pq, py, args):
+    # The kinematic problem q' = qdot, L = qdot^2 / 2, carried with a velocity y that
+    # H does not depend on: y' = dH/dpy = 0, so d^2H/dpy^2 = 0 (a degenerate
+    # Legendre condition) and the fields never move y.
+    return 0.5 * jnp.sum(pq**2)
+
+
+def _double_integrator_H(q, y, pq, py, args):
+    # q0' = y, y' = py (u = py), L = u^2 / 2 (with s = 1); q1 is a state the dynamics
+    # never change (dH/dpq1 = 0). d^2H/dpy^2 = s.
+    return pq[0] * y[0] + args["s"] * jnp.sum(py**2) / 2
+
+
+@pytest.fixture(scope="module")
+def dummy_velocity():
+    # From q = 0 to q = 1 in unit time, the dummy's end left free (its costate zero
+    # at t1, so that the shooting Jacobian is regular): the minimiser is q = t, of
+    # cost 1/2 (the straight line minimises int qdot^2 / 2, by Cauchy-Schwarz).
+    H = tdstar.Hamiltonian(_dummy_velocity_H, nq=1, ny=1)
+    bvp = tdstar.BVP(H, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]),
+                     tdstar.Fixed(q=[1.0], y=[0.0], free_y=[0]))
+    return bvp, tdstar.solve(bvp, None, check_second_order=True)
+
+
+def test_conjugate_test_does_not_apply_to_a_dummy_velocity(dummy_velocity):
+    # Before: `locally_optimal` False with 64 "conjugate times", one per step point
+    # (the fields' (q, y) block is singular everywhere: det = 0 exactly). Now: no
+    # verdict, with the reason.
+    bvp, sol = dummy_velocity
+    assert abs(float(sol.cost) - 0.5) < 1e-14
+    cp = tdstar.conjugate_points(bvp, sol)
+    assert not bool(cp.applies)
+    assert cp.locally_optimal is None
+    assert cp.conjugate_times.shape == (0,)
+    assert not bool(cp.legendre) and float(cp.legendre_min_eigenvalue) == 0.0
+    assert cp.verdict.startswith("The test does not apply")
+    assert "Legendre condition is degenerate" in cp.verdict
+    assert "d^2H/dpy^2" in cp.verdict and "dummy velocity" in cp.verdict
+    # The same analysis in `solve`'s final pass, the same (absence of) verdict: no
+    # conjugate times, `locally_optimal` None (as if unchecked, but with the times
+    # an empty array: the check ran).
+    assert sol.conjugate_times.shape == (0,)
+    assert sol.locally_optimal is None
+
+
+@pytest.fixture(scope="module")
+def fixed_component():
+    # The double integrator q0'' = u, rest at 0 to rest at 1 in unit time (cost 6,
+    # u = 6 - 12 t: the closed form of tests/test_bounds.py's unbounded problem), with
+    # a second position q1 that nothing moves, its end free (pq1 = 0 at t1).
+    H = tdstar.Hamiltonian(_double_integrator_H, nq=2, ny=1)
+    bvp = tdstar.BVP(H, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0], y=[0.0]),
+                     tdstar.Fixed(q=[1.0, 0.0], y=[0.0], free_q=[1]))
+    sols = {s: tdstar.solve(bvp, {"s": s}) for s in (1.0, -1.0)}
+    return bvp, sols
+
+
+def test_conjugate_test_does_not_apply_to_degenerate_fields(fixed_component):
+    # d^2H/dpy^2 = 1 (the Legendre condition holds) but no field moves q1: the
+    # (q, y) block's row for q1 is zero at every time, sigma_min = 0 on (0, 1].
+    # Before: 64 "conjugate times" and not locally optimal.
+    bvp, sols = fixed_component
+    sol = sols[1.0]
+    assert abs(float(sol.cost) - 6.0) < 1e-12
+    cp = tdstar.conjugate_points(bvp, sol)
+    assert bool(cp.legendre) and float(cp.legendre_min_eigenvalue) == 1.0
+    assert np.all(np.asarray(cp.jacobi)[:, 1, :] == 0.0)  # q1's row, exactly
+    # (sigma_min: round-off of an SVD with a zero row, at most 6e-33 measured.)
+    assert np.max(np.asarray(cp.sigma_min)) < 1e-15
+    assert not bool(cp.applies) and cp.locally_optimal is None
+    assert cp.conjugate_times.shape == (0,)
+    assert "Jacobi fields are degenerate" in cp.verdict
+
+
+def test_a_violated_legendre_condition_is_still_a_verdict(fixed_component):
+    # A negative eigenvalue is not a degenerate one: with s = -1 the extremal
+    # maximises (cost -6), and the Legendre condition, a necessary condition for a
+    # minimum, rules it out: the test applies and says no. (Checked before the
+    # fields' degeneracy: the verdict does not depend on it.)
+    bvp, sols = fixed_component
+    sol = sols[-1.0]
+    assert abs(float(sol.cost) + 6.0) < 1e-12
+    cp = tdstar.conjugate_points(bvp, sol)
+    assert bool(cp.applies) and cp.locally_optimal is not None
+    assert not bool(cp.locally_optimal) and not bool(cp.legendre)
+    assert float(cp.legendre_min_eigenvalue) == -1.0
+    assert cp.verdict.startswith("Not locally optimal: the Legendre condition fails")

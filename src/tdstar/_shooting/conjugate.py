@@ -10,6 +10,8 @@ Jacobi fields are the derivatives of the flow with respect to the start's unknow
 their costate zero), and a conjugate time is a zero of the determinant of their
 `(q, y)` block. docs/second_order.md has the theory; this module computes them as
 HamPath does, by forward-mode differentiation of the solution's own discrete flow.
+Where the test's hypotheses fail (a degenerate Legendre condition, degenerate fields)
+it says so instead of a verdict (`tdstar._shooting.verdict`).
 """
 
 import functools as ft
@@ -33,6 +35,7 @@ from .._core.custom_types import Args
 from .._core.results import first_failure_among, result_code, RESULTS
 from .._core.tracing import block_jacobian
 from .._integrators.base import AbstractFixedStep, first_failure, mark_nonfinite
+from .verdict import legendre_eigenvalues, second_order_verdict, TOUCH_TOLERANCE
 
 
 class ConjugatePoints(eqx.Module):
@@ -54,16 +57,30 @@ class ConjugatePoints(eqx.Module):
         norms (in `[-1, 1]`; it changes sign at a conjugate time of odd multiplicity).
     - `det_sign`: its sign.
     - `conjugate_times`: the conjugate (focal, for a partly free start) times found on
-        `(t0, t1]`, increasing, located to round-off; empty if none.
+        `(t0, t1]`, increasing, located to round-off; empty if none, and empty where
+        the test does not apply (`applies`).
     - `legendre`: whether the strong Legendre condition holds at every `ts` (and
-        every step point of the search grid).
+        every step point of the search grid): the smallest eigenvalue of the Hessian
+        below is positive, above `1e-12` of the largest in size.
     - `legendre_min_eigenvalue`: the smallest eigenvalue met: of the cost's Hessian
         in `u` for a BVP built from a `tdstar.OptimalControlProblem`, else of
         `d^2 H / dpy^2`.
-    - `locally_optimal`: `legendre`, no conjugate time on `(t0, t1]` and every flow
-        successful: the extremal is a strict local minimum for fixed ends (for a
-        partly free end, see docs/second_order.md).
+    - `locally_optimal`: `True` for `legendre`, no conjugate time on `(t0, t1]` and
+        every flow successful: the extremal is a strict local minimum for fixed ends
+        (for a partly free end, see docs/second_order.md). `False` for a conjugate
+        time, a violated Legendre condition (a negative eigenvalue: no minimum), or
+        a failed flow (no verdict). `None` where the test does not apply: no claim
+        either way.
     - `result`: a `tdstar.RESULTS` item, the first failure of the flows.
+    - `applies`: whether the test's hypotheses hold and its flows succeeded, so that
+        its verdict means something: `False` for a degenerate Legendre condition (the
+        Hessian above singular somewhere along the extremal: its smallest eigenvalue
+        within `1e-12` of its largest in size, as for a kinematic problem carried
+        with a dummy velocity), for degenerate Jacobi fields (`sigma_min` below
+        `1e-9` at every point of `(t0, t1]`: a direction of `(q, y)` that no field
+        moves), and where a flow failed. No conjugate times are then located.
+    - `verdict`: the verdict in words, with its reason (why the test does not apply,
+        the first conjugate time, the failing eigenvalue).
     """
 
     ts: Float[Array, " k"]
@@ -75,8 +92,10 @@ class ConjugatePoints(eqx.Module):
     conjugate_times: Float[Array, " m"]
     legendre: Bool[Array, ""]
     legendre_min_eigenvalue: Float[Array, ""]
-    locally_optimal: Bool[Array, ""]
+    locally_optimal: Bool[Array, ""] | None
     result: RESULTS
+    applies: Bool[Array, ""] | None = None
+    verdict: str = eqx.field(static=True, default="")
 
 
 # ---------------------------------------------------------------------------------
@@ -221,15 +240,17 @@ def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
                     per_segment: int, sub_steps, integrand=None):
     """The fields on the grid with their test function and Legendre eigenvalues (see
     `_jacobi_grid`); returns `(grid, segment_results, quads)` with `grid` the tuple
-    `(ts, zs, Js, det, det_sign, sigma_min, min_eigenvalue, result)` that
+    `(ts, zs, Js, det, det_sign, sigma_min, min_eigenvalue, legendre_ratio,
+    result)` (`legendre_ratio` the smallest over the points of the smallest Legendre
+    eigenvalue over the largest in size: `verdict.legendre_eigenvalues`) that
     `conjugate_verdict` reads. Traced: `tdstar.solve(..., check_second_order=True)`
     runs it in its final pass, in place of the flows it would otherwise make again."""
     n = ham.nq + ham.ny
     ts, zs, Js, results, quads = _jacobi_grid(ham, integrator, node_ts, nodes, args,
                                               E, per_segment, sub_steps, integrand)
     det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
-    eig = _legendre_eigenvalues(problem, ham, zs, args)
-    grid = (ts, zs, Js, det, jnp.sign(det), sigma, jnp.min(eig),
+    eig, ratio = legendre_eigenvalues(problem, ham, zs, args)
+    grid = (ts, zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), jnp.min(ratio),
             first_failure_among(results))
     return grid, results, quads
 
@@ -249,8 +270,8 @@ def _analyse_at(problem, sol, args, grid, ts, sub_steps):
     )(ts)
     det, sigma = jax.vmap(lambda J: _test_function(J, n))(Js)
     result = first_failure_among(results)
-    eig = _legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
-    return zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), result
+    eig, ratio = legendre_eigenvalues(problem, sol.hamiltonian, zs, args)
+    return zs, Js, det, jnp.sign(det), sigma, jnp.min(eig), jnp.min(ratio), result
 
 
 # Root finding on the test function within one step, from its left step point. The
@@ -341,35 +362,9 @@ def _refine_touch(sol, args, grid, left, lo, hi, sub_steps):
     return jnp.where(f1 < f2, x1, x2), jnp.minimum(f1, f2)
 
 
-# A minimum of `sigma_min` (which lies in [0, 1]) below this is a conjugate point of
-# even multiplicity: at one, sigma_min is |t - t*| times a slope of order one, so its
-# located minimum is round-off; away from one it is of the order of the distance of
-# closest approach of the fields' span to the vertical.
-TOUCH_TOLERANCE = 1e-9
 # A grid minimum of sigma is searched when at most this fraction of its larger
 # neighbour (1/3 for an exact V on a uniform grid, with a margin for curvature).
 TOUCH_CANDIDATE = 0.5
-
-
-# ---------------------------------------------------------------------------------
-# The strong Legendre condition.
-# ---------------------------------------------------------------------------------
-
-
-def _legendre_eigenvalues(problem, ham, zs, args):
-    def one(z):
-        q, y, pq, py = ham.split(z)
-        if problem is not None:
-            u = problem.optimal_controls(q, y, py, args)
-            hess = jax.hessian(problem.C, argnums=2)(q, y, u, args)
-        else:
-            # H = max over ydot of (py.ydot + pq.rho y - L): d^2H/dpy^2 is the inverse
-            # of d^2L/dydot^2, positive definite exactly when L is strictly convex in
-            # ydot, the strong Legendre condition for a minimum.
-            hess = jax.hessian(lambda py_: ham.H(q, y, pq, py_, args))(py)
-        return jnp.linalg.eigvalsh((hess + hess.T) / 2)[0]
-
-    return jax.vmap(one)(zs)
 
 
 # ---------------------------------------------------------------------------------
@@ -516,8 +511,12 @@ def conjugate_points(
     (and `ts`) and located to round-off by root finding on the fields flowed from the
     step point on its left: Illinois regula falsi where the determinant changes sign,
     golden-section search on `sigma_min` where it touches zero (an even multiplicity).
-    The strong Legendre condition is checked at the same points. docs/second_order.md
-    has the theory.
+    The strong Legendre condition is checked at the same points. Where the test's
+    hypotheses fail (a Legendre Hessian singular along the extremal, as for a
+    kinematic problem carried with a dummy velocity, or Jacobi fields whose `(q, y)`
+    block is singular at every time) the test does not apply: `applies` is `False`,
+    `locally_optimal` is `None`, no conjugate times are located, and `verdict` says
+    why. docs/second_order.md has the theory.
 
     **Arguments:**
 
@@ -529,7 +528,8 @@ def conjugate_points(
         (for a fixed-step integrator `segments * steps + 1` points; for an adaptive
         one, 8 per segment). Given times also join the search grid.
 
-    **Returns:** a `tdstar.ConjugatePoints`.
+    **Returns:** a `tdstar.ConjugatePoints`, whose `verdict` reads the outcome in
+    words.
 
     **Raises:** `ValueError` for a non-converged `sol`, a `sol` that does not match
     `bvp` (another Hamiltonian, state size or interval), a batch of solutions, a `sol`
@@ -556,63 +556,66 @@ def conjugate_verdict(bvp, sol, args, grid, quiet, sub_steps,
                       ts=None) -> ConjugatePoints:
     """From `jacobi_analysis`'s grid (on the device) to the `ConjugatePoints`: the
     fields at `ts` if given, the search for conjugate times on the host (a root find
-    only where the grid brackets one), the verdict. `quiet` is the compiled
+    only where the grid brackets one, and only where the test applies), the verdict
+    (`verdict.second_order_verdict`). `quiet` is the compiled
     `nothing_to_search(grid)`: when it holds and no `ts` are asked for (the usual
-    case), the host reads three scalars and locates nothing. Shared by
+    case), the host reads four scalars and locates nothing. Shared by
     `tdstar.conjugate_points` and `tdstar.solve(..., check_second_order=True)`."""
-    (grid_ts, grid_zs, grid_Js, grid_det, grid_sign, grid_sigma, min_eig,
+    (grid_ts, grid_zs, grid_Js, grid_det, grid_sign, grid_sigma, min_eig, ratio,
      result) = grid
     fields = (grid_ts, grid_zs, grid_Js)
+    from_problem = bvp.problem is not None
     if ts is None:
-        quiet, host_eig, code = jax.device_get((quiet, min_eig, result_code(result)))
+        quiet, host_eig, host_ratio, code = jax.device_get(
+            (quiet, min_eig, ratio, result_code(result)))
         if quiet:
-            legendre = bool(host_eig > 0)
-            return ConjugatePoints(
-                ts=grid_ts, zs=grid_zs, jacobi=grid_Js, sigma_min=grid_sigma,
-                det=grid_det, det_sign=grid_sign, conjugate_times=_no_times(),
-                legendre=_device_bool(legendre), legendre_min_eigenvalue=min_eig,
-                locally_optimal=_device_bool(legendre and _flows_ok(code)),
-                result=result,
-            )
+            # Nothing to search: no candidate, and `sigma_min` not small at t1, so
+            # the fields are not degenerate either.
+            verdict = second_order_verdict(host_eig, host_ratio, _flows_ok(code),
+                                           from_problem, None, None, _no_times)
+            return _points(grid_ts, grid_zs, grid_Js, grid_sigma, grid_det,
+                           grid_sign, min_eig, result, verdict)
     # What the search and the verdict read, in one transfer to the host.
-    host_ts, host_det, host_sigma, host_eig, code = jax.device_get(
-        (grid_ts, grid_det, grid_sigma, min_eig, result_code(result))
+    host_ts, host_det, host_sigma, host_eig, host_ratio, code = jax.device_get(
+        (grid_ts, grid_det, grid_sigma, min_eig, ratio, result_code(result))
     )
     if ts is None:
         ts, zs, Js, det, sign, sigma = (grid_ts, grid_zs, grid_Js, grid_det,
                                         grid_sign, grid_sigma)
     else:
-        zs, Js, det, sign, sigma, at_eig, at_result = _analyse_at(
+        zs, Js, det, sign, sigma, at_eig, at_ratio, at_result = _analyse_at(
             bvp.problem, sol, args, fields, ts, sub_steps
         )
         result = first_failure(result, at_result)
         min_eig = jnp.minimum(min_eig, at_eig)
-        at_ts, at_det, at_sigma, at_eig, code = jax.device_get(
-            (ts, det, sigma, at_eig, result_code(result)))
-        host_eig = min(host_eig, at_eig)
+        at_ts, at_det, at_sigma, at_eig, at_ratio, code = jax.device_get(
+            (ts, det, sigma, at_eig, at_ratio, result_code(result)))
+        host_eig, host_ratio = min(host_eig, at_eig), min(host_ratio, at_ratio)
         order = np.argsort(np.concatenate([host_ts, at_ts]), kind="stable")
         host_ts = np.concatenate([host_ts, at_ts])[order]
         host_det = np.concatenate([host_det, at_det])[order]
         host_sigma = np.concatenate([host_sigma, at_sigma])[order]
-    times, legendre, optimal = _host_verdict(sol, args, fields, host_ts, host_det,
-                                             host_sigma, host_eig, code, sub_steps)
-    # Back to the device in one call (three `jnp.asarray`s cost more than the search).
-    times, legendre, optimal = jax.device_put((times, legendre, optimal))
+    verdict = second_order_verdict(
+        host_eig, host_ratio, _flows_ok(code), from_problem, host_ts, host_sigma,
+        lambda: _conjugate_times(sol, args, fields, host_ts, host_det, host_sigma,
+                                 sub_steps))
+    return _points(ts, zs, Js, sigma, det, sign, min_eig, result, verdict)
+
+
+def _points(ts, zs, Js, sigma, det, sign, min_eig, result, verdict):
+    """The `ConjugatePoints` with the host's `verdict` (a `verdict.Verdict`)."""
+    if verdict.times.size == 0:
+        times = _no_times()
+    else:
+        times = jax.device_put(verdict.times)
+    optimal = (None if verdict.locally_optimal is None
+               else _device_bool(verdict.locally_optimal))
     return ConjugatePoints(
         ts=ts, zs=zs, jacobi=Js, sigma_min=sigma, det=det, det_sign=sign,
-        conjugate_times=times, legendre=legendre, legendre_min_eigenvalue=min_eig,
-        locally_optimal=optimal, result=result,
+        conjugate_times=times, legendre=_device_bool(verdict.legendre),
+        legendre_min_eigenvalue=min_eig, locally_optimal=optimal, result=result,
+        applies=_device_bool(verdict.applies), verdict=verdict.text,
     )
-
-
-def _host_verdict(sol, args, fields, ts, det, sigma, min_eig, code, sub_steps):
-    """The conjugate times located from the test function on the host arrays `ts`,
-    `det`, `sigma`, with the Legendre verdict from `min_eig` and the flows' result
-    code: `(times, legendre, locally_optimal)` as numpy values."""
-    times = _conjugate_times(sol, args, fields, ts, det, sigma, sub_steps)
-    legendre = bool(min_eig > 0)
-    return (np.asarray(times, dtype=float), np.asarray(legendre),
-            np.asarray(legendre and _flows_ok(code) and times.size == 0))
 
 
 def _flows_ok(code) -> bool:
@@ -670,7 +673,7 @@ def _brackets(ts, det, sigma, xp):
 def nothing_to_search(grid):
     """Traced: no candidate for a conjugate time on the grid (`_brackets`), so that
     the host need not read the test function at all."""
-    ts, _, _, det, _, sigma, _, _ = grid
+    ts, _, _, det, _, sigma, _, _, _ = grid
     zeros, changes, touches, at_end = _brackets(ts, det, sigma, jnp)
     return ~(jnp.any(zeros) | jnp.any(changes) | jnp.any(touches) | at_end)
 
