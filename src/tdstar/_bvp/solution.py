@@ -43,8 +43,11 @@ class Solution(eqx.Module):
         `tdstar.conjugate_points`: the strong Legendre condition holds along the path,
         no conjugate time on `(t0, t1]`, and the fields' flows succeeded (a strict
         local minimum for fixed ends; docs/second_order.md); `None` when not checked
-        (not saved either). An empty `conjugate_times` alone is not the verdict: a
-        path that violates the Legendre condition has none and is no minimum.
+        (not saved either), and when the test does not apply (a Legendre condition
+        or Jacobi fields that are degenerate along the extremal; `conjugate_times`
+        is then empty, and `tdstar.conjugate_points(bvp, sol).verdict` says why).
+        An empty `conjugate_times` alone is not the verdict: a path that violates
+        the Legendre condition has none and is no minimum.
     """
 
     converged: Bool[Array, ""]

@@ -534,6 +534,11 @@ def solve(
     - `throw`: raise `tdstar.ShootingError` (or, inside `jax.jit`, an equinox runtime
         error) if the solve fails; if `False`, return the Solution with
         `converged=False` and its `result`.
+    - `check_second_order`: also run the second-order test of
+        `tdstar.conjugate_points` in the final pass, and set the Solution's
+        `conjugate_times` and `locally_optimal` (`None` where the test does not
+        apply: a degenerate Legendre condition or degenerate Jacobi fields, whose
+        reason `conjugate_points(bvp, sol).verdict` gives).
 
     **Returns:** a `tdstar.Solution` (for a free final time, its `t1` and node times
     `ts` those solved for).
