@@ -10,6 +10,7 @@ one chunk size are used throughout, so that each compiled function is reused.
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -187,7 +188,10 @@ def test_chunks_progress_and_turning_back(problem, continuation, references, cap
     values = np.concatenate([KAPPAS, KAPPAS[::-1]])
     sol = tdstar.sweep(bvp, kappa_args(values), guess=start, chunk_size=12,
                        progress_meter=tdstar.TextProgressMeter())
-    assert "24" in capsys.readouterr().err
+    # The whole of stderr: one line, rewritten after each chunk of 12, then closed.
+    assert re.fullmatch(r"\rtdstar\.sweep: 12/24 points, 0 failed, \d+\.\d s"
+                        r"\rtdstar\.sweep: 24/24 points, 0 failed, \d+\.\d s\n",
+                        capsys.readouterr().err)
     assert np.all(np.asarray(sol.converged))
     # The first chunk is the one-call sweep, bit for bit.
     np.testing.assert_array_equal(sol.zs[:12], continuation.zs)
@@ -502,9 +506,38 @@ def test_continuation_newton_is_an_optimistix_root_finder():
     assert ours.result == optx.RESULTS.successful
     np.testing.assert_allclose(ours.value, [1.0, 2.0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(ours.value, ref.value, rtol=0, atol=1e-12)
-    # The factorisation it ends with is that of the Jacobian at (or near) the root.
-    lu = np.asarray(ours.state.lu)
-    assert np.all(np.isfinite(lu)) and not np.allclose(lu, np.eye(2))
+    # The factorisation it ends with is the Jacobian's at the iterate where it was
+    # last refreshed: the documented rule (a fresh Jacobian at the guess, then chord
+    # steps, refreshed at the current iterate when the scaled max-norm correction
+    # shrinks by less than `refresh` = 0.1; accepted once it is <= 1), run here in
+    # numpy, refreshes last at (0.997625, 2.002375), near the root.
+    def jac(x):
+        return np.array([[2 * x[0], 2 * x[1]], [x[1], x[0]]])
+
+    def scaled(du, x):
+        return np.max(np.abs(du / (1e-12 + 1e-12 * np.abs(x))))
+
+    x, J, previous, k = np.array([1.2, 1.7]), None, np.inf, 0
+    while True:
+        R = np.asarray(fn(x, None))
+        du = R if J is None else np.linalg.solve(J, R)
+        norm = scaled(du, x)
+        small = J is not None and norm <= 1
+        refresh = not small and (J is None or (k >= 1 and norm > 0.1 * previous))
+        if refresh:
+            J = jac(x)
+            du = np.linalg.solve(J, R)
+            norm = scaled(du, x)
+        if small or (refresh and norm <= 1):
+            break
+        x, previous, k = x - du, norm, k + 1
+    lu, piv = np.asarray(ours.state.lu), np.asarray(ours.state.piv)
+    rows = np.arange(2)
+    for i, j in enumerate(piv):  # LAPACK's row swaps, in order
+        rows[[i, j]] = rows[[j, i]]
+    PLU = np.empty((2, 2))
+    PLU[rows] = (np.tril(lu, -1) + np.eye(2)) @ np.triu(lu)
+    np.testing.assert_allclose(PLU, J, rtol=0, atol=1e-14)
 
 def test_mode_objects_validate_themselves():
     with pytest.raises(ValueError, match="`predictor`"):
