@@ -11,9 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .._core.checks import is_traced
 from .._core.results import result_code, result_from_code, RESULTS
-from .._integrators.integrate import AbstractIntegrator, GaussLegendre
+from .._integrators.integrate import AbstractIntegrator
 from .._model.hamiltonian import Hamiltonian
+from . import files
 
 
 class Solution(eqx.Module):
@@ -35,7 +37,8 @@ class Solution(eqx.Module):
         non-finite step, these and `residual`, `cost` are at its last finite point,
         where `result` found the cause.)
     - `hamiltonian`, `args`, `integrator`, `steps`: what produced it, so that
-        `evaluate` can re-integrate (absent after `tdstar.load` without a Hamiltonian).
+        `evaluate` can re-integrate (the Hamiltonian is absent after `tdstar.load`
+        without one, and so is an integrator that the file cannot rebuild).
     - `conjugate_times`: with `tdstar.solve(..., check_second_order=True)`, the
         conjugate times on `(t0, t1]` that `tdstar.conjugate_points` finds (empty if
         none); `None` when not checked (and after `tdstar.load`: it is not saved).
@@ -105,10 +108,33 @@ class Solution(eqx.Module):
         """Point `i` (an int, a slice or an index array) of a batch of solutions
         (from `tdstar.sweep`): every array of the batch carries its leading axis.
 
-        **Raises:** `ValueError` for a single (unbatched) Solution.
+        **Arguments:**
+
+        - `i`: as numpy indexes an array of the batch's shape: negative ints count
+            from the end, slices and boolean masks select. A traced `i` (inside
+            `jax.jit`) follows JAX's rules instead: clamped into range.
+
+        **Returns:** the Solution of point `i` (a batch again for a slice or an
+        array).
+
+        **Raises:** `ValueError` for a single (unbatched) Solution; `IndexError` for
+        an index out of range (`i >= len` or `i < -len`), as numpy.
         """
-        if jnp.ndim(self.converged) == 0:
+        batch = jnp.shape(self.converged)
+        if not batch:
             raise ValueError("This Solution is not a batch (from `tdstar.sweep`).")
+        if not is_traced(i):
+            # numpy's rules on an array of the batch's shape: an index out of range
+            # (beyond -len, too) raises, where indexing a JAX array would clamp it
+            # (`result[10]` of 5 points would be point 4).
+            try:
+                np.empty(batch, dtype=np.bool_)[jax.tree_util.tree_map(
+                    lambda x: np.asarray(x) if isinstance(x, jax.Array) else x, i)]
+            except IndexError as e:
+                raise IndexError(
+                    f"Index {i!r:.60} is out of range for this batch of {batch[0]} "
+                    f"Solutions (from `tdstar.sweep`): {e}."
+                ) from None
         return jax.tree_util.tree_map(lambda x: x[i] if eqx.is_array(x) else x, self)
 
     def controls(self, t) -> Float[Array, "... ny"]:
@@ -138,12 +164,25 @@ class Solution(eqx.Module):
         round-trips bit for bit.
 
         The Hamiltonian (a function) is not saved: pass it to
-        `tdstar.load(path, hamiltonian)`. `args` may be any pytree of arrays built
-        from dicts with string keys, lists, tuples and `None`; its structure is stored
-        as JSON beside the arrays (no pickling), so it loads back exactly.
+        `tdstar.load(path, hamiltonian)`, which checks it against a fingerprint saved
+        here: its value and gradient at the saved nodes, with the saved `args`.
+        `args` may be any pytree of arrays built from dicts with string keys, lists,
+        tuples and `None`; its structure is stored as JSON beside the arrays (no
+        pickling), so it loads back exactly. The integrator is described in the file
+        and rebuilt by `load` where the description determines it (see there); every
+        field has a checksum, so that `load` refuses a file altered since.
+
+        The write is atomic: into a temporary file in the same folder, then renamed
+        over `path`, so that a write that fails (a full disk, an interrupt) leaves an
+        existing file at `path` as it was, and no temporary file behind.
+
+        **Arguments:**
+
+        - `path`: the file, a `str` or `os.PathLike`.
 
         **Raises:** `ValueError` for `args` with anything else in it (a string, a
-        function, another object), naming where it sits in `args`.
+        function, another object), naming where it sits in `args` (nothing is
+        written then); `OSError` from the file system, with any old file intact.
         """
         arrays = dict(
             converged=np.asarray(self.converged),
@@ -154,90 +193,18 @@ class Solution(eqx.Module):
             ts=np.asarray(self.ts),
             zs=np.asarray(self.zs),
             steps=np.asarray(-1 if self.steps is None else self.steps),
-            integrator=np.asarray(_integrator_name(self.integrator)),
+            integrator=np.asarray(json.dumps(files.describe_integrator(self.integrator))),
         )
         leaves = []
-        tree = _encode_args(self.args, "args", leaves)
-        arrays["format"] = np.asarray(_FORMAT)
+        tree = files.encode_args(self.args, "args", leaves)
+        arrays["format"] = np.asarray(files.FORMAT)
         arrays["args_tree"] = np.asarray(json.dumps(tree))
         for i, leaf in enumerate(leaves):
             arrays[f"args.{i}"] = leaf
-        np.savez(path, **arrays)
-
-
-# The marker of a tdstar solution file, and the arrays every such file holds.
-_FORMAT = "tdstar.Solution 1"
-_SOLUTION_KEYS = ("converged", "result", "iterations", "residual", "cost", "ts", "zs",
-                  "steps", "integrator", "args_tree")
-
-
-def _encode_args(node, where, leaves):
-    """A JSON description of the pytree `node`; its arrays appended to `leaves`.
-
-    Only containers that rebuild exactly are accepted (dict with string keys, list,
-    tuple, None), and arrays of booleans or numbers (not strings, not objects).
-    """
-    if node is None:
-        return None
-    if type(node) is dict:
-        for key in node:
-            if not isinstance(key, str):
-                raise ValueError(
-                    f"`Solution.save` stores dicts with string keys; `{where}` has "
-                    f"the key {key!r}."
-                )
-        return {"dict": [[key, _encode_args(value, f"{where}[{key!r}]", leaves)]
-                         for key, value in node.items()]}
-    if type(node) in (list, tuple):
-        return {type(node).__name__: [
-            _encode_args(value, f"{where}[{i}]", leaves) for i, value in enumerate(node)
-        ]}
-    if isinstance(node, (bool, int, float, complex, np.generic, np.ndarray, jax.Array)):
-        array = np.asarray(node)
-        if array.dtype.kind in "biufc":
-            leaves.append(array)
-            return {"array": len(leaves) - 1}
-    raise ValueError(
-        f"`Solution.save` stores `args` made of arrays (in dicts, lists, tuples or "
-        f"None); `{where}` is {type(node).__name__} {node!r:.60}, which cannot be "
-        "saved without pickling. Keep such values out of `args`."
-    )
-
-
-def _decode_args(tree, data):
-    if tree is None:
-        return None
-    (kind, content), = tree.items()
-    if kind == "array":
-        return jnp.asarray(data[f"args.{content}"])
-    if kind == "dict":
-        return {key: _decode_args(value, data) for key, value in content}
-    values = [_decode_args(value, data) for value in content]
-    return values if kind == "list" else tuple(values)
-
-
-def _integrator_name(integrator) -> str:
-    if isinstance(integrator, GaussLegendre):
-        return f"GaussLegendre:{integrator.stages}:{integrator.max_newton}"
-    from .._integrators.integrate import SymplecticEuler
-
-    if isinstance(integrator, SymplecticEuler):
-        return f"SymplecticEuler:{integrator.max_newton}"
-    # Adaptive diffrax solvers are not reconstructed from a file.
-    return ""
-
-
-def _integrator_from_name(name: str):
-    from .._integrators.integrate import SymplecticEuler
-
-    kind, *rest = name.split(":")
-    if kind == "GaussLegendre":
-        return GaussLegendre(int(rest[0]), int(rest[1]))
-    if kind == "SymplecticEuler":
-        return SymplecticEuler(int(rest[0]))
-    return None
-
-
+        if self.hamiltonian is not None:
+            arrays.update(files.fingerprint(self.hamiltonian, self.zs, self.args))
+        arrays["digest"] = files.digests(arrays)
+        files.write_atomically(path, arrays)
 
 
 def _split_batch(hamiltonian, zs):
@@ -268,68 +235,122 @@ def _evaluate(sol: Solution, t):
     return jax.vmap(one)(k, t)
 
 
-def load(path, hamiltonian: Hamiltonian | None = None) -> Solution:
+def load(
+    path, hamiltonian: Hamiltonian | None = None, *,
+    integrator: AbstractIntegrator | None = None,
+) -> Solution:
     """Load a `Solution` saved with `Solution.save`.
+
+    As `equinox.tree_deserialise_leaves` takes the part of a model that a file cannot
+    hold, `load` takes the Hamiltonian (a function) and checks it, instead of
+    trusting it: `load(path)` gives the saved arrays without a Hamiltonian, for every
+    integrator; `load(path, hamiltonian)` gives a Solution that `evaluate` can
+    re-integrate (with its integrator), or raises: it never drops the Hamiltonian
+    given.
 
     **Arguments:**
 
     - `path`: the `.npz` file (`.npz` may be left off, as `save` allows).
-    - `hamiltonian`: the Hamiltonian it was solved for; needed for `evaluate` (and for
-        warm starts onto another grid). Without it, the node states still serve as a
+    - `hamiltonian`: the Hamiltonian it was solved for; needed for `evaluate`,
+        `controls`, `sensitivity` and warm starts onto another grid. It is checked
+        against the fingerprint in the file: its value and gradient at the saved
+        nodes, with the saved `args`, must agree with those saved to `1e-9` of the
+        size of its terms there (the largest of `|H|`, `|dH|` and `sum_i |z_i dH_i|`
+        over the nodes of a point: a few ulps of that are the round-off of the same
+        function compiled elsewhere). Without it, the node states still serve as a
         guess on the same grid.
+    - `integrator`: the integrator it was solved with, needed only where the file
+        cannot rebuild it: `tdstar.GaussLegendre`, `tdstar.SymplecticEuler`,
+        `tdstar.RungeKutta` and `tdstar.Adaptive` with a diffrax solver built with
+        its defaults (`diffrax.Tsit5()`) are rebuilt; a solver with other settings
+        and an integrator of your own are recorded by their type only, and must be
+        passed. One passed is checked against the file's (the whole description, or
+        the type where only that is recorded).
 
     **Returns:** the `Solution`, its arrays (and `args`, structure included) equal
-    bit for bit to those saved. The fixed-step integrators are restored; an adaptive
-    one is not, and such a Solution loads without its Hamiltonian (its nodes still
-    serve as a guess on the same grid).
+    bit for bit to those saved. For a batch (a sweep), the Hamiltonian's arrays are
+    given the batch's leading axes, as `tdstar.sweep` gives them, so that `sol[i]` is
+    point `i` with its Hamiltonian.
 
-    **Raises:** `ValueError` for a file that is not a tdstar solution (another `.npz`
-    or `.npy`) or whose result code is not one of `tdstar.RESULTS`.
+    **Raises:** `ValueError`, naming the file (and the field), for a file that is not
+    a tdstar solution (another `.npz`, an `.npy`, a truncated or damaged file); for a
+    field that `Solution.save` does not write (a wrong dtype or shape, `zs` that does
+    not match `ts`, `steps` beyond `2**20`, an `args_tree` or `integrator` that does
+    not parse, a result code that is not one of `tdstar.RESULTS`), that contradicts
+    another (`converged` against `result`, a converged solve with a non-finite
+    `residual`, `cost`, `ts` or `zs`) or that does not match its checksum (altered
+    after saving); for a `hamiltonian` of another state size or that differs from the
+    fingerprint, or given for a file without one (saved from a Solution without a
+    Hamiltonian, or by tdstar before the fingerprint: load it without one and solve
+    again with it as the guess); for a Hamiltonian without the `integrator` the file
+    cannot rebuild, or an `integrator` that is not the file's.
     """
     path = os.fspath(path)
     if not os.path.exists(path) and os.path.exists(path + ".npz"):
         path = path + ".npz"
-    not_ours = (
-        f"{path!r} is not a tdstar solution file (one written by `Solution.save`)"
+    data = files.read_arrays(path)
+    legacy, description, rebuilt, args_tree = files.check_fields(path, data)
+    args = files.decode_args(args_tree, data)
+    if integrator is not None:
+        if not isinstance(integrator, AbstractIntegrator):
+            raise ValueError(
+                f"`integrator` must be a tdstar integrator; got "
+                f"{type(integrator).__name__}."
+            )
+        files.check_integrator_given(integrator, description, repr(path))
+        rebuilt = integrator
+    zs = data["zs"]
+    batch = zs.shape[:-2]
+    if hamiltonian is not None:
+        if not isinstance(hamiltonian, Hamiltonian):
+            raise ValueError(
+                f"`hamiltonian` must be a `tdstar.Hamiltonian`; got "
+                f"{type(hamiltonian).__name__}."
+            )
+        if hamiltonian.size != zs.shape[-1]:
+            raise ValueError(
+                f"{path!r} holds states of size {zs.shape[-1]}, but `hamiltonian` has "
+                f"2 (nq + ny) = {hamiltonian.size} (nq={hamiltonian.nq}, "
+                f"ny={hamiltonian.ny}): it is another system's."
+            )
+        if "fingerprint.H" not in data:
+            raise ValueError(
+                f"{path!r} has no fingerprint of its Hamiltonian ("
+                + ("written by tdstar before the fingerprint" if legacy else
+                   "saved from a Solution without a Hamiltonian")
+                + "), so `hamiltonian` cannot be checked against it: load it without "
+                "one and solve again with it as the guess, on the same grid."
+            )
+        if rebuilt is None and description is not None:
+            raise ValueError(
+                f"{path!r} was solved with {files.label(description)}, which a file "
+                "cannot rebuild: pass it, `tdstar.load(path, hamiltonian, "
+                "integrator=...)`."
+            )
+        if batch:
+            # As `tdstar.sweep` gives it: every array with the batch's leading axes.
+            hamiltonian = jax.tree_util.tree_map(
+                lambda x: jnp.broadcast_to(jnp.asarray(x), batch + jnp.shape(x))
+                if eqx.is_array_like(x) else x, hamiltonian)
+        saved = {k: data[k] for k in ("fingerprint.H", "fingerprint.dH")}
+        mismatch = files.fingerprint_mismatch(
+            saved, files.fingerprint(hamiltonian, zs, args), zs)
+        if mismatch is not None:
+            raise ValueError(
+                f"{path!r} was solved for another Hamiltonian than `hamiltonian`: "
+                f"{mismatch}, with the saved `args`."
+            )
+    steps = int(data["steps"])
+    return Solution(
+        converged=jnp.asarray(data["converged"]),
+        result=result_from_code(data["result"]),
+        iterations=jnp.asarray(data["iterations"]),
+        residual=jnp.asarray(data["residual"]),
+        cost=jnp.asarray(data["cost"]),
+        ts=jnp.asarray(data["ts"]),
+        zs=jnp.asarray(zs),
+        hamiltonian=hamiltonian,
+        args=args,
+        integrator=rebuilt,
+        steps=None if steps < 0 else steps,
     )
-    try:
-        data = np.load(path, allow_pickle=False)
-    except ValueError as e:  # neither .npy nor .npz, or a pickled object array
-        raise ValueError(f"{not_ours}: {e}") from None
-    if not isinstance(data, np.lib.npyio.NpzFile):
-        raise ValueError(f"{not_ours}: it holds a single array (an .npy file).")
-    with data:
-        missing = [key for key in ("format",) + _SOLUTION_KEYS if key not in data.files]
-        if missing or str(data["format"]) != _FORMAT:
-            raise ValueError(
-                f"{not_ours}: "
-                + (f"it lacks {', '.join(missing)}." if missing
-                   else f"its format is {str(data['format'])!r}, not {_FORMAT!r}.")
-            )
-        code = data["result"]
-        if not np.issubdtype(code.dtype, np.integer) or not np.all(
-            (0 <= code) & (code < len(RESULTS))
-        ):
-            raise ValueError(
-                f"{path!r} holds the result code {code.tolist()!r}, which is not one "
-                f"of `tdstar.RESULTS` (0..{len(RESULTS) - 1}): the file was altered "
-                "or written by another version of tdstar."
-            )
-        args = _decode_args(json.loads(str(data["args_tree"])), data)
-        steps = int(data["steps"])
-        integrator = _integrator_from_name(str(data["integrator"]))
-        return Solution(
-            converged=jnp.asarray(data["converged"]),
-            result=result_from_code(code),
-            iterations=jnp.asarray(data["iterations"]),
-            residual=jnp.asarray(data["residual"]),
-            cost=jnp.asarray(data["cost"]),
-            ts=jnp.asarray(data["ts"]),
-            zs=jnp.asarray(data["zs"]),
-            hamiltonian=hamiltonian if integrator is not None else None,
-            args=args,
-            integrator=integrator,
-            steps=None if steps < 0 else steps,
-        )
-
-
