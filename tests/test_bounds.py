@@ -246,7 +246,15 @@ def test_trace_time_errors():
     z = jnp.array([0.0, 0.0, 0.1, 0.2])
     with pytest.raises(ValueError, match="epsilon"):
         h(z, None)
-    assert np.isfinite(float(h(z, {"epsilon": 0.1})))
+    # With it, H at (x, v, p_x, p_v) = (0, 0, 0.1, 0.2) is max over |u| < 1 of
+    # 0.2 u - u^2 / 2 + 0.1 log(1 - u^2) (p_x v = 0; the box's barrier is
+    # -log(1 - u^2)): stationary where (0.2 - u)(1 - u^2) = 0.2 u, the cubic
+    # u^3 - 0.2 u^2 - 1.2 u + 0.2 = 0, whose one root inside the box is the maximiser.
+    roots = np.roots([1.0, -0.2, -1.2, 0.2]).real
+    u = roots[np.abs(roots) < 1].item()
+    np.testing.assert_allclose(float(h(z, {"epsilon": 0.1})),
+                               0.2 * u - u**2 / 2 + 0.1 * np.log(1 - u**2),
+                               rtol=0, atol=1e-15)
 
     plane = tdstar.NonholonomicSystem(
         lambda q, args: jnp.eye(2), lambda q, args: jnp.eye(2), nq=2, ny=2
