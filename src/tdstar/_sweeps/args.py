@@ -109,11 +109,33 @@ def batched_guess(bvp, guess, ts, segments, batch):
     return zs
 
 
+def _nonfinite_as_state(points: Point) -> Point:
+    """A point whose root finder met non-finite unknowns, read as every other
+    non-finite point is: `RESULTS.nonfinite_state`, NaN cost, residual and end state.
+
+    `optimistix.root_find` stops with its `nonfinite` code, without evaluating
+    anything, at unknowns that are not finite (a NaN `guess`, or the tangent
+    predictor towards a NaN parameter value): its loop's values are then the zeros
+    it starts from, a cost and residual of 0.0 that no solve computed. A NaN
+    parameter value otherwise reaches the flows (the other predictors, independent
+    solves) and reads `nonfinite_state` with NaN cost: now in every mode. (The
+    unknowns `u` are kept: they are the non-finite ones the solve was given.)
+    """
+    bad = points.result == RESULTS.nonfinite
+    nan = lambda x: jnp.where(bad, jnp.nan, x)  # noqa: E731
+    return Point(
+        u=points.u, result=RESULTS.where(bad, RESULTS.nonfinite_state, points.result),
+        iterations=points.iterations, residual=nan(points.residual),
+        cost=nan(points.cost), end=nan(points.end),
+    )
+
+
 # Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
 # broadcast) it cost a sizeable fraction of a short sweep's compiled solves
 # (BENCHMARKS.md, bench_bounds).
 @eqx.filter_jit
 def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
+    points = jax.vmap(_nonfinite_as_state)(points)
     nodes = jax.vmap(shooting.nodes)(points.u)
     zs = jnp.concatenate([nodes, points.end[:, None]], axis=1)
     # Per point: for a free final time each has its own horizon.
