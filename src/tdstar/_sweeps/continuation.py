@@ -26,6 +26,13 @@ PREDICTOR_DEGREE = {"none": 0, "secant": 1, "quadratic": 2, "cubic": 3, "quartic
                     "tangent": 0}
 PREDICTORS = tuple(PREDICTOR_DEGREE)
 _HISTORY = 1 + max(PREDICTOR_DEGREE.values())
+# The most halvings of a step: 52, the bits of float64's significand after the
+# leading one. After k halvings the sub-step is 2^-k of the step `b - a` from the
+# newest value `a` towards `b`. For a step no larger than the value itself
+# (`|b - a| <= |a|`, every continuation worth the name), past k = 52 it is at most
+# `2^-53 |a|`, less than the spacing of float64 numbers at `a`: the sub-step's value
+# rounds to `a` itself or to its neighbour, and no shorter step exists to try.
+MAX_HALVINGS = 52
 
 
 class Continuation(eqx.Module):
@@ -49,10 +56,13 @@ class Continuation(eqx.Module):
         root finder `tdstar.ContinuationNewton`). Where the sweep turns back, the
         extrapolation restarts from the newest point.
     - `max_halvings`: the most failed attempts towards one value (each halves the
-        step); `0` disables sub-stepping. Default 8.
+        step); `0` disables sub-stepping. Default 8, at most 52: after 52 halvings
+        the sub-step is float64's `eps = 2^-52` times the step, and past that (for
+        a step no larger than the parameter's value `|a|`) it is shorter than the
+        spacing of float64 numbers at `a`: there is no shorter step to try.
 
     **Raises:** `ValueError` for an unknown `predictor` or a `max_halvings` that is
-    not an int `>= 0`.
+    not an int in `[0, 52]`.
     """
 
     predictor: str = "quartic"
@@ -64,6 +74,15 @@ class Continuation(eqx.Module):
                 f"`predictor` must be one of {PREDICTORS}; got {self.predictor!r}."
             )
         check_int("max_halvings", self.max_halvings, 0)
+        if self.max_halvings > MAX_HALVINGS:
+            raise ValueError(
+                f"`max_halvings` must be at most {MAX_HALVINGS}; got "
+                f"{self.max_halvings!r}. After {MAX_HALVINGS} halvings a sub-step is "
+                "float64's eps = 2^-52 times the step; past that (for a step no "
+                "larger than the parameter's value) it is shorter than float64's "
+                "spacing at the value, so there is no shorter step to try. Give a "
+                "finer sequence of values instead."
+            )
 
 
 class _Path(eqx.Module):
