@@ -32,7 +32,13 @@ from .._core.checks import check_int, is_traced, traced_args
 from .._core.results import RESULTS
 from .._shooting.continuation_newton import ContinuationNewton
 from .args import to_solution
-from .batching import slice_tree
+from .batching import (
+    chunk_ready,
+    interrupted,
+    slice_tree,
+    SweepInterrupted,
+    wait_until_ready,
+)
 from .corrector import _Context
 from .parameter import _as_path, _with, parameter_start
 from .walk import _arclength_chunk, _BRANCH_POINT, _Carry, _Config, _FOLD, _Record
@@ -278,23 +284,42 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
     batch = mode.max_steps
     records = []
     traced = is_traced((ctx, cfg, carry))
+    several = batch > chunk_size
     meter = None if traced else progress_meter.init(batch, "tdstar.sweep")
-    for start in range(0, batch, chunk_size):
-        stop = min(start + chunk_size, batch)
-        # Every chunk is the same compiled program (the last one runs past `batch`
-        # and its extra records are dropped); the branch goes on from the carry.
-        carry, rec = _arclength_chunk(ctx, cfg, carry, length=chunk_size,
-                                      enabled=enabled)
-        records.append(rec)
-        if traced:
-            continue
-        ended = bool(carry.ended)
-        failed = int(np.sum(np.asarray(rec.on_branch & (rec.point.result
-                                                        != RESULTS.successful))))
-        meter = progress_meter.update(meter, (batch if ended else stop) - start,
-                                      failed)
-        if ended:
-            break  # the rest would be `branch_ended` records
+    running = None  # the running chunk's (carry, records), once its call returned
+    try:
+        for start in range(0, batch, chunk_size):
+            stop = min(start + chunk_size, batch)
+            # Every chunk is the same compiled program (the last one runs past
+            # `batch` and its extra records are dropped); the branch goes on from
+            # the carry.
+            running = None
+            running = _arclength_chunk(ctx, cfg, carry, length=chunk_size,
+                                       enabled=enabled)
+            if traced:
+                carry, rec = running
+                records.append(rec)
+                continue
+            if several:
+                wait_until_ready(running)  # so that Ctrl-C is seen (`in_chunks`)
+            carry, rec = running
+            records.append(rec)
+            running = None
+            ended = bool(carry.ended)
+            failed = int(np.sum(np.asarray(rec.on_branch & (rec.point.result
+                                                            != RESULTS.successful))))
+            meter = progress_meter.update(meter, (batch if ended else stop) - start,
+                                          failed)
+            if ended:
+                break  # the rest would be `branch_ended` records
+    except KeyboardInterrupt as e:
+        if traced or not several:
+            raise
+        progress_meter.close(meter)
+        if running is not None and chunk_ready(running):
+            records.append(running[1])  # the running chunk had finished
+        raise _interrupted_branch(shooting, ctx, cfg, carry, enabled, records, args,
+                                  path, batch) from e
     if not traced:
         progress_meter.close(meter)
     rec = records[0] if len(records) == 1 else jtu.tree_map(
@@ -302,6 +327,23 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
     batch = min(batch, rec.lam.shape[0])
     rec = slice_tree(rec, 0, batch)
     return _to_branch(shooting, rec, args, path, batch)
+
+
+def _interrupted_branch(shooting, ctx, cfg, carry, enabled, records, args, path,
+                        batch) -> SweepInterrupted:
+    """The `SweepInterrupted` of a branch stopped by an interrupt, with the branch
+    of the records kept (none: a branch of no points, from the records' shapes)."""
+    if records:
+        rec = jtu.tree_map(lambda *xs: jnp.concatenate(xs), *records)
+    else:
+        shapes = eqx.filter_eval_shape(_arclength_chunk, ctx, cfg, carry, length=1,
+                                       enabled=enabled)[1]
+        rec = jtu.tree_map(lambda x: jnp.zeros((0,) + x.shape[1:], x.dtype), shapes)
+    size = min(batch, rec.lam.shape[0])
+    branch = _to_branch(shooting, slice_tree(rec, 0, size), args, path, size)
+    err = interrupted(int(branch.size), batch, branch=True)
+    err.branch, err.solution = branch, branch.solution
+    return err
 
 
 def _to_branch(shooting, rec: _Record, args, path, batch) -> Branch:

@@ -1,5 +1,6 @@
 """Independent solves (the `tdstar.Independent` mode of `tdstar.sweep`), and the
-chunking, padding and progress reporting that every mode shares.
+chunking, padding and progress reporting that every mode shares, with the keeping
+of finished chunks on an interrupt (`tdstar.SweepInterrupted`).
 
 Independent solves run one after another on each device (`lax.map`) or vectorised
 (`jax.vmap`), sharded over the devices with `jax.shard_map`: the batch is padded to a
@@ -7,6 +8,7 @@ multiple of the device count and the padding dropped from the result.
 """
 
 import math
+import time
 
 import equinox as eqx
 import jax
@@ -18,7 +20,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .._core.checks import is_traced
 from .._core.results import RESULTS
 from .._shooting.continuation_newton import ContinuationNewton, identity_lu, solve_point
-from .._shooting.point import Point
+from .._shooting.point import empty_point, Point
 from .progress import AbstractProgressMeter, NoProgressMeter
 
 
@@ -93,26 +95,151 @@ def _stack(chunks):
     return jtu.tree_map(lambda *xs: jnp.concatenate(xs), *chunks)
 
 
+class SweepInterrupted(KeyboardInterrupt):
+    """Raised by `tdstar.sweep` when it is interrupted (Ctrl-C: a `KeyboardInterrupt`)
+    while it runs in several chunks, outside `jax.jit`: the points finished so far
+    are kept, as `tdstar.ShootingError` keeps a sweep's partial results.
+
+    A subclass of `KeyboardInterrupt`: `except KeyboardInterrupt` still catches it,
+    and uncaught it ends the program as Ctrl-C does.
+
+    The chunks run in order, and the interrupt is looked for between them: the
+    chunks finished before it are kept; the one running when it came is kept if it
+    had finished, else dropped (a compiled call cannot be stopped half-way: on a CPU
+    Python sees the interrupt only when the running chunk returns, and then drops
+    that chunk; on an accelerator, whose calls run asynchronously, the sweep returns
+    at once and the dropped chunk's computation may run on in the background). A
+    sweep in one chunk (no `chunk_size` below the number of points, no progress
+    meter) has nothing to keep: its interrupt is left a plain `KeyboardInterrupt`.
+
+    **Attributes:**
+
+    - `solution`: a batched `tdstar.Solution` over every point of the sweep, as
+        `tdstar.sweep` would have returned it: the finished points as they were
+        solved, the others not converged, with the result
+        `RESULTS.sweep_interrupted`, NaN cost, residual and node states (and node
+        times, for a free final time), and 0 iterations. With `tdstar.Arclength`,
+        `branch.solution`.
+    - `finished`: the number of finished points, the first `finished` of the sweep.
+    - `branch`: with `tdstar.Arclength`, the `tdstar.Branch` of the points reached,
+        as if the branch had ended there (`branch.size == finished`); else `None`.
+    """
+
+    solution = None
+    finished = 0
+    branch = None
+
+
+def interrupted(finished: int, total: int, branch: bool = False) -> SweepInterrupted:
+    """The `SweepInterrupted` of a sweep stopped after `finished` of `total` points
+    (of a branch of at most `total`); its `solution` and `branch` are for the
+    caller to attach."""
+    if branch:
+        message = (
+            f"tdstar.sweep (tdstar.Arclength) was interrupted after {finished} "
+            f"points of the branch (of at most {total}). The branch up to there is "
+            "attached as `error.branch` (its Solution also as `error.solution`); to "
+            "go on, start another `tdstar.Arclength` from its last point (that "
+            "point as `guess`, its parameter value in `args`)."
+        )
+    else:
+        message = (
+            f"tdstar.sweep was interrupted after {finished} of {total} points. The "
+            "finished points are attached as `error.solution` (the first "
+            "`error.finished`; the others have the result "
+            "`RESULTS.sweep_interrupted`); to go on, sweep the remaining values, in "
+            "continuation with the last converged point as `guess`."
+        )
+    err = SweepInterrupted(message)
+    err.finished = finished
+    return err
+
+
+def chunk_ready(tree) -> bool:
+    """Whether every array of `tree` is computed."""
+    return all(x.is_ready() for x in jtu.tree_leaves(tree) if isinstance(x, jax.Array))
+
+
+def wait_until_ready(tree) -> None:
+    """Wait for a chunk's results, in short sleeps rather than one blocking call:
+    Python runs a Ctrl-C's handler only between its own instructions, so a wait
+    inside the runtime would defer the interrupt to the chunk's end. (On a CPU a
+    compiled call usually returns finished: nothing to wait for.)"""
+    delay = 5e-5
+    while not chunk_ready(tree):
+        time.sleep(delay)
+        delay = min(2 * delay, 2e-3)  # a chunk's end is seen within 2 ms
+
+
+def unfinished(placeholder: Point, count: int) -> Point:
+    """`count` points that an interrupt left unsolved, shaped as the unbatched
+    `placeholder` (e.g. `empty_point`): NaN unknowns, cost, residual and end state,
+    0 iterations, the result `RESULTS.sweep_interrupted`."""
+
+    def fill(x, value):
+        return jnp.full((count,) + jnp.shape(x), value, jnp.result_type(x))
+
+    return Point(
+        u=fill(placeholder.u, jnp.nan),
+        result=jtu.tree_map(lambda code: fill(code, code),
+                            RESULTS.sweep_interrupted),
+        iterations=fill(placeholder.iterations, 0),
+        residual=fill(placeholder.residual, jnp.nan),
+        cost=fill(placeholder.cost, jnp.nan), end=fill(placeholder.end, jnp.nan),
+    )
+
+
 def in_chunks(run, batch: int, chunk_size: int,
-              progress_meter: AbstractProgressMeter) -> Point:
+              progress_meter: AbstractProgressMeter, placeholder) -> Point:
     """`run(start, stop)` over the chunks of the batch (each result possibly padded),
-    reporting to the progress meter; the points, stacked and unpadded."""
+    reporting to the progress meter; the points, stacked and unpadded.
+
+    **Raises:** `SweepInterrupted` on a `KeyboardInterrupt` when there are several
+    chunks, outside `jax.jit`. Its `solution` here is the batch of points: the
+    finished ones, then `unfinished(placeholder(), ...)` for the rest (the caller
+    makes them a Solution); `placeholder`, `() -> Point`: one point of the right
+    shapes, made only then.
+    """
     chunks = []
     state = progress_meter.init(batch, "tdstar.sweep")
-    for start in range(0, batch, chunk_size):
-        stop = min(start + chunk_size, batch)
-        points = run(start, stop)
-        if jnp.shape(points.cost)[0] != stop - start:
-            points = slice_tree(points, 0, stop - start)
-        chunks.append(points)
-        # Inside a user's `jax.jit` the points are traced: a meter runs on the host
-        # between compiled chunks, so there it reports nothing. (Nor is anything
-        # counted for the default meter: the count waits for the chunk's results.)
-        if not is_traced(points) and not isinstance(progress_meter, NoProgressMeter):
-            state = progress_meter.update(
-                state, stop - start,
-                int(np.sum(np.asarray(points.result != RESULTS.successful))),
-            )
+    several = batch > chunk_size
+    start = stop = 0
+    points = None  # the running chunk's, once its call has returned
+    try:
+        for start in range(0, batch, chunk_size):
+            stop = min(start + chunk_size, batch)
+            points = None
+            points = run(start, stop)
+            traced = is_traced(points)
+            if several and not traced:
+                # Each chunk waited for, so that an interrupt finds the finished ones
+                # finished (a chain of asynchronous calls would return at once, and
+                # the interrupt come after the sweep).
+                wait_until_ready(points)
+            if jnp.shape(points.cost)[0] != stop - start:
+                points = slice_tree(points, 0, stop - start)
+            chunks.append(points)
+            # Inside a user's `jax.jit` the points are traced: a meter runs on the
+            # host between compiled chunks, so there it reports nothing. (Nor is
+            # anything counted for the default meter: the count waits for the
+            # chunk's results.)
+            if not traced and not isinstance(progress_meter, NoProgressMeter):
+                state = progress_meter.update(
+                    state, stop - start,
+                    int(np.sum(np.asarray(points.result != RESULTS.successful))),
+                )
+    except KeyboardInterrupt as e:
+        progress_meter.close(state)
+        if not several or is_traced((chunks, points)):
+            raise
+        done = sum(int(jnp.shape(c.cost)[0]) for c in chunks)
+        if points is not None and done == start and chunk_ready(points):
+            # The running chunk had finished, but was not kept yet.
+            chunks.append(slice_tree(points, 0, stop - start))
+            done = stop
+        err = interrupted(done, batch)
+        err.solution = _stack(chunks + [unfinished(placeholder(), batch - done)])
+        raise err from e
     progress_meter.close(state)
     return chunks[0] if len(chunks) == 1 else _stack(chunks)
 
@@ -210,4 +337,5 @@ def run_independent(mode: Independent, shooting, root_finder, fixed, dyn, u0, ba
         return _independent(shooting, root_finder, fixed, chunk_u0, chunk_dyn,
                             max_steps=max_steps, vmap=bool(mode.vmap), mesh=mesh)
 
-    return in_chunks(run, batch, chunk_size, progress_meter)
+    return in_chunks(run, batch, chunk_size, progress_meter,
+                     lambda: empty_point(shooting, u0.shape[1]))

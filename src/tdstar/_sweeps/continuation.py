@@ -281,4 +281,5 @@ def run_continuation(mode: Continuation, shooting, root_finder, fixed, dyn, u0, 
                                      max_steps=max_steps)
         return points
 
-    return in_chunks(run, batch, chunk_size, progress_meter)
+    return in_chunks(run, batch, chunk_size, progress_meter,
+                     lambda: empty_point(shooting, u0.shape[0]))

@@ -4,13 +4,16 @@ The paper chooses the obstacle strength `kappa` by solving for several values an
 comparing costs (section 3.3); users of indirect methods live on continuation, since
 the hardest part of shooting is the initial guess and a path of solutions from an
 easy problem to a hard one is how they get it. `sweep` is the entry point; the work is
-in its parts: `_continuation.py` (the `Continuation` mode), `_batching.py` (the
-`Independent` mode, chunks, padding, sharding), `_continuation_newton.py` (the
-default root finder), `_sweep_args.py` (which leaves are swept), `_progress.py`, and
-`_sensitivity.py` for derivatives along a sweep.
+in its parts here in `_sweeps/`: `continuation.py` (the `Continuation` mode),
+`batching.py` (the `Independent` mode, chunks, padding, sharding, interrupts),
+`arclength.py` with `walk.py` and `corrector.py` (the `Arclength` mode), `args.py`
+(which leaves are swept, and the points as a Solution), `progress.py`; and below,
+`_shooting/continuation_newton.py` (the default root finder) and
+`_shooting/sensitivity.py` for derivatives along a sweep.
 
 Every inner solve runs with `throw=False`: a failing point gets its own result code
-and never aborts the sweep nor disturbs its neighbours.
+and never aborts the sweep nor disturbs its neighbours. An interrupt (Ctrl-C) between
+chunks keeps the chunks finished (`tdstar.SweepInterrupted`).
 """
 
 from typing import Any
@@ -37,7 +40,7 @@ from .._shooting.continuation_newton import ContinuationNewton
 from .._shooting.shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
 from .arclength import Arclength, Branch, run_arclength
 from .args import batched_guess, split_args, to_solution
-from .batching import Independent, run_independent
+from .batching import Independent, run_independent, SweepInterrupted
 from .continuation import Continuation, continuation_points, run_continuation
 from .progress import AbstractProgressMeter, NoProgressMeter
 
@@ -100,7 +103,8 @@ def sweep(
     - `chunk_size`: run the sweep in chunks of this many points, one compiled call
         each (the same compiled function for every chunk; the last is padded). By
         default one call for the whole sweep, or chunks of about 2% with a progress
-        meter.
+        meter. In several chunks, an interrupt (Ctrl-C) keeps the finished ones:
+        see `tdstar.SweepInterrupted`.
     - `progress_meter`: `tdstar.NoProgressMeter()` (default), `tdstar.
         TextProgressMeter()` (a line on stderr) or `tdstar.TqdmProgressMeter()`,
         updated after every chunk. Not available inside `jax.jit`.
@@ -118,7 +122,9 @@ def sweep(
     all points: `eqx.filter_vmap(lambda s: s.evaluate(ts))(sol)`. For independent
     solves on several devices the arrays are sharded over them. Derivatives along
     the sweep: `tdstar.sensitivity(bvp, sol)`. A continuation step that could not
-    be completed has the result `RESULTS.continuation_step_rejected`. With
+    be completed has the result `RESULTS.continuation_step_rejected`. A point whose
+    parameter value or guess is not finite has the result `RESULTS.nonfinite_state`
+    and NaN cost and residual, in every mode. With
     `tdstar.Arclength`, a `tdstar.Branch` instead: that Solution over the branch's
     points (`branch.solution`) with the parameter values, arclengths and tangents
     along it, and the folds and branch points located.
@@ -136,6 +142,11 @@ def sweep(
         a `root_finder` other than `tdstar.ContinuationNewton`; and as
         `tdstar.solve` for a malformed problem or guess.
     - `tdstar.ShootingError` with `throw=True` if any point failed.
+    - `tdstar.SweepInterrupted` (a `KeyboardInterrupt`) on an interrupt (Ctrl-C)
+        while the sweep runs in several chunks, outside `jax.jit`: the points
+        finished attached as `error.solution` (the others marked
+        `RESULTS.sweep_interrupted`), and with `tdstar.Arclength` the branch so far
+        as `error.branch`.
     """
     check_x64("tdstar.sweep")
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
@@ -179,8 +190,19 @@ def sweep(
     else:
         u0 = _initial_unknowns(shooting, guess, batch, continuation)
         run = run_continuation if continuation else run_independent
-        points = run(mode, shooting, root_finder, fixed, dyn, u0, batch, chunk_size,
-                     progress_meter, max_steps)
+        try:
+            points = run(mode, shooting, root_finder, fixed, dyn, u0, batch,
+                         chunk_size, progress_meter, max_steps)
+        except SweepInterrupted as err:
+            # The points kept, finished and not, as the Solution the sweep returns;
+            # the unsolved ones' node states all NaN (not the boundary values that
+            # the problem fixes, which `to_solution` would put in).
+            sol = to_solution(shooting, err.solution, dyn, fixed, batch)
+            unsolved = ~sol.converged & (sol.result == RESULTS.sweep_interrupted)
+            err.solution = eqx.tree_at(
+                lambda s: s.zs, sol,
+                jnp.where(unsolved[:, None, None], jnp.nan, sol.zs))
+            raise
         sol = to_solution(shooting, points, dyn, fixed, batch)
     if throw:
         sol = _raise_if_any_failed(sol)
