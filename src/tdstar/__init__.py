@@ -58,7 +58,10 @@ from ._shooting.sensitivity import (
 )
 from ._shooting.shooting import solve as solve
 from ._sweeps.arclength import Arclength as Arclength, Branch as Branch
-from ._sweeps.batching import Independent as Independent
+from ._sweeps.batching import (
+    Independent as Independent,
+    SweepInterrupted as SweepInterrupted,
+)
 from ._sweeps.continuation import Continuation as Continuation
 from ._sweeps.progress import (
     AbstractProgressMeter as AbstractProgressMeter,
