@@ -313,9 +313,11 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
             if ended:
                 break  # the rest would be `branch_ended` records
     except KeyboardInterrupt as e:
-        if traced or not several:
+        if traced:
             raise
         progress_meter.close(meter)
+        if not several:
+            raise  # nothing finished to keep
         if running is not None and chunk_ready(running):
             records.append(running[1])  # the running chunk had finished
         raise _interrupted_branch(shooting, ctx, cfg, carry, enabled, records, args,
