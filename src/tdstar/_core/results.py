@@ -97,6 +97,24 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "them): sweep the remaining values, in continuation from the last converged "
         "point as `guess`."
     )
+    controls_saturated = (
+        "The shooting Jacobian is singular (or the flow became non-finite) with every "
+        "control at one of its bounds at most shooting nodes: where the controls are "
+        "at their bounds the flow does not depend on the costates, so Newton's step "
+        "is undefined there. The usual cause is end conditions that the bounded "
+        "controls cannot reach in this time, and then the problem has no solution: "
+        "widen `bounds`, lengthen the horizon, or solve for the shortest time with "
+        "`tdstar.FreeTime`. If they can be reached, start from a guess whose controls "
+        "lie inside the box (the solution with wider bounds, followed with "
+        "`tdstar.sweep` as they narrow)."
+    )
+    infeasible_bounds = (
+        "The control bounds are empty at these `args`: `u_min >= u_max` (or NaN) for "
+        "some control of `bounds(args)`, so the maximum condition has no solution "
+        "and what the solve returned means nothing. (With concrete bounds this is a "
+        "`ValueError` before anything is compiled; this code appears where the "
+        "bounds were traced: inside `jax.jit`, or in a sweep over their `args`.)"
+    )
 
 
 class IntegrationError(RuntimeError):
