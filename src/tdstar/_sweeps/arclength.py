@@ -287,6 +287,7 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
     several = batch > chunk_size
     meter = None if traced else progress_meter.init(batch, "tdstar.sweep")
     running = None  # the running chunk's (carry, records), once its call returned
+    start = 0
     try:
         for start in range(0, batch, chunk_size):
             stop = min(start + chunk_size, batch)
@@ -318,8 +319,9 @@ def run_arclength(mode: Arclength, shooting, root_finder, args, u0, chunk_size,
         progress_meter.close(meter)
         if not several:
             raise  # nothing finished to keep
-        if running is not None and chunk_ready(running):
-            records.append(running[1])  # the running chunk had finished
+        if (running is not None and len(records) == start // chunk_size
+                and chunk_ready(running)):
+            records.append(running[1])  # the running chunk had finished, not kept
         raise _interrupted_branch(shooting, ctx, cfg, carry, enabled, records, args,
                                   path, batch) from e
     if not traced:
