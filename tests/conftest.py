@@ -23,11 +23,20 @@ import os
 #   split, 22.7 and 22.9 s whole; the file 59.2 and 55.7 s against 53.2 and 52.8 s).
 # XLA reads its flags once, when the backend starts, so this comes before anything
 # runs on it. The benchmarks and the examples run at XLA's defaults.
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "")
-    + " --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
-    + " --xla_cpu_parallel_codegen_split_count=1"
-).strip()
+#
+# Users run at XLA's defaults (fusion emitters, -O2 or so, vectorised code), where the
+# last bits may differ: the tests marked `user_xla` (those that claim bit-for-bit or
+# tight agreement) run a second time in a child process with the flags the suite was
+# started with (tests/test_user_xla.py), which sets TDSTAR_TEST_USER_XLA=1. The flags
+# the suite was started with are kept in TDSTAR_TEST_XLA_FLAGS_BEFORE (set once: the
+# xdist workers inherit the changed XLA_FLAGS).
+os.environ.setdefault("TDSTAR_TEST_XLA_FLAGS_BEFORE", os.environ.get("XLA_FLAGS", ""))
+if os.environ.get("TDSTAR_TEST_USER_XLA") != "1":
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + " --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+        + " --xla_cpu_parallel_codegen_split_count=1"
+    ).strip()
 
 import jax  # noqa: E402
 
@@ -48,10 +57,16 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # hands whole files to the two workers in collection order (`--dist loadfile
 # --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
 # fill in, so that both workers finish together. A file not listed runs last.
+# (test_user_xla.py, added later: 12 s on a loaded machine.)
 HEAVIEST_FIRST = ("test_direct.py", "test_sweeps.py", "test_nonholonomic.py",
                   "test_symplectic.py", "test_free_time.py", "test_bounds.py",
                   "test_shooting.py", "test_conjugate.py", "test_errors.py",
-                  "test_arclength.py", "test_hamiltonians.py")
+                  "test_arclength.py", "test_user_xla.py", "test_hamiltonians.py")
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "user_xla: also run at XLA's default flags (tests/test_user_xla.py)")
 
 
 def pytest_collection_modifyitems(items):
