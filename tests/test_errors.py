@@ -282,6 +282,7 @@ def sleigh_from_rest():
     return tdstar.solve(sleigh_rest_to_rest(), throw=False)
 
 
+@pytest.mark.user_xla
 def test_at_rest_guess_gives_singular_jacobian(sleigh_from_rest):
     # From rest with zero costates the sleigh's shooting Jacobian is singular: the
     # nonholonomic constraint leaves the lateral direction unreachable to first order.
@@ -300,6 +301,7 @@ def test_at_rest_guess_gives_singular_jacobian(sleigh_from_rest):
         tdstar.solve(sleigh_rest_to_rest())
 
 
+@pytest.mark.user_xla
 def test_guess_with_velocities_follows_the_advice(sleigh_from_rest):
     # The same compiled solve (the guess is an array by the time it is compiled).
     calls = SLEIGH_H.calls

@@ -292,6 +292,7 @@ def test_save_load_roundtrip(obstacle, tmp_path):
 # ---------------------------------------------------------------------------------
 
 
+@pytest.mark.user_xla
 def test_bound_whole_changes_no_derivative():
     """`tdstar._core.tracing.bound_whole` only changes how `jax.linearize` traces: every
     derivative of a wrapped function with a loop (first and second order, forward and

@@ -202,6 +202,7 @@ def test_runge_kutta_empirical_order_of_flow_and_quadrature(name, reference):
         assert abs(slope - expected) < 0.3, (name, slope, errs)
 
 
+@pytest.mark.user_xla
 def test_lockstep_segments_equal_one_segment_at_a_time():
     # `segments` of a lockstep integrator (DOP853: every interval stepped in one
     # loop, the step vmapped) against `segment` on each interval alone, with the cost
