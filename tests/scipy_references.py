@@ -9,11 +9,13 @@ tolerance as the rest (no quadrature of an interpolant afterwards).
 The settings: `tol=1e-8` (scipy's bound on each interval's relative collocation
 residual), 101 equally spaced initial nodes, `max_nodes=100000`; each solve ends with
 2600-3500 nodes. The error of the values: the same solves at `tol=1e-9` (run this
-file: `python tests/scipy_references.py`) change the costs by at most 3e-11 relative and
-the initial costates by 1e-8 relative, so the costs support a test at rtol 1e-9 and
-the costates at rtol 1e-7. (`tol=1e-10` no longer converges: the mesh outgrows
-`max_nodes` at round-off.) The tests compute these once per process
-(`functools.cache`): about 3 s for the obstacle, 0.5 s for the sleigh.
+file: `python tests/scipy_references.py`) change the costs by at most 9e-13 relative
+and the initial costates by 1.4e-12 relative to their largest (and tdstar's GL3
+on 8 x 32 steps agrees with the costs to 9.5e-13): the values are within about
+1e-12 relative of the exact ones, so tests can hold tdstar to 5e-12 (the tightest
+here, where tdstar's own error is below 4e-13). (`tol=1e-10` no longer converges:
+the mesh outgrows `max_nodes` at round-off.) The tests compute these once per
+process (`functools.cache`): about 3 s for the obstacle, 0.1 s for the sleigh.
 
 The guesses are scipy's own, not tdstar's solutions: the obstacle from the path
 below-right of the centre (positions `(t + d, t - d)`, `d = 0.3 sin(pi t)`, heading

@@ -458,15 +458,15 @@ def test_condensed_gauss_factorisation_against_dense():
 # The kappa values of README.md's table ("The paper's experiment, reproduced").
 KAPPAS = (0.01, 0.1, 0.25, 0.5)
 OBSTACLE_START, OBSTACLE_END = [0.0, 0.0, 0.0], [1.0, 1.0, 0.0]
-# GL3 shooting on 8 segments x 16 steps (`obstacle_direct`), against scipy
-# (tests/scipy_references.py, error below 1e-12): the relative cost error and the
-# absolute initial-costate error. They are GL3's discretisation error: the same
-# solves on 32 steps (order 6: the 16-step error is 64/63 of the difference) differ
-# from the 16-step ones by 4.8e-10 in the cost and 2.3e-6 in the costates at kappa =
-# 0.01 (the path passes closest to the obstacle there), by below 4e-13 and 1e-10 at
-# the others, and agree with scipy to 1e-12. Tolerances: 4-10x the measured errors.
-SHOT_ERROR = {0.01: (3e-9, 1e-5), 0.1: (2e-12, 5e-10), 0.25: (2e-12, 5e-10),
-              0.5: (2e-12, 5e-10)}
+# GL3 shooting on 8 segments x 16 steps (`obstacle_direct`) against scipy
+# (tests/scipy_references.py): the relative cost error and the absolute
+# initial-costate error allowed. Measured: 4.8e-10 in the cost and 2.3e-6 in the
+# costates at kappa = 0.01 (the path passes closest to the obstacle there), below
+# 3.4e-13 and 7.3e-11 at the others; on 32 steps, 9.5e-13 in the cost at all four
+# (scipy's own error, about 1e-12: GL3 is of order 6, 64x less error). Tolerances:
+# 4-10x the measured differences, and at least 4x scipy's error.
+SHOT_ERROR = {0.01: (3e-9, 1e-5), 0.1: (5e-12, 5e-10), 0.25: (5e-12, 5e-10),
+              0.5: (5e-12, 5e-10)}
 # `direct`'s discretisation error in the cost at 64 intervals, estimated by
 # Richardson extrapolation from direct's own pair at 64 and 128 intervals (order 2:
 # the 64-interval error is 4/3 of the difference; 2026-12 code). The errors against

@@ -309,7 +309,7 @@ def test_guess_with_velocities_follows_the_advice(sleigh_from_rest):
     assert SLEIGH_H.calls == calls
     assert bool(sol.converged), tdstar.RESULTS[sol.result]
     # The optimum against scipy's solve_bvp on the hand-written equations from the
-    # same diagonal path (tests/scipy_references.py: cost 14.548607921975, error below
+    # same diagonal path (tests/scipy_references.py: cost 14.548607921975, error about
     # 1e-12). GL3 on 8 x 8 steps is off by its discretisation error: 1.0e-11 relative
     # in the cost and 4.5e-10 in the initial costates (8 x 16 steps: 8e-13 and 1e-11;
     # the 8-step cost error is 64/63 of the difference of the pair, order 6).
