@@ -51,10 +51,14 @@ from .._core.checks import (
     traced_args,
 )
 from .._core.custom_types import Args
+from .._core.implicit import known_only_if
 from .._core.results import first_failure_among, RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._core.tracing import block_jacobian, bound_whole, jvp_nonzero, traced_once
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from .._model.bounds import check_bounds_at
+from .block_linear import block_adjoint, block_layout, with_block_solver
+from .bounded import bounds_result
 from .conjugate import (
     _start_directions,
     check_second_order_bvp,
@@ -370,9 +374,12 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     # at that last point instead, where the cause is.
     fn = lambda u, args: (shooting_residual(u, args, shooting), u)  # noqa: E731
     # (A trust region's rejections at the round-off floor end the solve there.)
+    # (Many segments: the Newton steps and the implicit adjoint solve the block
+    # structure, not lineax's dense matrix; block_linear.py.)
+    layout = block_layout(shooting)
     root = optx.root_find(
-        fn, stop_at_round_off(root_finder), u0, args, max_steps=max_steps,
-        throw=False, has_aux=True,
+        fn, stop_at_round_off(with_block_solver(root_finder, layout)), u0, args,
+        max_steps=max_steps, throw=False, has_aux=True, adjoint=block_adjoint(layout),
     )
     u = jnp.where(
         jnp.all(jnp.isfinite(root.value)), root.value, jax.lax.stop_gradient(root.aux)
@@ -381,14 +388,18 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     R, cost, ends, flows_result, *extra = final(shooting, u, args)
     residual = jnp.max(jnp.abs(R))
     result = _first_cause(shooting, u, flows_result, RESULTS.promote(root.result))
+    # A bounded problem's failures that its bounds explain say so (bounded.py).
+    result = bounds_result(shooting.bvp.problem, shooting.bvp.hamiltonian, nodes,
+                           args, result)
+    converged = result == RESULTS.successful
     sol = Solution(
-        converged=result == RESULTS.successful,
+        converged=converged,
         result=result,
         iterations=root.stats["num_steps"],
-        residual=residual,
-        cost=cost,
-        ts=shooting.node_times(u),
-        zs=jnp.concatenate([nodes, ends[-1:]]),
+        residual=jax.lax.stop_gradient(residual),
+        cost=known_only_if(converged, cost, args),
+        ts=known_only_if(converged, shooting.node_times(u), args),
+        zs=known_only_if(converged, jnp.concatenate([nodes, ends[-1:]]), args),
         hamiltonian=shooting.bvp.hamiltonian,
         args=args,
         integrator=shooting.integrator,
@@ -563,6 +574,9 @@ def solve(
     if root_finder is None:
         root_finder = DEFAULT_ROOT_FINDER
     args = traced_args(args)
+    # Bounds given as `bounds(args)`: checked here, on concrete values, before the
+    # compiled solve traces them.
+    check_bounds_at(bvp.problem, args)
     guess = _default_seed(bvp, guess, args, segments)
     # A free final time starts from the FreeTime guess, or a Solution's own horizon.
     bvp = with_horizon(bvp, guess_horizon(bvp, guess))
@@ -648,8 +662,8 @@ def raise_if_failed(sol: Solution) -> Solution:
         sol, sol.result, ~sol.converged,
         lambda: ShootingError(
             f"tdstar.solve failed: {RESULTS[sol.result]}\n"
-            f"Residual reached: {np.max(np.asarray(sol.residual)):.3e} after "
-            f"{np.max(np.asarray(sol.iterations))} iterations.\n"
+            f"Residual reached: {_number(np.max, sol.residual, '.3e')} after "
+            f"{_number(np.max, sol.iterations, 'd')} iterations.\n"
             "What to try: more `segments` (multiple shooting tames the costates' "
             "sensitivity); another `root_finder` "
             "(`optimistix.LevenbergMarquardt(rtol=1e-10, atol=1e-10)` or "
@@ -659,3 +673,13 @@ def raise_if_failed(sol: Solution) -> Solution:
             "Solution anyway."
         ),
     )
+
+
+def _number(reduce, x, spec: str) -> str:
+    """`reduce(x)` formatted, or a note where `x` is traced (the failure of a solve
+    differentiated by `jax.grad` is known, its residual only to the trace)."""
+    try:
+        return format(reduce(np.asarray(x)), spec)
+    except (jax.errors.TracerArrayConversionError,
+            jax.errors.ConcretizationTypeError):
+        return "(traced)"
