@@ -21,6 +21,7 @@ and the bound `u = 1` on `[3/5, 1]`: the junction from interior to bound, at
 `t = 3/5`, with the same cost.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -191,3 +192,57 @@ def test_a_violated_legendre_condition_is_still_a_verdict(fixed_component):
     assert not bool(cp.locally_optimal) and not bool(cp.legendre)
     assert float(cp.legendre_min_eigenvalue) == -1.0
     assert cp.verdict.startswith("Not locally optimal: the Legendre condition fails")
+
+
+# ---------------------------------------------------------------------------------
+# Item 11 (part): infeasible bounds. Before, each of these failed with
+# `singular_jacobian`, whose advice is about a guess at rest (measured).
+# ---------------------------------------------------------------------------------
+
+REST_TO_ONE = (tdstar.Fixed([0.0], [0.0]), tdstar.Fixed([1.0], [0.0]))
+
+
+@pytest.fixture(scope="module")
+def scaled_box():
+    # |u| <= args["s"], from rest at 0 to rest at 1 in unit time.
+    problem = tdstar.OptimalControlProblem(
+        _double_integrator(), _effort, quadratic=True,
+        bounds=lambda args: (-args["s"], args["s"]))
+    return tdstar.BVP(problem, 0.0, 1.0, *REST_TO_ONE)
+
+
+def test_empty_bounds_refused_before_tracing(scaled_box):
+    # `bounds(args)` at concrete args: checked by `solve` before anything is traced,
+    # for the clip route's u_min = u_max too.
+    for s in (-1.0, 0.0):
+        with pytest.raises(ValueError,
+                           match=r"`bounds\(args\)` must have u_min < u_max"):
+            tdstar.solve(scaled_box, {"s": s}, guess="linear")
+
+
+def test_traced_empty_bounds(scaled_box):
+    # Traced bounds (inside the user's jit) are only seen when the solve runs: the
+    # empty box is the result, whatever the root finder did with it.
+    solve = jax.jit(lambda a: tdstar.solve(scaled_box, a, guess="linear",
+                                           throw=False).result)
+    assert solve({"s": jnp.asarray(-1.0)}) == RESULTS.infeasible_bounds
+    assert solve({"s": jnp.asarray(5.0)}) == RESULTS.successful
+
+
+def test_unreachable_end_reports_saturated_controls(scaled_box):
+    # With |u| <= 1 the shortest time from rest at 0 to rest at 1 is 2 (bang-bang,
+    # each half covering 1/2 = (T/2)^2 / 2: tests/test_bounds.py's minimum-time
+    # closed form), so in time 1 the end cannot be reached: no solution exists. The
+    # solve ends at a point with the controls at their bounds at 8 of its 9 nodes.
+    # Its code says so, and names the unreachable end as the usual cause.
+    sol = tdstar.solve(scaled_box, {"s": 1.0}, guess="linear", throw=False)
+    assert sol.result == RESULTS.controls_saturated
+    message = RESULTS[sol.result]
+    assert "cannot reach" in message and "guess at rest" not in message
+    with pytest.raises(tdstar.ShootingError, match="at their bounds"):
+        tdstar.solve(scaled_box, {"s": 1.0}, guess="linear")
+    # Reachable (the shortest time 2 / sqrt(5) < 1 with |u| <= 5): the same program
+    # converges, to tests/test_bounds.py's closed form cost.
+    sol = tdstar.solve(scaled_box, {"s": 5.0}, guess="linear", steps=128)
+    tau = np.sqrt(3 * (5.0 / 4 - 1) / 5.0)
+    assert abs(float(sol.cost) - 25.0 * (0.5 - 2 * tau / 3)) < 1e-9

@@ -211,11 +211,16 @@ def test_affine_cost_closed_forms():
 
 def test_bad_bounds():
     system = _system()
-    with pytest.raises(ValueError, match="u_min <= u_max.*control 0"):
+    with pytest.raises(ValueError, match="`bounds` must have u_min < u_max.*control 0"):
         tdstar.OptimalControlProblem(system, _effort, quadratic=True,
                                      bounds=(1.0, -1.0))
     with pytest.raises(ValueError, match="u_min < u_max"):
         tdstar.OptimalControlProblem(system, _effort, bounds=(1.0, 1.0))
+    # Equal bounds for the clip route too (issue 33, item 11: accepted before, and
+    # the solve failed with a singular Jacobian and advice about a guess at rest).
+    with pytest.raises(ValueError, match="u_min = u_max is fixed.*u_min = 0.5"):
+        tdstar.OptimalControlProblem(system, _effort, quadratic=True,
+                                     bounds=(0.5, 0.5))
     with pytest.raises(ValueError, match=r"shape \(1,\)"):
         tdstar.OptimalControlProblem(system, _effort, quadratic=True,
                                      bounds=(jnp.zeros(2), jnp.ones(2)))

@@ -56,8 +56,13 @@ def convert_bounds(bounds):
 
 
 def check_bounds(u_min, u_max, ny: int, saturation: str, where: str = "bounds"):
-    """Shapes always; values (`u_min <= u_max`, no NaN, strict for the barrier) when
-    they are concrete.
+    """Shapes always; values (`u_min < u_max`, no NaN) when they are concrete.
+
+    The order is strict for both saturations: an empty box has no maximiser, and a
+    control with `u_min = u_max` is no control (the shooting Jacobian is singular in
+    its direction; fix it in the system instead). Traced bounds are checked when
+    the solve runs (`empty_box`, the result `infeasible_bounds`). `saturation` is
+    unused now that both orders are strict, kept for the callers.
 
     **Raises:** `ValueError` naming `where` and the offending entries.
     """
@@ -74,15 +79,62 @@ def check_bounds(u_min, u_max, ny: int, saturation: str, where: str = "bounds"):
         lo, hi = np.asarray(u_min), np.asarray(u_max)
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
             raise ValueError(f"`{where}` must not contain NaN; got {lo}, {hi}.")
-        bad = lo > hi if saturation == "clip" else lo >= hi
+        bad = lo >= hi
         if np.any(bad):
             i = int(np.argmax(bad))
-            rel = "<=" if saturation == "clip" else "<"
             raise ValueError(
-                f"`{where}` must have u_min {rel} u_max for every control; control "
-                f"{i} has u_min = {lo[i]} and u_max = {hi[i]}."
+                f"`{where}` must have u_min < u_max for every control (an empty box "
+                "has no maximiser, and a control with u_min = u_max is fixed: put it "
+                f"in the system instead); control {i} has u_min = {lo[i]} and u_max "
+                f"= {hi[i]}."
             )
     return u_min, u_max
+
+
+def check_bounds_at(problem, args) -> None:
+    """Check a problem's bounds at concrete `args` before anything is traced: for
+    bounds given as a function `bounds(args)` (the `ValueError`s of
+    `check_bounds`, naming `bounds(args)`), which inside the compiled solve see
+    only traced values. Does nothing for a problem without bounds, array bounds
+    (checked when the problem was built) or traced `args`.
+
+    **Raises:** `ValueError` for `bounds(args)` that are not a pair, of the wrong
+    shape, with NaN or with `u_min >= u_max`.
+    """
+    if (problem is None or problem.bounds is None or not callable(problem.bounds)
+            or is_traced(args)):
+        return
+    bounds = problem.bounds(args)
+    if not isinstance(bounds, tuple | list) or len(bounds) != 2:
+        raise ValueError(
+            "`bounds(args)` must return a pair `(u_min, u_max)`; got "
+            f"{type(bounds).__name__}."
+        )
+    u_min, u_max = (jnp.asarray(b, dtype=float) for b in bounds)
+    check_bounds(u_min, u_max, problem.ny, problem._saturation, "bounds(args)")
+
+
+def empty_box(u_min, u_max):
+    """Traced: whether the box is empty for some control (`u_min >= u_max`, or NaN):
+    the run-time side of `check_bounds`, for bounds that were traced."""
+    return ~jnp.all(u_min < u_max)
+
+
+def at_bounds(u, u_min, u_max) -> Array:
+    """Traced: whether every control of `u` (shape `(ny,)`) is at one of its
+    bounds, to `AT_BOUND` of the box's width (a barrier's maximiser never reaches a
+    bound; one within that of it is pressed against it)."""
+    width = u_max - u_min
+    tol = jnp.where(jnp.isfinite(width), AT_BOUND * width, 0.0)
+    near = ((jnp.isfinite(u_max) & (u >= u_max - tol))
+            | (jnp.isfinite(u_min) & (u <= u_min + tol)))
+    return jnp.all(near)
+
+
+# A control within this fraction of the box's width from a bound is at it (for
+# `at_bounds`): far below a converged barrier solution's distance at epsilon >= 1e-6
+# (about epsilon over the switching function), far above the clip route's, exactly 0.
+AT_BOUND = 1e-8
 
 
 def epsilon_from(args) -> Float[Array, ""]:

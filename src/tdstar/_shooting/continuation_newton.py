@@ -18,6 +18,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._core.results import RESULTS
 from .._integrators.base import first_failure
+from .bounded import bounds_result
 from .point import Point, point_from_solution, solve_from
 from .shooting import final_pass, horizon_result, Shooting, shooting_residual
 
@@ -249,6 +250,8 @@ def continuation_newton(shooting, method: ContinuationNewton, u0, args, carried,
     )
     result = first_failure(flows_result, result)
     result = horizon_result(shooting, state.evaluated, result)
+    result = bounds_result(shooting.bvp.problem, shooting.bvp.hamiltonian,
+                           shooting.nodes(state.evaluated), args, result)
     point = Point(u=state.evaluated, result=result, iterations=state.iterations,
                   residual=residual, cost=cost, end=end)
     return point, (state.lu, state.piv, state.have_lu), state.polished

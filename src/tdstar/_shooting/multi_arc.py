@@ -41,6 +41,7 @@ from .._core.custom_types import Args
 from .._core.results import RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from .._model.bounds import check_bounds_at
 from .._model.hamiltonian import Hamiltonian
 from .._model.problem import cost_is_affine, OptimalControlProblem
 from .shooting import first_cause, flows_result
@@ -242,7 +243,8 @@ def multi_arc(
     failed otherwise (a singular Jacobian, non-finite numbers) reports that cause.
 
     **Raises:** `ValueError` for a BVP not built from a bounded problem, a guess
-    that is not a `tdstar.Solution`, or a malformed structure;
+    that is not a `tdstar.Solution`, a malformed structure, or `bounds(args)` with
+    `u_min >= u_max` at these `args`;
     `tdstar.ShootingError` with `throw=True` when the solve fails.
     """
     check_x64("tdstar.multi_arc")
@@ -266,6 +268,7 @@ def multi_arc(
     steps = check_int("steps", steps)
     max_steps = check_int("max_steps", max_steps)
     args = traced_args(guess.args if args is None else args)
+    check_bounds_at(problem, args)
     found, junctions = structure_of(problem, guess, args)
     if structure is None:
         structure = found
