@@ -177,7 +177,10 @@ class OptimalControlProblem(eqx.Module):
 
     **Raises:** `ValueError` for an unknown `controls` or `saturation`, a
         non-callable `cost`, a `system` that is not a `tdstar.NonholonomicSystem`,
-        `bounds` of the wrong shape or with `u_min > u_max` (`>=` for the barrier), or
+        `bounds` of the wrong shape or with `u_min >= u_max` (both saturations: an
+        empty box has no maximiser, equal bounds fix the control; bounds given as
+        `bounds(args)` are checked by `tdstar.solve` at concrete `args`, and give the
+        result `infeasible_bounds` where they are traced), or
         `saturation="clip"` with a cost not declared quadratic.
     """
 

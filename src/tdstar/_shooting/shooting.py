@@ -556,7 +556,11 @@ def solve(
 
     **Raises:**
 
-    - `ValueError` for a malformed problem or guess (wrong shapes, counts, kinds).
+    - `ValueError` for a malformed problem or guess (wrong shapes, counts, kinds),
+        or control bounds `bounds(args)` with `u_min >= u_max` at these `args`. (A
+        bounded problem whose end conditions the controls cannot reach fails with
+        `RESULTS.controls_saturated`; bounds traced with their `args` and found
+        empty when the solve runs give `RESULTS.infeasible_bounds`.)
     - `tdstar.ShootingError` with `throw=True` when the solve fails; its message
         gives the result, the residual reached, the iterations, and what to try.
     - `ValueError` for `check_second_order=True` under `jax.jit` or with a `bvp`
