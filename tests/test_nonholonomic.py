@@ -891,13 +891,16 @@ def test_rolling_disk_hand_derived():
 
 
 def test_structure_of_the_paper_systems():
-    """The entries found at random points are those a derivation by hand finds.
+    """The entries read off the programs are those a derivation by hand finds.
 
-    Sleigh: rho has the entries X1^theta, X2^x, X2^y; G^D = diag(b/J, 1/m) is
-    diagonal and constant (cos^2 + sin^2 = 1); Gamma = 0 (section 3.2: [[X1, X2]] = 0
-    and no free motion), so the spray vanishes. CVT: G^D = diag(1/m, B(x)) depends on
-    x, and the only non-zero symbol Gamma^2_12 (test_cvt_christoffel_closed_form)
-    leaves the spray's second component alone. A generic system keeps everything."""
+    Sleigh: rho has the entries X1^theta, X2^x, X2^y; G^D is diagonal (no term of
+    the off-diagonal entry is non-zero, by data flow); G^D_22 = m (cos^2 + sin^2) / m^2
+    is free of theta and the spray's second component, whose two terms cancel
+    (Gamma = 0, section 3.2), is zero, both by exact algebra (`_by_algebra`: data
+    flow alone keeps both); the first has no non-zero term. CVT: G^D = diag(1/m,
+    B(x)) depends on x, and the only non-zero symbol Gamma^2_12
+    (test_cvt_christoffel_closed_form) leaves the spray's second component alone. A
+    generic system keeps everything."""
     from tdstar._model.structure import _find_structure
 
     sleigh = _find_structure(tdstar.chaplygin_obstacle_problem(**SLEIGH_P),
@@ -907,6 +910,7 @@ def test_structure_of_the_paper_systems():
     assert sleigh.restricted == ((0, 0), (1, 1))
     assert sleigh.restricted_at is not None
     assert sleigh.spray == () and sleigh.force == ()
+    assert sleigh.rho_dot == ((0, 1), (1, 1)) and sleigh.metric_dot == ()
     # |u|^2 / 2: W = I and g = 0, numbers.
     assert sleigh.cost_hessian == ((0, 0), (1, 1))
     assert sleigh.cost_hessian_value == (1.0, 1.0) and sleigh.cost_gradient == ()
@@ -920,6 +924,72 @@ def test_structure_of_the_paper_systems():
     assert generic.restricted == ((0, 0), (0, 1), (1, 1))
     assert generic.restricted_at is None
     assert generic.spray == (0, 1) and generic.force == (0, 1)
+
+
+# Functions that the old sampled structure (q in (0.2, 0.8), args in (0.5, 1.5))
+# took for constants: each is constant on that box and not outside it (issue 33).
+# `on = 0` is the same problem with the feature replaced by its value on the box.
+class _Feature(eqx.Module):
+    case: str = eqx.field(static=True)
+    on: float = eqx.field(static=True)
+
+    def cost(self, q, y, u, args):
+        weight, linear = 1.0, 0.0
+        if self.case == "weight":
+            weight = 1 + self.on * 10 * jax.nn.relu(q[0] - 1) ** 2
+        elif self.case == "switch":
+            weight = jnp.where(args["a"] > 2, 1.0 + 3.0 * self.on, 1.0)
+        elif self.case == "linear":
+            linear = self.on * jax.nn.relu(q[1] - 1) * u[0]
+        return 0.5 * weight * jnp.sum(u**2) + linear
+
+    def potential(self, q, args):
+        return self.on * 3.0 * jax.nn.relu(q[0] - 1) ** 2
+
+    def frame(self, q, args):
+        # The sleigh's frame (m = J = 1) with X1^x zero for x < 1.
+        th = q[2]
+        zero = jnp.zeros_like(th)
+        X1 = jnp.stack([self.on * jax.nn.relu(q[0] - 1), zero, 1.0 + zero])
+        X2 = jnp.stack([jnp.cos(th), jnp.sin(th), zero])
+        return jnp.stack([X1, X2], axis=1)
+
+
+def _feature_problem(case, on):
+    f = _Feature(case, on)
+    sleigh = sleigh_system(**SLEIGH_P)
+    system = NonholonomicSystem(
+        sleigh.metric, f.frame if case == "frame" else sleigh.basis,
+        f.potential if case == "potential" else None, nq=3, ny=2)
+    return OptimalControlProblem(system, f.cost, quadratic=True)
+
+
+@pytest.mark.parametrize("case", ["weight", "switch", "potential", "frame", "linear"])
+def test_structure_does_not_depend_on_sampled_values(case):
+    """Costs, potentials and frames that are constant (or zero) on a box of sample
+    points and not outside it: the built Hamiltonian equals the matrix form
+    `hamiltonian_value` (which takes no structure) in value and gradient at points
+    outside the box (x, y in (1.5, 3), args["a"] = 3), to 1e-12. Before the
+    structure came from the program (issue 33), each was baked in as its value on the
+    box, and solves converged to the box problem's cost."""
+    args = {"a": 3.0}
+    rng = np.random.default_rng(23)
+    z = rng.normal(size=(20, 10))
+    z[:, :2] = rng.uniform(1.5, 3.0, size=(20, 2))
+    z = jnp.asarray(z)
+
+    def evaluate(H):
+        return eqx.filter_jit(jax.vmap(lambda z_: (H(z_, args),
+                                                   jax.grad(H)(z_, args))))(z)
+
+    problem = _feature_problem(case, 1.0)
+    got = evaluate(problem.hamiltonian())
+    expected = evaluate(tdstar.Hamiltonian(problem.hamiltonian_value, nq=3, ny=2))
+    box = _feature_problem(case, 0.0)
+    on_box = evaluate(tdstar.Hamiltonian(box.hamiltonian_value, nq=3, ny=2))
+    # The feature does change H there (else the test could not fail).
+    assert max_abs_diff(expected, on_box) > 1e-2
+    close(got, expected, rtol=1e-12)
 
 
 class ZeroEntry(eqx.Module):

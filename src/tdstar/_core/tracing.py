@@ -213,7 +213,7 @@ def _bound_whole_jvp(primals, tangents):
     return jvp_where_nonzero(lambda ys: fn(*ys), tuple(xs), tuple(t_xs))
 
 
-def evaluate_now(jitted, *args):
+def evaluate_now(jitted, *args, compiler_options=None):
     """`jitted(*args)` for an `eqx.filter_jit` function of concrete arguments,
     computed now as one compiled program, also while a caller is being traced.
 
@@ -223,9 +223,11 @@ def evaluate_now(jitted, *args):
     compiles instead of one). The ahead-of-time path neither stages nor splits, and
     JAX caches its lowering and compilation like a call's.
 
+    `compiler_options` are XLA's, for this program only.
+
     Raises `TypeError` (JAX's) for a traced argument.
     """
-    return jitted.lower(*args).compile()(*args)
+    return jitted.lower(*args).compile(compiler_options)(*args)
 
 
 

@@ -20,7 +20,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._core.checks import check_int, is_traced
 from .._core.custom_types import Args, Scalar
 from .._core.implicit import implicit_solve
-from .._core.tracing import evaluate_now, traced_once
+from .._core.tracing import traced_once
 from .bounds import (
     affine_barrier_maximiser,
     bang,
@@ -42,7 +42,7 @@ from .nonholonomic import (
     _shaped,
     NonholonomicSystem,
 )
-from .structure import _Parameters, _stand_in
+from .structure import _Parameters, structure_of
 
 
 # ---------------------------------------------------------------------------------
@@ -504,22 +504,9 @@ class OptimalControlProblem(eqx.Module):
 
 def cost_is_affine(problem, args) -> bool:
     """Whether a cost declared quadratic has no quadratic part (`C = C0 + g.u`, as
-    minimum time's `C = 1`): its Hessian in `u` is exactly zero at random points
-    (the test of `_find_structure`), decided at trace time."""
-    rng = np.random.default_rng(0)
-    p = _stand_in(problem, rng, keep_concrete=True)
-    a = _stand_in(args, rng, keep_concrete=False)
-    for _ in range(2):
-        q, y, u = (rng.uniform(0.5, 1.5, n)
-                   for n in (problem.nq, problem.ny, problem.ny))
-        if np.any(np.asarray(evaluate_now(_cost_hessian, p, q, y, u, a)) != 0):
-            return False
-    return True
-
-
-@eqx.filter_jit
-def _cost_hessian(problem, q, y, u, args):
-    return jax.hessian(problem.C, argnums=2)(q, y, u, args)
+    minimum time's `C = 1`): every entry of its Hessian in `u` is a constant zero of
+    the program (`tdstar._core.dependence`), decided at trace time."""
+    return not structure_of(problem, args).cost_hessian
 
 
 @eqx.filter_jit

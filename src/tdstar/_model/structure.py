@@ -5,6 +5,7 @@ frame, the metric, the restricted metric, the spray and the cost's quadratic for
 that are not identically zero (`tdstar._model.entries`); this module finds them.
 """
 
+from fractions import Fraction
 from typing import NamedTuple
 
 import equinox as eqx
@@ -14,7 +15,8 @@ import jax.tree_util as jtu
 import numpy as np
 from jaxtyping import Array
 
-from .._core.tracing import evaluate_now
+from .._core.dependence import dependence
+from .._core.polynomial import Atoms, NotPolynomial, Poly, polynomials
 
 
 # ---------------------------------------------------------------------------------
@@ -27,41 +29,29 @@ from .._core.tracing import evaluate_now
 # and every one of their derivatives. A person deriving H by hand first notes which
 # entries vanish, which quantities do not depend on `q`, and that the sleigh's
 # connection is zero, and then writes only what remains. The built Hamiltonian does
-# the same: `_find_structure` evaluates the mechanics at a few random points and
-# records, as plain Python tuples,
-#
-# - the non-zero entries of the frame, of the metric and of their derivatives
-#   (exact zeros: a structurally zero entry evaluates to 0.0 at every point);
-# - the entries of `G^D` that vanish identically and whether `G^D` depends on `q`
-#   (to round-off, since these can vanish by identities such as
-#   `cos^2 + sin^2 = 1`, as for the sleigh);
-# - the components of the lowered spray `s_D = G^D_DC Gamma^C_AB y^A y^B` and of
-#   the potential force `e_A(V)` that vanish identically (to round-off: the sleigh's
-#   connection is zero, by the same identity).
+# the same: `_find_structure` reads off the program of the mechanics (its jaxpr, by
+# the dependence analysis of `tdstar._core.dependence`) which entries of the frame,
+# the metric, their derivatives, `G^D`, the spray, the potential's gradient and the
+# cost's derivatives in `u` no input reaches, and records, as plain Python tuples,
+# the others: those that may depend on `q`, `y`, `u`, `args` or the problem's own
+# parameters (the array fields of its modules, which are inputs too, so that the
+# structure holds for every value they may take, traced or differentiated). An entry
+# that no input reaches is a constant, exact whatever the inputs are: a zero is
+# dropped, a number (the cost's Hessian of |u|^2 / 2) is written in.
 #
 # `_hamiltonian_on_entries` then writes H as sums over those entries only (Python
 # loops, unrolled at trace time, so that the result is scalar arithmetic that XLA
-# fuses), with `None` standing for an entry that is zero for every `q`. Zeros thus
-# never enter a product or a derivative, and JAX differentiates the lean program.
+# fuses), with `None` standing for an entry that is zero for every input. Zeros
+# thus never enter a product or a derivative, and JAX differentiates the lean
+# program.
 #
-# The points are random, and so are the values given to `args` there (uniform in
-# (0.5, 1.5)), so that the structure does not depend on values that change between
-# calls. The problem's own parameters (the array fields of its modules) keep the
-# values they have when `hamiltonian()` is called, because the identities that make
-# entries vanish relate them (the sleigh's metric has m twice): an entry that
-# vanishes only for those particular values (a parameter set to zero) would be
-# dropped for other values too, so such a parameter belongs in `args`. The cost's
-# quadratic form becomes numbers only where it is also the same for random
-# parameter values. An entry that is non-finite at a sample point counts as non-zero
-# and as depending on `q`, so that a domain error can only keep work in.
+# What is read off is a proof, not an estimate: no sampled values enter it (before
+# issue 33 they did, and a cost weight `1 + relu(q - 1)^2` was taken for the
+# constant it is on the sample box). What it cannot see are identities between
+# functions: the sleigh's `G^D_22 = m (cos^2 + sin^2) / m^2` counts as depending on
+# theta, and the two terms of its spray that cancel are both computed, a few
+# multiplications more than a hand derivation, which uses the identity.
 # ---------------------------------------------------------------------------------
-
-_SAMPLES = 3
-# An entry counts as vanishing identically where it is below this fraction of the
-# scale of the terms that make it up at every sample point: round-off of O(1)
-# random data is ~1e-16, a non-zero function of O(1) random data is far above.
-_NEGLIGIBLE = 1e-10
-
 
 # The partials of one entry of a user's function of `q`: `None` where they are not
 # known, else `((k, partials of d_k entry), ...)` over the `k` for which `d_k entry`
@@ -135,160 +125,244 @@ def _stand_in(tree, rng, *, keep_concrete: bool):
     return jtu.tree_map(leaf, tree)
 
 
+def _shape_key(tree, values: bool = False):
+    """What the structure of `tree`'s program depends on: its tree structure, its
+    non-array leaves and its arrays' shapes and dtypes, and with `values` the
+    values of its concrete arrays."""
+    leaves, treedef = jtu.tree_flatten(tree)
+
+    def leaf(x):
+        if not (eqx.is_array(x) or isinstance(x, float)):
+            return x
+        kept = _concrete_leaf(x) if values else None
+        if kept is not None:
+            kept = np.asarray(kept)
+            return kept.shape, str(kept.dtype), kept.tobytes()
+        return np.shape(x), jnp.result_type(x)
+
+    return treedef, tuple(leaf(x) for x in leaves)
+
+
+# The structures found so far, by `_shape_key` of the problem (with the values of
+# its concrete parameters, which the algebra of `_by_algebra` takes as numbers) and
+# of `args` (shapes only: `args` are always inputs).
+_STRUCTURES: dict = {}
+_STRUCTURES_MAX = 128
+
+
+def structure_of(problem, args) -> "_Structure":
+    """The structure of `problem` for `args` of this kind (`_find_structure`),
+    computed once per kind of problem and of `args`."""
+    key = (_shape_key(problem, values=True), _shape_key(args))
+    try:
+        hash(key)
+    except TypeError:  # an unhashable static leaf
+        return _find_structure(problem, args)
+    if key not in _STRUCTURES:
+        if len(_STRUCTURES) >= _STRUCTURES_MAX:
+            _STRUCTURES.pop(next(iter(_STRUCTURES)))
+        _STRUCTURES[key] = _find_structure(problem, args)
+    return _STRUCTURES[key]
+
+
 class _Parameters:
     """The problem as it was when its Hamiltonian was built, parameter values
-    included, and its structure for each kind of `args` met so far (a Hamiltonian
-    is traced many times, by its value, its vector field and their derivatives in
-    each integrator): a static field, compared by identity."""
+    included: a static field of the built Hamiltonian, compared by identity. Its
+    structure for each kind of `args` (a Hamiltonian is traced many times, by its
+    value, its vector field and their derivatives in each integrator) comes from
+    `structure_of`."""
 
     def __init__(self, problem):
         self.problem = problem
-        self._structures = {}
 
     def structure(self, args) -> "_Structure":
-        leaves, treedef = jtu.tree_flatten(args)
-        key = (treedef, tuple((np.shape(x), jnp.result_type(x)) if eqx.is_array(x)
-                              or isinstance(x, float) else x for x in leaves))
-        try:
-            hash(key)
-        except TypeError:  # an unhashable static leaf in args
-            return _find_structure(self.problem, args)
-        if key not in self._structures:
-            self._structures[key] = _find_structure(self.problem, args)
-        return self._structures[key]
+        return structure_of(self.problem, args)
 
 
-@eqx.filter_jit
-def _derivatives(problem, args, q, y) -> dict[str, Array]:
-    """The frame, metric, potential and cost and their derivatives at one point."""
+def _mechanics(problem, q, y, u, args) -> dict[str, Array]:
+    """The functions whose structure `_find_structure` reads: the frame, the metric,
+    the potential, their first derivatives, `G^D`, the spray, and the cost's
+    derivatives in `u` (its Hessian at `u`, its gradient at `u = 0`)."""
     system = problem.system
     values = dict(
         rho=system.rho(q, args),
         G=system.G(q, args),
+        V=system.V(q, args),
         drho=jax.jacfwd(system.rho)(q, args),  # [i, A, k] = d_k rho^i_A
         dG=jax.jacfwd(system.G)(q, args),  # [i, j, k] = d_k G_ij
-        ddrho=jax.jacfwd(jax.jacfwd(system.rho))(q, args),  # [i, A, k, l]
-        ddG=jax.jacfwd(jax.jacfwd(system.G))(q, args),  # [i, j, k, l]
-        dV=jax.grad(system.V)(q, args),
+        GD=system.restricted_metric(q, args),
+        spray=system.spray(q, y, args),
     )
-    if problem.quadratic:
-        u0 = jnp.zeros(system.ny, q.dtype)
-        values["W"] = jax.hessian(problem.C, argnums=2)(q, y, u0, args)
-        values["g"] = jax.grad(problem.C, argnums=2)(q, y, u0, args)
+    values["W"] = jax.hessian(problem.C, argnums=2)(q, y, u, args)
+    values["g"] = jax.grad(problem.C, argnums=2)(q, y, jnp.zeros_like(u), args)
     return values
 
 
-def _sample(problem, args, q, y) -> dict[str, np.ndarray]:
-    """The mechanics at one point, as numpy arrays: `_derivatives`, and from them
-    `G^D`, its derivatives and the spray (`NonholonomicSystem.spray`)."""
-    values = evaluate_now(_derivatives, problem, args, np.asarray(q), np.asarray(y))
-    s = {k: np.asarray(v) for k, v in values.items()}
-    rho, G, drho, dG = s["rho"], s["G"], s["drho"], s["dG"]
-    s["GD"] = rho.T @ G @ rho
-    s["dGD"] = (np.einsum("iak,ij,jb->abk", drho, G, rho)
-                + np.einsum("ia,ijk,jb->abk", rho, dG, rho)
-                + np.einsum("ia,ij,jbk->abk", rho, G, drho))
-    Y = rho @ y
-    kinetic_grad = np.einsum("i,ijk,j->k", Y, dG, Y)
-    s["spray"] = rho.T @ (G @ (drho @ Y) @ y + (dG @ Y) @ Y - 0.5 * kinetic_grad)
-    s["q"], s["y"] = q, y
-    return s
-
-
-def _nonzero(x) -> bool:
-    return not np.all(x == 0)  # NaN counts as non-zero
-
-
-def _negligible(x, scale) -> bool:
-    return bool(np.all(np.abs(x) <= _NEGLIGIBLE * scale))  # NaN is not negligible
-
-
 def _find_structure(problem: "OptimalControlProblem", args) -> _Structure:
-    """The structure of `problem` (see the section comment), from random points.
+    """The structure of `problem` (see the section comment), read off its program.
 
     Runs eagerly, also while a caller is being traced: it reads the shapes of
-    `args` and the concrete parameter values of `problem`, never traced values.
+    `args` and of the problem's arrays, never traced values.
     """
     nq, ny = problem.nq, problem.ny
     rng = np.random.default_rng(0)
-    samples = []
-    for _ in range(_SAMPLES):
-        q = rng.uniform(0.2, 0.8, nq)
-        y = rng.uniform(0.5, 1.5, ny) * rng.choice([-1, 1], ny)
-        samples.append(_sample(_stand_in(problem, rng, keep_concrete=True),
-                               _stand_in(args, rng, keep_concrete=False), q, y))
+    # The values only matter where no input reaches (constants, exact whatever the
+    # inputs): these are placeholders of the right shapes.
+    q = rng.uniform(0.2, 0.8, nq)
+    y = rng.uniform(0.5, 1.5, ny) * rng.choice([-1, 1], ny)
+    u = rng.uniform(0.5, 1.5, ny)
+    dynamic, static = eqx.partition(_stand_in(problem, rng, keep_concrete=True),
+                                    eqx.is_array)
+    stand_in_args = _stand_in(args, rng, keep_concrete=False)
+    # Columns: q_k is k, y_A is nq + A, u_A is nq + ny + A, and every parameter
+    # (the problem's arrays, args) is the last.
+    other = nq + 2 * ny
 
-    def entries(key, shape):
-        # For a derivative, `s[key][idx]` is the vector of its partials.
-        return tuple(idx for idx in np.ndindex(*shape)
-                     if any(_nonzero(s[key][idx]) for s in samples))
+    def fn(dynamic, q, y, u, args):
+        return _mechanics(eqx.combine(dynamic, static), q, y, u, args)
 
-    rho = entries("rho", (nq, ny))
-    metric = entries("G", (nq, nq))
-    rho_dot = entries("drho", (nq, ny))
-    metric_dot = entries("dG", (nq, nq))
+    out_tree = jax.eval_shape(fn, dynamic, q, y, u, stand_in_args)
+    values, masks = dependence(
+        fn, (dynamic, q, y, u, stand_in_args),
+        (other, np.arange(nq), nq + np.arange(ny), nq + ny + np.arange(ny), other),
+        other + 1,
+    )
+    names = jtu.tree_structure(out_tree).unflatten(range(len(values)))
+    value = {k: values[i] for k, i in names.items()}
+    mask = {k: masks[i] for k, i in names.items()}
+
+    def on_q(key):  # [..., k]: the entry depends on q_k
+        return mask[key][..., :nq]
+
+    def nonzero(key):  # the entry is not a constant zero
+        return np.any(mask[key], axis=-1) | (value[key] != 0)
+
+    def entries(key):
+        return tuple(idx for idx in np.ndindex(*value[key].shape) if nonzero(key)[idx])
+
+    rho = entries("rho")
+    metric = entries("G")
+    rho_dot = tuple(idx for idx in np.ndindex(nq, ny) if on_q("rho")[idx].any())
+    metric_dot = tuple(idx for idx in np.ndindex(nq, nq) if on_q("G")[idx].any())
     metric_partials = tuple(
         (k, ij) for k in range(nq)
-        if (ij := tuple(idx for idx in metric_dot
-                        if any(_nonzero(s["dG"][idx + (k,)]) for s in samples)))
+        if (ij := tuple(idx for idx in metric_dot if on_q("G")[idx][k]))
     )
-    potential_grad = tuple(i for i in range(nq)
-                           if any(_nonzero(s["dV"][i]) for s in samples))
+    potential_grad = tuple(i for i in range(nq) if on_q("V")[i])
 
     def partials(key, idx):
-        # The first and second partials of entry `idx` that are non-zero at some
-        # sample point; beyond the second, unknown (None).
-        d, dd = "d" + key, "dd" + key
+        # The partials of entry `idx` that may be non-zero, each with the second
+        # partials that may be non-zero (from the first derivative's own program);
+        # beyond the second, unknown (None).
         return tuple(
-            (k, tuple((j, None) for j in range(nq)
-                      if any(_nonzero(s[dd][idx + (k, j)]) for s in samples)))
-            for k in range(nq) if any(_nonzero(s[d][idx + (k,)]) for s in samples)
+            (k, tuple((j, None) for j in range(nq) if on_q("d" + key)[idx + (k,)][j]))
+            for k in range(nq) if on_q(key)[idx][k]
         )
 
     lean = dict(rho_entry_partials=tuple(partials("rho", idx) for idx in rho),
                 metric_entry_partials=tuple(partials("G", idx) for idx in metric))
-
-    def scale(s, *keys):
-        return np.prod([1 + np.max(np.abs(s[k]), initial=0) for k in keys])
-
-    # G^D_AB is a sum over rho^i_A G_ij rho^j_B: zero if no term is, or if the
-    # terms cancel at every point.
-    restricted = tuple(
-        (a, b) for a in range(ny) for b in range(a, ny)
-        if any((i, a) in rho and (j, b) in rho for i, j in metric)
-        and (a == b or not all(_negligible(s["GD"][a, b], scale(s, "rho", "rho", "G"))
-                               for s in samples))
-    )
-    restricted_at = tuple(float(x) for x in samples[0]["q"]) if all(
-        _negligible(s["dGD"], scale(s, "rho", "rho", "G", "drho", "dG"))
-        for s in samples
-    ) else None
-    spray = tuple(
-        d for d in range(ny)
-        if (rho_dot or metric_dot)
-        and not all(_negligible(s["spray"][d],
-                                scale(s, "rho", "rho", "rho", "G", "drho", "dG", "y",
-                                      "y"))
-                    for s in samples)
-    )
+    # The diagonal of G^D is always kept: it is the pivots of its factorisation.
+    restricted = tuple((a, b) for a in range(ny) for b in range(a, ny)
+                       if a == b or nonzero("GD")[a, b])
+    spray = tuple(d for d in range(ny)
+                  if (rho_dot or metric_dot) and nonzero("spray")[d])
+    constant_GD = not on_q("GD").any()
+    if not constant_GD or spray:
+        # What data flow keeps, exact algebra may still prove constant or zero.
+        try:
+            constant_GD, zero_spray = _by_algebra(problem, stand_in_args, spray)
+        except NotPolynomial:
+            zero_spray = ()
+        spray = tuple(d for d in spray if d not in zero_spray)
+    restricted_at = (tuple(float(x) for x in q)
+                     if constant_GD and np.all(np.isfinite(value["GD"])) else None)
     force = tuple(a for a in range(ny)
                   if any((i, a) in rho for i in potential_grad))
-    cost = {}
-    if problem.quadratic:
-        W = tuple((a, b) for a, b in entries("W", (ny, ny)) if a <= b)
-        g = tuple(a for (a,) in entries("g", (ny,)))
+    W = tuple((a, b) for a, b in entries("W") if a <= b)
+    g = tuple(a for (a,) in entries("g"))
 
-        def number(key, idx):
-            values = [s[key] for s in samples]
-            same = all(np.array_equal(v, values[0]) for v in values)
-            return tuple(float(values[0][i]) for i in idx) if same else None
+    def number(key, idx):
+        # Numbers where no input reaches them (as for |u|^2 / 2).
+        if any(mask[key][i].any() for i in idx):
+            return None
+        return tuple(float(value[key][i]) for i in idx)
 
-        # The numbers must not depend on the parameters either: one more sample
-        # with random values for them.
-        samples.append(_sample(_stand_in(problem, rng, keep_concrete=False),
-                               _stand_in(args, rng, keep_concrete=False), q, y))
-        cost = dict(cost_hessian=W, cost_hessian_value=number("W", W),
-                    cost_gradient=g, cost_gradient_value=number("g", g))
+    cost = dict(cost_hessian=W, cost_hessian_value=number("W", W),
+                cost_gradient=g, cost_gradient_value=number("g", g))
     return _Structure(rho, metric, restricted, restricted_at, spray, force,
                       rho_dot, metric_dot, metric_partials, potential_grad, **cost,
                       **lean)
+
+
+def _by_algebra(problem, args, spray):
+    """Whether `G^D` is free of `q`, and which of the `spray` components vanish, by
+    exact algebra on the frame's and the metric's programs
+    (`tdstar._core.polynomial`: polynomials in the inputs and their sines and
+    cosines, reduced by `sin^2 + cos^2 = 1`). Raises `NotPolynomial` where a program
+    leaves that algebra.
+
+    The problem's concrete parameters enter as the numbers they are, as in a
+    derivation by hand: the sleigh's G^D is free of theta because its metric has the
+    same mass m in two places and its frame divides by it, which is true of these
+    values and not of three independent symbols. (The structure is cached by those
+    values; a traced parameter, and every leaf of `args`, is a symbol.)"""
+    nq, ny = problem.nq, problem.ny
+    atoms = Atoms()
+    dynamic, static = eqx.partition(problem, eqx.is_array)
+    leaves, treedef = jtu.tree_flatten((dynamic, args))
+    concrete = [_concrete_leaf(x) for x in leaves]
+    n_problem = len(jtu.tree_leaves(dynamic))
+    leaves = [np.asarray(x if c is None else c) for x, c in zip(leaves, concrete)]
+
+    def symbols(name, shape):
+        out = np.empty(shape, object)
+        for idx in np.ndindex(*shape):
+            out[idx] = Poly.of_atom(atoms, atoms.atom("input", (name, idx)))
+        return out
+
+    q = symbols("q", (nq,))
+    y = symbols("y", (ny,))
+    q_atoms = {atoms.atom("input", ("q", (k,))) for k in range(nq)}
+    parameters = [_numbers(atoms, c) if i < n_problem and c is not None
+                  else symbols(f"p{i}", x.shape)
+                  for i, (x, c) in enumerate(zip(leaves, concrete))]
+
+    def mechanics(q_, *xs):
+        dynamic_, args_ = jtu.tree_unflatten(treedef, xs)
+        system = eqx.combine(dynamic_, static).system
+        return [system.rho(q_, args_), system.G(q_, args_)]
+
+    R, G = polynomials(mechanics, [(nq,)] + [x.shape for x in leaves], atoms,
+                       [q] + parameters)
+    GD = np.einsum("ia,ij,jb->ab", R, G, R)
+    constant = not any(p.reaches(q_atoms) for p in GD.flat)
+    zero = ()
+    if spray:
+        qk = sorted(q_atoms)
+
+        def d(x, k):
+            out = np.empty(x.shape, object)
+            for idx in np.ndindex(*x.shape):
+                out[idx] = x[idx].derivative(qk[k])
+            return out
+
+        dR = [d(R, k) for k in range(nq)]
+        dG = [d(G, k) for k in range(nq)]
+        Y = np.einsum("ia,a->i", R, y)
+        R_along = sum(dR[k] * Y[k] for k in range(nq))
+        G_along = sum(dG[k] * Y[k] for k in range(nq))
+        kinetic = np.array([np.einsum("j,jk,k->", Y, dG[i], Y) for i in range(nq)],
+                           object)
+        inner = (np.einsum("ij,ja,a->i", G, R_along, y)
+                 + np.einsum("ij,j->i", G_along, Y) - kinetic * Fraction(1, 2))
+        s_D = np.einsum("id,i->d", R, inner)
+        zero = tuple(k for k in spray if not (s_D[k] + Poly(atoms, {})).terms)
+    return constant, zero
+
+
+def _numbers(atoms, x):
+    x = np.asarray(x)
+    out = np.empty(x.shape, object)
+    for idx in np.ndindex(*x.shape):
+        out[idx] = Poly.constant(atoms, x[idx])
+    return out
