@@ -246,3 +246,17 @@ def test_unreachable_end_reports_saturated_controls(scaled_box):
     sol = tdstar.solve(scaled_box, {"s": 5.0}, guess="linear", steps=128)
     tau = np.sqrt(3 * (5.0 / 4 - 1) / 5.0)
     assert abs(float(sol.cost) - 25.0 * (0.5 - 2 * tau / 3)) < 1e-9
+
+
+def test_affine_barrier_maximiser_does_not_overflow():
+    # The barrier's closed-form maximiser for a cost affine in u (minimum time,
+    # C = 1) on [-1, 1]: s = w / (eps + sqrt(eps^2 + w^2)) tends to sign(w). Before,
+    # w^2 overflowed beyond |w| ~ 1e154 and the control read 0, the box's centre,
+    # when pressed against a bound: what an unreachable end drives the costates to.
+    problem = tdstar.OptimalControlProblem(
+        _double_integrator(), lambda q, y, u, args: jnp.ones(()), quadratic=True,
+        bounds=(-1.0, 1.0), saturation="barrier")
+    h = problem.hamiltonian()
+    for w in (1e160, -1e300):
+        u = h.optimal_controls(jnp.array([0.1, 0.2, 0.3, w]), {"epsilon": 1.0})
+        assert float(u[0]) == np.sign(w)

@@ -201,11 +201,13 @@ def affine_barrier_maximiser(v, u_min, u_max, eps) -> Float[Array, " ny"]:
     `omega = h v`, the condition `omega - 2 eps s / (1 - s^2) = 0` is the quadratic
     `omega s^2 + 2 eps s - omega = 0`, whose root in (-1, 1) is
     `s = omega / (eps + sqrt(eps^2 + omega^2))` (the form without cancellation), which
-    tends to `sign(omega)` as `eps -> 0`: bang-bang.
+    tends to `sign(omega)` as `eps -> 0`: bang-bang. The root is by `hypot`, which does
+    not overflow: `omega^2` does beyond 1e154, and then `s` read 0, the centre of the
+    box, for a control pressed against its bound.
     """
     m, h = 0.5 * (u_min + u_max), 0.5 * (u_max - u_min)
     omega = h * v
-    return m + h * omega / (eps + jnp.sqrt(eps**2 + omega**2))
+    return m + h * omega / (eps + jnp.hypot(eps, omega))
 
 
 class BarrierCost(eqx.Module):

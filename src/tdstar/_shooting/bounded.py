@@ -18,7 +18,9 @@ a guess at rest, `nonfinite_state` suspects a singular Hamiltonian):
   `nonfinite_state` and its last point has every control at a bound at
   `SATURATED_NODES` of the shooting nodes or more, it reports `controls_saturated`,
   whose message names both causes: the test is what the solve saw, not a proof that
-  the problem is infeasible.
+  the problem is infeasible. (Where the maximiser is in closed form: the clip route,
+  or the barrier of a cost affine in `u`; the barrier's Newton maximiser keeps the
+  generic codes.)
 """
 
 import jax
@@ -26,6 +28,7 @@ import jax.numpy as jnp
 
 from .._core.results import RESULTS
 from .._model.bounds import at_bounds, empty_box
+from .._model.problem import cost_is_affine
 
 
 # The fraction of the shooting nodes at which every control is at a bound, for a
@@ -44,10 +47,19 @@ def bounds_result(problem, ham, nodes, args, result: RESULTS) -> RESULTS:
     if problem is None or problem.bounds is None:
         return result
     u_min, u_max = problem.control_bounds(args)
-    nodes = jax.lax.stop_gradient(nodes)
-    at = jax.vmap(lambda z: at_bounds(ham.optimal_controls(z, args), u_min, u_max))
-    saturated = jnp.mean(at(nodes)) >= SATURATED_NODES
-    generic = (result == RESULTS.singular_jacobian) | (
-        result == RESULTS.nonfinite_state)
-    result = RESULTS.where(generic & saturated, RESULTS.controls_saturated, result)
+    if problem._saturation == "clip" or (problem.quadratic
+                                         and cost_is_affine(problem, args)):
+        # The maximiser in closed form (clipped, bang-bang, or the affine cost's
+        # barrier maximiser): a few operations per node. (Otherwise it is a damped
+        # Newton iteration with implicit derivatives, whose second copy in the
+        # program cost 1.5-3.5 s of compilation per solve, measured on the double
+        # integrator: those failures keep their generic codes.)
+        nodes = jax.lax.stop_gradient(nodes)
+        at = jax.vmap(lambda z: at_bounds(ham.optimal_controls(z, args), u_min,
+                                          u_max))
+        saturated = jnp.mean(at(nodes)) >= SATURATED_NODES
+        generic = (result == RESULTS.singular_jacobian) | (
+            result == RESULTS.nonfinite_state)
+        result = RESULTS.where(generic & saturated, RESULTS.controls_saturated,
+                               result)
     return RESULTS.where(empty_box(u_min, u_max), RESULTS.infeasible_bounds, result)
