@@ -344,6 +344,51 @@ def test_grad_and_jacfwd_through_solve(problem, continuation):
     np.testing.assert_allclose(jac, sens.zs["kappa"][i, 0, 5:], rtol=1e-10)
 
 
+def test_derivatives_of_a_failed_solve(problem):
+    """Through a solve that did not converge (two Newton steps from the kappa = 1
+    extremal to kappa = 0.4): `jax.grad` and `jax.jacfwd` give NaN with
+    `throw=False` (they gave a finite number of nothing: 12.87), and with
+    `throw=True` the `ShootingError` (it was a `TracerArrayConversionError`)."""
+    bvp, start = problem
+
+    def cost(k, throw):
+        return tdstar.solve(bvp, {"kappa": k}, guess=start, max_steps=2,
+                            throw=throw).cost
+
+    assert not bool(tdstar.solve(bvp, {"kappa": 0.4}, guess=start, max_steps=2,
+                                 throw=False).converged)
+    assert np.isnan(float(jax.grad(cost)(0.4, False)))
+    assert np.isnan(float(jax.jacfwd(cost)(0.4, False)))
+    with pytest.raises(tdstar.ShootingError, match="after 2 iterations"):
+        jax.grad(cost)(0.4, True)
+
+
+def test_sensitivity_of_a_sweep_with_failed_points(problem, continuation):
+    """A sweep with a NaN and an unreachable kappa (`disturbed_kappas`): the failed
+    points' derivatives are NaN and the others' those of the clean sweep (they
+    were all lost to lineax's error on the NaN point's linear solve)."""
+    bvp, start = problem
+    sol = tdstar.sweep(bvp, kappa_args(disturbed_kappas()), guess=start)
+    got = np.asarray(tdstar.sensitivity(bvp, sol).cost["kappa"])
+    clean = np.asarray(tdstar.sensitivity(bvp, continuation).cost["kappa"])
+    failed = np.zeros(len(KAPPAS), bool)
+    failed[list(SINGULAR)] = True
+    assert np.all(np.isnan(got[failed]))
+    # The solutions agree to AGREE (the path steps over the failed values), their
+    # derivatives to about the same relative size.
+    np.testing.assert_allclose(got[~failed], clean[~failed], rtol=1e-8)
+
+
+def test_sensitivity_refuses_another_problems_solution(problem, continuation):
+    """`sensitivity(bvp, sol)` with `sol` from a BVP of the same sizes but another
+    end point returned the other root's derivative: now a ValueError."""
+    bvp, _ = problem
+    other = tdstar.BVP(bvp.hamiltonian, 0.0, 1.0, bvp.start,
+                       tdstar.Fixed(q=[1.0, 0.5, 0.0], y=[0.0, 0.0]))
+    with pytest.raises(ValueError, match="does not solve `bvp`"):
+        tdstar.sensitivity(other, continuation)
+
+
 # ---------------------------------------------------------------------------------
 # Sharding over devices.
 # ---------------------------------------------------------------------------------

@@ -65,3 +65,36 @@ def dense_linear_solve(linearise: Callable) -> Callable:
     return linear_solve
 
 
+
+
+@eqx.filter_custom_jvp
+def known_only_if(ok, x, inputs):
+    """`x`, a function of `inputs` found by a solve, whose derivative is NaN where
+    `ok` (the solve converged) is False.
+
+    The outputs of a solve that did not converge are not the solution of anything,
+    and the implicit function theorem at them gives a finite derivative of nothing
+    (a `jax.grad` through a failed `tdstar.solve(..., throw=False)` returned one):
+    NaN says so, as the value of a failed solve's derivative.
+
+    The NaN does not pass through the solve's own derivative: there the tangent is
+    multiplied by 0 (a linear solve refuses a non-finite right-hand side, in either
+    mode), and the NaN comes by a term of its own, `nan * sum(d inputs)`, linear in
+    the inputs' tangents, so that reverse mode transposes it straight to them.
+    """
+    del ok, inputs
+    return x
+
+
+@known_only_if.def_jvp
+def _known_only_if_jvp(primals, tangents):
+    ok, x, inputs = primals
+    _, t_x, t_inputs = tangents
+    dtype = jnp.result_type(x)
+    keep = jnp.where(ok, 1.0, 0.0).astype(dtype)
+    out = jnp.zeros_like(x) if t_x is None else t_x * keep
+    t_leaves = [t for t in jtu.tree_leaves(t_inputs) if t is not None]
+    if t_leaves:
+        total = sum(jnp.sum(t) for t in t_leaves)
+        out = out + jnp.where(ok, 0.0, jnp.nan).astype(dtype) * total
+    return x, out

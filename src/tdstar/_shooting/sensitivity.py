@@ -8,13 +8,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
+import numpy as np
 from jaxtyping import PyTree
 
 from .._bvp.bvp import BVP
 from .._bvp.solution import Solution
 from .._core.checks import check_instance, check_x64
 from .point import solve_from
-from .shooting import DEFAULT_ROOT_FINDER, Shooting
+from .shooting import DEFAULT_ROOT_FINDER, plain_residual, Shooting
 
 
 class Sensitivity(eqx.Module):
@@ -41,8 +42,9 @@ class Sensitivity(eqx.Module):
 
 
 @eqx.filter_jit
-def _sensitivity(shooting, u, args, converged, root_finder, max_steps, batched):
-    def one(u, args, converged):
+def _sensitivity(shooting, u, args, converged, reached, root_finder, max_steps,
+                 batched):
+    def one(u, args, converged, reached):
         diff, rest = eqx.partition(args, eqx.is_inexact_array)
 
         def outputs(d):
@@ -54,15 +56,32 @@ def _sensitivity(shooting, u, args, converged, root_finder, max_steps, batched):
                               max_steps)
             return sol.cost, sol.zs, sol.ts[-1]
 
-        d_cost, d_zs, d_t1 = jax.jacfwd(outputs)(diff)
-        # A point that did not converge has no derivative.
-        nan = lambda x: jnp.where(converged, x, jnp.nan)  # noqa: E731
-        return Sensitivity(cost=jtu.tree_map(nan, d_cost), zs=jtu.tree_map(nan, d_zs),
-                           t1=jtu.tree_map(nan, d_t1))
+        def derivatives(diff):
+            d_cost, d_zs, d_t1 = jax.jacfwd(outputs)(diff)
+            return Sensitivity(cost=d_cost, zs=d_zs, t1=d_t1)
+
+        def nan(diff):
+            return jtu.tree_map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype),
+                                jax.eval_shape(derivatives, diff))
+
+        # The residual of these equations at the solution given: a solution of
+        # another problem (`tdstar.sensitivity(bvp, sol)` with the wrong `bvp`) has
+        # its root elsewhere, and its derivative would be the other root's. The
+        # solve stopped at its tolerances (Newton's: 1e-8 relative) and the same
+        # equations at the same unknowns give the same residual: anything far above
+        # is another problem.
+        residual = jnp.max(jnp.abs(plain_residual(u, args, shooting)))
+        matches = residual <= jnp.maximum(100 * reached, 1e-6)
+        # A point that did not converge, or does not solve these equations, has no
+        # derivative: it is not differentiated at all (its implicit linear solve
+        # would fail, and lineax raises for a non-finite solution, which would take
+        # a sweep's good points with it), and gets NaN.
+        sens = jax.lax.cond(converged & matches, derivatives, nan, diff)
+        return sens, jnp.where(converged, residual, 0.0)
 
     if batched:
-        return jax.lax.map(lambda x: one(*x), (u, args, converged))
-    return one(u, args, converged)
+        return jax.lax.map(lambda x: one(*x), (u, args, converged, reached))
+    return one(u, args, converged, reached)
 
 
 def sensitivity(
@@ -94,7 +113,10 @@ def sensitivity(
     Points that did not converge get `nan`.
 
     **Raises:** `ValueError` if `sol` has no Hamiltonian or integrator (loaded
-    without one), or does not match `bvp`.
+    without one), does not match `bvp`'s sizes, or is not a solution of `bvp`
+    (its shooting residual under `bvp`, at a converged point, is more than 100 times
+    the one the solve reached, and above 1e-6: another Hamiltonian, other times or
+    other boundary values).
     """
     check_x64("tdstar.sensitivity")
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
@@ -117,5 +139,16 @@ def sensitivity(
     shooting = Shooting(bvp, sol.integrator, sol.steps, int(segments))
     unknowns = jax.vmap(shooting.unknowns) if batched else shooting.unknowns
     u = unknowns(sol.zs[..., :-1, :], sol.ts[..., -1] - sol.ts[..., 0])
-    return _sensitivity(shooting, u, sol.args, sol.converged, root_finder,
-                        int(max_steps), batched)
+    sens, residual = _sensitivity(shooting, u, sol.args, sol.converged, sol.residual,
+                                  root_finder, int(max_steps), batched)
+    reached = jnp.where(sol.converged, sol.residual, 0.0)
+    mismatch = np.asarray(residual > jnp.maximum(100 * reached, 1e-6))
+    if np.any(mismatch):
+        worst = float(jnp.max(residual))
+        raise ValueError(
+            "`sol` does not solve `bvp`: the shooting residual of `bvp` at `sol` is "
+            f"{worst:.3e} (the solve reached {float(jnp.max(reached)):.3e}). Pass the "
+            "BVP that `sol` was solved for (same Hamiltonian, times and boundary "
+            "values)."
+        )
+    return sens
