@@ -251,6 +251,15 @@ def test_trace_time_errors():
     z = jnp.array([0.0, 0.0, 0.1, 0.2])
     with pytest.raises(ValueError, match="epsilon"):
         h(z, None)
+    # A weight <= 0 is no barrier: refused where it is concrete (it converged to a
+    # meaningless cost), NaN where it is traced (a sweep in epsilon).
+    for bad in (0.0, -0.1, np.nan):
+        with pytest.raises(ValueError, match="must be positive"):
+            h(z, {"epsilon": bad})
+    assert np.isnan(float(eqx.filter_jit(h)(z, {"epsilon": -0.1})))
+    bvp = tdstar.BVP(barrier, 0.0, 1.0, *ENDS)
+    with pytest.raises(ValueError, match="must be positive"):
+        tdstar.solve(bvp, {"epsilon": 0.0}, guess="linear")
     # With it, H at (x, v, p_x, p_v) = (0, 0, 0.1, 0.2) is max over |u| < 1 of
     # 0.2 u - u^2 / 2 + 0.1 log(1 - u^2) (p_x v = 0; the box's barrier is
     # -log(1 - u^2)): stationary where (0.2 - u)(1 - u^2) = 0.2 u, the cubic

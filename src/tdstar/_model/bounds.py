@@ -29,6 +29,7 @@ barrier) is the multiplier of the box: zero where no bound is active, positive w
 classical switching function of bang-bang control, whose sign gives the bound).
 """
 
+import math
 from collections.abc import Callable
 
 import equinox as eqx
@@ -98,11 +99,17 @@ def check_bounds_at(problem, args) -> None:
     only traced values. Does nothing for a problem without bounds, array bounds
     (checked when the problem was built) or traced `args`.
 
+    For the barrier saturation, also the weight `args["epsilon"]` (`epsilon_from`).
+
     **Raises:** `ValueError` for `bounds(args)` that are not a pair, of the wrong
-    shape, with NaN or with `u_min >= u_max`.
+    shape, with NaN or with `u_min >= u_max`, and for a barrier weight that is not
+    positive.
     """
-    if (problem is None or problem.bounds is None or not callable(problem.bounds)
-            or is_traced(args)):
+    if problem is None or problem.bounds is None or is_traced(args):
+        return
+    if problem._saturation == "barrier":
+        epsilon_from(args)  # concrete here: a weight <= 0 is refused
+    if not callable(problem.bounds):
         return
     bounds = problem.bounds(args)
     if not isinstance(bounds, tuple | list) or len(bounds) != 2:
@@ -138,9 +145,16 @@ AT_BOUND = 1e-8
 
 
 def epsilon_from(args) -> Float[Array, ""]:
-    """The barrier weight `args["epsilon"]`.
+    """The barrier weight `args["epsilon"]`, which must be positive: the barrier
+    problem tends to the bounded one as `epsilon -> 0+`, and at `epsilon <= 0` it is
+    no barrier (zero: the maximiser is not interior; negative: a concave maximand
+    becomes convex), so a solve there would converge to a meaningless cost.
 
-    **Raises:** `ValueError` if `args` has no `"epsilon"`.
+    A traced weight (a sweep in `epsilon`) that is not positive makes the
+    Hamiltonian NaN there, so that the solve fails (`nonfinite_state`).
+
+    **Raises:** `ValueError` if `args` has no `"epsilon"`, or a concrete one is not a
+    positive finite scalar.
     """
     if not isinstance(args, dict) or "epsilon" not in args:
         raise ValueError(
@@ -150,7 +164,16 @@ def epsilon_from(args) -> Float[Array, ""]:
     eps = jnp.asarray(args["epsilon"])
     if eps.shape != ():
         raise ValueError(f'`args["epsilon"]` must be a scalar; got shape {eps.shape}.')
-    return eps
+    if not is_traced(eps):
+        value = float(np.asarray(eps))
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(
+                f'`args["epsilon"]` (the barrier weight) must be positive and finite; '
+                f"got {value}. The barrier problem approaches the bounded one as "
+                "epsilon -> 0+."
+            )
+        return eps
+    return jnp.where(eps > 0, eps, jnp.nan)
 
 
 def _finite(a):
