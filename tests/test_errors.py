@@ -501,3 +501,47 @@ def test_kernel_order_is_per_program_and_only_at_the_top_level(monkeypatch):
     finally:
         monkeypatch.undo()
         _tracing.cpu_compiler_options.cache_clear()
+
+
+def _unit_frame(q, args):
+    # The sleigh's frame with m = J = 1.
+    th = q[2]
+    z = jnp.zeros_like(th)
+    return jnp.stack([jnp.stack([z, z, 1.0 + z]),
+                      jnp.stack([jnp.cos(th), jnp.sin(th), z])], axis=1)
+
+
+@pytest.mark.parametrize("metric, check", [
+    (lambda q, a: jnp.array([[1.0, 0.5, 0], [0.0, 1, 0], [0, 0, 1]]), "symmetry"),
+    (lambda q, a: jnp.diag(jnp.array([1.0, -1.0, 1.0])), "positive-definiteness"),
+    (lambda q, a: jnp.zeros((3, 3)), "positive-definiteness"),
+    (lambda q, a: jnp.diag(jnp.array([1.0, 1.0, 0.0])), "positive-definiteness"),
+], ids=["asymmetric", "indefinite", "zero", "singular"])
+def test_invalid_metrics_are_refused(metric, check):
+    """A metric that is not symmetric (it converged, to the Hamiltonian of one
+    triangle of G^D: cost 140.07), indefinite (a stage-solve failure), zero or
+    singular (a TypeError from inside, with a path guess): refused by solve and
+    direct at the boundary configuration, naming the check."""
+    system = tdstar.NonholonomicSystem(metric, _unit_frame, nq=3, ny=2)
+    problem = tdstar.OptimalControlProblem(
+        system, lambda q, y, u, args: 0.5 * jnp.sum(u**2), quadratic=True)
+    bvp = tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),
+                     tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))
+    path = lambda t: (jnp.array([t, t, 0.0]), jnp.array([0.0, 1.0]))  # noqa: E731
+    with pytest.raises(ValueError, match=f"metric {check} check failed at the "
+                                         r"boundary configuration q\(t0\)"):
+        tdstar.solve(bvp, guess=path)
+    with pytest.raises(ValueError, match=f"metric {check} check failed"):
+        tdstar.direct(bvp)
+
+
+def test_metric_zero_on_D_is_named_at_trace_time():
+    """Without the boundary check (the Hamiltonian evaluated on its own), a metric
+    whose restricted metric has a pivot that is zero for every q is named, not a
+    TypeError from the entry-wise factorisation."""
+    singular = lambda q, a: jnp.diag(jnp.array([1.0, 1.0, 0.0]))  # noqa: E731
+    system = tdstar.NonholonomicSystem(singular, _unit_frame, nq=3, ny=2)
+    problem = tdstar.OptimalControlProblem(
+        system, lambda q, y, u, args: 0.5 * jnp.sum(u**2), quadratic=True)
+    with pytest.raises(ValueError, match="singular on D"):
+        problem.hamiltonian()(jnp.full(10, 0.3), None)

@@ -12,6 +12,7 @@ import copy
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -19,6 +20,7 @@ from jaxtyping import Array, Bool, Float
 from .._core.checks import check_float, check_x64, is_traced
 from .._core.grids import uniform_grid
 from .._model.hamiltonian import Hamiltonian
+from .._model.nonholonomic import check_values
 from .._model.problem import OptimalControlProblem
 
 
@@ -355,3 +357,33 @@ def with_horizon(bvp: BVP, horizon) -> BVP:
 def fixed_horizon(bvp: BVP, horizon) -> BVP:
     """The fixed-time BVP on `[t0, t0 + horizon]` (for a free final time's seed)."""
     return replace_field(bvp, "t1", bvp.t0 + jnp.asarray(horizon, dtype=float))
+
+
+@eqx.filter_jit
+def _mechanics_at(system, qs, args):
+    return jax.vmap(lambda q: (system.G(q, args), system.rho(q, args)))(qs)
+
+
+def check_mechanics_at_ends(bvp: BVP, args) -> None:
+    """For a BVP built from a problem, check its metric and frame at the prescribed
+    boundary configurations, with the `args` of the call (concrete): the metric
+    symmetric and positive definite, the frame of full rank, both finite
+    (`NonholonomicSystem.check`). A metric that is not symmetric gave a wrong
+    Hamiltonian (the built one reads one triangle of `G^D`), one that is singular or
+    indefinite a failure deep inside. Does nothing for a Hamiltonian given by hand,
+    traced values, or ends without a prescribed `q`.
+
+    **Raises:** `ValueError` naming the failed check and the boundary point.
+    """
+    problem = bvp.problem
+    if problem is None:
+        return
+    points = [(name, end.q) for name, end in (("t0", bvp.start), ("t1", bvp.end))
+              if end is not None and end.q is not None]
+    if not points or is_traced((args, [q for _, q in points])):
+        return
+    qs = np.stack([np.asarray(q, float) for _, q in points])
+    G, rho = _mechanics_at(problem.system, qs, args)
+    for (name, _), q, g, r in zip(points, qs, np.asarray(G), np.asarray(rho)):
+        check_values(g, r, problem.ny,
+                     f"at the boundary configuration q({name}) = {np.array2string(q)}")

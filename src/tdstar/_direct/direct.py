@@ -88,7 +88,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._bvp.bvp import BVP
+from .._bvp.bvp import BVP, check_mechanics_at_ends
 from .._bvp.guess import guess_horizon
 from .._bvp.solution import Solution
 from .._core.checks import check_instance, check_int, check_x64, is_traced, traced_args
@@ -411,6 +411,7 @@ def direct(
         )
     max_steps = check_int("max_steps", max_steps)
     args = traced_args(args)
+    check_mechanics_at_ends(bvp, args)
     # (A free final time started from a Solution's own horizon depends on the guess.)
     disc, ts = _discrete(bvp, nodes, integrator.stages,
                          guess if bvp.free_time and isinstance(guess, Solution)

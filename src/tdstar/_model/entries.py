@@ -76,6 +76,15 @@ def _spd_solve_entries(A, b):
     inv = [None] * k
     for j in range(k):
         d[j] = _sub(A[j][j], _sum(_prod(L[j][p], L[j][p], d[p]) for p in range(j)))
+        if d[j] is None:
+            # A pivot that is zero for every input: G^D(e_j, e_j) = 0, a metric
+            # that is zero (or singular) on D.
+            raise ValueError(
+                f"The restricted metric G^D = rho^T G rho has a pivot that is zero for "
+                f"every q (entry {j}): the metric is singular on D, G(e_A, e_A) = 0 "
+                "for a vector field of the frame. A kinetic energy metric is positive "
+                "definite (`NonholonomicSystem.check(q, args)` tests a point)."
+            )
         inv[j] = _div(1.0, d[j])
         for i in range(j + 1, k):
             s = _sub(A[i][j], _sum(_prod(L[i][p], L[j][p], d[p]) for p in range(j)))

@@ -419,34 +419,43 @@ class NonholonomicSystem(eqx.Module):
         q = self._q(jnp.asarray(q_np))
         G = _concrete("metric(q, args)", self.G(q, args))
         rho = _concrete("basis(q, args)", self.rho(q, args))
-        where = f"at q = {_fmt(q_np)}"
-        if not (np.all(np.isfinite(G)) and np.all(np.isfinite(rho))):
-            raise ValueError(
-                f"finiteness check failed {where}: the metric or the basis is not "
-                f"finite there.\nmetric =\n{_fmt(G)}\nbasis =\n{_fmt(rho)}"
-            )
-        scale = np.max(np.abs(G))
-        asym = np.max(np.abs(G - G.T))
-        if asym > 1e3 * np.finfo(float).eps * scale:
-            raise ValueError(
-                f"metric symmetry check failed {where}: max |G - G^T| = {asym:.3e} "
-                f"(relative to max |G| = {scale:.3e}). A kinetic energy metric is "
-                f"symmetric.\nmetric =\n{_fmt(G)}"
-            )
-        eig = np.linalg.eigvalsh(0.5 * (G + G.T))
-        if not eig[0] > 1e3 * np.finfo(float).eps * max(scale, eig[-1]):
-            raise ValueError(
-                f"metric positive-definiteness check failed {where}: the smallest "
-                f"eigenvalue of the metric is {eig[0]:.3e} (largest {eig[-1]:.3e}). A "
-                f"kinetic energy metric is positive definite.\nmetric =\n{_fmt(G)}"
-            )
-        sv = np.linalg.svd(rho, compute_uv=False)
-        tol = max(rho.shape) * np.finfo(float).eps * sv[0] * 1e3
-        rank = int(np.sum(sv > tol))
-        if rank < self.ny:
-            raise ValueError(
-                f"basis rank check failed {where}: the {self.ny} columns e_A of "
-                f"`basis` span a space of rank {rank} (singular values "
-                f"{_fmt(sv)}). They must be linearly independent to be a frame of D."
-                f"\nbasis =\n{_fmt(rho)}"
-            )
+        check_values(G, rho, self.ny, f"at q = {_fmt(q_np)}")
+
+
+def check_values(G, rho, ny: int, where: str) -> None:
+    """The checks of `NonholonomicSystem.check` on the values `G` (the metric) and
+    `rho` (the frame) at one point, described by `where` in the errors.
+
+    **Raises:** `ValueError` naming the failed check (finiteness, symmetry and
+    positive definiteness of the metric, rank `ny` of the frame) and the point.
+    """
+    if not (np.all(np.isfinite(G)) and np.all(np.isfinite(rho))):
+        raise ValueError(
+            f"finiteness check failed {where}: the metric or the basis is not "
+            f"finite there.\nmetric =\n{_fmt(G)}\nbasis =\n{_fmt(rho)}"
+        )
+    scale = np.max(np.abs(G))
+    asym = np.max(np.abs(G - G.T))
+    if asym > 1e3 * np.finfo(float).eps * scale:
+        raise ValueError(
+            f"metric symmetry check failed {where}: max |G - G^T| = {asym:.3e} "
+            f"(relative to max |G| = {scale:.3e}). A kinetic energy metric is "
+            f"symmetric.\nmetric =\n{_fmt(G)}"
+        )
+    eig = np.linalg.eigvalsh(0.5 * (G + G.T))
+    if not eig[0] > 1e3 * np.finfo(float).eps * max(scale, eig[-1]):
+        raise ValueError(
+            f"metric positive-definiteness check failed {where}: the smallest "
+            f"eigenvalue of the metric is {eig[0]:.3e} (largest {eig[-1]:.3e}). A "
+            f"kinetic energy metric is positive definite.\nmetric =\n{_fmt(G)}"
+        )
+    sv = np.linalg.svd(rho, compute_uv=False)
+    tol = max(rho.shape) * np.finfo(float).eps * sv[0] * 1e3
+    rank = int(np.sum(sv > tol))
+    if rank < ny:
+        raise ValueError(
+            f"basis rank check failed {where}: the {ny} columns e_A of "
+            f"`basis` span a space of rank {rank} (singular values "
+            f"{_fmt(sv)}). They must be linearly independent to be a frame of D."
+            f"\nbasis =\n{_fmt(rho)}"
+        )

@@ -32,6 +32,7 @@ import optimistix as optx
 from .._bvp.bvp import (
     BVP,
     check_bc_count,
+    check_mechanics_at_ends,
     embed_start,
     end_residual,
     fixed_horizon,
@@ -581,6 +582,7 @@ def solve(
     # Bounds given as `bounds(args)`: checked here, on concrete values, before the
     # compiled solve traces them.
     check_bounds_at(bvp.problem, args)
+    check_mechanics_at_ends(bvp, args)
     guess = _default_seed(bvp, guess, args, segments)
     # A free final time starts from the FreeTime guess, or a Solution's own horizon.
     bvp = with_horizon(bvp, guess_horizon(bvp, guess))
