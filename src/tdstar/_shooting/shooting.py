@@ -562,6 +562,10 @@ def solve(
         bounded problem whose end conditions the controls cannot reach fails with
         `RESULTS.controls_saturated`; bounds traced with their `args` and found
         empty when the solve runs give `RESULTS.infeasible_bounds`.)
+    - `ValueError`, for a BVP built from a problem, for a metric that is not
+        symmetric positive definite or a frame not of full rank at a prescribed
+        boundary configuration (`NonholonomicSystem.check`), and for a barrier
+        weight `args["epsilon"] <= 0`.
     - `tdstar.ShootingError` with `throw=True` when the solve fails; its message
         gives the result, the residual reached, the iterations, and what to try.
     - `ValueError` for `check_second_order=True` under `jax.jit` or with a `bvp`
