@@ -115,6 +115,14 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "`ValueError` before anything is compiled; this code appears where the "
         "bounds were traced: inside `jax.jit`, or in a sweep over their `args`.)"
     )
+    not_regular = (
+        "The problem is not regular: the Hessian d^2L/dydot^2 of its Lagrangian is "
+        "singular at the guess, so the Legendre map pA = dL/dydot^A cannot be "
+        "inverted (paper, section 4.3): neither the Hamiltonian nor the discrete "
+        "problem's costates are defined. Every control must enter the cost with a "
+        "non-singular Hessian. (Outside `jax.jit` this is a `ValueError` before the "
+        "result is returned; this code appears where the values were traced.)"
+    )
 
 
 class IntegrationError(RuntimeError):
