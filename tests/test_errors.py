@@ -545,3 +545,20 @@ def test_metric_zero_on_D_is_named_at_trace_time():
         system, lambda q, y, u, args: 0.5 * jnp.sum(u**2), quadratic=True)
     with pytest.raises(ValueError, match="singular on D"):
         problem.hamiltonian()(jnp.full(10, 0.3), None)
+
+
+def test_jitted_solve_seeds_itself_like_the_eager_one():
+    """`solve(bvp, args)` on a problem-built BVP seeds itself with `tdstar.direct`;
+    under `jax.jit` it skipped the seed (the args are traced) and returned
+    `singular_jacobian` from the guess at rest. Now the seed is computed in the
+    jitted program too: the sleigh's optimum, scipy's 14.548607921975
+    (tests/scipy_references.py) to GL3's discretisation error at 8 x 8 steps
+    (1.0e-11 relative, the test above)."""
+    bvp = tdstar.BVP(tdstar.chaplygin_sleigh_problem(), 0.0, 1.0,
+                     tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),
+                     tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))
+    sol = eqx.filter_jit(lambda a: tdstar.solve(bvp, a, throw=False))(
+        {"unused": jnp.asarray(1.0)})
+    assert bool(sol.converged), tdstar.RESULTS[sol.result]
+    cost, _ = scipy_references.sleigh()
+    np.testing.assert_allclose(float(sol.cost), cost, rtol=5e-11)

@@ -91,7 +91,14 @@ import numpy as np
 from .._bvp.bvp import BVP, check_mechanics_at_ends
 from .._bvp.guess import guess_horizon
 from .._bvp.solution import Solution
-from .._core.checks import check_instance, check_int, check_x64, is_traced, traced_args
+from .._core.checks import (
+    check_instance,
+    check_int,
+    check_x64,
+    is_traced,
+    throw_if_failed,
+    traced_args,
+)
 from .._core.grids import linear_path
 from .._core.results import RESULTS, ShootingError
 from .._core.tracing import scheduled_jit, top_level
@@ -231,6 +238,13 @@ def _path_from_callable(guess, ts, nq: int, ny: int):
 
 
 
+def _is_regular(sv):
+    """Whether the singular values `sv` (descending) are those of a non-singular
+    matrix, to 1e3 times round-off; numpy or traced."""
+    xp = jnp if is_traced(sv) else np
+    return xp.all(xp.isfinite(sv)) & (sv[-1] > 1e3 * len(sv) * 2.2e-16 * sv[0])
+
+
 def _check_regular(singular_values):
     """The paper's regularity condition (section 4.3) at the guess's first midpoint:
     the Hessian of L in ydot must be non-singular, else the Legendre map cannot be
@@ -238,7 +252,7 @@ def _check_regular(singular_values):
     have an isolated solution). Checked on the singular values computed in the
     compiled solve (one dispatch less than a separate check)."""
     sv = np.asarray(singular_values)
-    if not (np.all(np.isfinite(sv)) and sv[-1] > 1e3 * len(sv) * 2.2e-16 * sv[0]):
+    if not bool(_is_regular(sv)):
         raise ValueError(
             "The problem is not regular: the Hessian d^2L/dydot^2 of its Lagrangian is "
             f"singular (singular values {np.array2string(sv, precision=3)}) at the "
@@ -423,11 +437,19 @@ def direct(
         disc, q, qdot, y, has_y, args, max_steps, np.asarray(tol, float),
         bvp.free_time and not isinstance(guess, Solution),
     )
-    _check_regular(singular_values)
+    if is_traced(singular_values):
+        # Inside a user's `jit` (or a solve seeding itself there): the regularity
+        # check is the result's.
+        result = RESULTS.where(_is_regular(singular_values), fields["result"],
+                               RESULTS.not_regular)
+        fields.update(result=result, converged=result == RESULTS.successful)
+    else:
+        _check_regular(singular_values)
     sol = Solution(**fields, hamiltonian=bvp.hamiltonian, args=args,
                    integrator=integrator, steps=1)
-    if throw and not bool(sol.converged):
-        raise ShootingError(
+    if not throw:
+        return sol
+    return throw_if_failed(sol, sol.result, ~sol.converged, lambda: ShootingError(
             f"tdstar.direct failed: {RESULTS[sol.result]}\n"
             f"KKT residual reached: {float(sol.residual):.3e} after "
             f"{int(sol.iterations)} iterations.\n"
@@ -435,5 +457,4 @@ def direct(
             "path `t -> q` is enough), more `nodes`, more `max_steps`, or "
             "continuation from an easier problem. Pass `throw=False` to get the "
             "Solution anyway."
-        )
-    return sol
+        ))

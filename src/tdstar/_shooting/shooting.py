@@ -642,7 +642,7 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
             )
         return None
     if (guess is not None or bvp.problem is None or bvp.bc is not None
-            or bvp.start is None or bvp.end is None or is_traced(args)):
+            or bvp.start is None or bvp.end is None):
         return guess
     from .._direct.direct import direct  # direct builds on this module
 
@@ -654,15 +654,27 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
         # (`saturation` is a static field, which `eqx.tree_at` cannot replace.)
         unbounded = dataclasses.replace(bvp.problem, bounds=None, saturation=None)
         bvp = replace_field(bvp, "problem", unbounded)
+    # (Traced `args`, inside a user's `jit`: the same seed, computed in the user's
+    # program, so that the call means the same there; it converged eagerly and
+    # failed with `singular_jacobian` under `jit` when the seed was skipped.)
     seed = direct(bvp, args, nodes=nodes, throw=False)
-    if bvp.free_time and not bool(seed.converged):
-        # The discrete problem with its horizon free did not converge from the
-        # straight line: on the FreeTime guess's fixed horizon it is an easier
-        # problem, and its Solution brings that horizon to the shooting as the
-        # guess of T.
-        seed = direct(fixed_horizon(bvp, bvp.horizon()), args, nodes=nodes,
+    if not bvp.free_time:
+        return seed
+
+    # The discrete problem with its horizon free did not converge from the straight
+    # line: on the FreeTime guess's fixed horizon it is an easier problem, and its
+    # Solution brings that horizon to the shooting as the guess of T.
+    def fixed():
+        return direct(fixed_horizon(bvp, bvp.horizon()), args, nodes=nodes,
                       throw=False)
-    return seed
+
+    if not is_traced(seed.converged):
+        return seed if bool(seed.converged) else fixed()
+    # Traced: the fixed-horizon solve runs only where the first did not converge.
+    dynamic, static = eqx.partition(seed, eqx.is_array)
+    return eqx.combine(jax.lax.cond(seed.converged, lambda: dynamic,
+                                    lambda: eqx.filter(fixed(), eqx.is_array)),
+                       static)
 
 
 def raise_if_failed(sol: Solution) -> Solution:
