@@ -12,9 +12,11 @@ Newton with tdstar's tolerances (rtol = atol = 1e-8).
 Each (solver, N) runs in a fresh child process, which reports the first call
 (tracing, compilation and one solve), the median of later calls, XLA's temporary
 buffers of the compiled solve (`memory_analysis()`, exact: the program's own
-arrays) and its peak resident memory (`getrusage` maxrss) above what it held before
-the first call (so compilation's memory is in it). The growth exponents are the
-least-squares slopes of log(value) against log(N). The dense solve stops at
+arrays) and its peak resident memory during the first call and the later ones
+(Linux's VmHWM, reset before the first call) above what it held before (so
+compilation's memory is in it). LAPACK runs on one thread (`CHILD_ENV`). The growth
+exponents are the least-squares slopes of log(value) against log(N), over all the
+segment counts and over the largest three. The dense solve stops at
 `--dense-max` segments (500 by default: its LU of a (10 N)^2 matrix takes minutes
 per Newton step beyond).
 
@@ -55,14 +57,43 @@ SEGMENTS = (100, 250, 500, 1000, 2000)
 STEPS = 2  # GL3 steps per segment
 KAPPA, KAPPA_GUESS = 0.5, 0.25
 REPEATS = {"block": 5, "dense": 3}
+# LAPACK (the dense LU, and the block solve's small ones) on one thread: on a
+# machine whose cores other jobs share, OpenBLAS's threads wait for each other and
+# the dense solve's time varies several-fold from run to run (measured: 0.25 to 1.2 s
+# at 100 segments). Left as it is where the caller has set it.
+CHILD_ENV = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get(
+    "OPENBLAS_NUM_THREADS", "1"))
 SOLVERS = {
     "block": None,  # tdstar's default: optimistix.Newton(rtol=1e-8, atol=1e-8)
     "dense": optx.Newton(rtol=1e-8, atol=1e-8, linear_solver=lx.LU()),
 }
 
 
-def _maxrss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+def _status_mib(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024  # kB
+    raise KeyError(field)
+
+
+def _reset_peak() -> float:
+    """The resident memory now (MiB), with the kernel's peak reset to it (Linux:
+    writing 5 to /proc/self/clear_refs), so that the peak read later is the solve's
+    and not the imports'; elsewhere the peak so far (`getrusage`)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _status_mib("VmRSS")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _peak() -> float:
+    try:
+        return _status_mib("VmHWM")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def child(solver: str, segments: int, guess_file: str) -> dict:
@@ -80,7 +111,7 @@ def child(solver: str, segments: int, guess_file: str) -> dict:
                            root_finder=root_finder)
         return jax.block_until_ready(sol)
 
-    before = _maxrss_mib()
+    before = _reset_peak()
     start = time.perf_counter()
     sol = run()
     first = time.perf_counter() - start
@@ -89,7 +120,7 @@ def child(solver: str, segments: int, guess_file: str) -> dict:
         start = time.perf_counter()
         run()
         times.append(time.perf_counter() - start)
-    peak = _maxrss_mib()
+    peak = _peak()
     # The same program's buffers, from XLA's own buffer assignment (compiled again
     # here, after the resident memory was read).
     program = jax.jit(lambda a: tdstar.solve(bvp, a, guess=nodes, segments=segments,
@@ -128,7 +159,7 @@ def measure(dense_max: int) -> list[dict]:
                 out = subprocess.run(
                     [sys.executable, os.path.abspath(__file__), "--child", solver,
                      str(segments), guess_file],
-                    capture_output=True, text=True)
+                    capture_output=True, text=True, env=CHILD_ENV)
                 if out.returncode:
                     raise RuntimeError(f"{solver} at {segments} segments failed:\n"
                                        f"{out.stderr}")
@@ -159,8 +190,9 @@ def report(rows: list[dict], dense_max: int) -> str:
         "linear_solver=lineax.LU())`, the dense Jacobian and its LU, as every solve "
         "was before. Each row a fresh process: *XLA buffers*, the compiled solve's "
         "temporary memory (`memory_analysis()`); *peak RSS*, the process's peak "
-        "resident memory above what it held before the solve (compilation "
-        f"included); times the median of {REPEATS['block']} (block) or "
+        "resident memory during the solves above what it held before them "
+        "(compilation included; VmHWM reset before the first call); LAPACK on one "
+        "thread; times the median of {REPEATS['block']} (block) or "
         f"{REPEATS['dense']} (dense) solves after the first; *compile*, the first "
         "call less that median.",
         "",
@@ -179,15 +211,16 @@ def report(rows: list[dict], dense_max: int) -> str:
                 f"{r['first'] - r['median']:.1f} s | {r['cost']:.12f} |")
     fits = []
     for solver in ("dense", "block"):
-        rs = [by[(solver, s)] for s in SEGMENTS if (solver, s) in by]
-        ns = [r["segments"] for r in rs]
-        if len(ns) < 2:
-            continue
-        fits.append(
-            f"{solver} ({ns[0]}-{ns[-1]} segments): time ~ N^"
-            f"{slope(ns, [r['median'] for r in rs]):.2f}, XLA buffers ~ N^"
-            f"{slope(ns, [r['temp'] for r in rs]):.2f}, peak RSS ~ N^"
-            f"{slope(ns, [max(r['rss'], 1.0) for r in rs]):.2f}")
+        every = [by[(solver, s)] for s in SEGMENTS if (solver, s) in by]
+        for rs in (every, every[-3:]):
+            ns = [r["segments"] for r in rs]
+            if len(ns) < 2 or (rs is not every and len(every) <= 3):
+                continue
+            fits.append(
+                f"{solver}, {ns[0]}-{ns[-1]} segments: time N^"
+                f"{slope(ns, [r['median'] for r in rs]):.2f}, XLA buffers N^"
+                f"{slope(ns, [r['temp'] for r in rs]):.2f}, peak RSS N^"
+                f"{slope(ns, [max(r['rss'], 1.0) for r in rs]):.2f}")
     both = [s for s in SEGMENTS if ("dense", s) in by and ("block", s) in by]
     agree = max((abs(by[("dense", s)]["cost"] / by[("block", s)]["cost"] - 1)
                  for s in both), default=float("nan"))
