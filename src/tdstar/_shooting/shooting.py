@@ -522,7 +522,11 @@ def solve(
         final time, on the fixed horizon of the `FreeTime` guess); `"linear"` asks
         for the linear guess instead.
     - `segments`: the number of shooting segments (1 is single shooting). More
-        segments tame the exponential sensitivity of the costates.
+        segments tame the exponential sensitivity of the costates. From 32 on, the
+        Newton system (and the implicit adjoint's) is solved by its block structure,
+        in memory and time linear in the segments, where lineax's dense LU is
+        quadratic in memory (optimistix's `Newton`, `Chord`, `Dogleg` and
+        `GaussNewton` with their default linear solver; BENCHMARKS.md, bench_scale).
     - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
         `tdstar.RungeKutta()` (explicit DOP853 with fixed steps: on short horizons
         the fastest once compiled, but longer to compile; BENCHMARKS.md),
