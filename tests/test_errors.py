@@ -562,3 +562,20 @@ def test_jitted_solve_seeds_itself_like_the_eager_one():
     assert bool(sol.converged), tdstar.RESULTS[sol.result]
     cost, _ = scipy_references.sleigh()
     np.testing.assert_allclose(float(sol.cost), cost, rtol=5e-11)
+
+
+def test_a_nan_start_is_reported_as_such():
+    """A NaN initial state read as a failed stage solve with the advice that the
+    step was too large; a NaN guess as `nonfinite_state` with a made-up cost
+    (1.0000163) from the root finder's last finite point. Both now say that the
+    state is non-finite, and the solve's cost is NaN."""
+    z0 = jnp.zeros(10).at[0].set(jnp.nan)  # x = NaN: H does not depend on x
+    traj = tdstar.integrate(SLEIGH, z0, 0.0, 1.0, steps=4, throw=False)
+    assert bool(traj.result == tdstar.RESULTS.nonfinite_state)
+    with pytest.raises(tdstar.IntegrationError, match="non-finite"):
+        tdstar.flow(SLEIGH, z0, 0.0, 1.0, steps=4)
+    guess = np.zeros((9, 10))
+    guess[3, 5] = np.nan
+    sol = tdstar.solve(sleigh_rest_to_rest(), guess=guess, throw=False)
+    assert bool(sol.result == tdstar.RESULTS.nonfinite_state)
+    assert np.isnan(float(sol.cost))

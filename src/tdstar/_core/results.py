@@ -21,7 +21,8 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "adaptive integrator such as `tdstar.Adaptive(diffrax.Dopri8())`."
     )
     nonfinite_state = (
-        "The state became non-finite (inf or nan) during the integration. The "
+        "The state is non-finite (inf or nan): it started so (a NaN initial state, "
+        "guess or parameter), or became so during the integration, where the "
         "Hamiltonian is probably singular on the path (for example a trajectory "
         "through the centre of the obstacle's navigation function) or the integration "
         "blew up. Try another initial state or guess, more steps, or a tighter "

@@ -71,6 +71,9 @@ class Trajectory(eqx.Module):
 @eqx.filter_jit
 def _integrate(hamiltonian, z0, t0, ts, args, integrator, steps):
     zs, result, num_steps = integrator.states(hamiltonian, z0, t0, ts, args, steps)
+    # A non-finite start is the cause of whatever failed after it (an implicit
+    # integrator's stage solve fails first, which read as a step too large).
+    result = RESULTS.where(jnp.all(jnp.isfinite(z0)), result, RESULTS.nonfinite_state)
     return Trajectory(ts=ts, zs=zs, result=result, stats={"num_steps": num_steps})
 
 

@@ -393,6 +393,9 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     result = bounds_result(shooting.bvp.problem, shooting.bvp.hamiltonian, nodes,
                            args, result)
     converged = result == RESULTS.successful
+    # A non-finite state has no cost: the final pass from the root finder's last
+    # finite point (a NaN guess stops it at once) would report a made-up one.
+    cost = jnp.where(result == RESULTS.nonfinite_state, jnp.nan, cost)
     sol = Solution(
         converged=converged,
         result=result,
