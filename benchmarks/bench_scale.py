@@ -192,7 +192,7 @@ def report(rows: list[dict], dense_max: int) -> str:
         "temporary memory (`memory_analysis()`); *peak RSS*, the process's peak "
         "resident memory during the solves above what it held before them "
         "(compilation included; VmHWM reset before the first call); LAPACK on one "
-        "thread; times the median of {REPEATS['block']} (block) or "
+        f"thread; times the median of {REPEATS['block']} (block) or "
         f"{REPEATS['dense']} (dense) solves after the first; *compile*, the first "
         "call less that median.",
         "",
@@ -219,8 +219,15 @@ def report(rows: list[dict], dense_max: int) -> str:
             fits.append(
                 f"{solver}, {ns[0]}-{ns[-1]} segments: time N^"
                 f"{slope(ns, [r['median'] for r in rs]):.2f}, XLA buffers N^"
-                f"{slope(ns, [r['temp'] for r in rs]):.2f}, peak RSS N^"
-                f"{slope(ns, [max(r['rss'], 1.0) for r in rs]):.2f}")
+                f"{slope(ns, [r['temp'] for r in rs]):.2f}")
+    # The resident memory is mostly the compiler's and the runtime's, about the same
+    # at every N: its growth is read as MiB per added segment, not as an exponent.
+    growth = []
+    for solver in ("dense", "block"):
+        rs = [by[(solver, s)] for s in SEGMENTS if (solver, s) in by]
+        steps = [f"{(b['rss'] - a['rss']) / (b['segments'] - a['segments']):.3f}"
+                 f" ({a['segments']}-{b['segments']})" for a, b in zip(rs, rs[1:])]
+        growth.append(f"{solver} " + ", ".join(steps))
     both = [s for s in SEGMENTS if ("dense", s) in by and ("block", s) in by]
     agree = max((abs(by[("dense", s)]["cost"] / by[("block", s)]["cost"] - 1)
                  for s in both), default=float("nan"))
@@ -228,6 +235,10 @@ def report(rows: list[dict], dense_max: int) -> str:
         "",
         "Growth exponents (least-squares slopes in log-log): " + "; ".join(fits)
         + ".",
+        "",
+        "Peak RSS per added segment, MiB (between consecutive N; the rest, some "
+        "300 MiB, is compilation's and the runtime's and varies by tens of MiB "
+        "from process to process): " + "; ".join(growth) + ".",
         "",
         f"Where both ran, the costs agree to {agree:.1e} (relative) and the "
         "iterations are equal: the same Newton iterates up to round-off.",
