@@ -171,7 +171,7 @@ def _atom_reaches(atoms, a, inputs) -> bool:
 # ---------------------------------------------------------------------------------
 
 
-def _array(atoms, x):
+def constants(atoms, x):
     """A constant array as an object array of polynomials."""
     x = np.asarray(x)
     out = np.empty(x.shape, object)
@@ -244,7 +244,7 @@ def _equation(atoms, eqn, xs):
         return [_map(lambda a: _trig(atoms, name, a), xs[0])]
     if name == "iota":
         shape, dim = params["shape"], params["dimension"]
-        return [_array(atoms, np.broadcast_to(
+        return [constants(atoms, np.broadcast_to(
             np.arange(shape[dim]).reshape([-1 if i == dim else 1
                                            for i in range(len(shape))]), shape))]
     if name in _COMPARE:
@@ -329,13 +329,13 @@ def _equation(atoms, eqn, xs):
 def _interpret(atoms, jaxpr, consts, args):
     env = {}
     for v, c in zip(jaxpr.constvars, consts):
-        env[v] = _array(atoms, c)
+        env[v] = constants(atoms, c)
     for v, x in zip(jaxpr.invars, args):
         env[v] = x
 
     def read(v):
         if hasattr(v, "val"):  # a literal
-            return _array(atoms, v.val)
+            return constants(atoms, v.val)
         return env[v]
 
     for eqn in jaxpr.eqns:

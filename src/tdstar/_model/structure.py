@@ -16,7 +16,7 @@ import numpy as np
 from jaxtyping import Array
 
 from .._core.dependence import dependence
-from .._core.polynomial import Atoms, NotPolynomial, Poly, polynomials
+from .._core.polynomial import Atoms, constants, NotPolynomial, Poly, polynomials
 
 
 # ---------------------------------------------------------------------------------
@@ -323,7 +323,7 @@ def _by_algebra(problem, args, spray):
     q = symbols("q", (nq,))
     y = symbols("y", (ny,))
     q_atoms = {atoms.atom("input", ("q", (k,))) for k in range(nq)}
-    parameters = [_numbers(atoms, c) if i < n_problem and c is not None
+    parameters = [constants(atoms, c) if i < n_problem and c is not None
                   else symbols(f"p{i}", x.shape)
                   for i, (x, c) in enumerate(zip(leaves, concrete))]
 
@@ -359,10 +359,3 @@ def _by_algebra(problem, args, spray):
         zero = tuple(k for k in spray if not (s_D[k] + Poly(atoms, {})).terms)
     return constant, zero
 
-
-def _numbers(atoms, x):
-    x = np.asarray(x)
-    out = np.empty(x.shape, object)
-    for idx in np.ndindex(*x.shape):
-        out[idx] = Poly.constant(atoms, x[idx])
-    return out
