@@ -27,8 +27,9 @@ with row pivoting among them (`jax.lax.linalg.lu` of a tall block), and the
 `2n` pivot rows kept; the `c` rows left, with fill in the next node's and the border
 columns, carry on to node `k + 1`. This is row-pivoted elimination of the banded
 matrix, as de Boor's SOLVEBLOK does for almost block diagonal systems (C. de Boor and
-R. Weiss, ACM TOMS 6, 1980): the pivots are chosen among all the rows that have
-entries in a column, so it is as stable as dense partial pivoting. Condensing the
+R. Weiss, ACM TOMS 6, 1980): the rows stacked at a node are all the rows with
+entries in its columns, so the pivots are those of dense partial pivoting of the
+matrix with its border columns moved last, and so is the stability. Condensing the
 continuity conditions onto the first node instead would multiply the `Phi_k`
 together, whose products grow exponentially with the horizon: the instability that
 multiple shooting exists to avoid. The border columns are solved last from the
@@ -54,10 +55,13 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 
-# Below this many segments the dense LU is as fast (measured on the obstacle
-# problem: BENCHMARKS.md, bench_scale) and compiles faster, and the results stay
-# what they were bit for bit: `tdstar.solve`'s default of 8 segments keeps lineax's
-# dense solve.
+# Below this many segments the dense LU is about as fast and compiles faster, and the
+# results stay what they were bit for bit (`tdstar.solve`'s default of 8 segments
+# keeps lineax's dense solve). Measured on the obstacle problem, 2 GL3 steps per
+# segment, LAPACK on one thread: a Newton step (linearisation, Jacobian and solve)
+# 0.45 / 0.40 ms (block / dense) at 8 segments, 0.65 / 0.71 at 16, 0.94 / 1.29 at 24,
+# 1.21 / 1.93 at 32; the block solve compiles 0.3-0.9 s longer. Above, the dense
+# solve's cubic LU and quadratic memory take over (BENCHMARKS.md, bench_scale).
 MIN_SEGMENTS = 32
 
 
