@@ -14,8 +14,9 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array
 
+from .._core.checks import is_traced
 from .._core.custom_types import Scalar
-from .._core.tracing import jvp_where_nonzero
+from .._core.tracing import evaluate_now, jvp_where_nonzero
 from .nonholonomic import _check_vector
 from .structure import _Partials, _Structure
 
@@ -331,14 +332,27 @@ def _restricted_on_entries(system, S, q, r, args):
                           S.metric_entry_partials)
         return _restricted_from(S, r, G, ny)
     # Where G^D does not depend on q, it is computed at a fixed point: no derivative
-    # of it is formed, and where the problem's parameters are concrete it is
-    # computed now, so that XLA sees numbers and folds them into the products and
-    # reciprocals that use them, as in a hand-derived Hamiltonian.
-    with jax.ensure_compile_time_eval():
-        q_GD = jnp.asarray(S.restricted_at, q.dtype)
-        r_GD = _entries(lambda: system.rho(q_GD, args), S.rho, (nq, ny))
-        G_GD = _entries(lambda: system.G(q_GD, args), S.metric, (nq, nq))
-        return _restricted_from(S, r_GD, G_GD, ny)
+    # of it is formed, and where the problem's parameters (and `args`) are concrete
+    # it is computed now, so that XLA sees numbers and folds them into the products
+    # and reciprocals that use them, as in a hand-derived Hamiltonian. Now means one
+    # compiled evaluation (`evaluate_now`), not JAX's op-by-op evaluation, which
+    # compiled each of the ~24 operations of the sleigh's frame and metric on its
+    # own in a fresh process (0.3-0.5 s of its first answer).
+    q_GD = np.asarray(S.restricted_at, q.dtype)
+    if not is_traced((system, args)):
+        values = evaluate_now(_restricted_at, system, S, q_GD, args)
+        return [[None if v is None else v for v in row] for row in values]
+    r_GD = _entries(lambda: system.rho(q_GD, args), S.rho, (nq, ny))
+    G_GD = _entries(lambda: system.G(q_GD, args), S.metric, (nq, nq))
+    return _restricted_from(S, r_GD, G_GD, ny)
+
+
+@eqx.filter_jit
+def _restricted_at(system, S, q, args):
+    nq, ny = system.nq, system.ny
+    r = _entries(lambda: system.rho(q, args), S.rho, (nq, ny))
+    G = _entries(lambda: system.G(q, args), S.metric, (nq, nq))
+    return _restricted_from(S, r, G, ny)
 
 
 def _restricted_from(S, r, G, ny):
