@@ -165,18 +165,50 @@ def structure_of(problem, args) -> "_Structure":
     return _STRUCTURES[key]
 
 
+def value_key(tree):
+    """A hashable key of a concrete `tree`: its structure, non-array leaves and the
+    shapes, dtypes and bytes of its arrays; `None` where a leaf is traced or the key
+    cannot be hashed."""
+    if any(_concrete_leaf(x) is None for x in jtu.tree_leaves(tree)):
+        return None
+    key = _shape_key(tree, values=True)
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
 class _Parameters:
     """The problem as it was when its Hamiltonian was built, parameter values
-    included: a static field of the built Hamiltonian, compared by identity. Its
-    structure for each kind of `args` (a Hamiltonian is traced many times, by its
-    value, its vector field and their derivatives in each integrator) comes from
-    `structure_of`."""
+    included: a static field of the built Hamiltonian. Its structure for each kind of
+    `args` (a Hamiltonian is traced many times, by its value, its vector field and
+    their derivatives in each integrator) comes from `structure_of`.
+
+    Two of them are equal, and hash alike, where their problems have the same
+    structure, non-array leaves and parameter values (`value_key`), which is what the
+    structure and so the traced program depend on: the same problem built again, or
+    `problem.hamiltonian()` called again (every `tdstar.BVP(problem, ...)` does),
+    then reuses the compiled programs instead of compiling them again. A problem
+    with a traced leaf (built inside a transformation) is compared by identity."""
 
     def __init__(self, problem):
         self.problem = problem
+        self._key = value_key(problem)
+        self._hash = hash(self._key) if self._key is not None else id(self)
 
     def structure(self, args) -> "_Structure":
         return structure_of(self.problem, args)
+
+    def __eq__(self, other):
+        if self is other:
+            return True
+        if not isinstance(other, _Parameters) or self._key is None:
+            return False
+        return self._hash == other._hash and self._key == other._key
+
+    def __hash__(self):
+        return self._hash
 
 
 def _mechanics(problem, q, y, u, args) -> dict[str, Array]:
