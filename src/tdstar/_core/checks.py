@@ -36,8 +36,9 @@ def check_x64(where: str) -> None:
 def check_float(name: str, x: Any) -> Array:
     """Trace-time dtype check: real floating point, float64 (no silent casts).
 
-    Python floats and lists of them become float64 arrays; integer, boolean, complex
-    and float32/float16 arrays are refused with a message naming `name`.
+    Python floats and lists of them become float64 arrays, and a weakly typed float64
+    the float64 array of its value; integer, boolean, complex and float32/float16
+    arrays are refused with a message naming `name`.
     """
     if isinstance(x, (float, int)) and not isinstance(x, bool):
         x = np.asarray(x, dtype=float)
@@ -45,7 +46,9 @@ def check_float(name: str, x: Any) -> Array:
         x = np.asarray(x)
         if np.issubdtype(x.dtype, np.integer) and not np.issubdtype(x.dtype, np.bool_):
             x = x.astype(float)
-    x = jnp.asarray(x)
+    # A weakly typed float64 (`jnp.asarray(1.0)`) as the float64 it is: a program
+    # compiled for one is compiled again for the other (`strong`).
+    x = jnp.asarray(strong(x))
     if jnp.issubdtype(x.dtype, jnp.complexfloating):
         raise ValueError(
             f"`{name}` has complex dtype {x.dtype}; tdstar works on real states "
@@ -93,20 +96,48 @@ def check_instance(name: str, x: Any, cls: type, what: str):
     return x
 
 
+def is_weak(x) -> bool:
+    """Whether `x` is a weakly typed JAX array or tracer (`jnp.asarray(0.26)`, the
+    result of arithmetic on Python scalars)."""
+    return isinstance(x, (jax.Array, jax.core.Tracer)) and jax.typeof(x).weak_type
+
+
+def strong(x):
+    """A weakly typed `x` as the array of the same dtype and value that is not weak
+    (concrete: a numpy array, without JAX dispatch); anything else unchanged.
+
+    A program compiled for a float64 argument is compiled again for a weakly typed
+    one (its type differs in `weak_type`, not in its values): so that
+    `jnp.asarray(0.26)` and `0.26` meet the same program. In float64 code the weak
+    type changes no value."""
+    if not is_weak(x):
+        return x
+    if isinstance(x, jax.core.Tracer):
+        return jax.lax.convert_element_type(x, x.dtype)
+    return np.asarray(x)
+
+
 def traced_args(tree):
-    """`args` with every Python number made a float64 numpy array.
+    """`args` with every Python number made a float64 numpy array, and every weakly
+    typed JAX array made the array of the same value that is not weak.
 
     `eqx.filter_jit` treats Python scalars as static: a new `kappa` given as a Python
     float, int or bool would otherwise recompile the whole solve. Ints and bools
-    become floats as well, since a parameter of a Hamiltonian is a real number.
-    (numpy, not jnp: no JAX dispatch on the way in.)
+    become floats as well, since a parameter of a Hamiltonian is a real number (and
+    so does a weakly typed integer array, `jnp.asarray(2)`, the JAX form of a Python
+    int). A weakly typed array (`jnp.asarray(0.26)`) would compile the solve again
+    after the same value given as a Python float (`strong`). (numpy, not jnp: no
+    JAX dispatch on the way in.)
     """
-    return jtu.tree_map(
-        lambda x: np.asarray(x, dtype=float)
-        if isinstance(x, (float, int, bool, np.floating, np.integer))
-        else x,
-        tree,
-    )
+
+    def leaf(x):
+        if isinstance(x, (float, int, bool, np.floating, np.integer)):
+            return np.asarray(x, dtype=float)
+        if is_weak(x) and jnp.issubdtype(x.dtype, jnp.integer):
+            return strong(x).astype(float)
+        return strong(x)
+
+    return jtu.tree_map(leaf, tree)
 
 
 def is_traced(tree) -> bool:
