@@ -13,6 +13,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._core.checks import is_traced
 from .._core.results import result_code, result_from_code, RESULTS
+from .._core.tracing import top_level
 from .._integrators.integrate import AbstractIntegrator
 from .._model.hamiltonian import Hamiltonian
 from . import files
@@ -88,21 +89,20 @@ class Solution(eqx.Module):
                 "This Solution has no Hamiltonian (loaded with `tdstar.load(path)`): "
                 "use `tdstar.load(path, hamiltonian)` to evaluate it."
             )
-        t = jnp.asarray(t, dtype=float)
+        t = _times(t)
         if t.ndim > 1:
             raise ValueError(f"`t` must be a scalar or 1-D; got shape {t.shape}.")
-        z = _evaluate(self, jnp.atleast_1d(t))
-        if t.ndim == 0:
-            z = z[0]
-        return self.hamiltonian.split(z) if t.ndim == 0 else _split_batch(
-            self.hamiltonian, z
-        )
+        nq, ny = self.hamiltonian.nq, self.hamiltonian.ny
+        z = _in_chunks(_evaluate, self, t)
+        # The split on the host where `z` is (`_in_chunks`): slicing a JAX array
+        # eagerly compiles a program per shape.
+        parts = (z[..., :nq], z[..., nq : nq + ny], z[..., nq + ny : 2 * nq + ny],
+                 z[..., 2 * nq + ny :])
+        return tuple(_to_jax(p) for p in parts)
 
     def states(self, t) -> Float[Array, "... n2"]:
         """The flat states `z(t)` (same as `evaluate`, not split)."""
-        t = jnp.asarray(t, dtype=float)
-        z = _evaluate(self, jnp.atleast_1d(t))
-        return z[0] if t.ndim == 0 else z
+        return _to_jax(_in_chunks(_evaluate, self, _times(t)))
 
     def __getitem__(self, i) -> "Solution":
         """Point `i` (an int, a slice or an index array) of a batch of solutions
@@ -155,9 +155,7 @@ class Solution(eqx.Module):
         return self._along("switching", t)
 
     def _along(self, method, t):
-        t = jnp.asarray(t, dtype=float)
-        out = _along(self, method, jnp.atleast_1d(t))
-        return out[0] if t.ndim == 0 else out
+        return _to_jax(_in_chunks(_along, self, _times(t), method))
 
     def save(self, path) -> None:
         """Save to an `.npz` file (`.npz` is appended if `path` lacks it); every array
@@ -207,14 +205,60 @@ class Solution(eqx.Module):
         files.write_atomically(path, arrays)
 
 
-def _split_batch(hamiltonian, zs):
-    nq, ny = hamiltonian.nq, hamiltonian.ny
-    return (zs[:, :nq], zs[:, nq : nq + ny], zs[:, nq + ny : 2 * nq + ny],
-            zs[:, 2 * nq + ny :])
+def _times(t):
+    """The times asked for, float64: a numpy array where concrete (no JAX dispatch),
+    else the traced array."""
+    if is_traced(t):
+        return jnp.asarray(t, dtype=float)
+    return np.asarray(t, dtype=float)
+
+
+def _to_jax(x):
+    """A JAX array of `x`; a numpy array by `jax.device_put` (`jnp.asarray` compiles a
+    program per new shape)."""
+    return jax.device_put(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
+
+
+# Dense output runs `CHUNK` times at a time, through one compiled program of that many
+# times, whatever number is asked for: a program per number of times compiled for a
+# second or more at each new length (issue 31). Each time is computed alone (a vmap
+# over the chunk), so that the values do not depend on the chunk they are in. 32
+# times cost about one time's latency on a CPU (the integrator's loops run in
+# lockstep over the chunk).
+CHUNK = 32
+
+
+def _in_chunks(fn, sol: Solution, t, *rest):
+    """`fn(sol, times, *rest)`, defined for `CHUNK` times, at the times `t` (a scalar
+    or 1-D): the scalar's value or the values stacked along the first axis.
+
+    At the top level the chunks are dispatched one by one and put together on the
+    host (a numpy array: an eager concatenation or slice of JAX arrays would compile
+    a program per length); inside a transformation, one `lax.map` over the chunks
+    in the caller's program.
+    """
+    scalar = t.ndim == 0
+    t = t.reshape(-1)
+    n = t.shape[0]
+    chunks = max(1, -(-n // CHUNK))
+    # Padded with a time already asked for (one within the interval, so that the
+    # padding's flows are as cheap as the rest).
+    pad = chunks * CHUNK - n
+    if top_level(sol, t):
+        last = t[-1] if n else np.asarray(sol.ts)[0]
+        t = np.concatenate([t, np.full(pad, last)])
+        outs = [fn(sol, t[i * CHUNK : (i + 1) * CHUNK], *rest) for i in range(chunks)]
+        out = np.concatenate([np.asarray(o) for o in outs])[:n]
+    else:
+        last = t[-1] if n else sol.ts[0]
+        t = jnp.concatenate([t, jnp.full(pad, last, dtype=t.dtype)])
+        out = jax.lax.map(lambda c: fn(sol, c, *rest), t.reshape(chunks, CHUNK))
+        out = out.reshape(chunks * CHUNK, *out.shape[2:])[:n]
+    return out[0] if scalar else out
 
 
 @eqx.filter_jit
-def _along(sol: Solution, method: str, t):
+def _along(sol: Solution, t, method: str):
     # One compiled program for the states and the Hamiltonian's `method` at them (an
     # eager vmap would be dispatched op by op).
     z = _evaluate(sol, t)
