@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import tdstar
-from tdstar._bvp.solution import CHUNK
+from tdstar._bvp.solution import BATCH, CHUNK
 
 
 SEGMENTS, STEPS, NODES = 4, 4, 16
@@ -153,29 +153,31 @@ def _one_vmap(sol, t):
 
 def test_dense_output_compiles_once(first, caplog):
     _, _, sol, _ = first
-    sol.evaluate(np.linspace(0.0, 1.0, 7))  # the first: compiles
-    for n in (1, CHUNK - 1, CHUNK, CHUNK + 1, 101):
-        t = np.linspace(0.0, 1.0, n)
+    t = np.linspace(0.0, 1.0, 7)
+    sol.evaluate(t), sol.controls(t)  # the first: compile
+    for n in (1, BATCH + 1, CHUNK - 1, CHUNK, CHUNK + 1, 150):
+        t = np.linspace(0.0, 1.0, n) if n != 1 else np.asarray(0.3)
         (z, parts, u), compiled = compilations(
-            caplog, lambda: (sol.states(t), sol.evaluate(t), sol.controls(t))
-            if n != 1 else (sol.states(0.3), sol.evaluate(0.3), sol.controls(0.3)))
-        if n == 1:
-            # One time, the first call of `controls`: its program only.
-            assert all("_along" in c for c in compiled)
-            t = np.asarray(0.3)
-        else:
-            assert compiled == []
+            caplog, lambda: (sol.states(t), sol.evaluate(t), sol.controls(t)))
+        assert compiled == []
         assert all(isinstance(x, jax.Array) for x in (z, u, *parts))
-        # Bit for bit the one vmap over all times, split as before.
+        # The one vmap over all times, split as before: bit for bit, as measured (to
+        # 1e-14 asked: each time is computed alone, but XLA may vectorise a batch of
+        # another size otherwise; over 1000 times it did, 1.2e-14 off).
         expected = np.asarray(jax.jit(_one_vmap)(sol, jnp.atleast_1d(t)))
         expected = expected[0] if n == 1 else expected
-        np.testing.assert_array_equal(np.asarray(z), expected)
-        np.testing.assert_array_equal(np.concatenate(parts, axis=-1), expected)
+        np.testing.assert_allclose(np.asarray(z), expected, rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(np.concatenate(parts, axis=-1), np.asarray(z))
         assert z.shape == np.shape(t) + (10,) and u.shape == np.shape(t) + (2,)
+        controls = jax.vmap(lambda z_: sol.hamiltonian.optimal_controls(z_, sol.args))
+        np.testing.assert_allclose(np.asarray(u).reshape(-1, 2),
+                                   np.asarray(controls(jnp.atleast_2d(z))),
+                                   rtol=0, atol=1e-14)
 
 
 def test_dense_output_under_jit_is_the_same(first):
-    # Inside a transformation the chunks are one `lax.map`: the same values.
+    # Inside a transformation, one vmap over all the times in the caller's
+    # program, as before: the same values as the chunks'.
     _, _, sol, _ = first
     t = np.linspace(0.0, 1.0, CHUNK + 5)
     inside = jax.jit(lambda s: (s.states(t), s.evaluate(0.3)))(sol)

@@ -219,54 +219,70 @@ def _to_jax(x):
     return jax.device_put(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
 
 
-# Dense output runs `CHUNK` times at a time, through one compiled program of that many
-# times, whatever number is asked for: a program per number of times compiled for a
-# second or more at each new length (issue 31). Each time is computed alone (a vmap
-# over the chunk), so that the values do not depend on the chunk they are in. 32
-# times cost about one time's latency on a CPU (the integrator's loops run in
-# lockstep over the chunk).
-CHUNK = 32
+# Dense output at the top level runs `CHUNK` times at a time through one compiled
+# program, whatever number of times is asked for: a program per number of times
+# compiled for a second or more at each new length (issue 31). In the program, a
+# loop over the batches of `BATCH` times that hold the times asked for (its trip
+# count is an argument), each batch a vmap as before: a single time costs a batch's
+# flows, not a chunk's, and each time is computed alone, so that its value does not
+# depend on the others (the same as one vmap over all the times; tests/
+# test_compile_once.py).
+CHUNK = 64
+BATCH = 8
 
 
 def _in_chunks(fn, sol: Solution, t, *rest):
-    """`fn(sol, times, *rest)`, defined for `CHUNK` times, at the times `t` (a scalar
-    or 1-D): the scalar's value or the values stacked along the first axis.
+    """The values at the times `t` (a scalar or 1-D) of `fn(sol, times, *rest)`, a
+    vmap over `times` (`_evaluate`, `_along`): the scalar's value, or the values
+    stacked along the first axis.
 
-    At the top level the chunks are dispatched one by one and put together on the
-    host (a numpy array: an eager concatenation or slice of JAX arrays would compile
-    a program per length); inside a transformation, one `lax.map` over the chunks
-    in the caller's program.
+    At the top level, `_in_batches` on each chunk, dispatched one by one and put
+    together on the host (a numpy array: an eager concatenation or slice of JAX
+    arrays would compile a program per length). Inside a transformation, the caller
+    compiles its own program: `fn` on all the times in it, as before.
     """
     scalar = t.ndim == 0
     t = t.reshape(-1)
+    if not top_level(sol, t):
+        out = fn(sol, t, *rest)
+        return out[0] if scalar else out
     n = t.shape[0]
     chunks = max(1, -(-n // CHUNK))
-    # Padded with a time already asked for (one within the interval, so that the
-    # padding's flows are as cheap as the rest).
-    pad = chunks * CHUNK - n
-    if top_level(sol, t):
-        last = t[-1] if n else np.asarray(sol.ts)[0]
-        t = np.concatenate([t, np.full(pad, last)])
-        outs = [fn(sol, t[i * CHUNK : (i + 1) * CHUNK], *rest) for i in range(chunks)]
-        out = np.concatenate([np.asarray(o) for o in outs])[:n]
-    else:
-        last = t[-1] if n else sol.ts[0]
-        t = jnp.concatenate([t, jnp.full(pad, last, dtype=t.dtype)])
-        out = jax.lax.map(lambda c: fn(sol, c, *rest), t.reshape(chunks, CHUNK))
-        out = out.reshape(chunks * CHUNK, *out.shape[2:])[:n]
+    # Padded with a time asked for (within the interval: the padding costs no more
+    # than the rest), in the last batch only.
+    last = t[-1] if n else np.asarray(sol.ts)[0]
+    t = np.concatenate([t, np.full(chunks * CHUNK - n, last)])
+    outs = [_in_batches(sol, t[i * CHUNK : (i + 1) * CHUNK],
+                        np.asarray(min(CHUNK, n - i * CHUNK)), fn, *rest)
+            for i in range(chunks)]
+    out = np.concatenate([np.asarray(o) for o in outs])[:n]
     return out[0] if scalar else out
 
 
 @eqx.filter_jit
+def _in_batches(sol: Solution, t, n, fn, *rest):
+    """`fn(sol, times, *rest)` on the first `n` (traced) of the `CHUNK` times `t`, a
+    batch of `BATCH` at a time; the rows past the batches that hold them are zeros."""
+    batches = t.reshape(CHUNK // BATCH, BATCH)
+    shape = jax.eval_shape(lambda b: fn(sol, b, *rest), batches[0])
+    out = jnp.zeros((CHUNK // BATCH, *shape.shape), shape.dtype)
+    out = jax.lax.fori_loop(
+        0, (n + BATCH - 1) // BATCH,
+        lambda i, out: out.at[i].set(fn(sol, batches[i], *rest)), out)
+    return out.reshape(CHUNK, *shape.shape[1:])
+
+
+@eqx.filter_jit
 def _along(sol: Solution, t, method: str):
-    # One compiled program for the states and the Hamiltonian's `method` at them (an
-    # eager vmap would be dispatched op by op).
+    """The states at the times `t` and the Hamiltonian's `method` at them, in one
+    program (an eager vmap would be dispatched op by op)."""
     z = _evaluate(sol, t)
     return jax.vmap(lambda z_: getattr(sol.hamiltonian, method)(z_, sol.args))(z)
 
 
 @eqx.filter_jit
 def _evaluate(sol: Solution, t):
+    """The states at the times `t` (1-D), each integrated from the node on its left."""
     ts = sol.ts
     k = jnp.clip(jnp.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
 
