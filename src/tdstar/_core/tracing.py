@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
+from .cache import cache_folder, Programs
 from .checks import is_traced
 
 
@@ -122,7 +123,8 @@ def scheduled_jit(
 ) -> Callable[[Callable], Callable]:
     """A decorator: `eqx.filter_jit(fn)`, compiled with
     `cpu_compiler_options(one_thread)` when called at the top level with arguments
-    for which `applies(*args, **kwargs)`.
+    for which `applies(*args, **kwargs)`, and kept in tdstar's persistent cache
+    (`_core/cache.py`) when called at the top level.
 
     The options are settled at the first call, not at import (which must not start
     JAX's backends). Under a transformation (a caller's `jax.jit`, `grad`, `vmap`)
@@ -132,6 +134,7 @@ def scheduled_jit(
 
     def decorator(fn: Callable) -> Callable:
         plain = eqx.filter_jit(fn)
+        programs = Programs()
 
         @ft.cache
         def scheduled():
@@ -140,12 +143,28 @@ def scheduled_jit(
 
         @ft.wraps(fn)
         def call(*args, **kwargs):
-            use = applies(*args, **kwargs) and top_level(args, kwargs)
-            return (scheduled() if use else plain)(*args, **kwargs)
+            if not top_level(args, kwargs):
+                return plain(*args, **kwargs)
+            use = applies(*args, **kwargs)
+            jitted = scheduled() if use else plain
+            if cache_folder() is None:
+                return jitted(*args, **kwargs)
+            options = (cpu_compiler_options(one_thread) or None) if use else None
+            return programs(plain, options, jitted, args, kwargs)
 
         return call
 
     return decorator
+
+
+def _never(*args, **kwargs) -> bool:
+    return False
+
+
+def persistent_jit(fn: Callable) -> Callable:
+    """`eqx.filter_jit(fn)`, whose top-level programs are kept in tdstar's persistent
+    cache (`_core/cache.py`; `scheduled_jit` with XLA's default options)."""
+    return scheduled_jit(_never)(fn)
 
 
 class _Static(eqx.Module):
@@ -223,11 +242,20 @@ def evaluate_now(jitted, *args, compiler_options=None):
     compiles instead of one). The ahead-of-time path neither stages nor splits, and
     JAX caches its lowering and compilation like a call's.
 
-    `compiler_options` are XLA's, for this program only.
+    `compiler_options` are XLA's, for this program only. The program is kept in
+    tdstar's persistent cache (`_core/cache.py`).
 
     Raises `TypeError` (JAX's) for a traced argument.
     """
-    return jitted.lower(*args).compile(compiler_options)(*args)
+    def compiled(*args):
+        return jitted.lower(*args).compile(compiler_options)(*args)
+
+    if cache_folder() is None:
+        return compiled(*args)
+    return _EVALUATED(jitted, compiler_options, compiled, args, {})
+
+
+_EVALUATED = Programs()
 
 
 

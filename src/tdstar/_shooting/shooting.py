@@ -55,7 +55,13 @@ from .._core.custom_types import Args
 from .._core.implicit import known_only_if
 from .._core.results import first_failure_among, RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
-from .._core.tracing import block_jacobian, bound_whole, jvp_nonzero, traced_once
+from .._core.tracing import (
+    block_jacobian,
+    bound_whole,
+    jvp_nonzero,
+    persistent_jit,
+    traced_once,
+)
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._model.bounds import check_bounds_at
 from .block_linear import block_adjoint, block_layout, with_block_solver
@@ -412,14 +418,14 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     return sol, extra
 
 
-@eqx.filter_jit
+@persistent_jit
 def compiled_solve(shooting: Shooting, guess, args, root_finder,
                    max_steps) -> Solution:
     """The compiled solve from the node states `guess` (`_solve_from`)."""
     return _solve_from(shooting, guess, args, root_finder, max_steps, final_pass)[0]
 
 
-@eqx.filter_jit
+@persistent_jit
 def compiled_solve_with_fields(shooting: Shooting, guess, args, root_finder,
                                max_steps, second_order):
     """The compiled solve whose final pass also carries the Jacobi fields

@@ -30,6 +30,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._core.checks import check_int, is_traced, traced_args
 from .._core.results import RESULTS
+from .._core.tracing import persistent_jit
 from .._shooting.continuation_newton import ContinuationNewton
 from .args import to_solution
 from .batching import (
@@ -415,4 +416,4 @@ def _whole_branch(shooting, rec: _Record, args, path, batch) -> Branch:
     return branch, ffound, bfound
 
 
-_whole_branch_jitted = eqx.filter_jit(_whole_branch)
+_whole_branch_jitted = persistent_jit(_whole_branch)

@@ -19,6 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._core.checks import is_traced
 from .._core.results import RESULTS
+from .._core.tracing import persistent_jit
 from .._shooting.continuation_newton import ContinuationNewton, identity_lu, solve_point
 from .._shooting.point import empty_point, Point
 from .progress import AbstractProgressMeter, NoProgressMeter
@@ -269,7 +270,7 @@ def _local(shooting, root_finder, fixed, max_steps, vmap, u0, dyn):
     return jax.lax.map(lambda x: one(*x), (u0, dyn))
 
 
-@eqx.filter_jit
+@persistent_jit
 def _independent(shooting, root_finder, fixed, u0, dyn, *, max_steps, vmap, mesh):
     # `u0` is always a batch (one guess is broadcast), so that one guess or many use
     # the same compiled program.

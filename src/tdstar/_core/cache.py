@@ -1,0 +1,412 @@
+"""tdstar's persistent compilation cache: its own compiled programs kept on disk, so
+that a second process loads what the first one compiled instead of compiling it again.
+
+**Where.** `$TDSTAR_CACHE_DIR`, else `$XDG_CACHE_HOME/tdstar`, else
+`~/.cache/tdstar`; inside it a subfolder per layout of this module, jax and jaxlib
+version, and tdstar version (`cache_folder()`), so that an upgrade starts an empty one
+and never reads another's files (an old subfolder may be deleted at any time, as may
+the whole folder).
+
+**What.** Only the programs tdstar compiles at the top level of a call (its solves,
+direct solves, sweeps and structure analyses): `persistent_jit` and `compile_cached`.
+JAX's own persistent cache (`jax_compilation_cache_dir`) is left alone: that one is
+global, initialised once per process from the first directory it sees, and then
+serves every program of the process, so that pointing it at tdstar's folder for
+tdstar's compilations would have put the user's own programs there too, and later
+ignored the user's own setting. Here tdstar lowers its program ahead of time
+(`jax.stages`), looks for the executable under a key of its own, and either loads
+it (`jax.experimental.serialize_executable`) or compiles it and writes it.
+
+**The key.** A SHA-256 of the lowered program's text (StableHLO: the whole program,
+its shapes, dtypes and constants), the XLA options it is compiled with, `XLA_FLAGS`,
+the jax, jaxlib and tdstar versions, and the device (platform, platform version,
+device kind, and on a CPU the processor's model and instruction-set flags, since
+XLA:CPU compiles for the host's). An executable is loaded only for exactly the
+program it was compiled from; it is the same executable, so that a loaded program
+computes the same bits as a freshly compiled one.
+
+**Safety.** An entry is written to a temporary file in the folder and renamed into
+place (atomic on POSIX), so that concurrent processes see a whole entry or none (two
+compiling the same program both write it, the last rename wins, both whole). Each
+entry carries a digest of its contents, checked before it is loaded: a truncated or
+damaged file, or one that does not load, counts as absent (compiled again and
+rewritten). A failed write (a full disk, a read-only folder) is reported once per
+process as a `RuntimeWarning` and otherwise ignored: the program just compiled is
+used, and a later run compiles again. Entries are pickled executables, which run
+code when loaded: the folder is created private to its user (mode 0700), like JAX's
+own cache, and must not be writable by others.
+
+**Off.** `TDSTAR_CACHE=0` (or `off`, `false`, `no`) in the environment, read at each
+compilation: nothing is read or written, and every program is compiled as before.
+Not cached either: programs staged into a caller's `jax.jit`, `grad` or `vmap`
+(compiled with the caller's), programs with host callbacks (their callbacks live in
+the process), and processes or arguments on more than one device, or on a device
+other than the default backend's one.
+"""
+
+import collections
+import functools as ft
+import hashlib
+import importlib.metadata
+import os
+import platform
+import re
+import sys
+import tempfile
+import threading
+import time
+import warnings
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.tree_util as jtu
+import jaxlib
+
+
+CACHE_VARIABLE = "TDSTAR_CACHE"
+CACHE_DIR_VARIABLE = "TDSTAR_CACHE_DIR"
+SIZE_VARIABLE = "TDSTAR_CACHE_MAX_MB"
+# The most the entries of all versions may take together, in MB, before the least
+# recently used are deleted (down to 80% of it).
+_MAX_MB = 1024
+_OFF = ("0", "off", "false", "no")
+# The layout of the folder and of its entries: a new one starts a new subfolder.
+_LAYOUT = 1
+_MAGIC = b"tdstar-xla-1\n"
+_DIGEST = 32  # bytes of SHA-256
+# A program whose lowered text calls back into Python (jax.debug.print,
+# pure_callback): its callbacks are this process's objects.
+_CALLBACK = re.compile(r"custom_call\s*@\w*callback")
+# How many compiled signatures each cached function keeps in memory.
+_MEMORY = 64
+
+
+@ft.cache
+def _tdstar_version() -> str:
+    # The package's own `__version__` (imported by the time anything compiles), else
+    # its metadata.
+    version = getattr(sys.modules.get("tdstar"), "__version__", None)
+    if version:
+        return str(version)
+    try:
+        return importlib.metadata.version("tdstar")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def cache_folder() -> str | None:
+    """The folder tdstar's compiled programs are kept in, or `None` where the cache is
+    off (`TDSTAR_CACHE=0`).
+
+    `$TDSTAR_CACHE_DIR`, else `$XDG_CACHE_HOME/tdstar` (an absolute
+    `XDG_CACHE_HOME`), else `~/.cache/tdstar`; then a subfolder for this layout and
+    the jax, jaxlib and tdstar versions.
+    """
+    if os.environ.get(CACHE_VARIABLE, "").strip().lower() in _OFF:
+        return None
+    root = os.environ.get(CACHE_DIR_VARIABLE)
+    if not root:
+        xdg = os.environ.get("XDG_CACHE_HOME", "")
+        base = xdg if os.path.isabs(xdg) else os.path.join(os.path.expanduser("~"),
+                                                             ".cache")
+        root = os.path.join(base, "tdstar")
+    return os.path.join(root, f"xla-{_LAYOUT}", f"jax-{jax.__version__}-jaxlib-"
+                        f"{jaxlib.__version__}-tdstar-{_tdstar_version()}")
+
+
+@ft.cache
+def _host() -> str:
+    """The processor XLA:CPU compiles for: its model and instruction-set flags."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read(1 << 16)
+        lines = [line for line in info.splitlines()
+                 if line.startswith(("model name", "flags", "Features", "CPU part"))]
+        return "\n".join(sorted(set(lines)))
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+
+
+def _device():
+    """The single device of the default backend, or `None` if there are several or
+    another default device is set."""
+    if jax.config.jax_default_device is not None or jax.device_count() != 1:
+        return None
+    return jax.devices()[0]
+
+
+def _on(device, args) -> bool:
+    """Whether every array among `args` is on `device` (or not a JAX array)."""
+    for leaf in jtu.tree_leaves(args):
+        if isinstance(leaf, jax.Array) and leaf.sharding.device_set != {device}:
+            return False
+    return True
+
+
+def _key(text: str, options, device) -> str:
+    h = hashlib.sha256()
+    client = device.client
+    for part in (str(_LAYOUT), jax.__version__, jaxlib.__version__, _tdstar_version(),
+                 device.platform, client.platform_version, device.device_kind,
+                 _host() if device.platform == "cpu" else "",
+                 os.environ.get("XLA_FLAGS", ""),
+                 repr(sorted((options or {}).items())), text):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+_warned = threading.Event()
+
+
+def _warn(what: str, folder: str, error: Exception) -> None:
+    if not _warned.is_set():
+        _warned.set()
+        warnings.warn(
+            f"tdstar could not {what} its compilation cache in {folder} ({error!r}); "
+            f"its programs are compiled as without it. Set {CACHE_VARIABLE}=0 to turn "
+            f"the cache off, or {CACHE_DIR_VARIABLE} to another folder.",
+            RuntimeWarning, stacklevel=4)
+
+
+@ft.cache
+def _private(folder: str) -> bool:
+    """Whether `folder` is this user's own and nobody else may write to it (entries
+    are pickles, which run code when loaded): checked once per process; where it is
+    not, nothing is read from it."""
+    getuid = getattr(os, "getuid", None)
+    if getuid is None:  # not POSIX: no owner to compare
+        return True
+    try:
+        stat = os.stat(folder)
+    except OSError:
+        return True  # not there yet: created private when written
+    if stat.st_uid == getuid() and not stat.st_mode & 0o022:
+        return True
+    warnings.warn(
+        f"tdstar does not read its compilation cache in {folder}: the folder is not "
+        "this user's own, or others may write to it (its entries run code when "
+        f"loaded). Set {CACHE_DIR_VARIABLE} to a private folder.", RuntimeWarning,
+        stacklevel=5)
+    return False
+
+
+def _read(path: str) -> bytes | None:
+    """The entry at `path`, or `None` if there is none or it is not whole."""
+    if not _private(os.path.dirname(path)):
+        return None
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    head = len(_MAGIC) + _DIGEST
+    if not data.startswith(_MAGIC) or len(data) < head:
+        return None
+    payload = data[head:]
+    if hashlib.sha256(payload).digest() != data[len(_MAGIC):head]:
+        return None
+    return payload
+
+
+def _write(folder: str, path: str, payload: bytes) -> bool:
+    """Write an entry whole or not at all (a temporary file renamed into place);
+    whether it was written."""
+    tmp = None
+    try:
+        os.makedirs(folder, mode=0o700, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
+        with os.fdopen(fd, "wb") as f:
+            f.write(_MAGIC)
+            f.write(hashlib.sha256(payload).digest())
+            f.write(payload)
+        os.replace(tmp, path)
+        tmp = None
+        return True
+    except Exception as error:  # a full disk, a read-only folder, ...
+        _warn("write", folder, error)
+        return False
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+def _used(path: str) -> None:
+    """Mark an entry as just used (its modification time orders the trimming)."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
+def _trim(folder: str) -> None:
+    """Delete the least recently used entries of every version's subfolder once they
+    take more than `TDSTAR_CACHE_MAX_MB` (1024 by default) together."""
+    try:
+        limit = float(os.environ.get(SIZE_VARIABLE) or _MAX_MB) * 1e6
+    except ValueError:
+        limit = _MAX_MB * 1e6
+    entries = []
+    try:
+        for sub in os.scandir(os.path.dirname(folder)):
+            if sub.is_dir(follow_symlinks=False):
+                for entry in os.scandir(sub.path):
+                    stat = entry.stat(follow_symlinks=False)
+                    if entry.name.endswith(".xla"):
+                        entries.append((stat.st_mtime, stat.st_size, entry.path))
+                    elif (entry.name.startswith(".tmp-")
+                          and stat.st_mtime < time.time() - 3600):
+                        # a write of a process killed before its rename
+                        os.unlink(entry.path)
+    except OSError:
+        return
+    total = sum(size for _, size, _ in entries)
+    if total <= limit:
+        return
+    for _, size, path in sorted(entries):  # oldest first
+        if total <= 0.8 * limit:
+            break
+        try:
+            os.unlink(path)  # (a process reading it keeps its open file)
+        except OSError:
+            pass
+        total -= size
+
+
+def _span(event: str, start: float, name: str) -> None:
+    jax.monitoring.record_event_time_span(event, start, time.time(), fun_name=name)
+
+
+class _Loaded(eqx.Module):
+    """A program loaded from the cache, called as `eqx.filter_jit`'s `Compiled` is:
+    the call's arrays in, the outputs' static parts put back."""
+
+    compiled: jax.stages.Compiled
+    info: object
+    preprocess: Callable
+    postprocess: Callable
+
+    def __call__(self, *args, **kwargs):
+        return self.postprocess(self.compiled(*self.preprocess(self.info, args,
+                                                                kwargs)))
+
+
+def compile_cached(lowered, compiler_options=None, args=()):
+    """`lowered.compile(compiler_options)` for an `eqx.filter_jit` function's
+    `Lowered`, through tdstar's persistent cache (the module's docstring): loaded if
+    this exact program was compiled before, else compiled and written; `None` where
+    the cache does not serve this program (off, host callbacks, other devices), which
+    the caller then compiles or calls as without the cache.
+
+    `args` are the call's arguments, to check that they are on the one device the
+    cache serves. A failure to read or write the cache falls back on compiling.
+    """
+    folder = cache_folder()
+    device = _device() if folder is not None else None
+    if device is None or not _on(device, args):
+        return None
+    from jax.experimental import serialize_executable
+
+    inner = lowered.lowered
+    start = time.time()
+    try:
+        text = inner.as_text()
+    except Exception:
+        return None
+    if _CALLBACK.search(text):  # (equinox's runtime errors are callbacks too)
+        return None
+    module = re.match(r"module @(?:jit_)?([\w.\-]+)", text)
+    name = module.group(1) if module else "program"
+    path = os.path.join(folder, _key(text, compiler_options, device) + ".xla")
+    _span("/tdstar/cache/key", start, name)
+    start = time.time()
+    payload = _read(path)
+    if payload is not None:
+        try:
+            loaded = serialize_executable.deserialize_and_load(
+                payload, inner.in_tree, inner.out_tree)
+        except Exception:  # damaged, or not loadable here: compiled again
+            loaded = None
+        if loaded is not None:
+            _used(path)
+            _span("/tdstar/cache/load", start, name)
+            return _Loaded(loaded, lowered.info, lowered.preprocess,
+                           lowered.postprocess)
+    compiled = lowered.compile(compiler_options)
+    start = time.time()
+    try:
+        payload = serialize_executable.serialize(compiled.compiled)[0]
+    except Exception:  # not serialisable (closed-over constants, a backend without)
+        return compiled
+    if _write(folder, path, payload):
+        _trim(folder)
+    _span("/tdstar/cache/write", start, name)
+    return compiled
+
+
+def _spec(leaf):
+    """What of a leaf selects its compiled program: an array's shape, dtype, weak
+    type and placement, any other value itself (with its type: `1 == 1.0 == True`)."""
+    if isinstance(leaf, jax.Array):
+        return (leaf.shape, leaf.dtype, leaf.weak_type, leaf.sharding)
+    if eqx.is_array(leaf):
+        return (leaf.shape, leaf.dtype, getattr(leaf, "weak_type", False))
+    return (type(leaf), leaf)
+
+
+class _Same:
+    """A key part equal only to itself: the function a program is compiled from (held,
+    so that its id is not reused while the key lives)."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def __hash__(self):
+        return id(self.obj)
+
+    def __eq__(self, other):
+        return isinstance(other, _Same) and other.obj is self.obj
+
+
+class Programs:
+    """Programs of `eqx.filter_jit` functions compiled in this process, by function
+    and call signature (the arguments' structure, static values and array types),
+    the last `_MEMORY` of them, each through `compile_cached` at its first call."""
+
+    def __init__(self):
+        self._programs = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def __call__(self, jitted, compiler_options, fallback, args, kwargs):
+        """`jitted(*args, **kwargs)`, compiled with `compiler_options`, for concrete
+        arguments at the top level; `fallback(*args, **kwargs)` (the same program
+        called as without the cache) where the cache does not serve it."""
+        leaves, treedef = jtu.tree_flatten((args, kwargs))
+        try:
+            key = (_Same(jitted), treedef, tuple(map(_spec, leaves)),
+                   None if compiler_options is None
+                   else tuple(sorted(compiler_options.items())))
+            hash(key)
+        except TypeError:  # an unhashable static value: as equinox would say
+            return fallback(*args, **kwargs)
+        with self._lock:
+            program = self._programs.get(key)
+            if program is not None:
+                self._programs.move_to_end(key)
+        if program is None:
+            program = compile_cached(jitted.lower(*args, **kwargs), compiler_options,
+                                     leaves)
+            if program is None:  # not for the cache: the call as without it
+                program = fallback
+            with self._lock:
+                self._programs[key] = program
+                while len(self._programs) > _MEMORY:
+                    self._programs.popitem(last=False)
+        return program(*args, **kwargs)
+
