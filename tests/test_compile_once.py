@@ -22,7 +22,8 @@ import tdstar
 from tdstar._bvp.solution import BATCH, CHUNK
 
 
-SEGMENTS, STEPS, NODES = 4, 4, 16
+# NODES: the default seed's, so that `direct` shares its program.
+SEGMENTS, STEPS, NODES = 4, 4, 64
 ARGS = {"kappa": 0.25}
 START = tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0])
 END = tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0])
@@ -153,26 +154,32 @@ def _one_vmap(sol, t):
 
 def test_dense_output_compiles_once(first, caplog):
     _, _, sol, _ = first
-    t = np.linspace(0.0, 1.0, 7)
-    sol.evaluate(t), sol.controls(t)  # the first: compile
-    for n in (1, BATCH + 1, CHUNK - 1, CHUNK, CHUNK + 1, 150):
-        t = np.linspace(0.0, 1.0, n) if n != 1 else np.asarray(0.3)
+    sol.evaluate(np.linspace(0.0, 1.0, 7)), sol.controls(0.5)  # the first: compile
+    # Each test grid a prefix of one, so that the reference compiles once: the one
+    # vmap over all times that `evaluate` was, with the controls at its states.
+    grid = np.sort(np.r_[np.linspace(0.0, 1.0, 149), 0.3])
+
+    @jax.jit
+    def reference(sol, t):
+        z = _one_vmap(sol, t)
+        return z, jax.vmap(lambda z_: sol.hamiltonian.optimal_controls(z_, sol.args))(z)
+
+    z_ref, u_ref = (np.asarray(x) for x in reference(sol, grid))
+    for n in (0, 1, BATCH + 1, CHUNK - 1, CHUNK, CHUNK + 1, 150):
+        t = grid[:n] if n != 1 else grid[0]
         (z, parts, u), compiled = compilations(
             caplog, lambda: (sol.states(t), sol.evaluate(t), sol.controls(t)))
         assert compiled == []
         assert all(isinstance(x, jax.Array) for x in (z, u, *parts))
-        # The one vmap over all times, split as before: bit for bit, as measured (to
-        # 1e-14 asked: each time is computed alone, but XLA may vectorise a batch of
-        # another size otherwise; over 1000 times it did, 1.2e-14 off).
-        expected = np.asarray(jax.jit(_one_vmap)(sol, jnp.atleast_1d(t)))
-        expected = expected[0] if n == 1 else expected
+        assert z.shape == np.shape(t) + (10,) and u.shape == np.shape(t) + (2,)
+        # The same values: bit for bit, as measured (to 1e-14 asked: each time is
+        # computed alone, but XLA may vectorise a batch of another size otherwise;
+        # over 1000 times it did, 1.2e-14 off).
+        expected = z_ref[0] if n == 1 else z_ref[:n]
         np.testing.assert_allclose(np.asarray(z), expected, rtol=0, atol=1e-14)
         np.testing.assert_array_equal(np.concatenate(parts, axis=-1), np.asarray(z))
-        assert z.shape == np.shape(t) + (10,) and u.shape == np.shape(t) + (2,)
-        controls = jax.vmap(lambda z_: sol.hamiltonian.optimal_controls(z_, sol.args))
-        np.testing.assert_allclose(np.asarray(u).reshape(-1, 2),
-                                   np.asarray(controls(jnp.atleast_2d(z))),
-                                   rtol=0, atol=1e-14)
+        expected = u_ref[0] if n == 1 else u_ref[:n]
+        np.testing.assert_allclose(np.asarray(u), expected, rtol=0, atol=1e-14)
 
 
 def test_dense_output_under_jit_is_the_same(first):
