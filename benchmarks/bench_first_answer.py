@@ -38,8 +38,10 @@ processes; the programs under 0.1 s in all summed in one row. Each program's siz
 its HLO instructions as XLA receives it and after XLA's optimisations (read off
 `--xla_dump_to` in a separate, untimed process with the cache off).
 
-Run: `python benchmarks/bench_first_answer.py [--write] [--repeats 3]` (`--write`
-writes its section of BENCHMARKS.md).
+Run: `python benchmarks/bench_first_answer.py [--write] [--repeats 3] [--label L]`
+(`--write` writes its section of BENCHMARKS.md; with `--label`, a record of its own,
+`bench_first_answer_L`, which later runs leave alone: the "before" table of issue 31
+is one, run at commit 636607f).
 """
 
 import argparse
@@ -302,7 +304,7 @@ def round_of(case, casadi):
 
 def breakdown(run):
     """Per program `{name: {trace, lower, compile, load, write, count}}` from the
-    child's monitoring spans, each span's time less that of the spans inside it (a
+    child's monitoring spans (`load` and `write` with the cache's key), each span's time less that of the spans inside it (a
     program evaluated while another is traced, `evaluate_now`'s, is its own: its
     tracing, lowering and compilation are not counted again in the outer tracing).
     The tracing of a jitted function that is no program of its own (inlined into
@@ -310,9 +312,15 @@ def breakdown(run):
     kinds = {"/jax/core/compile/jaxpr_trace_duration": "trace",
              "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
              "/jax/core/compile/backend_compile_duration": "compile",
-             "/tdstar/cache/load": "load", "/tdstar/cache/write": "write"}
+             "/tdstar/cache/load": "load", "/tdstar/cache/write": "write",
+             "/tdstar/cache/key": "key"}
     spans = [(kinds[e], s, t, re.sub(r"^jit\((.*)\)$", r"\1", name))
              for e, s, t, name in run["spans"] if e in kinds]
+    # The cache's key (the lowered text and its hash) is part of loading it, or of
+    # writing it where it was compiled.
+    loaded = {name for kind, _, _, name in spans if kind == "load"}
+    spans = [("load" if name in loaded else "write", s, t, name) if kind == "key"
+             else (kind, s, t, name) for kind, s, t, name in spans]
     compiled = {name for kind, _, _, name in spans if kind == "lower"}
     spans = [sp for sp in spans if sp[0] != "trace" or sp[3] in compiled]
     programs = {}
@@ -376,7 +384,9 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--cases", default="obstacle,sleigh")
     parser.add_argument("--label", default="",
-                        help="a note for the section's heading (e.g. 'before')")
+                        help="a record of its own: written to the section "
+                             "bench_first_answer_LABEL, LABEL in its heading "
+                             "(e.g. 'before')")
     options = parser.parse_args(argv)
     cases = options.cases.split(",")
     casadi = have_casadi()
@@ -412,6 +422,20 @@ def main(argv=None):
                f" ({abs(rounds[case][0][k]['cost'] - ref) / ref:.1e})")
             for k in keys))
 
+    summary = []
+    for case in cases:
+        first = statistics.median(r["first"]["wall"] for r in rounds[case])
+        second = median_round(rounds[case], "second")
+        p = breakdown(second).values()
+        parts = {k: sum(q[k] for q in p) for k in ("trace", "lower", "compile",
+                                                  "load", "write")}
+        summary.append(
+            f"{case}: nothing cached {first:.2f} s (goal: at most 3 s), second "
+            f"process {second['wall']:.2f} s (goal: at most 1.5 s), of which import "
+            f"{second['t_import']:.2f} s, tracing {parts['trace']:.2f} s, lowering "
+            f"{parts['lower']:.2f} s, compiling {parts['compile']:.2f} s, loading "
+            f"{parts['load']:.2f} s")
+
     tables = []
     for case in cases:
         for key, title in (("first", "nothing cached"), ("second", "second process")):
@@ -425,8 +449,9 @@ def main(argv=None):
             for name, p in sorted(big.items(), key=lambda kv: -sum(
                     kv[1][k] for k in ("trace", "lower", "compile", "load"))):
                 size = "; ".join(f"{a} / {b}" for a, b in sizes[case].get(name, []))
-                xla = (f"{p['compile']:.2f} s" if not p["load"] else
-                       f"{p['compile']:.2f} s + loaded in {p['load']:.2f} s")
+                xla = " + ".join(
+                    ([f"{p['compile']:.2f} s"] if p["compile"] or not p["load"] else [])
+                    + ([f"loaded in {p['load']:.2f} s"] if p["load"] else []))
                 if p["write"]:
                     xla += f" (+ {p['write']:.2f} s written)"
                 rows.append(f"| `{name}` | {p['trace']:.2f} s | {p['lower']:.2f} s | "
@@ -454,7 +479,8 @@ def main(argv=None):
         heading + (f" ({options.label})" if options.label else ""), "",
         f"Machine: {machine()}; load average {load:.1f} at the end of the run. "
         f"Command: `python benchmarks/bench_first_answer.py --write "
-        f"--repeats {options.repeats}`.", "",
+        f"--repeats {options.repeats}"
+        + (f" --label {options.label}" if options.label else "") + "`.", "",
         "Wall clock of a fresh process from its start to the converged answer "
         f"(median of {options.repeats} rounds; CPU seconds, user + system, beside "
         "it). tdstar's processes start with an empty cache home (HOME and "
@@ -470,6 +496,7 @@ def main(argv=None):
         "",
         *lines, "",
         "Costs (relative difference to scipy's): " + "; ".join(answers) + ".", "",
+        "Summary: " + "; ".join(summary) + ".", "",
         "Where the seconds go, the median round's processes (JAX's monitoring "
         "events; a program's tracing includes the programs traced inside it; "
         "\"loaded\": read from tdstar's cache instead of compiled; HLO "
@@ -479,7 +506,8 @@ def main(argv=None):
     ])
     print(text)
     if options.write:
-        write_section("bench_first_answer", text)
+        write_section("bench_first_answer"
+                      + (f"_{options.label}" if options.label else ""), text)
 
 
 if __name__ == "__main__":
