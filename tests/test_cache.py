@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from tdstar._core import cache
-from tdstar._core.tracing import persistent_jit
+from tdstar._core.tracing import ONE_THREAD, persistent_jit, SEQUENTIAL
 
 
 EVENTS = []
@@ -48,10 +48,12 @@ def entries(folder):
     return sorted(os.listdir(folder)) if os.path.isdir(folder) else []
 
 
-@eqx.filter_jit
-def program(x, n):
+def raw(x, n):
     # `n` a Python int: static, part of the program.
     return jnp.sin(x) * n + jnp.cumsum(x) ** 2
+
+
+program = eqx.filter_jit(raw)
 
 
 X = np.linspace(-1.0, 2.0, 7)
@@ -84,10 +86,10 @@ def test_folder_from_the_environment(monkeypatch, tmp_path):
 def test_written_then_loaded_with_the_same_bits(folder):
     expected = np.asarray(program(X, 3))  # equinox's own call, no cache
     first = np.asarray(call())
-    assert events("write") == ["program"] and not events("load")
+    assert events("write") == ["raw"] and not events("load")
     assert [e.endswith(".xla") for e in entries(folder)] == [True]
     second = np.asarray(call())
-    assert events("load") == ["program"] and events("write") == ["program"]
+    assert events("load") == ["raw"] and events("write") == ["raw"]
     # Bit for bit: the loaded executable is the one compiled.
     assert first.tobytes() == expected.tobytes() == second.tobytes()
 
@@ -102,6 +104,21 @@ def test_memory_within_a_process(folder):
     programs(program, None, program, (X[:3], 3), {})  # another shape: another one
     assert len(events("write")) == 3 and len(entries(folder)) == 3
     np.testing.assert_array_equal(a, program(X, 3))
+
+
+def test_compiler_options_are_passed_on_and_keyed(folder):
+    # The per-program options of tdstar.direct on two cores (`scheduled_jit`).
+    options = dict(SEQUENTIAL, **ONE_THREAD)
+    expected = np.asarray(eqx.filter_jit(raw, compiler_options=options)(X, 3))
+    for _ in range(2):  # compiled and written, then loaded
+        out = cache.Programs()(program, options, program, (X, 3), {})
+        assert np.asarray(out).tobytes() == expected.tobytes()
+    assert len(events("write")) == 1 and len(events("load")) == 1
+    call()  # without the options: a program of its own
+    assert len(events("write")) == 2 and len(entries(folder)) == 2
+    # They reach XLA: one it does not know is refused.
+    with pytest.raises(Exception, match="no_such_option"):
+        cache.Programs()(program, {"xla_no_such_option": True}, program, (X, 3), {})
 
 
 @pytest.mark.parametrize("damage", ["truncate", "flip", "garbage"])
@@ -119,10 +136,10 @@ def test_a_damaged_entry_is_compiled_again(folder, damage):
     open(path, "wb").write(bytes(data))
     EVENTS.clear()
     assert np.asarray(call()).tobytes() == expected.tobytes()
-    assert not events("load") and events("write") == ["program"]  # rewritten
+    assert not events("load") and events("write") == ["raw"]  # rewritten
     EVENTS.clear()
     assert np.asarray(call()).tobytes() == expected.tobytes()
-    assert events("load") == ["program"]
+    assert events("load") == ["raw"]
 
 
 def test_a_failed_write_breaks_nothing(folder):
@@ -144,9 +161,9 @@ def test_a_failed_write_breaks_nothing(folder):
     # A later run finds no entry, compiles, writes, and then loads it.
     EVENTS.clear()
     assert np.asarray(call()).tobytes() == expected.tobytes()
-    assert events("write") == ["program"] and len(entries(folder)) == 1
+    assert events("write") == ["raw"] and len(entries(folder)) == 1
     assert np.asarray(call()).tobytes() == expected.tobytes()
-    assert events("load") == ["program"]
+    assert events("load") == ["raw"]
 
 
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
