@@ -6,7 +6,10 @@ without saying so) is an error in the tests, so that no broadcast in tdstar happ
 accident.
 """
 
+import atexit
 import os
+import shutil
+import tempfile
 
 
 # The suite is compilation-bound, so XLA is asked to compile quickly:
@@ -44,10 +47,24 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-# No persistent compilation cache: writing an entry costs about as much as the compile
-# it saves (tests/test_shooting.py alone: 69 s with the cache in the checkout, even
-# with only its 12 programs over 1 s written, against 39-41 s without), and the two
-# pytest-xdist workers, each taking whole files, rarely compile the same program.
+# tdstar's persistent compilation cache (src/tdstar/_core/cache.py, on by default) in a
+# folder of this run's own, made by the first process (pytest itself, before it starts
+# the xdist workers, which inherit it with the environment, as do the tests' child
+# processes) and removed when that process exits: a run never reads the programs of an
+# earlier run or the user's own cache (~/.cache/tdstar), which would make a second run
+# on the same machine faster than CI's from a fresh clone, and leaves nothing behind.
+# Within the run the two workers, and the files of one worker, load what another
+# compiled (an equal BVP built again in another file, the sharded and user_xla child
+# processes): the whole suite, 2-core machine, loaded by other work, workers' CPU time
+# 303 s with it against 325 s with TDSTAR_CACHE=0 (writing the ~100 MB of entries
+# costs less than the compilations it saves). TDSTAR_CACHE=0 still turns it off.
+# (JAX's own persistent cache stays off: writing its entries cost about as much as
+# the compiles they saved.)
+if "TDSTAR_TEST_CACHE_DIR" not in os.environ:
+    os.environ["TDSTAR_TEST_CACHE_DIR"] = tempfile.mkdtemp(prefix="tdstar-tests-")
+    atexit.register(shutil.rmtree, os.environ["TDSTAR_TEST_CACHE_DIR"],
+                    ignore_errors=True)
+os.environ["TDSTAR_CACHE_DIR"] = os.environ["TDSTAR_TEST_CACHE_DIR"]
 
 
 # The files, heaviest first (summed test time on the 2-core machine, 2026-12-18,
