@@ -19,6 +19,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._core.checks import check_float, check_x64, is_traced
 from .._core.grids import uniform_grid
+from .._core.tracing import persistent_jit
 from .._model.hamiltonian import Hamiltonian
 from .._model.nonholonomic import check_values
 from .._model.problem import OptimalControlProblem
@@ -359,7 +360,7 @@ def fixed_horizon(bvp: BVP, horizon) -> BVP:
     return replace_field(bvp, "t1", bvp.t0 + jnp.asarray(horizon, dtype=float))
 
 
-@eqx.filter_jit
+@persistent_jit
 def _mechanics_at(system, qs, args):
     return jax.vmap(lambda q: (system.G(q, args), system.rho(q, args)))(qs)
 

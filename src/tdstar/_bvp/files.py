@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core.results import result_code, result_from_code, RESULTS
+from .._core.tracing import persistent_jit
 from .._integrators.integrate import (
     Adaptive,
     GaussLegendre,
@@ -325,7 +326,7 @@ def fixed_step(description) -> bool:
 # ---------------------------------------------------------------------------------
 
 
-@eqx.filter_jit
+@persistent_jit
 def _values_and_gradients(hamiltonian, zs, args):
     def at_nodes(hamiltonian, zs, args):
         return jax.vmap(lambda z: jax.value_and_grad(hamiltonian.__call__)(z, args))(zs)

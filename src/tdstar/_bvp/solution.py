@@ -13,7 +13,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._core.checks import is_traced
 from .._core.results import result_code, result_from_code, RESULTS
-from .._core.tracing import top_level
+from .._core.tracing import persistent_jit, top_level
 from .._integrators.integrate import AbstractIntegrator
 from .._model.hamiltonian import Hamiltonian
 from . import files
@@ -259,7 +259,7 @@ def _in_chunks(fn, sol: Solution, t, *rest):
     return out[0] if scalar else out
 
 
-@eqx.filter_jit
+@persistent_jit
 def _in_batches(sol: Solution, t, n, fn, *rest):
     """`fn(sol, times, *rest)` on the first `n` (traced) of the `CHUNK` times `t`, a
     batch of `BATCH` at a time; the rows past the batches that hold them are zeros."""
@@ -272,7 +272,7 @@ def _in_batches(sol: Solution, t, n, fn, *rest):
     return out.reshape(CHUNK, *shape.shape[1:])
 
 
-@eqx.filter_jit
+@persistent_jit
 def _along(sol: Solution, t, method: str):
     """The states at the times `t` and the Hamiltonian's `method` at them, in one
     program (an eager vmap would be dispatched op by op)."""
@@ -280,7 +280,7 @@ def _along(sol: Solution, t, method: str):
     return jax.vmap(lambda z_: getattr(sol.hamiltonian, method)(z_, sol.args))(z)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _evaluate(sol: Solution, t):
     """The states at the times `t` (1-D), each integrated from the node on its left."""
     ts = sol.ts

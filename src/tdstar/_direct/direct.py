@@ -83,7 +83,6 @@ import weakref
 from collections.abc import Callable
 from typing import Any
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -101,7 +100,7 @@ from .._core.checks import (
 )
 from .._core.grids import linear_path
 from .._core.results import RESULTS, ShootingError
-from .._core.tracing import scheduled_jit, top_level
+from .._core.tracing import persistent_jit, scheduled_jit, top_level
 from .._integrators.integrate import GaussLegendre
 from .._model.problem import built_lagrangian
 from .discrete import (
@@ -208,7 +207,7 @@ def _path_arrays(disc: _Discrete, guess, ts, args):
     return _path_from_callable(guess, ts, nq, ny)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _path_from_callable(guess, ts, nq: int, ny: int):
     """`(q, qdot, y, has_y)` from a callable `t -> q` (the rates `qdot` by
     forward-mode autodiff) or `t -> (q, y)`: compiled once per path function (a

@@ -31,6 +31,7 @@ from .._core.checks import (
 )
 from .._core.custom_types import Args, State
 from .._core.results import IntegrationError, RESULTS
+from .._core.tracing import persistent_jit
 from .._model.hamiltonian import Hamiltonian
 from .adaptive import Adaptive
 from .base import AbstractFixedStep, AbstractIntegrator
@@ -68,7 +69,7 @@ class Trajectory(eqx.Module):
         return self.zs[-1]
 
 
-@eqx.filter_jit
+@persistent_jit
 def _integrate(hamiltonian, z0, t0, ts, args, integrator, steps):
     zs, result, num_steps = integrator.states(hamiltonian, z0, t0, ts, args, steps)
     # A non-finite start is the cause of whatever failed after it (an implicit

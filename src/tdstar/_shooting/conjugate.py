@@ -33,7 +33,7 @@ from .._core.checks import (
 )
 from .._core.custom_types import Args
 from .._core.results import first_failure_among, result_code, RESULTS
-from .._core.tracing import block_jacobian
+from .._core.tracing import block_jacobian, persistent_jit
 from .._integrators.base import AbstractFixedStep, first_failure, mark_nonfinite
 from .verdict import legendre_eigenvalues, second_order_verdict, TOUCH_TOLERANCE
 
@@ -255,14 +255,14 @@ def jacobi_analysis(problem, ham, integrator, node_ts, nodes, args, E,
     return grid, results, quads
 
 
-@eqx.filter_jit
+@persistent_jit
 def _analyse_grid(problem, sol, args, E, per_segment, sub_steps):
     grid, _, _ = jacobi_analysis(problem, sol.hamiltonian, sol.integrator, sol.ts,
                                  sol.zs[:-1], args, E, per_segment, sub_steps)
     return grid, nothing_to_search(grid)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _analyse_at(problem, sol, args, grid, ts, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
     zs, Js, results = jax.vmap(
@@ -289,7 +289,7 @@ def _narrow(lo, hi):
     return hi - lo > 4 * jnp.finfo(lo.dtype).eps * jnp.maximum(jnp.abs(lo), jnp.abs(hi))
 
 
-@eqx.filter_jit
+@persistent_jit
 def _refine_sign_change(sol, args, grid, left, lo, hi, flo, fhi, sub_steps):
     n = sol.hamiltonian.nq + sol.hamiltonian.ny
 
@@ -322,7 +322,7 @@ def _refine_sign_change(sol, args, grid, left, lo, hi, flo, fhi, sub_steps):
 _GOLDEN = (np.sqrt(5.0) - 1) / 2
 
 
-@eqx.filter_jit
+@persistent_jit
 def _refine_touch(sol, args, grid, left, lo, hi, sub_steps):
     """Golden-section search for the minimum of `sigma_min` on `[lo, hi]`; returns the
     best point and its value."""

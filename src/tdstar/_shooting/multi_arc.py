@@ -40,6 +40,7 @@ from .._core.checks import (
 from .._core.custom_types import Args
 from .._core.results import RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
+from .._core.tracing import persistent_jit
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._model.bounds import check_bounds_at
 from .._model.hamiltonian import Hamiltonian
@@ -420,7 +421,7 @@ def arcs_result(result: RESULTS, durations) -> RESULTS:
     return RESULTS.where(lost, RESULTS.arc_order_lost, result)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
     root = optx.root_find(shooting.residual, stop_at_round_off(root_finder), x0,
                           args, max_steps=max_steps, throw=False)

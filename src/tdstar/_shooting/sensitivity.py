@@ -14,6 +14,7 @@ from jaxtyping import PyTree
 from .._bvp.bvp import BVP
 from .._bvp.solution import Solution
 from .._core.checks import check_instance, check_x64
+from .._core.tracing import persistent_jit
 from .point import solve_from
 from .shooting import DEFAULT_ROOT_FINDER, plain_residual, Shooting
 
@@ -41,7 +42,7 @@ class Sensitivity(eqx.Module):
     t1: PyTree
 
 
-@eqx.filter_jit
+@persistent_jit
 def _sensitivity(shooting, u, args, converged, reached, root_finder, max_steps,
                  batched):
     def one(u, args, converged, reached):

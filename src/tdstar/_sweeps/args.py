@@ -9,6 +9,7 @@ import jax.tree_util as jtu
 from .._bvp.solution import Solution
 from .._core.checks import traced_args
 from .._core.results import RESULTS
+from .._core.tracing import persistent_jit
 from .._shooting.point import Point
 
 
@@ -133,7 +134,7 @@ def _nonfinite_as_state(points: Point) -> Point:
 # Compiled: op by op (the vmapped node times and states, the Hamiltonian's leaves
 # broadcast) it cost a sizeable fraction of a short sweep's compiled solves
 # (BENCHMARKS.md, bench_bounds).
-@eqx.filter_jit
+@persistent_jit
 def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     points = jax.vmap(_nonfinite_as_state)(points)
     nodes = jax.vmap(shooting.nodes)(points.u)

@@ -15,6 +15,7 @@ from jaxtyping import Array, Float, Int, PyTree
 
 from .._core.checks import check_int
 from .._core.results import RESULTS
+from .._core.tracing import persistent_jit
 from .._shooting.continuation_newton import identity_lu, solve_point
 from .._shooting.point import empty_point, Point, tree_select
 from .._shooting.shooting import plain_residual
@@ -229,7 +230,7 @@ def _to_target(shooting, root_finder, fixed, path: _Path, a_target, max_halvings
     return tree_select(reached, final.path, path), record
 
 
-@eqx.filter_jit
+@persistent_jit
 def _continuation(shooting, root_finder, fixed, targets, path, max_halvings, *,
                   predictor, max_steps):
     def one_target(path, a_target):
@@ -240,7 +241,7 @@ def _continuation(shooting, root_finder, fixed, targets, path, max_halvings, *,
     return points, path
 
 
-@eqx.filter_jit
+@persistent_jit
 def _initial_path(u_guess, dyn) -> _Path:
     """The path before the first point, whose parameter value is the first of
     `dyn`'s. (Compiled: op by op it would dispatch each of its small operations.)"""

@@ -35,6 +35,7 @@ from .._core.checks import (
 )
 from .._core.custom_types import Args
 from .._core.results import result_at, RESULTS, ShootingError
+from .._core.tracing import persistent_jit
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._shooting.continuation_newton import ContinuationNewton
 from .._shooting.shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
@@ -295,7 +296,7 @@ def _initial_unknowns(shooting: Shooting, guess, batch: int, continuation: bool,
     return _unknowns_of_nodes(shooting, nodes, None if continuation else batch)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes,
                               max_halvings, batch: int, *, predictor, max_steps):
     """A continuation in one chunk and its Solution, as one program: the guess's
@@ -308,7 +309,7 @@ def _continuation_in_one_call(shooting: Shooting, root_finder, fixed, dyn, nodes
     return to_solution(shooting, points, dyn, fixed, batch)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _unknowns_of_nodes(shooting: Shooting, nodes, batch: int | None):
     """The unknowns of the node states `nodes`, broadcast to `batch` copies unless
     `None`. (Compiled: op by op, the slicing and reshaping would dispatch many small

@@ -12,6 +12,7 @@ import jax.tree_util as jtu
 from jaxtyping import Array, Bool, Float, Int
 
 from .._core.results import RESULTS
+from .._core.tracing import persistent_jit
 from .._shooting.point import Point, tree_select
 from .corrector import _Context, _evaluate, _Evaluation, _lu_det, _unit
 
@@ -403,7 +404,7 @@ def _empty_evaluation(shooting, nu1) -> _Evaluation:
         sign=jnp.asarray(1.0), logdet=jnp.asarray(0.0))
 
 
-@eqx.filter_jit
+@persistent_jit
 def _arclength_chunk(ctx: _Context, cfg: _Config, carry: _Carry, *, length, enabled):
     empty = _empty_evaluation(ctx.shooting, carry.x.shape[0])
     enabled = jnp.asarray(enabled)
