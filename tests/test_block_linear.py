@@ -14,6 +14,7 @@ cost is a int (6 - 12 t)^2 / 2 = 6 a: d cost / d a = 6, d (pq(0), py(0)) / d a =
 (12, 6). GL3 integrates the cubic extremal exactly, so every error is round-off.
 """
 
+import functools as ft
 import itertools
 
 import jax
@@ -78,11 +79,19 @@ LAYOUTS = [
 ]
 
 
-def _solve_both(layout, J, r):
-    op = lx.MatrixLinearOperator(jnp.asarray(J))
+@ft.partial(jax.jit, static_argnums=0)
+def _solve_jitted(layout, J, r):
+    op = lx.MatrixLinearOperator(J)
     factors = factor(layout, operator_blocks(layout, op))
-    return (np.asarray(solve(layout, factors, jnp.asarray(r))),
-            np.asarray(solve_transpose(layout, factors, jnp.asarray(r))))
+    return solve(layout, factors, r), solve_transpose(layout, factors, r)
+
+
+def _solve_both(layout, J, r):
+    # Jitted, one program per layout, as inside the compiled solve: op by op, each
+    # scan and each small operation of every layout compiled on its own (the 18
+    # elimination tests 13.5-15 s on the 2-core machine, jitted 4.7 s).
+    x, y = _solve_jitted(layout, jnp.asarray(J), jnp.asarray(r))
+    return np.asarray(x), np.asarray(y)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS,
