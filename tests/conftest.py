@@ -67,18 +67,23 @@ if "TDSTAR_TEST_CACHE_DIR" not in os.environ:
 os.environ["TDSTAR_CACHE_DIR"] = os.environ["TDSTAR_TEST_CACHE_DIR"]
 
 
-# The files, heaviest first (summed test time on the 2-core machine, 2026-12-18,
-# third session, the machine ~1.25x slower than in the second: direct 113 s, sweeps
-# 83, nonholonomic 81, symplectic 67, free_time 49, bounds 45, shooting 44,
-# conjugate 39, errors 24, arclength 21, hamiltonians 5). pytest-xdist
-# hands whole files to the two workers in collection order (`--dist loadfile
-# --no-loadscope-reorder` in pyproject.toml): the longest first, the short ones last
-# fill in, so that both workers finish together. A file not listed runs last.
-# (test_user_xla.py, added later: 12 s on a loaded machine.)
-HEAVIEST_FIRST = ("test_direct.py", "test_sweeps.py", "test_nonholonomic.py",
-                  "test_symplectic.py", "test_free_time.py", "test_bounds.py",
-                  "test_shooting.py", "test_conjugate.py", "test_errors.py",
-                  "test_arclength.py", "test_user_xla.py", "test_hamiltonians.py")
+# The files, heaviest first, by the CPU time of each in an xdist worker (2-core
+# machine, 2026-12-24, the whole suite with this run's compilation cache, the machine
+# shared with other work): nonholonomic 70 s, direct 58, sweeps 49 (and its 4-device
+# child process beside it), symplectic 28, free_time 28, block_linear 25,
+# shooting 21, bounds 20, arcs_conjugate 20, conjugate 17, errors 16, then those that
+# wait for child processes (user_xla 14 s, cache 8 s of wall time), compile_once 11,
+# interrupts 11, arclength 8, files 6, hamiltonians 2. pytest-xdist hands whole files
+# to the two workers in collection order (`--dist loadfile --no-loadscope-reorder` in
+# pyproject.toml), each worker holding its next file while it runs one: the longest
+# first, the short ones last fill in, so that both workers finish together. A file not
+# listed runs last.
+HEAVIEST_FIRST = ("test_nonholonomic.py", "test_direct.py", "test_sweeps.py",
+                  "test_symplectic.py", "test_free_time.py", "test_block_linear.py",
+                  "test_shooting.py", "test_bounds.py", "test_arcs_conjugate.py",
+                  "test_conjugate.py", "test_errors.py", "test_user_xla.py",
+                  "test_cache.py", "test_compile_once.py", "test_interrupts.py",
+                  "test_arclength.py", "test_files.py", "test_hamiltonians.py")
 
 
 def pytest_configure(config):
