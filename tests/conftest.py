@@ -7,6 +7,7 @@ accident.
 """
 
 import atexit
+import gc
 import os
 import shutil
 import tempfile
@@ -65,6 +66,17 @@ if "TDSTAR_TEST_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["TDSTAR_TEST_CACHE_DIR"],
                     ignore_errors=True)
 os.environ["TDSTAR_CACHE_DIR"] = os.environ["TDSTAR_TEST_CACHE_DIR"]
+
+
+# Python's cyclic garbage collector, at its default thresholds (700, 10, 10), ran a
+# full collection 25-27 times in each worker, each traversing the worker's growing
+# heap of compiled programs, traces and caches (3 GB): 18-23 s of CPU per worker.
+# Collected less often (a young collection per 10000 allocations, a full one after
+# 2000 young ones), 3-5 s, for the same peak memory (the whole suite, two runs each:
+# GC's CPU 41 and 42 s over both workers against 9 and 7 s; workers' CPU 429 and 450 s
+# against 412 and 338 s, the machine shared with other work). Garbage is still
+# collected: this changes when, not what.
+gc.set_threshold(10_000, 20, 100)
 
 
 # The files, heaviest first, by the CPU time of each in an xdist worker (2-core
