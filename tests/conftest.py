@@ -12,6 +12,8 @@ import os
 import shutil
 import tempfile
 
+import pytest
+
 
 # The suite is compilation-bound, so XLA is asked to compile quickly:
 # - its older LLVM-IR emitters instead of its MLIR fusion emitters, which compile
@@ -107,3 +109,16 @@ def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(HEAVIEST_FIRST)}
     # A stable sort: the tests of a file keep their order.
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_sessionfinish(session):
+    # An xdist worker's last act, after its results are sent, is pytest's final
+    # garbage collection (two passes, `_pytest/unraisableexception.py`) over its heap:
+    # 2-6 s on the last worker to finish, on the run's critical path. Its only use is
+    # a warning printed after the summary for an exception raised in the `__del__` of
+    # cyclic garbage, which never changes the outcome (the exit status stays 0). So the
+    # worker's objects are frozen (`gc.freeze`: left out of every later collection).
+    # A run without xdist keeps the final collection.
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        gc.freeze()
