@@ -329,9 +329,13 @@ def test_grad_and_jacfwd_through_solve(problem, continuation):
     i = 3
     guess, kappa = point(continuation, i), KAPPAS[i]
 
+    # From its own solution: converged at once, within the two Newton steps of
+    # test_derivatives_of_a_failed_solve's solves, whose compiled programs (forward,
+    # `grad`, `jacfwd`; `max_steps` is static) these are then (that test 10 s -> 1 s).
     def solve(k):
-        return tdstar.solve(bvp, {"kappa": k}, guess=guess, throw=False)
+        return tdstar.solve(bvp, {"kappa": k}, guess=guess, max_steps=2, throw=False)
 
+    assert bool(solve(jnp.asarray(kappa)).converged)
     grad = jax.grad(lambda k: solve(k).cost)(jnp.asarray(kappa))
     fd = central_difference(bvp, guess, kappa, 1e-4, lambda s: s.cost)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
