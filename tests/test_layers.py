@@ -11,10 +11,11 @@ import pathlib
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "src" / "tdstar"
 # Bottom to top.
-LAYERS = ("_core", "_model", "_integrators", "_bvp", "_direct", "_shooting", "_sweeps")
+LAYERS = ("_core", "_model", "_integrators", "_bvp", "_direct", "_shooting", "_sweeps",
+          "_control")
 FACES = ("__init__", "hamiltonians", "shooting", "symplectic")
 MAX_LINES = 800
-MAX_ENTRIES = 12
+MAX_ENTRIES = 13
 
 
 def _modules() -> dict[str, pathlib.Path]:
