@@ -31,6 +31,7 @@ from .bounds import (
     interior_point,
     SATURATIONS,
 )
+from .constraints import check_constraints
 from .entries import _hamiltonian_on_entries, _lagrangian_on_entries, _maximum
 from .hamiltonian import Hamiltonian
 from .linalg import _spd_solve, _vdot
@@ -174,6 +175,11 @@ class OptimalControlProblem(eqx.Module):
         limit `epsilon -> 0` is bang-bang). Follow it to small `epsilon` with
         `tdstar.sweep` over `args["epsilon"]`. The reported cost then includes the
         barrier term.
+    - `constraints`: `None` (default), or state constraints `g(q, y, args)`, an
+        array of shape `(m,)` (or a scalar) whose components must stay `>= 0`
+        along the path; solved by `tdstar.solve_constrained` (module
+        `tdstar._model.constraints`). The Hamiltonian of `hamiltonian()` is the
+        unconstrained one.
 
     **Raises:** `ValueError` for an unknown `controls` or `saturation`, a
         non-callable `cost`, a `system` that is not a `tdstar.NonholonomicSystem`,
@@ -197,8 +203,12 @@ class OptimalControlProblem(eqx.Module):
     saturation: Literal["clip", "barrier"] | None = eqx.field(
         static=True, default=None, kw_only=True
     )
+    # State constraints `g(q, y, args) >= 0` (`tdstar._model.constraints`; solved by
+    # `tdstar.solve_constrained`).
+    constraints: Callable | None = eqx.field(default=None, kw_only=True)
 
     def __check_init__(self):
+        check_constraints(self.constraints)
         if not isinstance(self.system, NonholonomicSystem):
             raise ValueError(
                 "`system` must be a `tdstar.NonholonomicSystem`; got "
