@@ -122,4 +122,10 @@ def main():
 
 
 if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=str(OUT.parent),
+                        help="folder for the figure (default docs/figures)")
+    OUT = pathlib.Path(parser.parse_args().out) / OUT.name
     sys.exit(main())

@@ -125,4 +125,9 @@ def main(path=pathlib.Path(__file__).with_suffix(".png")):
 
 
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=str(pathlib.Path(__file__).parent),
+                        help="folder for the figure (default examples/)")
+    main(pathlib.Path(parser.parse_args().out) / "rolling_disk.png")
