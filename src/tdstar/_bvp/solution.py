@@ -52,6 +52,12 @@ class Solution(eqx.Module):
         is then empty, and `tdstar.conjugate_points(bvp, sol).verdict` says why).
         An empty `conjugate_times` alone is not the verdict: a path that violates
         the Legendre condition has none and is no minimum.
+    - `cost_error`: from `tdstar.solve`, an estimate of the discretisation error
+        `|cost - exact cost|` of `cost` (the integrator's error, not the residual's):
+        the segments flowed again from the solved nodes on twice the steps, their
+        cost corrected to first order for the defects at the nodes (docs in
+        `tdstar.solve`). `None` where not estimated (sweeps, `tdstar.direct`,
+        `tdstar.multi_arc`, after `tdstar.load`).
     """
 
     converged: Bool[Array, ""]
@@ -67,6 +73,7 @@ class Solution(eqx.Module):
     steps: int | None = eqx.field(static=True, default=None)
     conjugate_times: Float[Array, " m"] | None = None
     locally_optimal: Bool[Array, ""] | None = None
+    cost_error: Float[Array, ""] | None = None
 
     @property
     def t1(self) -> Float[Array, ""]:

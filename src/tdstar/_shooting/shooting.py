@@ -74,6 +74,7 @@ from .conjugate import (
     jacobi_analysis,
     nothing_to_search,
 )
+from .cost_error import check_rtol, cost_error, refined_steps
 
 
 # ---------------------------------------------------------------------------------
@@ -402,6 +403,9 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     # A non-finite state has no cost: the final pass from the root finder's last
     # finite point (a NaN guess stops it at once) would report a made-up one.
     cost = jnp.where(result == RESULTS.nonfinite_state, jnp.nan, cost)
+    # The cost's discretisation error, from a finer pass in this same program.
+    error = cost_error(shooting.bvp, shooting.integrator, shooting.steps, nodes,
+                       shooting.node_times(u), args, cost)
     sol = Solution(
         converged=converged,
         result=result,
@@ -414,6 +418,7 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
         args=args,
         integrator=shooting.integrator,
         steps=shooting.steps,
+        cost_error=error,
     )
     return sol, extra
 
@@ -508,6 +513,7 @@ def solve(
     max_steps: int = 64,
     throw: bool = True,
     check_second_order: bool = False,
+    rtol: float | None = None,
 ) -> Solution:
     """Solve a boundary-value problem on D by multiple-shooting Newton.
 
@@ -559,6 +565,15 @@ def solve(
     - `throw`: raise `tdstar.ShootingError` (or, inside `jax.jit`, an equinox runtime
         error) if the solve fails; if `False`, return the Solution with
         `converged=False` and its `result`.
+    - `rtol`: a relative tolerance on the cost's discretisation error: `None`
+        (default) solves on the `steps` given (8 by default) and reports the error's
+        estimate in `Solution.cost_error`; a float solves, then re-solves from that
+        solution on more steps per segment (powers of two times `steps`, up to
+        4096, each one compiled program) until `cost_error <= rtol |cost|`. The
+        defaults (8 segments of 8 GL3 steps) do not always reach `1e-8` (the
+        obstacle at kappa = 0.01: 6e-7), so `rtol=1e-8` may take 16 or 32 steps.
+        Fixed-step integrators only (`tdstar.Adaptive` with `steps=None` adapts
+        its steps to its own tolerances).
     - `check_second_order`: also run the second-order test of
         `tdstar.conjugate_points` in the final pass, and set the Solution's
         `conjugate_times` and `locally_optimal` (`None` where the test does not
@@ -593,6 +608,7 @@ def solve(
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
     integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
+    rtol = check_rtol(rtol, integrator, steps)
     if root_finder is None:
         root_finder = DEFAULT_ROOT_FINDER
     args = traced_args(args)
@@ -605,6 +621,13 @@ def solve(
     bvp = with_horizon(bvp, guess_horizon(bvp, guess))
     shooting = Shooting(bvp, integrator, steps, int(segments))
     nodes = prepare_guess(bvp, guess, int(segments))
+    if rtol is not None:
+        shooting, nodes, sol = _to_tolerance(shooting, nodes, args, root_finder,
+                                             max_steps, rtol)
+        if not check_second_order:
+            return raise_if_failed(sol) if throw else sol
+        bvp = shooting.bvp
+        nodes = prepare_guess(bvp, sol, shooting.segments)
     if not check_second_order:
         sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
         return raise_if_failed(sol) if throw else sol
@@ -621,6 +644,26 @@ def solve(
     # `eqx.tree_at`, which flattens the whole tree with the Hamiltonian.)
     return dataclasses.replace(sol, conjugate_times=verdict.conjugate_times,
                                locally_optimal=verdict.locally_optimal)
+
+
+def _to_tolerance(shooting: Shooting, nodes, args, root_finder, max_steps, rtol):
+    """`solve(..., rtol=...)`: solves on more steps, each from the last solution,
+    until the cost's error estimate is within `rtol` (`refined_steps`). Returns the
+    last `(shooting, nodes, Solution)`. (Concrete values needed: under `jax.jit`
+    the estimate cannot choose a static step count.)"""
+    if is_traced((nodes, args, shooting)):
+        raise ValueError("`rtol` needs concrete values (the steps it chooses are "
+                         "static): solve outside `jax.jit`, or give `steps`.")
+    while True:
+        sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
+        new = (refined_steps(shooting.integrator, shooting.steps, sol.cost_error,
+                             sol.cost, rtol)
+               if bool(np.asarray(sol.converged)) else None)
+        if new is None:
+            return shooting, nodes, sol
+        bvp = with_horizon(shooting.bvp, guess_horizon(shooting.bvp, sol))
+        shooting = Shooting(bvp, shooting.integrator, new, shooting.segments)
+        nodes = prepare_guess(bvp, sol, shooting.segments)
 
 
 def _check_second_order(bvp: BVP, nodes, args) -> None:

@@ -1,0 +1,109 @@
+"""`Solution.cost_error` and `solve(..., rtol=...)` (issue 32, goal 3).
+
+The estimate is checked against the true error of the cost, from references that
+tdstar does not compute: scipy's `solve_bvp` at tol 1e-8 for the obstacle
+(tests/scipy_references.py, within about 1e-12 relative of the exact cost) and a
+closed form for the double integrator whose control bound is active most of the
+time. Never against tdstar's own estimate or a finer tdstar solve.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+import scipy_references
+from helpers import lower_right_path, obstacle_problem
+
+import tdstar
+
+
+@pytest.fixture(scope="module")
+def obstacle():
+    """The README's continuation in kappa down to 0.01 with the default 8 x 8 GL3
+    steps; `(bvp, {kappa: Solution})`."""
+    bvp = obstacle_problem()
+    out, prev = {}, None
+    for kappa in scipy_references.CONTINUATION:
+        if prev is None:
+            prev = tdstar.solve(bvp, {"kappa": kappa}, guess=lower_right_path,
+                                root_finder=optx.Dogleg(rtol=1e-10, atol=1e-10))
+        else:
+            prev = tdstar.solve(bvp, {"kappa": kappa}, guess=prev)
+        out[kappa] = prev
+    return bvp, out
+
+
+@pytest.fixture(scope="module")
+def scipy_costs():
+    return {k: c for k, (c, _) in scipy_references.obstacle().items()}
+
+
+def test_obstacle_default_steps(obstacle, scipy_costs):
+    # The issue's case: the defaults are 5.7e-7 (relative) off at kappa = 0.01
+    # (measured 9.63e-6 absolute), residual at round-off. The estimate was measured
+    # at 1.016 times the true error; asked within a factor of 10, held here to 1.5.
+    _, sols = obstacle
+    for kappa in (0.01, 0.1, 0.5):
+        sol = sols[kappa]
+        true = abs(float(sol.cost) - scipy_costs[kappa])
+        assert true > 5e-10  # far above the reference's own error (~2e-11)
+        ratio = float(sol.cost_error) / true
+        assert 1 / 1.5 < ratio < 1.5, (kappa, ratio)
+    assert float(sols[0.01].cost_error) / float(sols[0.01].cost) > 1e-7
+
+
+def test_obstacle_rtol(obstacle, scipy_costs):
+    # rtol = 1e-8 chooses more steps per segment (16 or 32) and reaches it against
+    # scipy's reference; the estimate says so too.
+    bvp, sols = obstacle
+    sol = tdstar.solve(bvp, {"kappa": 0.01}, guess=sols[0.01], rtol=1e-8)
+    assert sol.steps in (16, 32)
+    cost = scipy_costs[0.01]
+    assert abs(float(sol.cost) - cost) / cost < 1e-8
+    assert float(sol.cost_error) <= 1e-8 * abs(float(sol.cost))
+    # Already within the tolerance: solved once, on the steps given.
+    again = tdstar.solve(bvp, {"kappa": 0.01}, guess=sol, steps=sol.steps, rtol=1e-6)
+    assert again.steps == sol.steps
+
+
+# The double integrator x' = v, v' = u, rest at 0 to rest at 1 in unit time, cost
+# int u^2 / 2, |u| <= U (tests/test_bounds.py derives the closed form:
+# u = clip(b (1/2 - t), -U, U), linear on |t - 1/2| <= tau, tau^2 = 3 (U/4 - 1) / U,
+# cost U^2 (1/2 - 2 tau / 3)). U = 4.05, just above the bang-bang limit U = 4: the
+# bound is active on 1 - 2 tau = 81% of [0, 1].
+U_MAX = 4.05
+
+
+def _bounded_bvp():
+    system = tdstar.NonholonomicSystem(lambda q, args: jnp.eye(1),
+                                       lambda q, args: jnp.eye(1), nq=1, ny=1)
+    problem = tdstar.OptimalControlProblem(
+        system, lambda q, y, u, args: 0.5 * jnp.sum(u**2), quadratic=True,
+        bounds=(-U_MAX, U_MAX))
+    return tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed([0.0], [0.0]),
+                      tdstar.Fixed([1.0], [0.0]))
+
+
+def test_bound_active_most_of_the_time():
+    tau = np.sqrt(3 * (U_MAX / 4 - 1) / U_MAX)
+    assert 1 - 2 * tau > 0.8
+    exact = U_MAX**2 * (0.5 - 2 * tau / 3)
+    # The kinks of u fall inside steps and lower the order; measured with the
+    # defaults: error 5.0e-6 (7e-7 relative), estimate 1.18 times it.
+    sol = tdstar.solve(_bounded_bvp(), guess="linear")
+    true = abs(float(sol.cost) - exact)
+    assert true / exact > 1e-7
+    ratio = float(sol.cost_error) / true
+    assert 1 / 3 < ratio < 3, ratio
+
+
+def test_rtol_refused():
+    bvp = _bounded_bvp()
+    for bad in (-1.0, 0.0, float("nan"), "1e-8", True):
+        with pytest.raises(ValueError, match="`rtol`"):
+            tdstar.solve(bvp, guess="linear", rtol=bad)
+    import diffrax
+
+    with pytest.raises(ValueError, match="`rtol` chooses the steps"):
+        tdstar.solve(bvp, guess="linear", rtol=1e-8,
+                     integrator=tdstar.Adaptive(diffrax.Dopri8()))
