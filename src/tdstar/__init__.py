@@ -46,6 +46,10 @@ from ._shooting.conjugate import (
     conjugate_points as conjugate_points,
     ConjugatePoints as ConjugatePoints,
 )
+from ._shooting.constrained import (
+    ConstrainedSolution as ConstrainedSolution,
+    solve_constrained as solve_constrained,
+)
 from ._shooting.continuation_newton import ContinuationNewton as ContinuationNewton
 from ._shooting.multi_arc import (
     Arcs as Arcs,

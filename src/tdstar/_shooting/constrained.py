@@ -1,0 +1,476 @@
+"""State-constrained problems: a direct interior-penalty seed, then the exact extremal
+with touch points by multi-point shooting.
+
+A problem with `constraints=g` (`tdstar._model.constraints`) asks for `g(q, y) >= 0`
+along the path. `solve_constrained` takes two steps.
+
+1. **Interior-penalty seed.** `tdstar.direct` on the problem whose cost has the
+   barrier `mu b_delta(g)` (`interior_problem`), from the straight line (which may
+   cross the forbidden set: the relaxed barrier `b_delta` is finite there and pushes
+   the path out), down a schedule of `(mu, delta)`: first `delta` shrinks at a fixed
+   `mu` until the path is strictly feasible, then `mu` shrinks. Each solve is warm
+   started from the previous one. Along the last seed `h mu / g_i` at the midpoints
+   is the discrete multiplier of `g_i >= 0`: where it is concentrated on one or two
+   intervals, the constraint is active at a **touch point** (the paper's sleigh about
+   a disc: its constraint is of order two, and the extremal grazes the disc).
+2. **Touch-point shooting.** The necessary conditions of the constrained problem
+   (Bryson, Denham and Dreyfus 1963; Hartl, Sethi and Vickson 1995, section 4): on the
+   arcs between touch points, Hamilton's equations of the unconstrained Hamiltonian;
+   at a touch time `tau` of component `i`, `g_i = 0` and `dg_i/dt = 0` (the path
+   grazes the boundary) and the costate jumps, `p(tau+) = p(tau-) - nu dg_i/d(q, y)`
+   with `nu >= 0`; the state is continuous and so is `H` (the constraint does not
+   depend on time). The unknowns are the start's unknowns, the states at the
+   shooting nodes (`segments` per arc), the touch times and the jumps `nu`; each arc
+   is smooth, so the integrator keeps its order and the cost comes out to the
+   integrator's accuracy, with no barrier left in it.
+
+The shooting solution is then checked on a fine grid: every `g_i >= -tol` on every
+arc (else a touch point is missing: `RESULTS.nonfinite_state` is not it, so the result
+says `shooting_diverged`) and every `nu >= 0` (a negative jump is no multiplier).
+
+A boundary arc (the constraint active on an interval, seen as a run of more than two
+intervals carrying the seed's multiplier) is not solved here: the result is then the
+seed's, with `converged=False`, and the message says so.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
+from .._bvp.solution import Solution
+from .._core.checks import check_instance, check_int, check_x64, traced_args
+from .._core.results import RESULTS, ShootingError
+from .._core.round_off import stop_at_round_off
+from .._core.tracing import persistent_jit
+from .._direct.direct import direct
+from .._integrators.integrate import AbstractFixedStep, GaussLegendre
+from .._model.constraints import (
+    check_ends,
+    constraint_values,
+    count,
+    interior_problem,
+    unconstrained_problem,
+)
+from .shooting import first_cause, flows_result
+
+
+# The seed's schedule, `(mu, delta / g_scale)`, `g_scale` the largest |g| at the ends:
+# the relaxed barrier's `delta` shrinks first (the path leaves the forbidden set),
+# then `mu` (measured on the sleigh about a disc: each step converges in 4-12 Newton
+# iterations of `direct`; below mu = 1e-4 the midpoint grid's multiplier no longer
+# changes, and direct's KKT system is ill-conditioned).
+SCHEDULE = ((1e-1, 2e-3), (1e-2, 2e-4), (1e-2, 2e-6), (3e-3, 2e-6), (1e-3, 2e-7),
+            (1e-4, 2e-8))
+# A midpoint carries the multiplier if its `h mu / g` is above this fraction of the
+# largest; a run of more than `_TOUCH_RUN` such midpoints is a boundary arc.
+_SIGNIFICANT = 1e-2
+_TOUCH_RUN = 2
+_CHECK_GRID = 4001
+
+
+class ConstrainedSolution(eqx.Module):
+    """The result of `tdstar.solve_constrained`: an extremal of a state-constrained
+    problem made of arcs between touch points.
+
+    **Fields:**
+
+    - `converged`, `result`, `iterations`, `residual`: as for `tdstar.Solution`, of
+        the touch-point shooting.
+    - `cost`: the cost along the arcs (no barrier in it).
+    - `t0`, `t1`: the ends.
+    - `touch_times`: the times where a constraint component is active, increasing.
+    - `components`: which component of `g` is active at each touch time.
+    - `multipliers`: the jumps `nu >= 0` of the costate there,
+        `p(tau+) = p(tau-) - nu dg_i/d(q, y)` (the measure of the constraint's
+        multiplier, an atom at each touch point).
+    - `violation`: `max(0, -min g)` over a grid of 4001 times on the arcs.
+    - `arcs`: one `tdstar.Solution` per arc, with the unconstrained Hamiltonian.
+    - `seed`: the last `tdstar.direct` solution of the interior-penalty problem.
+    - `seed_multipliers`: the seed's multipliers `sum h mu / g_i` over each touch's
+        intervals (the barrier's estimate of `multipliers`).
+
+    **Methods:** `evaluate(t)`, `states(t)`, `controls(t)` along the whole extremal,
+    as for `tdstar.Solution` (at a touch time, the arc after it).
+    """
+
+    converged: Bool[Array, ""]
+    result: RESULTS
+    iterations: Int[Array, ""]
+    residual: Float[Array, ""]
+    cost: Float[Array, ""]
+    t0: Float[Array, ""]
+    t1: Float[Array, ""]
+    touch_times: Float[Array, " K"]
+    multipliers: Float[Array, " K"]
+    violation: Float[Array, ""]
+    arcs: tuple[Solution, ...]
+    seed: Solution
+    seed_multipliers: Float[Array, " K"]
+    components: tuple[int, ...] = eqx.field(static=True)
+
+    def _per_arc(self, method: str, t):
+        t = jnp.asarray(t, dtype=float)
+        ts = jnp.atleast_1d(t)
+        k = jnp.searchsorted(self.touch_times, ts, side="right")
+        values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
+        out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
+        return out[0] if t.ndim == 0 else out
+
+    def states(self, t) -> Float[Array, "... n2"]:
+        """The flat states `z(t)` (scalar or 1-D `t`), each from its own arc."""
+        return self._per_arc("states", t)
+
+    def evaluate(self, t):
+        """`(q, y, pq, py)` at `t` (scalar or 1-D), split as `tdstar.Solution` does."""
+        h = self.arcs[0].hamiltonian
+        z = self.states(t)
+        if jnp.ndim(t) == 0:
+            return h.split(z)
+        return tuple(jax.vmap(h.split)(z))
+
+    def controls(self, t) -> Float[Array, "... ny"]:
+        """The optimal controls `u(t)`."""
+        return self._per_arc("controls", t)
+
+
+class _Touches(eqx.Module):
+    """The touch-point shooting residual for a given number of touches (a pytree: new
+    `args` or boundary values reuse the compiled solve)."""
+
+    bvp: BVP  # of the unconstrained problem
+    constraints: object
+    components: tuple[int, ...] = eqx.field(static=True)
+    segments: int = eqx.field(static=True)
+    integrator: AbstractFixedStep = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+
+    @property
+    def K(self) -> int:
+        return len(self.components)
+
+    @property
+    def nodes_count(self) -> int:
+        return (self.K + 1) * self.segments
+
+    def unpack(self, x):
+        n, m = self.bvp.n, self.nodes_count
+        first = embed_start(self.bvp, x[:n])
+        rest = x[n:n + 2 * n * (m - 1)].reshape(m - 1, 2 * n)
+        tail = x[n + 2 * n * (m - 1):]
+        return jnp.concatenate([first[None], rest]), tail[:self.K], tail[self.K:]
+
+    def pack(self, nodes, taus, nus):
+        return jnp.concatenate([start_unknowns(self.bvp, nodes[0]),
+                                nodes[1:].reshape(-1), taus, nus])
+
+    def times(self, taus):
+        """The node times `(K + 1, segments + 1)`: each arc cut in equal segments."""
+        ends = jnp.concatenate([self.bvp.t0[None], taus, self.bvp.t1[None]])
+        s = jnp.linspace(0.0, 1.0, self.segments + 1)
+        return ends[:-1, None] + s[None, :] * (ends[1:] - ends[:-1])[:, None]
+
+    def g(self, z, args, i):
+        ham = self.bvp.hamiltonian
+        q, y, _, _ = ham.split(z)
+        return constraint_values(self.constraints, q, y, args)[i]
+
+    def flows(self, x, args, integrand=False):
+        nodes, taus, nus = self.unpack(x)
+        ham = self.bvp.hamiltonian
+        T = self.times(taus)
+        t0s, t1s = T[:, :-1].reshape(-1), T[:, 1:].reshape(-1)
+        cost = (lambda t, z: ham.lagrangian(z, args)) if integrand else None
+        ends, results, costs = self.integrator.segments(
+            ham, nodes, t0s, t1s, args, self.steps, cost)
+        return nodes, taus, nus, ends, results, jnp.sum(costs)
+
+    def jump(self, z, nu, args, i):
+        """`p -> p - nu dg_i/d(q, y)` at the state `z` (the state unchanged)."""
+        n = self.bvp.n
+        grad = jax.grad(lambda s: self.g(jnp.concatenate([s, z[n:]]), args, i))(z[:n])
+        return z.at[n:].add(-nu * grad)
+
+    def residual_of_flows(self, nodes, taus, nus, ends, args):
+        S, n = self.segments, self.bvp.n
+        ham = self.bvp.hamiltonian
+        parts = []
+        for k in range(self.K + 1):
+            a = k * S
+            # Continuity inside the arc.
+            parts.append((ends[a:a + S - 1] - nodes[a + 1:a + S]).reshape(-1))
+            if k == self.K:
+                parts.append(end_residual(self.bvp, ends[a + S - 1]))
+                continue
+            i = self.components[k]
+            before = ends[a + S - 1]
+            after = self.jump(before, nus[k], args, i)
+            parts.append(nodes[a + S] - after)
+            # The path grazes the boundary: g_i = 0 and dg_i/dt = 0 (along
+            # Hamilton's vector field, before the jump).
+            value, rate = jax.jvp(lambda z: self.g(z, args, i), (before,),
+                                  (ham.vector_field(0.0, before, args),))
+            parts.append(jnp.stack([value, rate]))
+        del n
+        return jnp.concatenate(parts)
+
+    def residual(self, x, args):
+        nodes, taus, nus, ends, _, _ = self.flows(x, args)
+        return self.residual_of_flows(nodes, taus, nus, ends, args)
+
+
+@persistent_jit
+def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
+    root = optx.root_find(shooting.residual, stop_at_round_off(root_finder), x0,
+                          args, max_steps=max_steps, throw=False)
+    nodes, taus, nus, ends, results, cost = shooting.flows(root.value, args,
+                                                          integrand=True)
+    R = shooting.residual_of_flows(nodes, taus, nus, ends, args)
+    result = first_cause(flows_result(results, R, cost),
+                         RESULTS.promote(root.result))
+    return nodes, taus, nus, ends, cost, jnp.max(jnp.abs(R)), result, \
+        root.stats["num_steps"]
+
+
+def _seed(bvp_interior: BVP, args, nodes: int, g_scale: float, schedule):
+    """The direct interior-penalty solves down `schedule`; returns the last converged
+    one and its `(mu, delta)`."""
+    guess, last = None, None
+    for mu, delta in schedule:
+        a = dict(args, mu=mu, delta=delta * g_scale)
+        sol = direct(bvp_interior, a, nodes=nodes, guess=guess, throw=False)
+        if not bool(sol.converged):
+            break
+        guess, last = sol, (mu, delta * g_scale)
+    return guess, last
+
+
+def _midpoint_multipliers(seed: Solution, constraints, mu, args):
+    """`h mu / g_i` at the seed's midpoints, shape `(N, m)`, and the midpoint times."""
+    ham = seed.hamiltonian
+    zs, ts = np.asarray(seed.zs), np.asarray(seed.ts)
+    zm, tm = 0.5 * (zs[1:] + zs[:-1]), 0.5 * (ts[1:] + ts[:-1])
+    g = np.asarray(jax.vmap(lambda z: constraint_values(
+        constraints, *ham.split(z)[:2], args))(jnp.asarray(zm)))
+    h = np.diff(ts)[:, None]
+    return h * mu / np.where(g > 0, g, np.nan), tm
+
+
+def _touches(weights, tm):
+    """`(components, times, multipliers, boundary_arc)` read off the midpoint
+    multipliers: a run of at most `_TOUCH_RUN` significant midpoints is a touch at
+    their weighted mean time, its multiplier their sum (with one neighbour each
+    side); a longer run is a boundary arc."""
+    w = np.nan_to_num(weights, nan=0.0)
+    top = np.max(w) if w.size else 0.0
+    found, boundary_arc = [], False
+    if not top > 0:
+        return (), np.zeros(0), np.zeros(0), False
+    for i in range(w.shape[1]):
+        significant = w[:, i] > _SIGNIFICANT * top
+        edges = np.diff(np.r_[0, significant.astype(int), 0])
+        for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
+            if b - a > _TOUCH_RUN:
+                boundary_arc = True
+                continue
+            lo, hi = max(a - 1, 0), min(b + 1, w.shape[0])
+            mass = w[lo:hi, i].sum()
+            time = np.sum(w[a:b, i] * tm[a:b]) / np.sum(w[a:b, i])
+            found.append((time, i, mass))
+    found.sort()
+    return (tuple(i for _, i, _ in found), np.array([t for t, _, _ in found]),
+            np.array([m for _, _, m in found]), boundary_arc)
+
+
+def _node_guess(seed: Solution, times):
+    """The seed's nodes interpolated at the shooting nodes of each arc, each arc from
+    the seed's nodes on its own side of the touches (the seed's costate jumps across
+    a touch within one interval)."""
+    ts, zs = np.asarray(seed.ts), np.asarray(seed.zs)
+    out = []
+    for k in range(times.shape[0]):
+        a, b = times[k, 0], times[k, -1]
+        inside = (ts >= a) & (ts <= b)
+        tk, zk = ts[inside], zs[inside]
+        if tk.size < 2:
+            tk, zk = ts, zs
+        nodes = np.stack([np.interp(times[k, :-1], tk, zk[:, c])
+                          for c in range(zs.shape[1])], axis=1)
+        out.append(nodes)
+    return np.concatenate(out)
+
+
+def _min_constraint(sol: ConstrainedSolution, constraints, args):
+    ts = np.linspace(float(sol.t0), float(sol.t1), _CHECK_GRID)
+    # Each arc on its own closed interval (at a touch time both sides).
+    values = []
+    for k, arc in enumerate(sol.arcs):
+        a, b = float(arc.ts[0]), float(arc.ts[-1])
+        tk = np.clip(ts[(ts >= a) & (ts <= b)], a, b)
+        tk = np.r_[a, tk, b]
+        z = arc.states(jnp.asarray(tk))
+        ham = arc.hamiltonian
+        g = jax.vmap(lambda z: constraint_values(constraints, *ham.split(z)[:2],
+                                                 args))(z)
+        values.append(np.min(np.asarray(g)))
+    return min(values)
+
+
+def solve_constrained(
+    bvp: BVP,
+    args=None,
+    *,
+    nodes: int = 64,
+    segments: int = 4,
+    integrator: AbstractFixedStep = GaussLegendre(3),
+    steps: int = 16,
+    root_finder=None,
+    max_steps: int = 64,
+    tol: float = 1e-10,
+    throw: bool = True,
+) -> ConstrainedSolution:
+    """Solve a problem with state constraints `g(q, y, args) >= 0`, from no guess.
+
+    An interior-penalty `tdstar.direct` seed (the cost plus `mu` times the relaxed
+    logarithmic barrier of `g`, from the straight line, down `mu` and `delta`), whose
+    multipliers `h mu / g` locate the touch points; then the exact extremal with its
+    touch points by multi-point shooting (module docstring).
+
+    **Arguments:**
+
+    - `bvp`: a `tdstar.BVP` built from a `tdstar.OptimalControlProblem` with
+        `constraints`, both ends `tdstar.Fixed`, a fixed final time, no `bc`.
+    - `args`: a dict (or `None`) passed to the problem's callables; the keys `"mu"`
+        and `"delta"` are the seed's and are set here.
+    - `nodes`: the seed's intervals (`tdstar.direct`).
+    - `segments`: the shooting segments per arc.
+    - `integrator`, `steps`: the fixed-step integrator on each segment and its steps.
+    - `root_finder`: default `optimistix.Newton(rtol=1e-10, atol=1e-10)`.
+    - `max_steps`: the most root-finder iterations.
+    - `tol`: the largest violation `-min g` on the check grid that is accepted.
+    - `throw`: raise `tdstar.ShootingError` if the solve fails.
+
+    **Returns:** a `tdstar.ConstrainedSolution`.
+
+    **Raises:**
+
+    - `ValueError` for a BVP not built from a problem with `constraints`, a free final
+        time or `bc`, `args` that are not a dict, `constraints` whose output is not a
+        real array of shape `(m,)` or a scalar, or an end (`start`, `end`) that
+        violates a constraint.
+    - `tdstar.ShootingError` with `throw=True` if the seed or the shooting fails, the
+        seed shows a boundary arc (not solved here), the path crosses the boundary
+        between touch points or a multiplier is negative.
+    """
+    check_x64("tdstar.solve_constrained")
+    check_instance("bvp", bvp, BVP, "tdstar.BVP")
+    problem = bvp.problem
+    if problem is None or problem.constraints is None:
+        raise ValueError(
+            "tdstar.solve_constrained needs a BVP built from a "
+            "`tdstar.OptimalControlProblem(..., constraints=g)`."
+        )
+    if bvp.free_time or bvp.bc is not None or bvp.start is None or bvp.end is None:
+        raise ValueError(
+            "tdstar.solve_constrained needs both ends as `tdstar.Fixed`, a fixed "
+            "final time and no `bc`."
+        )
+    if args is not None and not isinstance(args, dict):
+        raise ValueError(
+            "`args` must be a dict (or None) for a constrained problem: the seed adds "
+            f"its barrier weights `mu` and `delta` to it; got {type(args).__name__}."
+        )
+    segments = check_int("segments", segments)
+    max_steps = check_int("max_steps", max_steps)
+    if not isinstance(integrator, AbstractFixedStep):
+        raise ValueError("`integrator` must be a fixed-step tdstar integrator.")
+    args = traced_args({} if args is None else dict(args))
+    constraints = problem.constraints
+    nq, ny = problem.nq, problem.ny
+    count(constraints, nq, ny, args)  # shape and type, at trace time
+    ends = []
+    for name, end in (("start", bvp.start), ("end", bvp.end)):
+        mask = end._masks(nq, ny, name)
+        vals = np.asarray(end._values(nq, ny))
+        full = bool(np.all(mask))
+        ends.append((name, vals[:nq] if full else None, vals[nq:] if full else None))
+        g_end = (np.asarray(constraint_values(constraints, vals[:nq], vals[nq:], args))
+                 if full else None)
+        ends[-1] = ends[-1] + (g_end,)
+    check_ends(constraints, [e[:3] for e in ends], args)
+    g_scale = max([float(np.max(np.abs(e[3]))) for e in ends if e[3] is not None]
+                  + [1.0 if all(e[3] is None for e in ends) else 0.0])
+    g_scale = g_scale if g_scale > 0 else 1.0
+
+    interior = BVP(interior_problem(problem), bvp.t0, bvp.t1, bvp.start, bvp.end)
+    seed, weights = _seed(interior, args, nodes, g_scale, SCHEDULE)
+    if seed is None:
+        raise ShootingError(
+            "tdstar.solve_constrained: the interior-penalty seed (tdstar.direct with "
+            "the barrier) did not converge at the first weight; try more `nodes`."
+        )
+    mu, delta = weights
+    w, tm = _midpoint_multipliers(seed, constraints, mu, dict(args, mu=mu,
+                                                              delta=delta))
+    components, taus, masses, boundary_arc = _touches(w, tm)
+
+    unconstrained = BVP(unconstrained_problem(problem), bvp.t0, bvp.t1, bvp.start,
+                        bvp.end)
+    shooting = _Touches(unconstrained, constraints, components, segments,
+                        integrator, steps)
+    times = np.asarray(shooting.times(jnp.asarray(taus, float)))
+    z_nodes = _node_guess(seed, times)
+    x0 = shooting.pack(jnp.asarray(z_nodes), jnp.asarray(taus, float),
+                       jnp.asarray(masses, float))
+    if root_finder is None:
+        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
+    nodes_, taus_, nus, ends_, cost, res, result, iterations = _compiled(
+        shooting, x0, args, root_finder, max_steps)
+    T = shooting.times(taus_)
+    converged = result == RESULTS.successful
+    S = segments
+    arcs = tuple(
+        Solution(converged=converged, result=result, iterations=iterations,
+                 residual=res, cost=cost, ts=T[k],
+                 zs=jnp.concatenate([nodes_[k * S:(k + 1) * S],
+                                     ends_[(k + 1) * S - 1][None]]),
+                 hamiltonian=unconstrained.hamiltonian, args=args,
+                 integrator=integrator, steps=steps)
+        for k in range(len(components) + 1)
+    )
+    out = ConstrainedSolution(
+        converged=converged, result=result, iterations=iterations, residual=res,
+        cost=cost, t0=bvp.t0, t1=bvp.t1, touch_times=taus_, multipliers=nus,
+        violation=jnp.zeros(()), arcs=arcs, seed=seed,
+        seed_multipliers=jnp.asarray(masses, float), components=components)
+    problems = []
+    if boundary_arc:
+        problems.append("the seed shows a boundary arc (the constraint active on an "
+                        "interval), which is not solved here")
+    if bool(converged):
+        g_min = _min_constraint(out, constraints, args)
+        violation = max(0.0, -g_min)
+        out = eqx.tree_at(lambda s: s.violation, out, jnp.asarray(violation))
+        if violation > tol:
+            problems.append(f"the path crosses the boundary by {violation:.3e} "
+                            "between touch points (a touch point is missing)")
+        if np.any(np.asarray(nus) < 0):
+            problems.append(f"a multiplier is negative ({np.asarray(nus)})")
+    else:
+        problems.append(f"the touch-point shooting failed: {RESULTS[result]}")
+    if problems:
+        failed = RESULTS.where(converged, RESULTS.shooting_diverged, result)
+        out = eqx.tree_at(lambda s: (s.converged, s.result), out,
+                          (jnp.asarray(False), failed))
+        if throw:
+            raise ShootingError(
+                "tdstar.solve_constrained failed: " + "; ".join(problems) + ".\n"
+                f"Residual reached: {float(res):.3e} after {int(iterations)} "
+                f"iterations; touch times {np.asarray(taus_)}, multipliers "
+                f"{np.asarray(nus)}. The seed (`throw=False`, `.seed`) is the "
+                f"interior-penalty solution at mu = {mu:g}."
+            )
+    return out
