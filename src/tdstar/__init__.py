@@ -32,6 +32,10 @@ from ._integrators.integrate import (
     Trajectory as Trajectory,
 )
 from ._model.hamiltonian import Hamiltonian as Hamiltonian
+from ._model.kinematic import (
+    KinematicProblem as KinematicProblem,
+    KinematicSystem as KinematicSystem,
+)
 from ._model.nonholonomic import NonholonomicSystem as NonholonomicSystem
 from ._model.paper import (
     chaplygin_obstacle as chaplygin_obstacle,

@@ -377,8 +377,9 @@ def check_mechanics_at_ends(bvp: BVP, args) -> None:
     **Raises:** `ValueError` naming the failed check and the boundary point.
     """
     problem = bvp.problem
-    if problem is None:
-        return
+    if problem is None or problem.ny == 0:
+        return  # (a kinematic system has no metric; its frame's shape is checked
+        # where it is traced)
     points = [(name, end.q) for name, end in (("t0", bvp.start), ("t1", bvp.end))
               if end is not None and end.q is not None]
     if not points or is_traced((args, [q for _, q in points])):

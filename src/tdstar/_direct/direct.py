@@ -111,6 +111,7 @@ from .discrete import (
     _with_horizon,
 )
 from .iteration import _iterate
+from .kinematic import KinematicDiscrete
 
 
 # ---------------------------------------------------------------------------------
@@ -152,14 +153,18 @@ def _compiled_direct(disc: _Discrete, q, qdot, y, has_y, args, max_steps, tol,
     """The solve and the arrays of its Solution, in one program (a warm call then
     dispatches nothing else). The Hamiltonian is not an argument: a BVP rebuilt per
     call (as for a free final time's seed) would bring a new one and recompile."""
-    X = _initial_states(disc, q, qdot, y, has_y, args)
-    nq_, h = disc.nq, disc.h
-    legendre = jax.hessian(ft.partial(_traced_once, disc.lagrangian), argnums=2)(
-        (X[0, :nq_] + X[1, :nq_]) / 2, (X[0, nq_:] + X[1, nq_:]) / 2,
-        (X[1, nq_:] - X[0, nq_:]) / h, args)
+    if isinstance(disc, KinematicDiscrete):  # its own unknowns and regularity
+        X, Z = disc.initial(q, args)
+        legendre = disc.legendre(X, Z, args)
+    else:
+        X = _initial_states(disc, q, qdot, y, has_y, args)
+        nq_, h = disc.nq, disc.h
+        legendre = jax.hessian(ft.partial(_traced_once, disc.lagrangian), argnums=2)(
+            (X[0, :nq_] + X[1, :nq_]) / 2, (X[0, nq_:] + X[1, nq_:]) / 2,
+            (X[1, nq_:] - X[0, nq_:]) / h, args)
+        Z = _initial_slopes(disc, X)
     singular_values = jnp.linalg.svd(legendre, compute_uv=False)
-    M = jnp.concatenate([_initial_slopes(disc, X), jnp.zeros((disc.N, disc.nc))],
-                        axis=1)
+    M = jnp.concatenate([Z, jnp.zeros((disc.N, disc.nc))], axis=1)
     s, result = _iterate(disc, X, M, args, max_steps, tol, search_horizon)
     if disc.free_time:
         disc = _with_horizon(disc, s.T)
@@ -286,9 +291,11 @@ def _discrete(bvp: BVP, nodes: int, stages: int, horizon_guess: Solution | None)
         # The horizon to start from: the FreeTime guess, or a Solution's own.
         t1 = bvp.t0 + (bvp.horizon() if horizon_guess is None
                        else guess_horizon(bvp, horizon_guess))
-    disc = _Discrete(
+    kinematic = ny == 0  # `tdstar._direct.kinematic`
+    disc = (KinematicDiscrete if kinematic else _Discrete)(
         problem=problem,
-        lagrangian=built_lagrangian(problem, bvp.hamiltonian),
+        lagrangian=(problem.C if kinematic
+                    else built_lagrangian(problem, bvp.hamiltonian)),
         t0=bvp.t0,
         t1=t1,
         values0=bvp.start._values(nq, ny),

@@ -308,6 +308,8 @@ def _rescaled(disc: _Discrete, X, Z, r):
     q-slopes `K` over `r`, its y-slopes `W` over `r^2`. On the horizon `r T` it
     satisfies the constraints exactly as the path did on `T` (`h K`, `h rho y` and
     `h W` against `y` are invariant)."""
+    if hasattr(disc, "rescaled"):  # a kinematic problem's (`_direct.kinematic`)
+        return disc.rescaled(X, Z, r)
     nq, nqs = disc.nq, disc.stages * disc.nq
     X = jnp.concatenate([X[:, :nq], X[:, nq:] / r], axis=1)
     if disc.nz:

@@ -36,7 +36,8 @@ class Hamiltonian(eqx.Module):
         value does not recompile. It may be an `equinox.Module` holding array
         parameters (the paper's examples below are), which are then traced too.
     - `nq`: the number of configuration coordinates `q^i` (the dimension of Q).
-    - `ny`: the number of adapted velocities `y^A` (the rank of D).
+    - `ny`: the number of adapted velocities `y^A` (the rank of D); `0` for a
+        kinematic problem, whose state is `(q, pq)` on T*Q (`y` and `py` empty).
     - `optimal_controls_fn`: optional, `optimal_controls_fn(q, y, pq, py, args) -> u`,
         the optimal controls recovered from state and costate (the maximum condition
         of Pontryagin's principle), for `Hamiltonian.optimal_controls`.
@@ -46,7 +47,8 @@ class Hamiltonian(eqx.Module):
 
     **Raises:**
 
-    - `ValueError` at construction if `nq` or `ny` is not a positive integer or `H` is
+    - `ValueError` at construction if `nq` is not a positive integer, `ny` not a
+        non-negative one, or `H` is
         not callable; at trace time, when called, if a state has the wrong size or a
         non-float dtype, or if `H` does not return a real scalar.
     """
@@ -59,8 +61,9 @@ class Hamiltonian(eqx.Module):
 
     def __check_init__(self):
         check_x64("tdstar.Hamiltonian")
-        for name in ("nq", "ny"):
-            check_int(name, getattr(self, name))
+        check_int("nq", self.nq)
+        # `ny = 0`: a kinematic problem, on T*Q (`tdstar.KinematicSystem`).
+        check_int("ny", self.ny, minimum=0)
         if not callable(self.H):
             raise ValueError(f"`H` must be callable, got {type(self.H).__name__}.")
 

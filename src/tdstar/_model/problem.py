@@ -8,7 +8,7 @@ quadratic cost, or clipping and the barrier for bounds), and the Hamiltonian
 """
 
 from collections.abc import Callable
-from typing import Literal
+from typing import ClassVar, Literal
 
 import equinox as eqx
 import jax
@@ -207,12 +207,24 @@ class OptimalControlProblem(eqx.Module):
     # `tdstar.solve_constrained`).
     constraints: Callable | None = eqx.field(default=None, kw_only=True)
 
+    # The kind of system a problem class takes (`KinematicProblem`: a kinematic one).
+    _system_type: ClassVar[type] = NonholonomicSystem
+
+    def __new__(cls, system=None, *args, **kwargs):
+        # A system may name its own problem class, a subclass: a kinematic one
+        # (`qdot = basis(q) u`, no adapted velocities) `tdstar._model.kinematic.
+        # KinematicProblem`.
+        own = getattr(system, "_problem_class", None)
+        if cls is OptimalControlProblem and own is not None:
+            cls = own
+        return super().__new__(cls)
+
     def __check_init__(self):
         check_constraints(self.constraints)
-        if not isinstance(self.system, NonholonomicSystem):
+        if not isinstance(self.system, self._system_type):
             raise ValueError(
-                "`system` must be a `tdstar.NonholonomicSystem`; got "
-                f"{type(self.system).__name__}."
+                "`system` must be a `tdstar.NonholonomicSystem` (or a "
+                f"`tdstar.KinematicSystem`); got {type(self.system).__name__}."
             )
         if not callable(self.cost):
             raise ValueError("`cost` must be callable: `cost(q, y, u, args)`.")
@@ -233,7 +245,7 @@ class OptimalControlProblem(eqx.Module):
                 "`saturation='barrier'`."
             )
         if self.bounds is not None and not callable(self.bounds):
-            check_bounds(*self.bounds, self.ny, self._saturation)
+            check_bounds(*self.bounds, self.nu, self._saturation)
 
     @property
     def _saturation(self) -> str | None:
@@ -250,7 +262,7 @@ class OptimalControlProblem(eqx.Module):
         **Raises:** `ValueError` for bounds of the wrong shape or order.
         """
         if self.bounds is None:
-            inf = jnp.full((self.ny,), jnp.inf)
+            inf = jnp.full((self.nu,), jnp.inf)
             return -inf, inf
         bounds = self.bounds(args) if callable(self.bounds) else self.bounds
         if not isinstance(bounds, tuple | list) or len(bounds) != 2:
@@ -259,7 +271,7 @@ class OptimalControlProblem(eqx.Module):
                 f"{type(bounds).__name__}."
             )
         u_min, u_max = (jnp.asarray(b, dtype=float) for b in bounds)
-        return check_bounds(u_min, u_max, self.ny, self._saturation)
+        return check_bounds(u_min, u_max, self.nu, self._saturation)
 
     def _maximised_cost(self) -> Callable:
         """The cost the maximum condition maximises `w.u - C` against: `C`, or `C`
@@ -301,6 +313,11 @@ class OptimalControlProblem(eqx.Module):
     @property
     def ny(self) -> int:
         return self.system.ny
+
+    @property
+    def nu(self) -> int:
+        """The number of controls (`ny` here; a kinematic problem's own)."""
+        return self.ny
 
     def C(self, q, y, u, args: Args = None) -> Scalar:
         """The running cost `C(q, y, u)`, its output checked to be a real scalar."""
@@ -516,6 +533,9 @@ def cost_is_affine(problem, args) -> bool:
     """Whether a cost declared quadratic has no quadratic part (`C = C0 + g.u`, as
     minimum time's `C = 1`): every entry of its Hessian in `u` is a constant zero of
     the program (`tdstar._core.dependence`), decided at trace time."""
+    own = getattr(problem, "_cost_is_affine", None)  # a kinematic problem's
+    if own is not None:
+        return own(args)
     return not structure_of(problem, args).cost_hessian
 
 

@@ -55,7 +55,9 @@ def legendre_eigenvalues(problem, ham, zs, args):
     def one(z):
         q, y, pq, py = ham.split(z)
         if problem is not None:
-            u = problem.optimal_controls(q, y, py, args)
+            # (A kinematic problem's controls are those of `pq`: `ny = 0`.)
+            u = (problem.controls_at(q, pq, args) if problem.ny == 0
+                 else problem.optimal_controls(q, y, py, args))
             hess = jax.hessian(problem.C, argnums=2)(q, y, u, args)
         else:
             # H = max over ydot of (py.ydot + pq.rho y - L): d^2H/dpy^2 is the inverse
