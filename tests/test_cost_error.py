@@ -41,7 +41,7 @@ def scipy_costs():
 def test_obstacle_default_steps(obstacle, scipy_costs):
     # The case: the defaults are 5.7e-7 (relative) off at kappa = 0.01
     # (measured 9.63e-6 absolute), residual at round-off. The estimate was measured
-    # at 1.016 times the true error; asked within a factor of 10, held here to 1.5.
+    # at 1.0007 times the true error; asked within a factor of 10, held here to 1.5.
     _, sols = obstacle
     for kappa in (0.01, 0.1, 0.5):
         sol = sols[kappa]
@@ -89,12 +89,13 @@ def test_bound_active_most_of_the_time():
     assert 1 - 2 * tau > 0.8
     exact = U_MAX**2 * (0.5 - 2 * tau / 3)
     # The kinks of u fall inside steps and lower the order; measured with the
-    # defaults: error 5.0e-6 (7e-7 relative), estimate 1.18 times it.
+    # defaults: error 5.0e-6 (7e-7 relative), estimate 1.02 times it (0.95-1.06
+    # on 8 to 64 steps, and for U = 4.2 and 5).
     sol = tdstar.solve(_bounded_bvp(), guess="linear")
     true = abs(float(sol.cost) - exact)
     assert true / exact > 1e-7
     ratio = float(sol.cost_error) / true
-    assert 1 / 3 < ratio < 3, ratio
+    assert 1 / 1.5 < ratio < 1.5, ratio
 
 
 def test_rtol_refused():

@@ -5,9 +5,12 @@ flow, whose nodes solve the discrete shooting equations: both differ from the
 exact extremal's by the integrator's error, and the residual (at round-off) says
 nothing of it. The estimate here is a second, finer pass from the same nodes in the
 same compiled program (no second solve): every segment flowed again on twice the
-steps (an adaptive integrator: on tolerances 64 times tighter), which is nearly the
-exact flow, and its cost corrected to first order for the defects that this finer
-flow leaves at the nodes.
+steps with explicit DOP853 (`tdstar.RungeKutta()`, order 8; an integrator of order 8
+or more with itself, an adaptive one on tolerances 64 times tighter), which is
+nearly the exact flow, and its cost corrected to first order for the defects that
+this finer flow leaves at the nodes. (A problem so stiff that DOP853 on twice the
+steps is unstable where the implicit integrator is not gives a wrong estimate, or
+NaN.)
 
 The correction (why the finer quadrature alone is not enough). Along an exact
 extremal of `H` from `z_k = (x_k, p_k)` over a segment, the running cost is
@@ -23,14 +26,15 @@ component does not move, a free one has `p = 0` there). What is left:
     J_exact = sum_k C_k(z_k) - sum_k p(e_k).d_k + O(err^2).
 
 Measured on the obstacle at kappa = 0.01 (GL3, 8 segments of 4, 8, 16 steps,
-against scipy's solve_bvp at tol 1e-8): the estimate is 0.89, 1.000, 0.998 of the
-true error, where the finer quadrature alone (`sum_k C_k(z_k)`) was -2.5, -0.16,
-28 times it. With a free final time the time terms `-H dt` are products of two
-errors too (`H(z(t1)) = 0` is solved for); with `bc` the end terms are not known
-and left out (then it is an estimate of the interior's error only).
+against scipy's solve_bvp at tol 1e-8): the estimate is 1.006, 1.0007, 0.998 of
+the true error (with GL3 itself as the finer pass, 0.89, 1.000, 0.998), where the
+finer quadrature alone (`sum_k C_k(z_k)`) was -2.5, -0.16, 28 times it. With a
+free final time the time terms `-H dt` are products of two errors too
+(`H(z(t1)) = 0` is solved for); with `bc` the end terms are not known and left out
+(then it is an estimate of the interior's error only).
 
-Dividing by `1 - 2^-order` accounts for the finer flow's own error (`err / 2^order`
-for a fixed-step method of that order).
+Dividing by `1 - 2^-order` accounts for the finer flow's own error when it is the
+same method (`err / 2^order` for a fixed-step method of that order).
 """
 
 import dataclasses
@@ -39,9 +43,11 @@ import jax
 import jax.numpy as jnp
 
 from .._core.results import RESULTS
-from .._integrators.integrate import AbstractFixedStep, Adaptive
+from .._integrators.integrate import AbstractFixedStep, Adaptive, RungeKutta
 
 
+# The order from which an integrator is its own finer pass; below it, DOP853's.
+FINER_ORDER = 8
 # How much tighter an adaptive integrator's tolerances are for its finer pass.
 ADAPTIVE_TIGHTENING = 64.0
 
@@ -54,6 +60,12 @@ def _finer(integrator, steps):
             atol=integrator.atol / ADAPTIVE_TIGHTENING)
         return finer, None, 1 / ADAPTIVE_TIGHTENING
     order = integrator.order if isinstance(integrator, AbstractFixedStep) else None
+    if order is not None and order < FINER_ORDER:
+        # Explicit DOP853 on twice the steps: its error is orders of magnitude
+        # below a lower-order method's, and without stage solves it costs a
+        # fraction of them (obstacle, 8 x 8: 0.25 ms against GL3's 2.1 ms on twice
+        # the steps, beside a 10 ms warm solve).
+        return RungeKutta(), 2 * steps, 0.0
     if order is None and isinstance(integrator, Adaptive):
         try:
             order = int(integrator.solver.order(None))
