@@ -143,7 +143,8 @@ def main():
     init = unconstrained_path()
     for N in (25, 50, 100, 200):
         J, tau, gmin = solve(N, phases=2, init=init)
-        print(f"two_phase N={N:4d} per phase: cost {J!r} touch {tau!r} min g {gmin:.2e}")
+        print(f"two_phase N={N:4d} per phase: cost {J!r} touch {tau!r} "
+              f"min g {gmin:.2e}")
     for N in (200, 400, 800):
         J, _, gmin = solve(N, phases=1, init=init)
         print(f"single    N={N:4d}: cost {J!r} min g {gmin:.2e}")

@@ -42,7 +42,13 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
 from .._bvp.solution import Solution
-from .._core.checks import check_instance, check_int, check_x64, traced_args
+from .._core.checks import (
+    check_instance,
+    check_int,
+    check_x64,
+    is_traced,
+    traced_args,
+)
 from .._core.results import RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._core.tracing import persistent_jit
@@ -113,11 +119,25 @@ class ConstrainedSolution(eqx.Module):
     components: tuple[int, ...] = eqx.field(static=True)
 
     def _per_arc(self, method: str, t):
+        """Each arc's `Solution.<method>` at the times `t` (scalar or 1-D) that lie on
+        it: concrete times are split between the arcs (each arc evaluated only on its
+        own), traced ones evaluated on every arc and selected."""
         t = jnp.asarray(t, dtype=float)
         ts = jnp.atleast_1d(t)
-        k = jnp.searchsorted(self.touch_times, ts, side="right")
-        values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
-        out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
+        if is_traced((ts, self.touch_times)):
+            k = jnp.searchsorted(self.touch_times, ts, side="right")
+            values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
+            out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
+        else:
+            ts_np = np.asarray(ts)
+            k = np.searchsorted(np.asarray(self.touch_times), ts_np, side="right")
+            parts = {j: np.asarray(getattr(self.arcs[j], method)(
+                jnp.asarray(ts_np[k == j]))) for j in np.unique(k)}
+            width = next(iter(parts.values())).shape[-1]
+            out = np.empty((ts_np.shape[0], width))
+            for j, values in parts.items():
+                out[k == j] = values
+            out = jnp.asarray(out)
         return out[0] if t.ndim == 0 else out
 
     def states(self, t) -> Float[Array, "... n2"]:
@@ -235,17 +255,35 @@ def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
         root.stats["num_steps"]
 
 
+class _NodePath(eqx.Module):
+    """`t -> (q, y)` interpolated linearly between a direct solution's nodes: the warm
+    start of the next direct solve of the schedule. (A `Solution` guess would compile
+    its dense output of the barrier Hamiltonian for nothing: the nodes are the same.)
+    Its arrays are traced, so that one compiled path serves every step."""
+
+    ts: Array
+    zs: Array
+    nq: int = eqx.field(static=True)
+    ny: int = eqx.field(static=True)
+
+    def __call__(self, t):
+        z = jax.vmap(lambda c: jnp.interp(t, self.ts, c), in_axes=1)(self.zs)
+        return z[:self.nq], z[self.nq:self.nq + self.ny]
+
+
 def _seed(bvp_interior: BVP, args, nodes: int, g_scale: float, schedule):
     """The direct interior-penalty solves down `schedule`; returns the last converged
     one and its `(mu, delta)`."""
-    guess, last = None, None
+    guess, last, best = None, None, None
+    nq, ny = bvp_interior.problem.nq, bvp_interior.problem.ny
     for mu, delta in schedule:
         a = dict(args, mu=mu, delta=delta * g_scale)
         sol = direct(bvp_interior, a, nodes=nodes, guess=guess, throw=False)
         if not bool(sol.converged):
             break
-        guess, last = sol, (mu, delta * g_scale)
-    return guess, last
+        best, last = sol, (mu, delta * g_scale)
+        guess = _NodePath(sol.ts, sol.zs, nq, ny)
+    return best, last
 
 
 def _midpoint_multipliers(seed: Solution, constraints, mu, args):

@@ -1,0 +1,150 @@
+"""State constraints `OptimalControlProblem(..., constraints=g)` and
+`tdstar.solve_constrained` (issue 35, goal 3).
+
+The problem: the paper's sleigh (m = J = 1, b = 0.1) from rest at (0, 0, 0) to rest at
+(1, 1, 0) in unit time, cost (u1^2 + u2^2) / 2, outside the disc of radius 0.1 about
+(0.56, 0.44). The unconstrained optimum passes 0.068 from the centre (CasADi, cost
+14.548607921973554), through the disc, and so does the straight line of the default
+guess.
+
+References (tests/constraint_reference.py, CasADi + IPOPT, not tdstar): Legendre
+collocation of degree 3 with `g >= 0` as a hard inequality at every node and
+collocation point,
+
+    single mesh, N = 400:          14.5724286908057
+    single mesh, N = 800:          14.572428690808957
+    two phases cut at the touch, Richardson from N = 100, 200 per phase (order 2
+    measured: differences 1.6e-5, 4.0e-6):   14.57242886711
+
+The single mesh may graze the disc between its points (cutting the corner by up to
+~1e-8 of cost), the two-phase one converges from below: tdstar's cost lies between,
+1.2e-8 (relative) above the N = 800 mesh.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tdstar
+
+
+CENTRE, RADIUS = (0.56, 0.44), 0.1
+REFERENCE_COST = 14.572428690808957  # CasADi single mesh, N = 800 (module docstring)
+REFERENCE_TWO_PHASE = 14.57242886711  # CasADi two phases, extrapolated
+REFERENCE_TOUCH = 0.48856  # CasADi two phases, N = 200 per phase: 0.488557
+
+
+def disc(q, y, args):
+    return (q[0] - CENTRE[0]) ** 2 + (q[1] - CENTRE[1]) ** 2 - RADIUS**2
+
+
+START = tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0])
+END = tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0])
+
+
+def problem(constraints=disc):
+    sleigh = tdstar.chaplygin_sleigh_problem(m=1.0, J=1.0, b=0.1)
+    return tdstar.OptimalControlProblem(sleigh.system, sleigh.cost, quadratic=True,
+                                        constraints=constraints)
+
+
+@pytest.fixture(scope="module")
+def solved():
+    bvp = tdstar.BVP(problem(), 0.0, 1.0, START, END)
+    return bvp, tdstar.solve_constrained(bvp)
+
+
+def test_cost_against_independent_reference(solved):
+    _, sol = solved
+    assert bool(sol.converged)
+    assert float(sol.residual) < 1e-10
+    cost = float(sol.cost)
+    # Goal: within 1e-6 (relative) of the fine direct reference; measured 1.2e-8.
+    assert abs(cost - REFERENCE_COST) / REFERENCE_COST < 1e-6
+    assert abs(cost - REFERENCE_TWO_PHASE) / REFERENCE_TWO_PHASE < 1e-6
+
+
+def test_path_never_inside_the_disc(solved):
+    _, sol = solved
+    ts = jnp.linspace(0.0, 1.0, 4001)
+    q = sol.evaluate(ts)[0]
+    g = jax.vmap(lambda q: disc(q, None, None))(q)
+    # Goal: never inside the forbidden set by more than 1e-8 (measured ~1e-16).
+    assert float(jnp.min(g)) >= -1e-8
+    assert float(sol.violation) <= 1e-8
+    # ... and it does use the constraint: it touches the disc.
+    assert float(jnp.min(g)) < 1e-6
+
+
+def test_touch_point_conditions(solved):
+    bvp, sol = solved
+    assert sol.components == (0,)
+    tau = float(sol.touch_times[0])
+    assert abs(tau - REFERENCE_TOUCH) < 1e-3
+    ham = sol.arcs[0].hamiltonian
+    before = sol.arcs[0].zs[-1]
+    after = sol.arcs[1].zs[0]
+    q, y, pq, py = ham.split(before)
+    # g = 0 and tangent (dg/dt = 2 (x - c) . (cos th, sin th) v = 0) at the touch.
+    assert abs(float(disc(q, y, None))) < 1e-12
+    heading = jnp.array([jnp.cos(q[2]), jnp.sin(q[2])]) * y[1]
+    assert abs(float(2 * jnp.dot(q[:2] - jnp.array(CENTRE), heading))) < 1e-10
+    # The jump: p(tau+) = p(tau-) - nu dg/dq, nu > 0, state continuous.
+    nu = float(sol.multipliers[0])
+    assert nu > 0
+    grad = np.r_[2 * (np.asarray(q[:2]) - CENTRE), 0.0]
+    np.testing.assert_allclose(after[:5], before[:5], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(after[5:8], np.asarray(pq) - nu * grad, atol=1e-10)
+    np.testing.assert_allclose(after[8:], before[8:], atol=1e-12)
+    # H is constant along the extremal and across the jump (g does not depend on
+    # time): a property of the exact conditions, not imposed by the shooting.
+    H = [float(ham(z, None)) for z in (sol.arcs[0].zs[0], before, after,
+                                        sol.arcs[1].zs[-1])]
+    np.testing.assert_allclose(H, H[0], rtol=1e-8)
+    # The seed's barrier multiplier sum h mu / g estimates nu (64 intervals, mu 1e-4).
+    assert abs(float(sol.seed_multipliers[0]) - nu) < 0.05 * nu
+
+
+def test_seed_is_interior_penalty(solved):
+    _, sol = solved
+    seed = sol.seed
+    assert bool(seed.converged)
+    # The barrier problem's cost lies above the constrained optimum.
+    assert float(seed.cost) > float(sol.cost)
+
+
+def test_end_violating_a_constraint_is_refused():
+    inside = tdstar.Fixed(q=[0.56, 0.44, 0.0], y=[0.0, 0.0])
+    bvp = tdstar.BVP(problem(), 0.0, 1.0, START, inside)
+    with pytest.raises(ValueError, match="`end` violates the state constraint"):
+        tdstar.solve_constrained(bvp)
+    bvp = tdstar.BVP(problem(), 0.0, 1.0, inside, END)
+    with pytest.raises(ValueError, match="`start` violates the state constraint"):
+        tdstar.solve_constrained(bvp)
+
+
+@pytest.mark.parametrize("bad", [
+    lambda q, y, args: jnp.ones((2, 2)),
+    lambda q, y, args: jnp.zeros(0),
+    lambda q, y, args: "far",
+    lambda q, y, args: jnp.array([1 + 1j]),
+])
+def test_constraint_of_wrong_shape_or_type(bad):
+    bvp = tdstar.BVP(problem(bad), 0.0, 1.0, START, END)
+    with pytest.raises(ValueError, match="constraints"):
+        tdstar.solve_constrained(bvp)
+
+
+def test_constraint_not_callable():
+    with pytest.raises(ValueError, match="`constraints` must be a function"):
+        problem(constraints=3.0)
+
+
+def test_bvp_without_constraints_or_with_bad_args():
+    sleigh = tdstar.chaplygin_sleigh_problem()
+    with pytest.raises(ValueError, match="constraints=g"):
+        tdstar.solve_constrained(tdstar.BVP(sleigh, 0.0, 1.0, START, END))
+    bvp = tdstar.BVP(problem(), 0.0, 1.0, START, END)
+    with pytest.raises(ValueError, match="`args` must be a dict"):
+        tdstar.solve_constrained(bvp, args=(1.0,))
