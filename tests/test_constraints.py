@@ -148,3 +148,21 @@ def test_bvp_without_constraints_or_with_bad_args():
     bvp = tdstar.BVP(problem(), 0.0, 1.0, START, END)
     with pytest.raises(ValueError, match="`args` must be a dict"):
         tdstar.solve_constrained(bvp, args=(1.0,))
+
+
+def test_direct_takes_the_constraints(solved):
+    # `tdstar.direct` on a constrained problem: the interior-point subproblems down to
+    # mu = 1e-4 (the same program as the seed's, compiled by the fixture).
+    bvp, sol = solved
+    res = tdstar.direct(bvp)
+    assert bool(res.converged)
+    np.testing.assert_allclose(res.zs, sol.seed.zs, rtol=0, atol=1e-12)
+    assert res.args["mu"] == 1e-4
+    zs = np.asarray(res.zs)
+    mid = 0.5 * (zs[1:] + zs[:-1])
+    g_mid = jax.vmap(lambda z: disc(z[:3], z[3:5], None))(jnp.asarray(mid))
+    # Strictly feasible where the transcription samples the cost (the midpoints).
+    assert float(jnp.min(g_mid)) > 0
+    # The barrier problem's cost on 64 intervals: above the constrained optimum,
+    # within 1e-3 of it (measured 4.0e-4: the barrier's O(mu) and the grid's O(h^2)).
+    assert 0 < float(res.cost) - REFERENCE_COST < 1e-3 * REFERENCE_COST

@@ -110,6 +110,7 @@ from .discrete import (
     _traced_once,
     _with_horizon,
 )
+from .interior import interior_solution
 from .iteration import _iterate
 from .kinematic import KinematicDiscrete
 
@@ -359,7 +360,12 @@ def direct(
         needs the Lagrangian), with `tdstar.Fixed` ends and no `bc`. Its `t1` may be
         a `tdstar.FreeTime`: the horizon is then an unknown too, started from the
         FreeTime guess (or from a Solution guess's own horizon), and the result's
-        `ts` are on the solved horizon (docs/direct.md).
+        `ts` are on the solved horizon (docs/direct.md). A problem with
+        `constraints` is solved by interior-point subproblems (the cost plus a
+        logarithmic barrier of `g`, weight `mu -> 1e-4`; `tdstar._direct.interior`):
+        the result is the last one's, with its barrier Hamiltonian and cost,
+        strictly feasible at the quadrature points (`tdstar.solve_constrained`
+        goes on to the exact extremal).
     - `args`: passed to the problem's callables; traced.
     - `nodes`: the number `N` of intervals (the solution has `N + 1` nodes,
         `h = (t1 - t0) / N`); at least 4.
@@ -412,6 +418,11 @@ def direct(
             f"start={type(bvp.start).__name__}, end={type(bvp.end).__name__}, "
             f"bc={'given' if bvp.bc is not None else None}."
         )
+    if problem.constraints is not None:
+        # State constraints: interior-point subproblems (`tdstar._direct.interior`).
+        return interior_solution(direct, bvp, args, nodes=nodes, guess=guess,
+                                 integrator=integrator, max_steps=max_steps, tol=tol,
+                                 throw=throw)
     if problem.bounds is not None:
         # The discrete problem has no inequality constraints: it would return the
         # unbounded optimum as if it were the bounded one.

@@ -53,24 +53,12 @@ from .._core.results import RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._core.tracing import persistent_jit
 from .._direct.direct import direct
+from .._direct.interior import interior_direct
 from .._integrators.integrate import AbstractFixedStep, GaussLegendre
-from .._model.constraints import (
-    check_ends,
-    constraint_values,
-    count,
-    interior_problem,
-    unconstrained_problem,
-)
+from .._model.constraints import constraint_values, unconstrained_problem
 from .shooting import first_cause, flows_result
 
 
-# The seed's schedule, `(mu, delta / g_scale)`, `g_scale` the largest |g| at the ends:
-# the relaxed barrier's `delta` shrinks first (the path leaves the forbidden set),
-# then `mu` (measured on the sleigh about a disc: each step converges in 4-12 Newton
-# iterations of `direct`; below mu = 1e-4 the midpoint grid's multiplier no longer
-# changes, and direct's KKT system is ill-conditioned).
-SCHEDULE = ((1e-1, 2e-3), (1e-2, 2e-4), (1e-2, 2e-6), (3e-3, 2e-6), (1e-3, 2e-7),
-            (1e-4, 2e-8))
 # A midpoint carries the multiplier if its `h mu / g` is above this fraction of the
 # largest; a run of more than `_TOUCH_RUN` such midpoints is a boundary arc.
 _SIGNIFICANT = 1e-2
@@ -255,37 +243,6 @@ def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
         root.stats["num_steps"]
 
 
-class _NodePath(eqx.Module):
-    """`t -> (q, y)` interpolated linearly between a direct solution's nodes: the warm
-    start of the next direct solve of the schedule. (A `Solution` guess would compile
-    its dense output of the barrier Hamiltonian for nothing: the nodes are the same.)
-    Its arrays are traced, so that one compiled path serves every step."""
-
-    ts: Array
-    zs: Array
-    nq: int = eqx.field(static=True)
-    ny: int = eqx.field(static=True)
-
-    def __call__(self, t):
-        z = jax.vmap(lambda c: jnp.interp(t, self.ts, c), in_axes=1)(self.zs)
-        return z[:self.nq], z[self.nq:self.nq + self.ny]
-
-
-def _seed(bvp_interior: BVP, args, nodes: int, g_scale: float, schedule):
-    """The direct interior-penalty solves down `schedule`; returns the last converged
-    one and its `(mu, delta)`."""
-    guess, last, best = None, None, None
-    nq, ny = bvp_interior.problem.nq, bvp_interior.problem.ny
-    for mu, delta in schedule:
-        a = dict(args, mu=mu, delta=delta * g_scale)
-        sol = direct(bvp_interior, a, nodes=nodes, guess=guess, throw=False)
-        if not bool(sol.converged):
-            break
-        best, last = sol, (mu, delta * g_scale)
-        guess = _NodePath(sol.ts, sol.zs, nq, ny)
-    return best, last
-
-
 def _midpoint_multipliers(seed: Solution, constraints, mu, args):
     """`h mu / g_i` at the seed's midpoints, shape `(N, m)`, and the midpoint times."""
     ham = seed.hamiltonian
@@ -427,28 +384,12 @@ def solve_constrained(
         raise ValueError("`integrator` must be a fixed-step tdstar integrator.")
     args = traced_args({} if args is None else dict(args))
     constraints = problem.constraints
-    nq, ny = problem.nq, problem.ny
-    count(constraints, nq, ny, args)  # shape and type, at trace time
-    ends = []
-    for name, end in (("start", bvp.start), ("end", bvp.end)):
-        mask = end._masks(nq, ny, name)
-        vals = np.asarray(end._values(nq, ny))
-        full = bool(np.all(mask))
-        ends.append((name, vals[:nq] if full else None, vals[nq:] if full else None))
-        g_end = (np.asarray(constraint_values(constraints, vals[:nq], vals[nq:], args))
-                 if full else None)
-        ends[-1] = ends[-1] + (g_end,)
-    check_ends(constraints, [e[:3] for e in ends], args)
-    g_scale = max([float(np.max(np.abs(e[3]))) for e in ends if e[3] is not None]
-                  + [1.0 if all(e[3] is None for e in ends) else 0.0])
-    g_scale = g_scale if g_scale > 0 else 1.0
-
-    interior = BVP(interior_problem(problem), bvp.t0, bvp.t1, bvp.start, bvp.end)
-    seed, weights = _seed(interior, args, nodes, g_scale, SCHEDULE)
-    if seed is None:
+    seed, weights = interior_direct(direct, bvp, args, nodes=nodes, throw=False)
+    if weights is None:
         raise ShootingError(
             "tdstar.solve_constrained: the interior-penalty seed (tdstar.direct with "
-            "the barrier) did not converge at the first weight; try more `nodes`."
+            f"the barrier) did not converge at the first weight: "
+            f"{RESULTS[seed.result]}; try more `nodes`."
         )
     mu, delta = weights
     w, tm = _midpoint_multipliers(seed, constraints, mu, dict(args, mu=mu,
