@@ -166,3 +166,16 @@ def test_direct_takes_the_constraints(solved):
     # The barrier problem's cost on 64 intervals: above the constrained optimum,
     # within 1e-3 of it (measured 4.0e-4: the barrier's O(mu) and the grid's O(h^2)).
     assert 0 < float(res.cost) - REFERENCE_COST < 1e-3 * REFERENCE_COST
+
+
+def test_solve_dispatches_to_solve_constrained(solved):
+    # Before, tdstar.solve shot the unconstrained Hamiltonian from direct's seed and
+    # returned the optimum through the disc (cost 14.5486, CasADi unconstrained).
+    bvp, sol = solved
+    res = tdstar.solve(bvp)
+    assert isinstance(res, tdstar.ConstrainedSolution)
+    assert abs(float(res.cost) - float(sol.cost)) < 1e-12
+    with pytest.raises(ValueError, match="`guess` is not used"):
+        tdstar.solve(bvp, guess=sol.seed)
+    with pytest.raises(ValueError, match="check_second_order"):
+        tdstar.solve(bvp, check_second_order=True)

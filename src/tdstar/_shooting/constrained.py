@@ -49,14 +49,13 @@ from .._core.checks import (
     is_traced,
     traced_args,
 )
-from .._core.results import RESULTS, ShootingError
+from .._core.results import first_failure_among, RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._core.tracing import persistent_jit
 from .._direct.direct import direct
 from .._direct.interior import interior_direct
 from .._integrators.integrate import AbstractFixedStep, GaussLegendre
 from .._model.constraints import constraint_values, unconstrained_problem
-from .shooting import first_cause, flows_result
 
 
 # A midpoint carries the multiplier if its `h mu / g` is above this fraction of the
@@ -230,6 +229,24 @@ class _Touches(eqx.Module):
         return self.residual_of_flows(nodes, taus, nus, ends, args)
 
 
+def _result(segment_results, residual, cost, root_result) -> RESULTS:
+    """The codes as `tdstar.solve` gives them (`first_cause` there, which this module
+    cannot import: `tdstar.solve` dispatches here): a failing segment's own code,
+    then a singular Jacobian, non-finite numbers, the root finder's verdict."""
+    segment = first_failure_among(segment_results)
+    root = RESULTS.promote(root_result)
+    finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
+    result = RESULTS.where(root == RESULTS.nonlinear_max_steps_reached,
+                           RESULTS.shooting_max_steps, root)
+    result = RESULTS.where(result == RESULTS.nonlinear_divergence,
+                           RESULTS.shooting_diverged, result)
+    nonfinite = (~finite | (root == RESULTS.nonfinite_input)
+                 | (root == RESULTS.nonfinite))
+    result = RESULTS.where(nonfinite, RESULTS.nonfinite_state, result)
+    result = RESULTS.where(root == RESULTS.singular, RESULTS.singular_jacobian, result)
+    return RESULTS.where(segment != RESULTS.successful, segment, result)
+
+
 @persistent_jit
 def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
     root = optx.root_find(shooting.residual, stop_at_round_off(root_finder), x0,
@@ -237,8 +254,7 @@ def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
     nodes, taus, nus, ends, results, cost = shooting.flows(root.value, args,
                                                           integrand=True)
     R = shooting.residual_of_flows(nodes, taus, nus, ends, args)
-    result = first_cause(flows_result(results, R, cost),
-                         RESULTS.promote(root.result))
+    result = _result(results, R, cost, root.result)
     return nodes, taus, nus, ends, cost, jnp.max(jnp.abs(R)), result, \
         root.stats["num_steps"]
 
@@ -453,3 +469,29 @@ def solve_constrained(
                 f"interior-penalty solution at mu = {mu:g}."
             )
     return out
+
+
+def solve_from_solve(bvp: BVP, args, *, guess, integrator, steps, root_finder,
+                     max_steps, throw, check_second_order) -> ConstrainedSolution:
+    """`tdstar.solve` on a problem with `constraints`: `solve_constrained` with the
+    options that mean the same there.
+
+    **Raises:** `ValueError` for a `guess` (the seed is the interior-penalty direct
+    solve: no guess is needed) or `check_second_order=True` (not defined across touch
+    points here).
+    """
+    if guess is not None:
+        raise ValueError(
+            "`guess` is not used for a problem with `constraints`: tdstar.solve seeds "
+            "it by tdstar.direct's interior-point subproblems "
+            "(tdstar.solve_constrained); pass guess=None."
+        )
+    if check_second_order:
+        raise ValueError(
+            "`check_second_order=True` is not available for a problem with "
+            "`constraints` (the Jacobi fields across touch points are not computed)."
+        )
+    return solve_constrained(bvp, args, integrator=integrator,
+                             steps=16 if steps is None else steps,
+                             root_finder=root_finder, max_steps=max_steps,
+                             throw=throw)

@@ -580,7 +580,10 @@ def solve(
         apply: a degenerate Legendre condition or degenerate Jacobi fields, whose
         reason `conjugate_points(bvp, sol).verdict` gives).
 
-    **Returns:** a `tdstar.Solution` (for a free final time, its `t1` and node times
+    **Returns:** for a problem with `constraints`, a `tdstar.ConstrainedSolution`
+    (`tdstar.solve_constrained`, with this call's integrator, steps, root finder,
+    `max_steps` and `throw`; `segments` per arc its own). Otherwise
+    a `tdstar.Solution` (for a free final time, its `t1` and node times
     `ts` those solved for).
 
     **Raises:**
@@ -605,6 +608,15 @@ def solve(
             f"`check_second_order` must be a bool; got {check_second_order!r}."
         )
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
+    if getattr(bvp.problem, "constraints", None) is not None:
+        # State constraints, which the Hamiltonian alone would ignore: the
+        # interior-penalty seed and the touch-point shooting.
+        from .constrained import solve_from_solve
+
+        return solve_from_solve(bvp, args, guess=guess, integrator=integrator,
+                                steps=steps, root_finder=root_finder,
+                                max_steps=max_steps, throw=throw,
+                                check_second_order=check_second_order)
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
     integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
