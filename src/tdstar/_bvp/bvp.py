@@ -23,6 +23,7 @@ from .._core.tracing import persistent_jit
 from .._model.hamiltonian import Hamiltonian
 from .._model.nonholonomic import check_values
 from .._model.problem import OptimalControlProblem
+from .terminal import check_terminal_cost, terminal_gradient, terminal_value
 
 
 def _index_tuple(name, value):
@@ -125,8 +126,9 @@ class FreeTime(eqx.Module):
 
     The horizon `T = t1 - t0` becomes an unknown of the shooting problem, with one
     more condition, the maximum principle's `H(z(t1)) = 0` (for the free final time
-    of a problem with an autonomous Hamiltonian, time-independent ends and no terminal
-    cost; docs/free_time.md). The shooting nodes sit at `t0 + s_k T` for fixed
+    of a problem with an autonomous Hamiltonian, time-independent ends and a terminal
+    cost, if any, independent of time, as `BVP`'s `terminal_cost` is;
+    docs/free_time.md). The shooting nodes sit at `t0 + s_k T` for fixed
     fractions `s_k` of the interval, so every segment is the flow of `T H` over
     `ds = 1 / segments` in the rescaled time `s = (t - t0) / T`: the solved `t1`, the
     node times and `Solution.evaluate` are all in physical time.
@@ -177,10 +179,20 @@ class BVP(eqx.Module):
         other condition on the end states. With a free final time it gives the same
         conditions as for a fixed one (they may not depend on time: a `bc` cannot
         see `t1`); `H(z(t1)) = 0` is added for the extra unknown.
+    - `terminal_cost`: optional, `terminal_cost(q, y, args) -> scalar`, a cost
+        `phi(x(t1))` added to the running cost's integral. The components that `end`
+        leaves free get the transversality condition `p(t1) = -d phi / dx` in place
+        of `p = 0` (`tdstar._bvp.terminal`); with a free final time `H(z(t1)) = 0`
+        stays (`phi` does not depend on time). It may depend only on free
+        components. `tdstar.direct` adds it to the discrete cost, and the Solution's
+        `cost` includes it.
 
     **Raises:** `ValueError` if the number of conditions is not `2 (nq + ny)` (the
     count given and the count needed are both named; with `bc`, when the solve first
-    traces it), an end's arrays have the wrong shape, `bc` is not callable, or the
+    traces it), an end's arrays have the wrong shape, `bc` is not callable, a
+    `terminal_cost` is not callable, is given without `end` or with an `end` that
+    fixes every component (when the solve traces it: depends on a fixed
+    component, named, or does not return a real scalar), or the
     times are not finite scalars with `t1 > t0`. Traced times (a BVP built inside
     `jax.jit`) are checked by the solve instead: `RESULTS.invalid_interval`.
     """
@@ -192,8 +204,10 @@ class BVP(eqx.Module):
     end: Fixed | None
     bc: Callable | None = None
     problem: OptimalControlProblem | None = None
+    terminal_cost: Callable | None = None
 
-    def __init__(self, hamiltonian, t0, t1, start, end, *, bc=None):
+    def __init__(self, hamiltonian, t0, t1, start, end, *, bc=None,
+                 terminal_cost=None):
         check_x64("tdstar.BVP")
         self.problem = None
         if isinstance(hamiltonian, OptimalControlProblem):
@@ -225,6 +239,7 @@ class BVP(eqx.Module):
                 f"t1={float(self.t1)}."
             )
         self.start, self.end, self.bc = start, end, bc
+        self.terminal_cost = _check_terminal(terminal_cost, end, hamiltonian)
         n = hamiltonian.nq + hamiltonian.ny
         for name, end_ in (("start", start), ("end", end)):
             if end_ is not None:
@@ -319,12 +334,51 @@ def start_unknowns(bvp: BVP, z0):
     return jnp.where(mask, z0[n:], z0[:n])
 
 
-def end_residual(bvp: BVP, z1):
+def end_residual(bvp: BVP, z1, args=None):
+    """The end's conditions at `z1`: a fixed component's value, a free one's
+    transversality condition `p = 0`, or `p + d phi / dx = 0` with a terminal cost
+    (`tdstar._bvp.terminal`)."""
     ham = bvp.hamiltonian
     mask = bvp.end._masks(ham.nq, ham.ny, "end")
     values = bvp.end._values(ham.nq, ham.ny)
     n = bvp.n
-    return jnp.where(mask, z1[:n] - values, z1[n:])
+    momentum = z1[n:]
+    if bvp.terminal_cost is not None:
+        check_terminal_cost(bvp.terminal_cost, ham.nq, ham.ny, mask, args)
+        momentum = momentum + terminal_gradient(bvp.terminal_cost, ham.nq, ham.ny,
+                                                z1[:n], args)
+    return jnp.where(mask, z1[:n] - values, momentum)
+
+
+def end_cost(bvp: BVP, z1, args):
+    """The terminal cost at the end state `z1` (zero without one)."""
+    if bvp.terminal_cost is None:
+        return jnp.zeros(())
+    ham = bvp.hamiltonian
+    return terminal_value(bvp.terminal_cost, ham.nq, ham.ny, z1[: bvp.n], args)
+
+
+def _check_terminal(terminal_cost, end, hamiltonian):
+    if terminal_cost is None:
+        return None
+    if not callable(terminal_cost):
+        raise ValueError(
+            "`terminal_cost` must be a function `terminal_cost(q, y, args) -> "
+            f"scalar` or None; got {type(terminal_cost).__name__}."
+        )
+    if end is None:
+        raise ValueError(
+            "`terminal_cost` needs `end` as a `tdstar.Fixed` (its free components get "
+            "the transversality condition `p = -d terminal_cost / dx`); conditions "
+            "given through `bc` have none."
+        )
+    if end._masks(hamiltonian.nq, hamiltonian.ny, "end").all():
+        raise ValueError(
+            "`terminal_cost` was given but `end` fixes every component of (q, y): "
+            "there is nothing for it to weigh. Leave the penalised components free "
+            "(`tdstar.Fixed(q=None)`, `free_q=...`, `free_y=...`)."
+        )
+    return terminal_cost
 
 
 def node_times(bvp: BVP, segments: int, horizon=None):

@@ -90,6 +90,7 @@ import numpy as np
 from .._bvp.bvp import BVP, check_mechanics_at_ends
 from .._bvp.guess import guess_horizon
 from .._bvp.solution import Solution
+from .._bvp.terminal import check_terminal_cost
 from .._core.checks import (
     check_instance,
     check_int,
@@ -306,6 +307,7 @@ def _discrete(bvp: BVP, nodes: int, stages: int, horizon_guess: Solution | None)
         N=nodes,
         free_time=bvp.free_time,
         stages=stages,
+        terminal_cost=bvp.terminal_cost,
     )
     ts = disc.times()
     if not is_traced(ts):
@@ -443,6 +445,9 @@ def direct(
     max_steps = check_int("max_steps", max_steps)
     args = traced_args(args)
     check_mechanics_at_ends(bvp, args)
+    if bvp.terminal_cost is not None:  # only on components the end leaves free
+        check_terminal_cost(bvp.terminal_cost, problem.nq, problem.ny,
+                            bvp.end._masks(problem.nq, problem.ny, "end"), args)
     # (A free final time started from a Solution's own horizon depends on the guess.)
     disc, ts = _discrete(bvp, nodes, integrator.stages,
                          guess if bvp.free_time and isinstance(guess, Solution)

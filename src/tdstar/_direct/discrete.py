@@ -53,6 +53,15 @@ class _Discrete(eqx.Module):
     # current one), with the stationarity of the sum of `l_k` in `T` as its equation.
     free_time: bool = eqx.field(static=True, default=False)
     stages: int = eqx.field(static=True, default=1)
+    # The BVP's terminal cost `phi(q, y, args)` (or None), added to the objective at
+    # the last node (`terminal`).
+    terminal_cost: Callable | None = None
+
+    def terminal(self, x, args):
+        """`phi` at the last node's `x = (q, y)` (zero without one)."""
+        if self.terminal_cost is None:
+            return jnp.zeros(())
+        return self.terminal_cost(x[: self.nq], x[self.nq :], args)
 
     @property
     def nq(self):
@@ -172,7 +181,7 @@ def _stack(X, M):
 def _objective_and_constraints(disc: _Discrete, X, M, args):
     Z = M[:, : disc.nz]
     f = jnp.sum(jax.vmap(lambda a, z, b: disc.lagrangian_d(a, z, b, args))(
-        X[:-1], Z, X[1:]))
+        X[:-1], Z, X[1:])) + disc.terminal(X[-1], args)
     c = jax.vmap(lambda a, z, b: disc.constraint(a, z, b, args))(X[:-1], Z, X[1:])
     return f, c
 
@@ -187,7 +196,14 @@ def _kkt_gradient(disc: _Discrete, X, M, args):
     docstring).
     """
     g = jax.vmap(jax.grad(lambda v: disc.augmented(v, args)))(_stack(X, M))
-    return _to_nodes(disc, g), g
+    nodes = _to_nodes(disc, g)
+    if disc.terminal_cost is not None:
+        # The terminal cost's gradient at the last node (its free components: the
+        # per-interval `g`, from which the costates are read, leave it out, so that
+        # `p_N = D_2 l_{N-1} = -dphi/dx` there).
+        dphi = jax.grad(disc.terminal)(X[-1], args) * disc.free()[-1]
+        nodes = nodes.at[-1, disc.ni :].add(dphi)
+    return nodes, g
 
 
 def _to_nodes(disc: _Discrete, g):
@@ -243,6 +259,8 @@ def _kkt_blocks(disc: _Discrete, X, M, args):
     D = D.at[1:].add(Hk[:, n:, n:])
     dummy = np.concatenate([np.ones(disc.nz), -np.ones(disc.nc)])
     D = D.at[0, :ni, :ni].set(jnp.diag(dummy))
+    if disc.terminal_cost is not None:
+        D = D.at[-1, ni:, ni:].add(jax.hessian(disc.terminal)(X[-1], args))
     B = jnp.zeros((N + 1, m, m)).at[1:, ni:, :].set(Hk[:, :n, n:])
     free = jnp.concatenate([jnp.ones((N + 1, ni)), disc.free()], axis=1)  # (N+1, m)
     # Fixed components: zero row and column, one on the diagonal.

@@ -473,6 +473,11 @@ def check_second_order_bvp(bvp: BVP, who: str) -> None:
             "time on it means the extremal is not a minimum for the free-time problem "
             "either (the converse does not hold)."
         )
+    if bvp.terminal_cost is not None:
+        raise ValueError(
+            f"{who} with a `terminal_cost`: the Jacobi fields' end condition would "
+            "need its Hessian, which the conjugate-point test here does not take."
+        )
     if bvp.start is None:
         raise ValueError(
             f"{who} needs `bvp.start`, which is None: the Jacobi fields start from the "

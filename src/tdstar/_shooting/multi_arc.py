@@ -404,7 +404,7 @@ class _MultiArc(eqx.Module):
             u = _arc_controls(problem, np.asarray(pattern), q, y, py, args,
                               0 in pattern)
             parts.append(problem.switching_at(q, y, py, u, args)[c][None])
-        parts.append(end_residual(bvp, ends[-1]))
+        parts.append(end_residual(bvp, ends[-1], args))
         if bvp.free_time:
             parts.append(ham(ends[-1], (args, self.patterns()[-1]))[None])
         else:

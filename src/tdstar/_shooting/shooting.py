@@ -34,6 +34,7 @@ from .._bvp.bvp import (
     check_bc_count,
     check_mechanics_at_ends,
     embed_start,
+    end_cost,
     end_residual,
     fixed_horizon,
     node_times,
@@ -173,7 +174,7 @@ class Shooting(eqx.Module):
             parts.append(jnp.where(mask, z0[:n] - values, z0[n:]))
         parts.append((ends[:-1] - nodes[1:]).reshape(-1))
         if self.bvp.end is not None:
-            parts.append(end_residual(self.bvp, ends[-1]))
+            parts.append(end_residual(self.bvp, ends[-1], args))
         if self.bvp.bc is not None:
             bc_residual = self.bvp.bc(nodes[0], ends[-1], args)
             check_bc_count(self.bvp, bc_residual)
@@ -323,7 +324,7 @@ def final_pass(shooting: Shooting, u, args):
         ham, nodes, ts[:-1], ts[1:], args, shooting.steps, _cost_integrand(ham, args)
     )
     residual = shooting.residual(nodes, ends, args)
-    cost = jnp.sum(costs)
+    cost = jnp.sum(costs) + end_cost(shooting.bvp, ends[-1], args)
     return residual, cost, ends, flows_result(seg_results, residual, cost)
 
 
@@ -348,7 +349,7 @@ def final_pass_with_fields(shooting: Shooting, u, args, second_order):
     # The last state of each segment's pieces is that segment's end.
     ends = grid[1][1:].reshape(shooting.segments, per_segment, -1)[:, -1]
     residual = shooting.residual(nodes, ends, args)
-    cost = jnp.sum(costs)
+    cost = jnp.sum(costs) + end_cost(shooting.bvp, ends[-1], args)
     return residual, cost, ends, flows_result(seg_results, residual, cost), grid
 
 
@@ -404,8 +405,10 @@ def _solve_from(shooting: Shooting, guess, args, root_finder, max_steps, final):
     # finite point (a NaN guess stops it at once) would report a made-up one.
     cost = jnp.where(result == RESULTS.nonfinite_state, jnp.nan, cost)
     # The cost's discretisation error, from a finer pass in this same program.
+    # (Of the running cost's quadrature: the terminal cost is exact.)
     error = cost_error(shooting.bvp, shooting.integrator, shooting.steps, nodes,
-                       shooting.node_times(u), args, cost)
+                       shooting.node_times(u), args,
+                       cost - end_cost(shooting.bvp, ends[-1], args))
     sol = Solution(
         converged=converged,
         result=result,
