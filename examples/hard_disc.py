@@ -66,7 +66,8 @@ def main(argv=None):
     rel = abs(float(sol.cost) - REFERENCE_COST) / REFERENCE_COST
     print("Chaplygin sleigh around a hard disc (centre (0.56, 0.44), radius 0.1)")
     print(f"unconstrained cost      {float(unconstrained.cost):.10f}")
-    print(f"seed (direct, mu={1e-4:g}) {float(sol.seed.cost):.10f} (with its barrier)")
+    mu = float(sol.seed.args["mu"])
+    print(f"seed (direct, mu={mu:g}) {float(sol.seed.cost):.10f} (with its barrier)")
     print(f"constrained cost        {float(sol.cost):.10f}  (reference "
           f"{REFERENCE_COST:.10f}, relative difference {rel:.1e})")
     print(f"touch time {np.asarray(sol.touch_times)}, multiplier nu "
@@ -100,8 +101,8 @@ def figure(free, sol, unconstrained, out):
         a.add_patch(plt.Circle(CENTRE, RADIUS, fill=False, color="tab:red", lw=1))
         a.plot(q_free[:, 0], q_free[:, 1], "--", color="0.5",
                label="unconstrained optimum")
-        a.plot(q_seed[:, 0], q_seed[:, 1], ".", color="tab:orange", ms=3,
-               label=r"direct seed (barrier, $\mu = 10^{-4}$)")
+        a.plot(q_seed[:, 0], q_seed[:, 1], ".", color="tab:orange", ms=5,
+               label=r"direct seed, 64 intervals (barrier, $\mu = 10^{-4}$)")
         a.plot(q[:, 0], q[:, 1], color="tab:blue", label="constrained optimum")
         a.plot(q_touch[:, 0], q_touch[:, 1], "k*", ms=10, label="touch point")
         a.set_aspect("equal")
