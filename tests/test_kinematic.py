@@ -207,7 +207,13 @@ def test_bounded_integrator_closed_form():
         bounds=(-1.0 * jnp.ones(1), jnp.ones(1)))
     bvp = tdstar.BVP(problem, 0.0, 2.0, tdstar.Fixed(q=jnp.zeros(1)),
                      tdstar.Fixed(q=jnp.ones(1)))
-    sol = tdstar.solve(bvp, segments=8)
+    # From the unbounded extremal (p = 2 t - 3/2, u = p), as the default seed
+    # would start, without compiling `tdstar.direct` for it.
+    def unbounded(t):
+        return (jnp.array([t**2 - 1.5 * t]), jnp.zeros(0), jnp.array([2 * t - 1.5]),
+                jnp.zeros(0))
+
+    sol = tdstar.solve(bvp, segments=8, guess=unbounded)
     assert bool(sol.converged)
     np.testing.assert_allclose(sol.zs[0, 1], -1.0, atol=1e-9)
     np.testing.assert_allclose(sol.cost, 4.0 / 3.0, rtol=1e-9)

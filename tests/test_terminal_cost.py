@@ -108,7 +108,10 @@ def test_unicycle_against_solve_bvp():
         return 0.5 * k * jnp.sum((q[:2] - g) ** 2) + 0.5 * (q[2] - np.pi / 2) ** 2
 
     bvp = _unicycle_bvp(tdstar.Fixed(q=None), phi)
-    sol = tdstar.solve(bvp)
+    # From rest with zero costates ("linear": the free end takes the start's
+    # values): with the terminal cost the end conditions p(1) + k (q(1) - g)
+    # have the Jacobian I + k B B^T in p(0) there, regular.
+    sol = tdstar.solve(bvp, guess="linear")
     assert bool(sol.converged)
 
     def rhs(t, s):
