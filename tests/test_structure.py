@@ -88,3 +88,27 @@ def test_polynomial_identities():
 
     with pytest.raises(NotPolynomial, match="exp"):
         polynomials(lambda x, mass: [jnp.exp(x)], [(1,), ()], atoms, [x, mass])
+
+
+def test_structure_of_a_problem_traced_whole():
+    # A problem passed whole into `jax.jit` (as tdstar's programs and the torque-bound
+    # example pass it) has its array leaves traced: the algebra takes them as
+    # symbols (it raised a TracerArrayConversionError instead). The bounded sleigh's
+    # H with the problem traced equals H with it concrete.
+    import equinox as eqx
+
+    import tdstar
+
+    jax.config.update("jax_enable_x64", True)
+    system = tdstar.chaplygin_sleigh_problem().system
+    problem = tdstar.OptimalControlProblem(
+        system, lambda q, y, u, args: 0.5 * jnp.sum(u**2), quadratic=True,
+        bounds=(-jnp.array([0.5, 1.0]), jnp.array([0.5, 1.0])))
+    q, y = jnp.array([0.1, 0.2, 0.3]), jnp.array([0.4, -0.2])
+    pq, py = jnp.array([0.5, -1.0, 0.7]), jnp.array([2.0, -3.0])
+    z = jnp.concatenate([q, y, pq, py])
+
+    def value(p):
+        return p.hamiltonian()(z)
+
+    np.testing.assert_allclose(eqx.filter_jit(value)(problem), value(problem), rtol=1e-14)

@@ -344,7 +344,9 @@ def _by_algebra(problem, args, spray):
     leaves, treedef = jtu.tree_flatten((dynamic, args))
     concrete = [_concrete_leaf(x) for x in leaves]
     n_problem = len(jtu.tree_leaves(dynamic))
-    leaves = [np.asarray(x if c is None else c) for x, c in zip(leaves, concrete)]
+    # Only shapes are read off the leaves: a traced one (the problem passed whole
+    # into a jit) has no value to convert, and is a symbol below.
+    shapes = [np.shape(x if c is None else c) for x, c in zip(leaves, concrete)]
 
     def symbols(name, shape):
         out = np.empty(shape, object)
@@ -356,15 +358,15 @@ def _by_algebra(problem, args, spray):
     y = symbols("y", (ny,))
     q_atoms = {atoms.atom("input", ("q", (k,))) for k in range(nq)}
     parameters = [constants(atoms, c) if i < n_problem and c is not None
-                  else symbols(f"p{i}", x.shape)
-                  for i, (x, c) in enumerate(zip(leaves, concrete))]
+                  else symbols(f"p{i}", shape)
+                  for i, (shape, c) in enumerate(zip(shapes, concrete))]
 
     def mechanics(q_, *xs):
         dynamic_, args_ = jtu.tree_unflatten(treedef, xs)
         system = eqx.combine(dynamic_, static).system
         return [system.rho(q_, args_), system.G(q_, args_)]
 
-    R, G = polynomials(mechanics, [(nq,)] + [x.shape for x in leaves], atoms,
+    R, G = polynomials(mechanics, [(nq,)] + shapes, atoms,
                        [q] + parameters)
     GD = np.einsum("ia,ij,jb->ab", R, G, R)
     constant = not any(p.reaches(q_atoms) for p in GD.flat)
