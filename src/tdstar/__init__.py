@@ -13,6 +13,8 @@ from . import (
 )
 from ._bvp.bvp import BVP as BVP, Fixed as Fixed, FreeTime as FreeTime
 from ._bvp.solution import load as load, Solution as Solution
+from ._control.feedback import Feedback as Feedback, feedback as feedback
+from ._control.simulate import ClosedLoop as ClosedLoop, simulate as simulate
 from ._core.results import (
     IntegrationError as IntegrationError,
     RESULTS as RESULTS,
