@@ -250,5 +250,12 @@ def test_errors(heisenberg):
                                      bounds=(-jnp.ones(3), jnp.ones(3)))
     with pytest.raises(ValueError, match="depend on `pq`"):
         heisenberg.optimal_controls(jnp.zeros(3), jnp.zeros(0), jnp.zeros(0))
+    with pytest.raises(ValueError, match="no adapted velocities"):
+        heisenberg.lagrangian(jnp.zeros(3), jnp.zeros(0), jnp.zeros(0))
+    np.testing.assert_allclose(heisenberg.check_regularity(jnp.zeros(3),
+                                                           jnp.zeros(2)), 1.0)
+    with pytest.raises(ValueError, match="regularity check failed"):
+        tdstar.OptimalControlProblem(heisenberg.system, lambda q, u, args: u[0]
+                                     ).check_regularity(jnp.zeros(3), jnp.zeros(2))
     with pytest.raises(ValueError, match="`ny` must be an int >= 0"):
         tdstar.Hamiltonian(lambda *a: 0.0, nq=3, ny=-1)

@@ -185,6 +185,37 @@ class KinematicProblem(OptimalControlProblem):
             switching_fn=None if self.bounds is None else _KinematicSwitching(self),
         )
 
+    def check_regularity(self, q, u, args: Args = None) -> Array:
+        """Check at `(q, u)` (concrete) that the cost's Hessian in `u` is positive
+        definite, the strong Legendre condition that the maximum condition needs.
+
+        **Returns:** its determinant.
+
+        **Raises:** `ValueError` naming the point where it is not.
+        """
+        q, u = np.asarray(q, float), np.asarray(u, float)
+        hess = np.asarray(jax.hessian(self.C, argnums=2)(
+            jnp.asarray(q), _NO_Y, jnp.asarray(u), args))
+        eig = np.linalg.eigvalsh(0.5 * (hess + hess.T))
+        if not (np.all(np.isfinite(eig)) and eig[0] > 0):
+            raise ValueError(
+                f"regularity check failed at q = {q}, u = {u}: the cost's Hessian in "
+                f"u has eigenvalues {eig}; the maximum condition needs it positive "
+                "definite (or a cost affine in u with finite bounds)."
+            )
+        return jnp.asarray(np.linalg.det(hess))
+
+    def _second_order_only(self, *args, **kwargs):
+        raise ValueError(
+            "A kinematic problem has no adapted velocities: the Lagrangian on D^(2) "
+            "and its Legendre transform are those of a mechanical problem. Its "
+            "controls are `controls_at(q, pq, args)`, its switching function "
+            "`switching(q, pq, args)`."
+        )
+
+    lagrangian = regularity_matrix = legendre = inverse_legendre = _second_order_only
+    switching_function = switching_at = _second_order_only
+
     def _cost_is_affine(self, args) -> bool:
         # (`problem.cost_is_affine`: the mechanical structure reads the metric.)
         return not _cost_hessian_entries(self, args)
