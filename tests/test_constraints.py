@@ -39,11 +39,21 @@ def disc(q, y, args):
     return (q[0] - CENTRE[0]) ** 2 + (q[1] - CENTRE[1]) ** 2 - RADIUS**2
 
 
+def disc_and_speed(q, y, args):
+    """The disc, and the speed limit `v = y2 / m <= vmax` (m = 1): with
+    `args["vmax"] = 10` inactive (the optimum's largest speed is about 2.3), with 2 a
+    boundary arc; through `args`, so that both reuse one compiled seed."""
+    return jnp.stack([disc(q, y, args), args["vmax"] - y[1]])
+
+
+ARGS = {"vmax": 10.0}
+
+
 START = tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0])
 END = tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0])
 
 
-def problem(constraints=disc):
+def problem(constraints=disc_and_speed):
     sleigh = tdstar.chaplygin_sleigh_problem(m=1.0, J=1.0, b=0.1)
     return tdstar.OptimalControlProblem(sleigh.system, sleigh.cost, quadratic=True,
                                         constraints=constraints)
@@ -52,7 +62,7 @@ def problem(constraints=disc):
 @pytest.fixture(scope="module")
 def solved():
     bvp = tdstar.BVP(problem(), 0.0, 1.0, START, END)
-    return bvp, tdstar.solve_constrained(bvp)
+    return bvp, tdstar.solve_constrained(bvp, ARGS)
 
 
 def test_cost_against_independent_reference(solved):
@@ -79,7 +89,7 @@ def test_path_never_inside_the_disc(solved):
 
 def test_touch_point_conditions(solved):
     bvp, sol = solved
-    assert sol.components == (0,)
+    assert sol.components == (0,)  # the speed limit (component 1) is inactive
     tau = float(sol.touch_times[0])
     assert abs(tau - REFERENCE_TOUCH) < 1e-3
     ham = sol.arcs[0].hamiltonian
@@ -118,10 +128,15 @@ def test_end_violating_a_constraint_is_refused():
     inside = tdstar.Fixed(q=[0.56, 0.44, 0.0], y=[0.0, 0.0])
     bvp = tdstar.BVP(problem(), 0.0, 1.0, START, inside)
     with pytest.raises(ValueError, match="`end` violates the state constraint"):
-        tdstar.solve_constrained(bvp)
+        tdstar.solve_constrained(bvp, ARGS)
     bvp = tdstar.BVP(problem(), 0.0, 1.0, inside, END)
     with pytest.raises(ValueError, match="`start` violates the state constraint"):
-        tdstar.solve_constrained(bvp)
+        tdstar.solve_constrained(bvp, ARGS)
+    # The speed limit's component, at an end moving too fast.
+    fast = tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 11.0])
+    bvp = tdstar.BVP(problem(), 0.0, 1.0, START, fast)
+    with pytest.raises(ValueError, match="`end` violates .* component 1"):
+        tdstar.solve_constrained(bvp, ARGS)
 
 
 @pytest.mark.parametrize("bad", [
@@ -154,7 +169,7 @@ def test_direct_takes_the_constraints(solved):
     # `tdstar.direct` on a constrained problem: the interior-point subproblems down to
     # mu = 1e-4 (the same program as the seed's, compiled by the fixture).
     bvp, sol = solved
-    res = tdstar.direct(bvp)
+    res = tdstar.direct(bvp, ARGS)
     assert bool(res.converged)
     np.testing.assert_allclose(res.zs, sol.seed.zs, rtol=0, atol=1e-12)
     assert res.args["mu"] == 1e-4
@@ -172,10 +187,27 @@ def test_solve_dispatches_to_solve_constrained(solved):
     # Before, tdstar.solve shot the unconstrained Hamiltonian from direct's seed and
     # returned the optimum through the disc (cost 14.5486, CasADi unconstrained).
     bvp, sol = solved
-    res = tdstar.solve(bvp)
+    res = tdstar.solve(bvp, ARGS)
     assert isinstance(res, tdstar.ConstrainedSolution)
     assert abs(float(res.cost) - float(sol.cost)) < 1e-12
     with pytest.raises(ValueError, match="`guess` is not used"):
-        tdstar.solve(bvp, guess=sol.seed)
+        tdstar.solve(bvp, ARGS, guess=sol.seed)
     with pytest.raises(ValueError, match="check_second_order"):
-        tdstar.solve(bvp, check_second_order=True)
+        tdstar.solve(bvp, ARGS, check_second_order=True)
+
+
+def test_boundary_arc_is_reported_not_solved(solved):
+    # v <= 2: the constraint is active on an interval (order one: g' = -u2), which
+    # solve_constrained does not solve; it says so and returns the seed.
+    bvp, _ = solved
+    res = tdstar.solve_constrained(bvp, {"vmax": 2.0}, throw=False)
+    assert not bool(res.converged)
+    assert res.result == tdstar.RESULTS.state_constraint_unsolved
+    assert bool(res.seed.converged)
+    speed = np.asarray(res.seed.zs[:, 4])
+    # The seed respects it where the transcription samples the cost, the midpoints
+    # (the nodes by 7e-5, measured).
+    assert (0.5 * (speed[1:] + speed[:-1])).max() < 2.0
+    assert speed.max() < 2.0 + 1e-3
+    with pytest.raises(tdstar.ShootingError, match="boundary arc"):
+        tdstar.solve_constrained(bvp, {"vmax": 2.0})

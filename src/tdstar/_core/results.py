@@ -124,6 +124,15 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "non-singular Hessian. (Outside `jax.jit` this is a `ValueError` before the "
         "result is returned; this code appears where the values were traced.)"
     )
+    state_constraint_unsolved = (
+        "The state-constrained extremal was not found: the interior-penalty seed shows "
+        "a boundary arc (a constraint active on an interval, which "
+        "`tdstar.solve_constrained` does not solve: it solves touch points), or the "
+        "touch-point solution crosses the boundary between touch points or has a "
+        "negative multiplier. The seed (`.seed`, the barrier problem's solution at "
+        "the smallest `mu`) is the best answer available: feasible at its "
+        "quadrature points, its cost within O(mu) and O(h^2) of the constrained one."
+    )
 
 
 class IntegrationError(RuntimeError):

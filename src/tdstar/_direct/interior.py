@@ -32,12 +32,12 @@ from .._model.constraints import (
 )
 
 
-# The subproblems' `(mu, delta / g_scale)`, `g_scale` the largest |g| at the ends (so
-# that `delta` is measured in the constraint's own units): `delta` shrinks first (the
-# path leaves the forbidden set), then `mu`. Measured on the sleigh about a disc: each
-# step converges in 4-12 Newton iterations; below mu = 1e-4 the multipliers on 64
-# intervals no longer change and the KKT system becomes ill-conditioned (mu = 1e-5
-# did not converge in 100 iterations).
+# The subproblems' `(mu, delta / g_scale)`, `g_scale` each component's largest |g|
+# at the ends (so that `delta` is measured in each constraint's own units): `delta`
+# shrinks first (the path leaves the forbidden set), then `mu`. Measured on the
+# sleigh about a disc: each step converges in 4-12 Newton iterations; below
+# mu = 1e-4 the multipliers on 64 intervals no longer change and the KKT system
+# becomes ill-conditioned (mu = 1e-5 did not converge in 100 iterations).
 SCHEDULE = ((1e-1, 2e-3), (1e-2, 2e-4), (1e-2, 2e-6), (3e-3, 2e-6), (1e-3, 2e-7),
             (1e-4, 2e-8))
 
@@ -62,16 +62,16 @@ def check_constrained_bvp(bvp: BVP, args) -> float:
     """The checks of a BVP with state constraints before anything is solved: the
     constraint's shape and type, and the prescribed ends inside the admissible set.
 
-    **Returns:** `g_scale`, the largest `|g|` at the fully prescribed ends (1 if none
-    or zero).
+    **Returns:** `g_scale`, shape `(m,)`: each component's largest `|g_i|` at the
+    fully prescribed ends (1 where none or zero).
 
     **Raises:** `ValueError` naming `constraints`, or the end (`start`, `end`) that
     violates a component.
     """
     problem = bvp.problem
     constraints, nq, ny = problem.constraints, problem.nq, problem.ny
-    count(constraints, nq, ny, args)  # shape and type, at trace time
-    ends, scale = [], 0.0
+    m = count(constraints, nq, ny, args)  # shape and type, at trace time
+    ends, scale = [], np.zeros(m)
     for name, end in (("start", bvp.start), ("end", bvp.end)):
         mask = end._masks(nq, ny, name)
         values = end._values(nq, ny)
@@ -83,8 +83,8 @@ def check_constrained_bvp(bvp: BVP, args) -> float:
     for _, q, y in ends:
         g = np.asarray(constraint_values(constraints, jnp.asarray(q), jnp.asarray(y),
                                          args))
-        scale = max(scale, float(np.max(np.abs(g))))
-    return scale if scale > 0 else 1.0
+        scale = np.maximum(scale, np.abs(g))
+    return np.where(scale > 0, scale, 1.0)
 
 
 def interior_direct(direct, bvp: BVP, args, *, nodes, guess=None, integrator=None,

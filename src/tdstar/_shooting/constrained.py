@@ -25,12 +25,13 @@ along the path. `solve_constrained` takes two steps.
    integrator's accuracy, with no barrier left in it.
 
 The shooting solution is then checked on a fine grid: every `g_i >= -tol` on every
-arc (else a touch point is missing: `RESULTS.nonfinite_state` is not it, so the result
-says `shooting_diverged`) and every `nu >= 0` (a negative jump is no multiplier).
+arc (else a touch point is missing) and every `nu >= 0` (a negative jump is no
+multiplier); either failure is `RESULTS.state_constraint_unsolved`.
 
 A boundary arc (the constraint active on an interval, seen as a run of more than two
-intervals carrying the seed's multiplier) is not solved here: the result is then the
-seed's, with `converged=False`, and the message says so.
+intervals carrying the seed's multiplier) is not solved here: the result is then
+`converged=False` with `RESULTS.state_constraint_unsolved`, and its `seed` the best
+answer.
 """
 
 import equinox as eqx
@@ -53,7 +54,7 @@ from .._core.results import first_failure_among, RESULTS, ShootingError
 from .._core.round_off import stop_at_round_off
 from .._core.tracing import persistent_jit
 from .._direct.direct import direct
-from .._direct.interior import interior_direct
+from .._direct.interior import check_constrained_bvp, interior_direct
 from .._integrators.integrate import AbstractFixedStep, GaussLegendre
 from .._model.constraints import constraint_values, unconstrained_problem
 
@@ -62,6 +63,10 @@ from .._model.constraints import constraint_values, unconstrained_problem
 # largest; a run of more than `_TOUCH_RUN` such midpoints is a boundary arc.
 _SIGNIFICANT = 1e-2
 _TOUCH_RUN = 2
+# A component whose seed stays above this fraction of its scale (its largest |g_i| at
+# the ends) is inactive. (At a touch on the sleigh about a disc the
+# seed's smallest g is 2.5e-7 of the scale, its neighbours' 1e-3 and more.)
+_INACTIVE = 1e-4
 _CHECK_GRID = 4001
 
 
@@ -80,7 +85,8 @@ class ConstrainedSolution(eqx.Module):
     - `multipliers`: the jumps `nu >= 0` of the costate there,
         `p(tau+) = p(tau-) - nu dg_i/d(q, y)` (the measure of the constraint's
         multiplier, an atom at each touch point).
-    - `violation`: `max(0, -min g)` over a grid of 4001 times on the arcs.
+    - `violation`: `max(0, -min g)` over a grid of 4001 times on the arcs (`inf`
+        where not measured: a boundary arc).
     - `arcs`: one `tdstar.Solution` per arc, with the unconstrained Hamiltonian.
     - `seed`: the last `tdstar.direct` solution of the interior-penalty problem.
     - `seed_multipliers`: the seed's multipliers `sum h mu / g_i` over each touch's
@@ -260,27 +266,31 @@ def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
 
 
 def _midpoint_multipliers(seed: Solution, constraints, mu, args):
-    """`h mu / g_i` at the seed's midpoints, shape `(N, m)`, and the midpoint times."""
+    """`h mu / g_i` at the seed's midpoints, shape `(N, m)`, the midpoint times and
+    the values `g_i` there."""
     ham = seed.hamiltonian
     zs, ts = np.asarray(seed.zs), np.asarray(seed.ts)
     zm, tm = 0.5 * (zs[1:] + zs[:-1]), 0.5 * (ts[1:] + ts[:-1])
     g = np.asarray(jax.vmap(lambda z: constraint_values(
         constraints, *ham.split(z)[:2], args))(jnp.asarray(zm)))
     h = np.diff(ts)[:, None]
-    return h * mu / np.where(g > 0, g, np.nan), tm
+    return h * mu / np.where(g > 0, g, np.nan), tm, g
 
 
-def _touches(weights, tm):
+def _touches(weights, tm, g, g_scale):
     """`(components, times, multipliers, boundary_arc)` read off the midpoint
-    multipliers: a run of at most `_TOUCH_RUN` significant midpoints is a touch at
-    their weighted mean time, its multiplier their sum (with one neighbour each
-    side); a longer run is a boundary arc."""
+    multipliers. A component whose seed stays farther than `_INACTIVE g_scale_i` from
+    its boundary is inactive (its barrier multiplier is spread thin, not zero).
+    For the others, a run of at most `_TOUCH_RUN` midpoints whose multiplier is above
+    `_SIGNIFICANT` of the component's largest is a touch at their weighted mean time,
+    its multiplier their sum (with one neighbour each side); a longer run is a
+    boundary arc."""
     w = np.nan_to_num(weights, nan=0.0)
-    top = np.max(w) if w.size else 0.0
     found, boundary_arc = [], False
-    if not top > 0:
-        return (), np.zeros(0), np.zeros(0), False
     for i in range(w.shape[1]):
+        top = np.max(w[:, i])
+        if not top > 0 or np.min(g[:, i]) > _INACTIVE * g_scale[i]:
+            continue
         significant = w[:, i] > _SIGNIFICANT * top
         edges = np.diff(np.r_[0, significant.astype(int), 0])
         for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
@@ -408,9 +418,12 @@ def solve_constrained(
             f"{RESULTS[seed.result]}; try more `nodes`."
         )
     mu, delta = weights
-    w, tm = _midpoint_multipliers(seed, constraints, mu, dict(args, mu=mu,
-                                                              delta=delta))
-    components, taus, masses, boundary_arc = _touches(w, tm)
+    w, tm, g_mid = _midpoint_multipliers(seed, constraints, mu,
+                                         dict(args, mu=mu, delta=delta))
+    components, taus, masses, boundary_arc = _touches(
+        w, tm, g_mid, check_constrained_bvp(bvp, args))
+    if boundary_arc:
+        return _boundary_arc(seed, mu, masses, throw)
 
     unconstrained = BVP(unconstrained_problem(problem), bvp.t0, bvp.t1, bvp.start,
                         bvp.end)
@@ -442,9 +455,6 @@ def solve_constrained(
         violation=jnp.zeros(()), arcs=arcs, seed=seed,
         seed_multipliers=jnp.asarray(masses, float), components=components)
     problems = []
-    if boundary_arc:
-        problems.append("the seed shows a boundary arc (the constraint active on an "
-                        "interval), which is not solved here")
     if bool(converged):
         g_min = _min_constraint(out, constraints, args)
         violation = max(0.0, -g_min)
@@ -457,7 +467,7 @@ def solve_constrained(
     else:
         problems.append(f"the touch-point shooting failed: {RESULTS[result]}")
     if problems:
-        failed = RESULTS.where(converged, RESULTS.shooting_diverged, result)
+        failed = RESULTS.where(converged, RESULTS.state_constraint_unsolved, result)
         out = eqx.tree_at(lambda s: (s.converged, s.result), out,
                           (jnp.asarray(False), failed))
         if throw:
@@ -469,6 +479,27 @@ def solve_constrained(
                 f"interior-penalty solution at mu = {mu:g}."
             )
     return out
+
+
+def _boundary_arc(seed: Solution, mu, masses, throw) -> ConstrainedSolution:
+    """The answer where the seed shows a boundary arc: not solved (no shooting is
+    run), the seed its best approximation, as one arc."""
+    message = (
+        "tdstar.solve_constrained failed: the seed shows a boundary arc (a constraint "
+        "active on an interval: its barrier multiplier h mu / g is spread over more "
+        f"than {_TOUCH_RUN} intervals), which is not solved here (touch points are). "
+        "The seed (`throw=False`, `.seed`) is the interior-penalty solution at mu = "
+        f"{mu:g}, feasible at its quadrature points."
+    )
+    if throw:
+        raise ShootingError(message)
+    inf = jnp.asarray(jnp.inf)
+    return ConstrainedSolution(
+        converged=jnp.asarray(False), result=RESULTS.state_constraint_unsolved,
+        iterations=jnp.asarray(0), residual=inf, cost=seed.cost, t0=seed.ts[0],
+        t1=seed.ts[-1], touch_times=jnp.zeros(0), multipliers=jnp.zeros(0),
+        violation=inf, arcs=(seed,), seed=seed,
+        seed_multipliers=jnp.zeros(0), components=())
 
 
 def solve_from_solve(bvp: BVP, args, *, guess, integrator, steps, root_finder,
