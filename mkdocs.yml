@@ -67,6 +67,7 @@ nav:
       - "From nothing: tdstar.direct": direct.md
       - Free final time: free_time.md
       - Bounded controls: bounds.md
+      - State constraints: constraints.md
       - Sweeps, continuation, sensitivities: sweeps.md
       - Through folds (arclength): arclength.md
       - Conjugate points: second_order.md
@@ -79,6 +80,7 @@ nav:
       - A 1000-point kappa sweep: examples/kappa_sweep.md
       - Two branches by arclength: examples/obstacle_branches.md
       - A torque bound: examples/obstacle_torque_bound.md
+      - Around a hard disc: examples/hard_disc.md
       - The sleigh in minimum time: examples/sleigh_min_time.md
       - A rolling disk: examples/rolling_disk.md
       - Long-time energy: examples/long_time_energy.md
