@@ -152,3 +152,36 @@ def main():
 
 if __name__ == "__main__":
     main()
+
+
+def solve_bounded(N, u1_max, d=3):
+    """The sleigh (no disc) with the torque bound |u1| <= u1_max, by the same
+    collocation (the bound at every collocation point, where the controls live):
+    the reference of `tdstar.direct` with `bounds`."""
+    import casadi as ca
+
+    tau = ca.collocation_points(d, "legendre")
+    C, D, B = ca.collocation_coeff(tau)
+    opti, h = ca.Opti(), 1.0 / N
+    X = opti.variable(5, N + 1)
+    cost, u1s = 0, []
+    for k in range(N):
+        Xc, U = opti.variable(5, d), opti.variable(2, d)
+        Z = ca.horzcat(X[:, k], Xc)
+        Pidot = Z @ C
+        for j in range(d):
+            opti.subject_to(Pidot[:, j] == h * _f(ca, Xc[:, j], U[:, j]))
+            cost += 0.5 * B[j] * h * ca.sumsqr(U[:, j])
+            opti.subject_to(opti.bounded(-u1_max, U[0, j], u1_max))
+            u1s.append(U[0, j])
+        opti.subject_to(X[:, k + 1] == Z @ D)
+    opti.subject_to(X[:, 0] == ca.DM([0, 0, 0, 0, 0]))
+    opti.subject_to(X[:, N] == ca.DM([1, 1, 0, 0, 0]))
+    ts = np.linspace(0, 1, N + 1)
+    opti.set_initial(X[0, :], ts)
+    opti.set_initial(X[1, :], ts)
+    opti.minimize(cost)
+    opti.solver("ipopt", {"print_time": 0},
+                {"print_level": 0, "tol": 1e-12, "max_iter": 3000})
+    sol = opti.solve()
+    return float(sol.value(cost)), float(np.max(np.abs([sol.value(u) for u in u1s])))

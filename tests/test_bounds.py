@@ -236,12 +236,8 @@ def test_bad_bounds():
                                      saturation="smooth")
     with pytest.raises(ValueError, match="without `bounds`"):
         tdstar.OptimalControlProblem(system, _effort, saturation="barrier")
-    # The direct method has no inequality constraints: it refuses bounds rather than
-    # returning the unbounded optimum.
-    bounded = tdstar.OptimalControlProblem(system, _effort, quadratic=True,
-                                           bounds=(-5.0, 5.0))
-    with pytest.raises(ValueError, match="does not handle control `bounds`"):
-        tdstar.direct(tdstar.BVP(bounded, 0.0, 1.0, *ENDS))
+    # (tdstar.direct takes bounds as interior-point subproblems now: tested in
+    # tests/test_constraints.py against CasADi.)
 
 
 def test_trace_time_errors():

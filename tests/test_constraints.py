@@ -211,3 +211,31 @@ def test_boundary_arc_is_reported_not_solved(solved):
     assert speed.max() < 2.0 + 1e-3
     with pytest.raises(tdstar.ShootingError, match="boundary arc"):
         tdstar.solve_constrained(bvp, {"vmax": 2.0})
+
+
+# The sleigh (no disc) with the torque bound |u1| <= 3 (the unbounded optimum's
+# largest |u1| is 4.54, CasADi): CasADi + IPOPT, degree-3 collocation with the bound
+# at every collocation point, 100, 200 and 400 intervals: 14.620228144135,
+# 14.620228144134, 14.620228144148 (tests/constraint_reference.py, solve_bounded).
+BOUNDED_REFERENCE = 14.620228144134
+
+
+def test_direct_takes_control_bounds():
+    # Before, tdstar.direct refused bounds (ValueError).
+    sleigh = tdstar.chaplygin_sleigh_problem(m=1.0, J=1.0, b=0.1)
+    bounded = tdstar.OptimalControlProblem(
+        sleigh.system, sleigh.cost, quadratic=True,
+        bounds=(jnp.array([-3.0, -jnp.inf]), jnp.array([3.0, jnp.inf])))
+    res = tdstar.direct(tdstar.BVP(bounded, 0.0, 1.0, START, END))
+    assert bool(res.converged)
+    zs, ts = np.asarray(res.zs), np.asarray(res.ts)
+    # The midpoint rule's control on each interval: u1 = (b / J) (y1' ), y1' the
+    # interval's slope (force controls, G^D = diag(b / J, 1 / m)).
+    u1 = 0.1 * np.diff(zs[:, 3]) / np.diff(ts)
+    assert np.abs(u1).max() < 3.0
+    assert np.abs(u1).max() > 3.0 - 1e-3  # the bound is active
+    # The barrier problem on 64 intervals: above the bounded optimum, within 1e-3 of
+    # it (measured 3.9e-4; 4.4e-5 on 256 intervals). tdstar.solve from it reaches
+    # 14.620228152 (5.7e-10 relative, measured, not run here).
+    gap = (float(res.cost) - BOUNDED_REFERENCE) / BOUNDED_REFERENCE
+    assert 0 < gap < 1e-3

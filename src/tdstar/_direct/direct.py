@@ -367,7 +367,9 @@ def direct(
         logarithmic barrier of `g`, weight `mu -> 1e-4`; `tdstar._direct.interior`):
         the result is the last one's, with its barrier Hamiltonian and cost,
         strictly feasible at the quadrature points (`tdstar.solve_constrained`
-        goes on to the exact extremal).
+        goes on to the exact extremal). So is a problem with control `bounds`
+        (the barrier of the box in the cost; its result a guess for
+        `tdstar.solve` or `tdstar.multi_arc`).
     - `args`: passed to the problem's callables; traced.
     - `nodes`: the number `N` of intervals (the solution has `N + 1` nodes,
         `h = (t1 - t0) / N`); at least 4.
@@ -420,20 +422,12 @@ def direct(
             f"start={type(bvp.start).__name__}, end={type(bvp.end).__name__}, "
             f"bc={'given' if bvp.bc is not None else None}."
         )
-    if problem.constraints is not None:
-        # State constraints: interior-point subproblems (`tdstar._direct.interior`).
+    if problem.constraints is not None or problem.bounds is not None:
+        # Inequality constraints (state constraints, control bounds): interior-point
+        # subproblems (`tdstar._direct.interior`).
         return interior_solution(direct, bvp, args, nodes=nodes, guess=guess,
                                  integrator=integrator, max_steps=max_steps, tol=tol,
                                  throw=throw)
-    if problem.bounds is not None:
-        # The discrete problem has no inequality constraints: it would return the
-        # unbounded optimum as if it were the bounded one.
-        raise ValueError(
-            "tdstar.direct does not handle control `bounds` (the discrete problem has "
-            "no inequality constraints). Solve the problem without bounds for a "
-            "guess and give it to `tdstar.solve` (as `tdstar.solve` does by itself "
-            "for a bounded problem without a guess)."
-        )
     nodes = check_int("nodes", nodes, minimum=4)
     if not isinstance(integrator, GaussLegendre):
         raise ValueError(

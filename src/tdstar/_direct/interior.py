@@ -1,11 +1,14 @@
-"""`tdstar.direct` with state constraints: interior-point subproblems.
+"""`tdstar.direct` with state constraints and control bounds: interior-point
+subproblems.
 
-For a problem with `constraints=g` (`tdstar._model.constraints`), the discrete
-problem's inequality constraints `g(q, y) >= 0` at the transcription's quadrature
-points (the midpoints for `GaussLegendre(1)`, the Gauss points otherwise: where the
-running cost is sampled) are handled as an interior-point method's outer loop does
+For a problem with `constraints=g` (`tdstar._model.constraints`) or control `bounds`,
+the discrete problem's inequality constraints, `g(q, y) >= 0` and
+`u_min <= u <= u_max` at the transcription's quadrature points (the midpoints for
+`GaussLegendre(1)`, the Gauss points otherwise: where the running cost is sampled),
+are handled as an interior-point method's outer loop does
 (Wachter and Biegler 2006, section 2): a sequence of barrier subproblems, the cost plus
-`mu b_delta(g)` (`interior_problem`), each solved by `tdstar.direct`'s Newton-KKT
+`mu b_delta(g)` and `mu b_delta` of the box's relative gaps (`interior_problem`;
+`args["delta"]` and `args["delta_u"]`), each solved by `tdstar.direct`'s Newton-KKT
 iteration and warm started from the previous one, down the schedule `SCHEDULE` of
 `(mu, delta)`: first the relaxed barrier's `delta` shrinks at a fixed `mu` (from the
 straight line, which may cross the forbidden set, it pushes the path out), then `mu`.
@@ -24,6 +27,7 @@ from .._bvp.bvp import BVP
 from .._bvp.solution import Solution
 from .._core.checks import is_traced
 from .._core.results import ShootingError
+from .._model.bounds import check_bounds_at
 from .._model.constraints import (
     check_ends,
     constraint_values,
@@ -69,7 +73,10 @@ def check_constrained_bvp(bvp: BVP, args) -> float:
     violates a component.
     """
     problem = bvp.problem
+    check_bounds_at(problem, args)
     constraints, nq, ny = problem.constraints, problem.nq, problem.ny
+    if constraints is None:  # control bounds only
+        return np.ones(0)
     m = count(constraints, nq, ny, args)  # shape and type, at trace time
     ends, scale = [], np.zeros(m)
     for name, end in (("start", bvp.start), ("end", bvp.end)):
@@ -112,7 +119,7 @@ def interior_direct(direct, bvp: BVP, args, *, nodes, guess=None, integrator=Non
     # no more than 1e-9.
     tol = max(float(tol), 1e-9)
     for mu, delta in schedule:
-        a = dict(args, mu=mu, delta=delta * g_scale)
+        a = dict(args, mu=mu, delta=delta * g_scale, delta_u=delta)
         sol = direct(interior, a, nodes=nodes, guess=guess, max_steps=max_steps,
                      tol=tol, throw=False, **options)
         if not bool(sol.converged):
@@ -121,7 +128,7 @@ def interior_direct(direct, bvp: BVP, args, *, nodes, guess=None, integrator=Non
         guess = NodePath(sol.ts, sol.zs, nq, ny)
     if best is None and throw:
         raise ShootingError(
-            "tdstar.direct with state constraints: the first barrier subproblem "
+            "tdstar.direct with inequality constraints: the first barrier subproblem "
             f"(mu = {schedule[0][0]:g}) did not converge: {sol.result}. What to try: "
             "more `nodes`, or a guess path outside the forbidden set."
         )

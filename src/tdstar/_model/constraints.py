@@ -148,15 +148,43 @@ class InteriorCost(eqx.Module):
         return self.cost(q, y, u, args) + mu * relaxed_barrier(g, delta)
 
 
+class BoxInteriorCost(eqx.Module):
+    """`C(q, y, u) + mu b_delta(gaps)` for control bounds, the gaps `(u - u_min) / w`
+    and `(u_max - u) / w` of each finite bound, `w` the box's width (1 where a bound
+    is infinite), `mu = args["mu"]`, `delta = args["delta_u"]`: the relaxed barrier
+    of the box, in the box's own units, finite outside it (a path whose controls leave
+    the box is a starting point). An infinite bound adds nothing."""
+
+    cost: Callable
+    bounds: Callable  # args -> (u_min, u_max)
+
+    def __call__(self, q, y, u, args):
+        u_min, u_max = self.bounds(args)
+        lo_f, hi_f = jnp.isfinite(u_min), jnp.isfinite(u_max)
+        width = jnp.where(lo_f & hi_f, u_max - u_min, 1.0)
+        # Safe stand-ins where a bound is infinite (no inf - inf, no NaN gradient),
+        # and a gap of 1 there, whose barrier is -log 1 = 0.
+        lo = jnp.where(lo_f, (u - jnp.where(lo_f, u_min, 0.0)) / width, 1.0)
+        hi = jnp.where(hi_f, (jnp.where(hi_f, u_max, 0.0) - u) / width, 1.0)
+        mu, delta = _weight(args, "mu"), _weight(args, "delta_u")
+        gaps = jnp.concatenate([lo, hi])
+        return self.cost(q, y, u, args) + mu * relaxed_barrier(gaps, delta)
+
+
 def interior_problem(problem):
-    """The problem with the interior penalty in its cost and no `constraints` field:
-    an ordinary `OptimalControlProblem` whose Hamiltonian and direct transcription
-    are the barrier problem's."""
+    """The problem with the interior penalty of its `constraints` and of its control
+    `bounds` in its cost, and neither field: an ordinary `OptimalControlProblem`
+    whose Hamiltonian and direct transcription are the barrier problem's. (With
+    bounds the barrier makes the cost non-quadratic in `u`: `quadratic=False`.)"""
     import dataclasses
 
-    return dataclasses.replace(
-        problem, cost=InteriorCost(problem.cost, problem.constraints), constraints=None
-    )
+    cost, changes = problem.cost, {"constraints": None}
+    if problem.constraints is not None:
+        cost = InteriorCost(cost, problem.constraints)
+    if problem.bounds is not None:
+        cost = BoxInteriorCost(cost, problem.control_bounds)
+        changes.update(bounds=None, saturation=None, quadratic=False)
+    return dataclasses.replace(problem, cost=cost, **changes)
 
 
 def unconstrained_problem(problem):
