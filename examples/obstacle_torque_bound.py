@@ -11,8 +11,8 @@ shows where: sigma > 0 where u1 = u1_max, < 0 where u1 = -u1_max, zero elsewhere
 
 The unbounded problem is solved from a rough path of configurations by
 `tdstar.direct` and shooting (the README's first example), on the lower-right branch;
-the bounded one by shooting from the unbounded solution (the direct method has no
-inequality constraints).
+the bounded one by shooting from the unbounded solution (a warm start on that
+branch; `tdstar.direct` takes bounds too, by interior-point subproblems).
 
 Run: `python examples/obstacle_torque_bound.py [--out output]`.
 """
