@@ -239,3 +239,14 @@ def test_direct_takes_control_bounds():
     # 14.620228152 (5.7e-10 relative, measured, not run here).
     gap = (float(res.cost) - BOUNDED_REFERENCE) / BOUNDED_REFERENCE
     assert 0 < gap < 1e-3
+
+
+def test_terminal_cost_with_constraints_is_refused():
+    # The subproblems rebuild the BVP; a terminal cost would be dropped silently.
+    bvp = tdstar.BVP(problem(), 0.0, 1.0, START, tdstar.Fixed(q=[1.0, 1.0, 0.0],
+                                                             y=[0.0, 0.0], free_y=[1]),
+                     terminal_cost=lambda q, y, args: y[1] ** 2)
+    with pytest.raises(ValueError, match="terminal_cost"):
+        tdstar.solve_constrained(bvp, ARGS)
+    with pytest.raises(ValueError, match="terminal_cost"):
+        tdstar.direct(bvp, ARGS)

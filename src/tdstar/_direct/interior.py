@@ -70,9 +70,16 @@ def check_constrained_bvp(bvp: BVP, args) -> float:
     fully prescribed ends (1 where none or zero).
 
     **Raises:** `ValueError` naming `constraints`, or the end (`start`, `end`) that
-    violates a component.
+    violates a component; for a BVP with a `terminal_cost`.
     """
     problem = bvp.problem
+    if getattr(bvp, "terminal_cost", None) is not None:
+        # The subproblems and the touch-point shooting rebuild the BVP without it.
+        raise ValueError(
+            "A `terminal_cost` together with `constraints` or control `bounds` is not "
+            "supported by tdstar.direct's interior-point subproblems (nor by "
+            "tdstar.solve_constrained) yet."
+        )
     check_bounds_at(problem, args)
     constraints, nq, ny = problem.constraints, problem.nq, problem.ny
     if constraints is None:  # control bounds only
