@@ -220,6 +220,13 @@ def test_bounded_integrator_closed_form():
     u = jax.vmap(lambda z: bvp.hamiltonian.optimal_controls(z))(
         sol.states(jnp.array([0.25, 0.5, 1.5])))
     np.testing.assert_allclose(u[:, 0], [-0.5, 0.0, 1.0], atol=1e-9)
+    # tdstar.direct with the bounds: interior-point subproblems (the box's barrier in
+    # the cost, down to mu = 1e-4; `tdstar._direct.interior`), within O(mu) and the
+    # midpoint rule's O(h^2) of the closed form (measured: 1.4e-3 in the cost).
+    seed = tdstar.direct(bvp)
+    assert bool(seed.converged)
+    np.testing.assert_allclose(seed.cost, 4.0 / 3.0, atol=3e-3)
+    np.testing.assert_allclose(seed.zs[0, 1], -1.0, atol=3e-3)
 
 
 def test_save_and_load(short_solution, short_bvp, tmp_path):

@@ -171,6 +171,25 @@ class BoxInteriorCost(eqx.Module):
         return self.cost(q, y, u, args) + mu * relaxed_barrier(gaps, delta)
 
 
+class _AsFourArgs(eqx.Module):
+    """A kinematic problem's `cost(q, u, args)` in the mechanical form (`y` empty),
+    for the wrappers above (`tdstar._model.kinematic`)."""
+
+    cost: Callable
+
+    def __call__(self, q, y, u, args):
+        return self.cost(q, u, args)
+
+
+class _AsThreeArgs(eqx.Module):
+    """The wrapped cost back in a kinematic problem's form `cost(q, u, args)`."""
+
+    cost: Callable
+
+    def __call__(self, q, u, args):
+        return self.cost(q, jnp.zeros(0), u, args)
+
+
 def interior_problem(problem):
     """The problem with the interior penalty of its `constraints` and of its control
     `bounds` in its cost, and neither field: an ordinary `OptimalControlProblem`
@@ -178,12 +197,17 @@ def interior_problem(problem):
     bounds the barrier makes the cost non-quadratic in `u`: `quadratic=False`.)"""
     import dataclasses
 
+    kinematic = problem.ny == 0  # its cost is `cost(q, u, args)`
     cost, changes = problem.cost, {"constraints": None}
+    if kinematic:
+        cost = _AsFourArgs(cost)
     if problem.constraints is not None:
         cost = InteriorCost(cost, problem.constraints)
     if problem.bounds is not None:
         cost = BoxInteriorCost(cost, problem.control_bounds)
         changes.update(bounds=None, saturation=None, quadratic=False)
+    if kinematic:
+        cost = _AsThreeArgs(cost)
     return dataclasses.replace(problem, cost=cost, **changes)
 
 
