@@ -227,6 +227,8 @@ def test_bounded_integrator_closed_form():
     assert bool(seed.converged)
     np.testing.assert_allclose(seed.cost, 4.0 / 3.0, atol=3e-3)
     np.testing.assert_allclose(seed.zs[0, 1], -1.0, atol=3e-3)
+    with pytest.raises(ValueError, match="takes mechanical problems only"):
+        tdstar.multi_arc(bvp, guess=sol)
 
 
 def test_save_and_load(short_solution, short_bvp, tmp_path):

@@ -256,6 +256,12 @@ def multi_arc(
             "`tdstar.multi_arc` needs a BVP built from a "
             "`tdstar.OptimalControlProblem` with `bounds`."
         )
+    if problem.ny == 0:
+        raise ValueError(
+            "`tdstar.multi_arc` takes mechanical problems only; for a kinematic one "
+            "(`tdstar.KinematicSystem`) solve with `tdstar.solve` (`saturation="
+            "'clip'` or `'barrier'`)."
+        )
     if bvp.start is None or bvp.end is None or bvp.bc is not None:
         raise ValueError("`tdstar.multi_arc` needs `start` and `end`, and no `bc`.")
     if not problem.quadratic:
