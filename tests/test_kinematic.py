@@ -257,6 +257,17 @@ def test_errors(heisenberg):
         tdstar.OptimalControlProblem(heisenberg.system, heisenberg.cost,
                                      quadratic=True,
                                      bounds=(-jnp.ones(3), jnp.ones(3)))
+    # Bounds as `bounds(args)`: of shape (nu,), checked at concrete args.
+    callable_bounds = tdstar.OptimalControlProblem(
+        heisenberg.system, heisenberg.cost, quadratic=True,
+        bounds=lambda args: (-args["b"], args["b"]))
+    bvp = tdstar.BVP(callable_bounds, 0.0, 1.0, tdstar.Fixed(q=jnp.zeros(3)),
+                     tdstar.Fixed(q=jnp.ones(3)))
+    with pytest.raises(ValueError, match=r"bounds\(args\)"):
+        tdstar.solve(bvp, {"b": jnp.ones(3)}, guess="linear")
+    from tdstar._model.bounds import check_bounds_at
+
+    check_bounds_at(callable_bounds, {"b": jnp.ones(2)})  # (nu,): accepted
     with pytest.raises(ValueError, match="depend on `pq`"):
         heisenberg.optimal_controls(jnp.zeros(3), jnp.zeros(0), jnp.zeros(0))
     with pytest.raises(ValueError, match="no adapted velocities"):

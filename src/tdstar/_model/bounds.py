@@ -118,7 +118,7 @@ def check_bounds_at(problem, args) -> None:
             f"{type(bounds).__name__}."
         )
     u_min, u_max = (jnp.asarray(b, dtype=float) for b in bounds)
-    check_bounds(u_min, u_max, problem.ny, problem._saturation, "bounds(args)")
+    check_bounds(u_min, u_max, problem.nu, problem._saturation, "bounds(args)")
 
 
 def empty_box(u_min, u_max):
