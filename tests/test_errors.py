@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
+import optimistix as optx
 import pytest
 import scipy_references
 from helpers import CountingH, sleigh_closed_form_bvp
@@ -56,6 +57,10 @@ def weighted():
 
 SLEIGH_H = CountingH(tdstar.chaplygin_sleigh().H)
 SLEIGH = tdstar.Hamiltonian(SLEIGH_H, nq=3, ny=2)
+
+
+# optimistix's Newton, tdstar's default before it was globalised (issue 32).
+NEWTON = optx.Newton(rtol=1e-8, atol=1e-8)
 
 
 def sleigh_rest_to_rest():
@@ -278,8 +283,9 @@ def test_stage_solve_failure_is_reported_as_such():
 @pytest.fixture(scope="module")
 def sleigh_from_rest():
     # The default 8 segments: on 2, GL3 with 8 steps per segment is too coarse for
-    # the sleigh's b = 0.1 from the guess below.
-    return tdstar.solve(sleigh_rest_to_rest(), throw=False)
+    # the sleigh's b = 0.1 from the guess below. Plain Newton: the default root
+    # finder, globalised, converges from rest (tests/test_globalised.py).
+    return tdstar.solve(sleigh_rest_to_rest(), throw=False, root_finder=NEWTON)
 
 
 @pytest.mark.user_xla
@@ -298,14 +304,15 @@ def test_at_rest_guess_gives_singular_jacobian(sleigh_from_rest):
     np.testing.assert_allclose(np.asarray(sol.zs[:8, :2]), np.hstack([nodes, nodes]),
                                rtol=0, atol=1e-15)
     with pytest.raises(tdstar.ShootingError, match="shooting Jacobian is singular"):
-        tdstar.solve(sleigh_rest_to_rest())
+        tdstar.solve(sleigh_rest_to_rest(), root_finder=NEWTON)
 
 
 @pytest.mark.user_xla
 def test_guess_with_velocities_follows_the_advice(sleigh_from_rest):
     # The same compiled solve (the guess is an array by the time it is compiled).
     calls = SLEIGH_H.calls
-    sol = tdstar.solve(sleigh_rest_to_rest(), guess=sleigh_path, throw=False)
+    sol = tdstar.solve(sleigh_rest_to_rest(), guess=sleigh_path, throw=False,
+                       root_finder=NEWTON)
     assert SLEIGH_H.calls == calls
     assert bool(sol.converged), tdstar.RESULTS[sol.result]
     # The optimum against scipy's solve_bvp on the hand-written equations from the

@@ -54,6 +54,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from .globalised import GlobalNewton, NewtonOrDamped
+
 
 # Below this many segments the dense LU is about as fast and compiles faster, and the
 # results stay what they were bit for bit (`tdstar.solve`'s default of 8 segments
@@ -487,8 +489,9 @@ def with_block_solver(root_finder, layout: BlockLayout | None):
             return eqx.tree_at(lambda r: r.linear_solver, root_finder, solver)
         return root_finder
     descent = getattr(root_finder, "descent", None)
-    if (isinstance(root_finder, (optx.Dogleg, optx.GaussNewton))
-            and isinstance(descent, (optx.DoglegDescent, optx.NewtonDescent))
+    if (isinstance(root_finder, (optx.Dogleg, optx.GaussNewton, GlobalNewton))
+            and isinstance(descent, (optx.DoglegDescent, optx.NewtonDescent,
+                                     NewtonOrDamped))
             and _takes_block_solver(descent.linear_solver)):
         return eqx.tree_at(lambda r: r.descent.linear_solver, root_finder, solver)
     return root_finder

@@ -65,6 +65,7 @@ from .._core.tracing import (
 )
 from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
 from .._model.bounds import check_bounds_at
+from .advice import advice
 from .block_linear import block_adjoint, block_layout, with_block_solver
 from .bounded import bounds_result
 from .conjugate import (
@@ -76,6 +77,7 @@ from .conjugate import (
     nothing_to_search,
 )
 from .cost_error import check_rtol, cost_error, refined_steps
+from .globalised import GlobalNewton
 
 
 # ---------------------------------------------------------------------------------
@@ -500,8 +502,11 @@ DEFAULT_STEPS = 8
 # Newton's cauchy termination stops once a step is below atol + rtol |u| with the
 # residual below atol: by quadratic convergence the iterate after a step of 1e-8 is
 # accurate to ~1e-16, so 1e-8 saves an iteration without costing accuracy (the final
-# residual is reported, measured ~1e-14 on the obstacle problem).
-DEFAULT_ROOT_FINDER = optx.Newton(rtol=1e-8, atol=1e-8)
+# residual is reported, measured ~1e-14 on the obstacle problem). Globalised
+# (globalised.py): Newton's steps and test, the same iterations as
+# `optimistix.Newton` on a regular problem, Levenberg-Marquardt's from where a Newton
+# step is not finite (a singular Jacobian) or grows the residual (issue 32).
+DEFAULT_ROOT_FINDER = GlobalNewton(rtol=1e-8, atol=1e-8)
 
 
 def solve(
@@ -554,9 +559,14 @@ def solve(
         means `Adaptive(solver)`), `None` adapts the steps to its tolerances and an
         int `N` means `N` constant steps per segment with that solver.
     - `root_finder`: an optimistix root finder or least-squares solver; default
-        `optimistix.Newton(rtol=1e-8, atol=1e-8)` (on its steps: the solution is then
-        accurate to ~1e-16 by quadratic convergence; `residual` reports it). For
-        hard starts try
+        a globalised Newton (`GlobalNewton(rtol=1e-8, atol=1e-8)`, in
+        `tdstar._shooting.globalised`): Newton's method, the same iterations as
+        `optimistix.Newton` on a regular problem (tolerances on its steps: the
+        solution is then accurate to ~1e-16 by quadratic convergence; `residual`
+        reports it), switching to Levenberg-Marquardt's damped steps where a
+        Newton step is not finite (a singular Jacobian: a free final time or a
+        nonholonomic system from a guess at rest, a family of extremals that is
+        not isolated) or grows the residual 1e4-fold. For hard starts also try
         `optimistix.LevenbergMarquardt(rtol, atol)` or `optimistix.Dogleg(rtol, atol)`
         (these trust-region solvers also stop at a rejected step once the residual
         is below their `atol`: at round-off their acceptance test is noise, and
@@ -640,18 +650,18 @@ def solve(
         shooting, nodes, sol = _to_tolerance(shooting, nodes, args, root_finder,
                                              max_steps, rtol)
         if not check_second_order:
-            return raise_if_failed(sol) if throw else sol
+            return raise_if_failed(sol, bvp) if throw else sol
         bvp = shooting.bvp
         nodes = prepare_guess(bvp, sol, shooting.segments)
     if not check_second_order:
         sol = compiled_solve(shooting, nodes, args, root_finder, max_steps)
-        return raise_if_failed(sol) if throw else sol
+        return raise_if_failed(sol, bvp) if throw else sol
     _check_second_order(bvp, nodes, args)
     per_segment, sub_steps = grid_spacing(shooting.steps)
     sol, grid, quiet = compiled_solve_with_fields(
         shooting, nodes, args, root_finder, max_steps, (per_segment, sub_steps))
     if throw:
-        sol = raise_if_failed(sol)
+        sol = raise_if_failed(sol, bvp)
     if not bool(np.asarray(sol.converged)):
         return sol
     verdict = conjugate_verdict(bvp, sol, args, grid, quiet, sub_steps)
@@ -748,9 +758,10 @@ def _default_seed(bvp: BVP, guess, args, segments: int):
                        static)
 
 
-def raise_if_failed(sol: Solution) -> Solution:
-    """`tdstar.ShootingError` with the residual reached and the iterations outside
-    `jit`; equinox's runtime error with the result's message inside."""
+def raise_if_failed(sol: Solution, bvp: BVP | None = None) -> Solution:
+    """`tdstar.ShootingError` with the residual reached, the iterations and what to
+    try for `bvp` (`advice`) outside `jit`; equinox's runtime error with the
+    result's message inside."""
     return throw_if_failed(
         sol, sol.result, ~sol.converged,
         lambda: ShootingError(
@@ -763,7 +774,7 @@ def raise_if_failed(sol: Solution) -> Solution:
             "`optimistix.Dogleg(...)` for a poor guess); a better `guess` (a path "
             "`t -> (q, y)` or a previous Solution); or continuation in a parameter "
             "from an easier problem (`tdstar.sweep`). Pass `throw=False` to get the "
-            "Solution anyway."
+            "Solution anyway.\n" + advice(bvp)
         ),
     )
 

@@ -1,0 +1,261 @@
+"""The default root finder: Newton's method, globalised.
+
+`GlobalNewton` takes Newton's full steps as `optimistix.Newton` does, with the same
+test to stop, so that on a regular problem it is Newton: one Jacobian and one LU
+solve per iteration, the same iterations and the same answer (the warm obstacle:
+4 iterations each, the same residual and cost to the bit). It leaves Newton's mode
+for good, for Levenberg-Marquardt's (optimistix's damped steps in its classical
+trust region, as `optimistix.LevenbergMarquardt`), where Newton's step is not
+finite (a singular Jacobian: a free final time from a guess at rest, a family of
+extremals that is not isolated, a nonholonomic system at rest), where the residual
+at its step is not finite, or where it grows the squared residual more than
+`growth` (1e4) times the least so far. (Newton's mode is non-monotone on purpose:
+Newton often passes through larger residuals on its way to quadratic convergence,
+as on the sleigh from a path, and a monotone test turned such solves into stalled
+damped ones.)
+
+The damped mode converges more slowly (linearly where the solutions are not
+isolated), so a small step ends it only with the residual below a floor: `1e-4 atol`,
+or the residual's round-off, `100 eps (1 + |u|)`, where that is larger; and so
+does a rejected step at a residual below the floor (at round-off the trust
+region's test is noise: `stop_at_round_off`'s reasoning, with this floor).
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import lineax as lx
+import optimistix as optx
+
+
+# In the damped mode, the residual below which a small accepted step ends the solve,
+# relative to `atol` (module docstring of `GlobalNewton.terminate`).
+DAMPED_FLOOR = 1e-4
+# ...or, where that is below it, this many roundings of the unknowns: the residual's
+# round-off floor (an iterate's flows carry errors of a few eps |u| per step, and
+# the Jacobian amplifies them).
+ROUND_OFF = 100.0
+
+
+class _Damped(eqx.Module):
+    """`dx -> (J dx, sqrt(lambda) dx)`: the stacked LM system."""
+
+    jac: lx.AbstractLinearOperator
+    damping: jax.Array
+
+    def __call__(self, dx):
+        return self.jac.mv(dx), jnp.sqrt(self.damping) * dx
+
+
+class _State(eqx.Module):
+    f_info: optx.FunctionInfo.ResidualJac
+    newton: jax.Array
+    newton_ok: jax.Array
+
+
+class NewtonOrDamped(optx.AbstractDescent):
+    """Newton's step at step size 1 where it is finite, else (and at every smaller
+    step size) a Levenberg-Marquardt step damped by `(1 / step_size - 1) |r|^2`
+    (module docstring). For residuals and unknowns that are single arrays (the
+    shooting's)."""
+
+    linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(well_posed=None)
+    damped_solver: lx.AbstractLinearSolver = lx.QR()
+
+    def init(self, y, f_info_struct):
+        # Zeros of the structure's shapes (its static parts kept), as optimistix's
+        # own descents start.
+        f_info = jtu.tree_map(
+            lambda x: jnp.zeros(x.shape, x.dtype)
+            if isinstance(x, jax.ShapeDtypeStruct) else x, f_info_struct)
+        return _State(f_info=f_info, newton=jnp.zeros_like(y),
+                      newton_ok=jnp.array(False))
+
+    def query(self, y, f_info, state):
+        del y, state
+        sol = lx.linear_solve(f_info.jac, f_info.residual, self.linear_solver,
+                              throw=False)
+        ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+        return _State(f_info=f_info, newton=sol.value, newton_ok=ok)
+
+    def step(self, step_size, state):
+        r = state.f_info.residual
+        jac = state.f_info.jac
+        # Newton's step where the search asks for it (`inf`) and it is finite;
+        # else damped by `1 / step_size` (the trust region's), or where Newton's
+        # is not finite at Newton's turn, by `|r|^2` (Yamashita and Fukushima).
+        newton = state.newton_ok & jnp.isinf(step_size)
+        safe = jnp.where(jnp.isinf(step_size), 1.0, step_size)
+        tiny = jnp.finfo(r.dtype).tiny
+        damping = jnp.where(jnp.isinf(step_size), jnp.sum(r**2), 1 / safe)
+        damping = jnp.maximum(damping, tiny)
+
+        def damped(_):
+            operator = lx.FunctionLinearOperator(
+                _Damped(jac, damping), jax.eval_shape(lambda: state.newton))
+            sol = lx.linear_solve(operator, (r, jnp.zeros_like(state.newton)),
+                                  self.damped_solver, throw=False)
+            return sol.value, optx.RESULTS.promote(sol.result)
+
+        def full(_):
+            return state.newton, optx.RESULTS.successful
+
+        dx, result = jax.lax.cond(newton, full, damped, None)
+        return -dx, result
+
+
+class _SearchState(eqx.Module):
+    damped: jax.Array  # Levenberg-Marquardt from here on
+    best: jax.Array
+    region: Any  # the trust region's state
+    nonfinite_seen: jax.Array
+    nonfinite_point: jax.Array
+
+
+class NewtonFirst(optx.AbstractSearch):
+    """The search of `GlobalNewton`, in two modes.
+
+    Newton's: the full step (step size `inf`, which `NewtonOrDamped` reads as
+    Newton's) is accepted where the residual there is finite and `|r|^2` at most
+    `growth` times the least accepted so far. (Non-monotone: plain Newton often
+    passes through larger residuals on its way to quadratic convergence, as on the
+    sleigh from a path; a monotone test turned such solves into stalled damped
+    ones.) A singular Jacobian (no finite Newton step), a non-finite residual or a
+    larger growth switches to Levenberg-Marquardt's, for the rest of the solve:
+    optimistix's `ClassicalTrustRegion` on the damped steps, as
+    `optimistix.LevenbergMarquardt`, from the last accepted point.
+
+    Also records the last point tried whose residual was not finite (a segment's
+    flow failed there: a stage solve short of round-off, a state blown up), where
+    a failed solve's cause is (`GlobalNewton.postprocess`).
+    """
+
+    growth: float = 1e4
+    region: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
+
+    def init(self, y, f_info_struct):
+        return _SearchState(jnp.array(False), jnp.array(jnp.inf),
+                            self.region.init(y, f_info_struct), jnp.array(False),
+                            jnp.zeros_like(y))
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        loss = jnp.sum(f_info.residual**2)
+        loss_eval = jnp.sum(f_eval_info.residual**2)
+        finite = jnp.isfinite(loss_eval)
+        newton_ok = first_step | (
+            finite & (loss_eval <= self.growth * jnp.minimum(state.best, loss)))
+        size, region_accept, _, region = self.region.step(
+            first_step, y, y_eval, f_info, f_eval_info, state.region)
+        # The step that fails Newton's test starts the damped mode: rejected, and
+        # the trust region from its initial size.
+        switch = ~state.damped & ~newton_ok
+        damped = state.damped | switch
+        accept = jnp.where(state.damped, region_accept & finite, newton_ok)
+        region = jtu.tree_map(lambda a, b: jnp.where(switch, a, b),
+                              self.region.init(y, None), region)
+        size = jnp.where(damped, jnp.where(switch, region.step_size, size), jnp.inf)
+        best = jnp.where(accept, jnp.minimum(state.best, loss_eval), state.best)
+        return size, accept, optx.RESULTS.successful, _SearchState(
+            damped, best, region, state.nonfinite_seen | ~finite,
+            jnp.where(finite, state.nonfinite_point, y_eval))
+
+
+class GlobalNewton(optx.AbstractGaussNewton):
+    """tdstar's default root finder: Newton's method, switching to
+    Levenberg-Marquardt's where Newton's step is not finite or grows the residual
+    too much (`NewtonFirst`, `NewtonOrDamped`; module docstring).
+
+    **Arguments:**
+
+    - `rtol`, `atol`: the convergence test's tolerances, in `norm`: a Newton step
+        below `atol + rtol |u|` from a residual below `atol` (as optimistix's
+        `Newton`); in the damped mode, an accepted step so small or a rejected
+        step, either with the residual below its floor (module docstring).
+    - `norm`: default `optimistix.max_norm`.
+    - `linear_solver`: the Newton step's (default lineax's automatic choice: LU for
+        the square shooting system; `tdstar.solve` puts the block solver there
+        from 32 segments).
+    - `growth`: how much Newton's mode lets `|r|^2` grow over its least (1e4).
+    """
+
+    # `stop_at_round_off` leaves it alone: its floor test is its own (`terminate`).
+    stops_at_round_off = True
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: NewtonOrDamped
+    search: NewtonFirst
+    verbose: Callable
+
+    def __init__(self, rtol: float, atol: float, norm: Callable = optx.max_norm,
+                 linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(
+                     well_posed=None), growth: float = 1e4):
+        self.rtol = rtol
+        self.atol = atol
+        self.norm = norm
+        self.descent = NewtonOrDamped(linear_solver=linear_solver)
+        self.search = NewtonFirst(growth, optx.ClassicalTrustRegion())
+        self.verbose = _quiet
+
+    # Newton's own test (optimistix's `Newton`): a full Newton step below
+    # `atol + rtol |y|` from a point whose residual is below `atol` ends the solve at
+    # the point it steps to, without linearising there first. The Gauss-Newton
+    # family's test would (an accepted step, then the residual at the new point):
+    # one more Jacobian than Newton on every solve (obstacle, warm: 5 iterations
+    # against 4, 22% more time).
+    def _newton_done(self, y, state):
+        d = state.descent_state
+        return (d.newton_ok & ~state.search_state.damped
+                & (state.num_steps_since_acceptance == 0)
+                & ~state.first_step
+                & (self.norm(d.newton) < self.atol + self.rtol * self.norm(y))
+                & (self.norm(state.f_info.residual) < self.atol))
+
+    def step(self, fn, y, args, options, state, tags):
+        # The auxiliary output of the point accepted at this step (optimistix's
+        # gives the one before it): `optimistix.root_find` tests `|f| < atol` on
+        # it, which would otherwise lag one step behind.
+        y, state, _ = super().step(fn, y, args, options, state, tags)
+        return y, state, state.aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        # Damped steps converge more slowly than Newton's (linearly where the
+        # solutions are not isolated): a small step there does not mean the next
+        # residual is at round-off, so it ends the solve only with the residual
+        # below `DAMPED_FLOOR atol`; else the solve goes on until a rejected step
+        # at a residual below `atol` (`stop_at_round_off`: the round-off floor).
+        damped = state.search_state.damped
+        residual = self.norm(state.f_info.residual)
+        floor = jnp.where(damped, jnp.maximum(
+            DAMPED_FLOOR * self.atol,
+            ROUND_OFF * jnp.finfo(residual.dtype).eps * (1 + self.norm(y))),
+            self.atol)
+        done = done & (~damped | (residual < floor))
+        # A rejected step at a residual below the floor: at round-off, where the
+        # trust region's test of actual against predicted reduction is noise (as
+        # `stop_at_round_off` for optimistix's trust-region solvers, whose floor is
+        # their `atol`; that wrapper is not applied to this solver).
+        rejected = state.num_steps_since_acceptance > 0
+        done = done | (rejected & (residual < floor))
+        return done | self._newton_done(y, state), result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        # A failed solve that tried a point whose residual was not finite ends
+        # there, as Newton's would: the final pass finds the first cause at it (a
+        # stage solve failure, non-finite states), not at the last accepted point,
+        # whose flows succeeded.
+        search = state.search_state
+        failed = (result != optx.RESULTS.successful) & search.nonfinite_seen
+        y = jnp.where(self._newton_done(y, state), state.y_eval, y)
+        y = jnp.where(failed, search.nonfinite_point, y)
+        return super().postprocess(fn, y, aux, args, options, state, tags, result)
+
+
+def _quiet(**kwargs) -> None:
+    """optimistix's `verbose` hook, printing nothing."""
