@@ -148,3 +148,54 @@ def test_bad_input(sleigh):
         tdstar.simulate(sol.hamiltonian, 0.0, 1.0, START[:3], START[3:], fb)
     with pytest.raises(ValueError, match="`q0`"):
         tdstar.simulate(problem, 0.0, 1.0, START[:2], START[3:], fb)
+
+
+def test_gain_with_a_free_end_component():
+    # The closed form with y free at T (its costate zero there, `Fixed(q=[1.0])`):
+    # the gain from the end's fields that keep py(T) = 0, against central
+    # differences of u* = py at t over the problem re-solved on [t, T].
+    H = tdstar.Hamiltonian(_closed_form_H, nq=1, ny=1,
+                           optimal_controls_fn=lambda q, y, pq, py, args: py)
+    T = 2.0
+
+    def bvp(t0, x0):
+        return tdstar.BVP(H, t0, T, tdstar.Fixed(q=x0[:1], y=x0[1:]),
+                          tdstar.Fixed(q=[1.0]))
+
+    sol = tdstar.solve(bvp(0.0, np.zeros(2)), steps=32)
+    fb = tdstar.feedback(sol, bvp(0.0, np.zeros(2)))
+    times = np.array([0.0, 0.7])
+    q, y = _states(fb, jnp.asarray(times))
+    centre = np.concatenate([np.asarray(q), np.asarray(y)], axis=1)
+    h = 1e-4
+    starts = np.concatenate([c + s * h * np.eye(2) for c in centre for s in (1, -1)])
+
+    @jax.jit
+    @jax.vmap
+    def resolved_control(x0, t0):
+        s = tdstar.solve(bvp(t0, x0), guess=sol, steps=32, throw=False)
+        return s.zs[0][3:], s.converged
+
+    us, ok = resolved_control(jnp.asarray(starts), jnp.asarray(np.repeat(times, 4)))
+    assert np.all(np.asarray(ok))
+    us = np.asarray(us).reshape(2, 2, 2, 1)
+    K_fd = (us[:, 0] - us[:, 1]).transpose(0, 2, 1) / (2 * h)
+    K = np.asarray(_gains(fb, jnp.asarray(times)))
+    # Measured: 7e-12 relative at worst (a linear problem: no truncation error).
+    np.testing.assert_allclose(K, K_fd, rtol=1e-6, atol=0)
+
+
+def test_simulate_a_kinematic_system():
+    # The unicycle qdot = (v cos th, v sin th, w) at constant (v, w): the circle
+    # x = (v/w) sin(w t), y = (v/w) (1 - cos(w t)), th = w t.
+    system = tdstar.KinematicSystem(
+        lambda q, args: jnp.array([[jnp.cos(q[2]), 0.0], [jnp.sin(q[2]), 0.0],
+                                   [0.0, 1.0]]), nq=3, nu=2)
+    v, w = 1.5, 0.7
+    ts = np.linspace(0.0, 2.0, 5)
+    r = tdstar.simulate(system, 0.0, 2.0, np.zeros(3), None,
+                        lambda t, q, y: jnp.array([v, w]), ts=ts)
+    exact = np.stack([v / w * np.sin(w * ts), v / w * (1 - np.cos(w * ts)), w * ts],
+                     axis=1)
+    np.testing.assert_allclose(r.q, exact, rtol=0, atol=1e-9)
+    assert r.y.shape == (5, 0) and r.u.shape == (5, 2)

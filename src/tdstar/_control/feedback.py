@@ -16,10 +16,11 @@ blocks of `Phi(t1, t)`. Through the maximum condition `u* = u(q, y, pq, py)`,
     K(t) = du*/dx + du*/dp P(t) X(t)^{-1},
 
 the neighbouring-optimal feedback gain (Bryson and Ho, *Applied Optimal Control*,
-section 6.3: the sweep method's `S(t) = P X^{-1}`). `X(t)` is singular exactly where
-`t` is conjugate to `t1` (backwards): the gain exists after the last such time and
-not before it, and at `t1` itself for a fixed end (`X(t1) = 0`: the gain grows
-without bound towards the end, as it must to reach a fixed state).
+chapter 6, neighbouring extremals: the sweep method's `S(t) = P X^{-1}`). `X(t)`
+is singular exactly where `t` is conjugate to `t1` (backwards): the gain exists
+after the last such time and not before it, nor at `t1` itself for a fixed end
+(`X(t1) = 0`: the gain grows without bound towards the end, as it must to reach a
+fixed state; on the sleigh as `(t1 - t)^-4`).
 
 The fields come from `sol`'s own discrete flow (its integrator and steps, each
 shooting segment from its node, on the grid of `tdstar.conjugate_points`) by
@@ -363,8 +364,9 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
             "the variational flow along `sol` is not finite: its Hamiltonian is "
             "singular along the extremal, or the integrator failed backwards.")
     fb = Feedback(ts=ts, zs=zs, fields=Y, hamiltonian=ham, args=args,
-                  hold=jnp.asarray(hold), valid_from=jnp.asarray(float(host_ts[0])),
-                  loop_gain=jnp.asarray(1.0),
+                  hold=jnp.asarray(hold, float),
+                  valid_from=jnp.asarray(host_ts[0], float),
+                  loop_gain=jnp.asarray(1.0, float),
                   integrator=sol.integrator, sub_steps=sub_steps)
     valid_from = _last_conjugate_time(fb, host_ts, host_det)
     if valid_from is None:
@@ -374,7 +376,7 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
         "there the re-solved problem has no unique neighbouring extremal, and the "
         "feedback gain exists only after it (`fb.valid_from`; NaN before).",
         RuntimeWarning, stacklevel=2)
-    return eqx.tree_at(lambda f: f.valid_from, fb, jnp.asarray(valid_from))
+    return eqx.tree_at(lambda f: f.valid_from, fb, jnp.asarray(valid_from, float))
 
 
 def _last_conjugate_time(fb, ts, det):

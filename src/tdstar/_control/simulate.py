@@ -2,7 +2,8 @@
 
 The fully actuated controlled equations of the problem's mechanics (paper, section
 3; `NonholonomicSystem.controlled_equations`), `qdot = rho(q) y`, `ydot = f(q, y,
-u)`, with `u = controller(t, q, y)`, integrated by diffrax with adaptive steps to
+u)`, or a kinematic system's `qdot = basis(q) u` (`KinematicSystem.velocity`, no
+`y`), with `u = controller(t, q, y)`, integrated by diffrax with adaptive steps to
 tight tolerances: the state is the physical one, `(q, y)`, not the Hamiltonian's.
 """
 
@@ -19,6 +20,7 @@ from jaxtyping import Array, Float
 from .._core.checks import check_float, check_int, check_x64, is_traced, traced_args
 from .._core.results import IntegrationError, result_code, RESULTS
 from .._core.tracing import persistent_jit
+from .._model.kinematic import KinematicSystem
 from .._model.nonholonomic import NonholonomicSystem
 from .._model.problem import OptimalControlProblem
 
@@ -31,7 +33,9 @@ class ClosedLoop(eqx.Module):
     - `ts`: the times, shape `(k,)`.
     - `q`, `y`: the configuration and the velocities there, shapes `(k, nq)` and
         `(k, ny)`.
-    - `u`: the controller's output there, `controller(t, q, y)`, shape `(k, ny)`.
+    - `u`: the controller's output there, `controller(t, q, y)`, shape `(k, nu)`
+        (`nu = ny` for a mechanical system; `y` has no components, shape `(k, 0)`,
+        for a kinematic one).
     - `result`: a `tdstar.RESULTS` item, diffrax's verdict.
     - `num_steps`: the accepted steps the integration took.
     """
@@ -39,20 +43,27 @@ class ClosedLoop(eqx.Module):
     ts: Float[Array, " k"]
     q: Float[Array, "k nq"]
     y: Float[Array, "k ny"]
-    u: Float[Array, "k ny"]
+    u: Float[Array, "k nu"]
     result: RESULTS
     num_steps: Array
 
 
 def _mechanics(problem):
-    """`(system, controls)` of a problem or a bare system (forces)."""
-    if isinstance(problem, OptimalControlProblem):
-        return problem.system, problem.controls
-    if isinstance(problem, NonholonomicSystem):
-        return problem, "force"
+    """`(system, controls, nu)` of a problem or a bare system: `controls` the
+    convention of a mechanical one (forces for a bare system), `None` for a
+    kinematic one."""
+    system = (problem.system if isinstance(problem, OptimalControlProblem)
+              else problem)
+    if isinstance(system, KinematicSystem):
+        return system, None, system.nu
+    if isinstance(system, NonholonomicSystem):
+        controls = (problem.controls if isinstance(problem, OptimalControlProblem)
+                    else "force")
+        return system, controls, system.ny
     raise ValueError(
-        "`problem` must be a `tdstar.OptimalControlProblem` or a "
-        f"`tdstar.NonholonomicSystem` (their mechanics); got {type(problem).__name__}."
+        "`problem` must be a `tdstar.OptimalControlProblem`, a "
+        "`tdstar.NonholonomicSystem` or a `tdstar.KinematicSystem` (their "
+        f"mechanics); got {type(problem).__name__}."
     )
 
 
@@ -64,6 +75,8 @@ def _simulate(system, controls, t0, t1, x0, controller, args, ts, solver, rtol,
     def field(t, x, args):
         q, y = x[:nq], x[nq:]
         u = jnp.asarray(controller(t, q, y), x.dtype)
+        if controls is None:  # kinematic: the controls are the velocities
+            return system.velocity(q, u, args)
         qdot, ydot = system.controlled_equations(q, y, u, args, controls=controls)
         return jnp.concatenate([qdot, ydot])
 
@@ -102,17 +115,20 @@ def simulate(
     The state `(q, y)` follows the fully actuated controlled equations of the
     problem's mechanics, `qdot = rho(q) y` and `ydot` from
     `NonholonomicSystem.controlled_equations` with the problem's convention for the
-    controls (forces or accelerations), with `u = controller(t, q, y)` at every
-    stage of every step: a closed loop with a perfect, continuous measurement.
-    diffrax with adaptive steps (Tsit5, PID control of the error).
+    controls (forces or accelerations), or for a kinematic system `qdot = basis(q)
+    u` (`y` empty), with `u = controller(t, q, y)` at every stage of every step:
+    a closed loop with a perfect, continuous measurement. diffrax with adaptive
+    steps (Tsit5, PID control of the error).
 
     **Arguments:**
 
     - `problem`: a `tdstar.OptimalControlProblem` (its system and its `controls`
-        convention), or a `tdstar.NonholonomicSystem` (controls as forces).
+        convention), a `tdstar.NonholonomicSystem` (controls as forces) or a
+        `tdstar.KinematicSystem`.
     - `t0`, `t1`: the interval, `t0 < t1`.
-    - `q0`, `y0`: the state at `t0`, shapes `(nq,)` and `(ny,)`.
-    - `controller`: `controller(t, q, y) -> u` of shape `(ny,)`, traceable by JAX:
+    - `q0`, `y0`: the state at `t0`, shapes `(nq,)` and `(ny,)` (`y0` `None` or
+        empty for a kinematic system).
+    - `controller`: `controller(t, q, y) -> u` of shape `(nu,)`, traceable by JAX:
         a `tdstar.Feedback`, `fb.control` wrapped as `lambda t, q, y:
         fb.control(t)` (the open loop), or any function.
     - `args`: the system's parameters (as given to the problem's mechanics).
@@ -132,11 +148,11 @@ def simulate(
 
     **Raises:** `ValueError` for a `problem` without mechanics, malformed times or
     states, a `controller` that is not callable or whose output is not of shape
-    `(ny,)`, float32; `tdstar.IntegrationError` for a failed integration with
+    `(nu,)`, float32; `tdstar.IntegrationError` for a failed integration with
     `throw=True` (outside `jax.jit`).
     """
     check_x64("tdstar.simulate")
-    system, controls = _mechanics(problem)
+    system, controls, nu = _mechanics(problem)
     if not callable(controller):
         raise ValueError("`controller` must be callable: `controller(t, q, y) -> u`.")
     t0 = check_float("t0", t0)
@@ -144,6 +160,8 @@ def simulate(
     if t0.ndim or t1.ndim:
         raise ValueError(f"`t0` and `t1` must be scalars; got shapes {t0.shape}, "
                          f"{t1.shape}.")
+    if y0 is None and controls is None:
+        y0 = np.zeros((0,))
     q0, y0 = check_float("q0", q0), check_float("y0", y0)
     if q0.shape != (system.nq,) or y0.shape != (system.ny,):
         raise ValueError(
@@ -167,10 +185,10 @@ def simulate(
     check_int("max_steps", max_steps)
     args = traced_args(args)
     out = jax.eval_shape(lambda: controller(t0, q0, y0))
-    if getattr(out, "shape", None) != (system.ny,):
+    if getattr(out, "shape", None) != (nu,):
         raise ValueError(
-            f"`controller(t, q, y)` must return the {system.ny} controls, shape "
-            f"({system.ny},); got {getattr(out, 'shape', type(out).__name__)}.")
+            f"`controller(t, q, y)` must return the {nu} controls, shape "
+            f"({nu},); got {getattr(out, 'shape', type(out).__name__)}.")
     solver = dfx.Tsit5() if solver is None else solver
     x0 = jnp.concatenate([q0, y0])
     out = _simulate(system, controls, t0, t1, x0, controller, args, ts, solver,
