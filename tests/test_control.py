@@ -199,3 +199,38 @@ def test_simulate_a_kinematic_system():
                      axis=1)
     np.testing.assert_allclose(r.q, exact, rtol=0, atol=1e-9)
     assert r.y.shape == (5, 0) and r.u.shape == (5, 2)
+
+
+def test_gain_of_a_kinematic_problem():
+    # The Heisenberg geodesic over half a circle (test_kinematic.py's): the gain
+    # du*/dq (nu = 2, nq = 3, no y) against central differences of u*(0) over
+    # re-solves from perturbed starts (each the first solve's compiled program).
+    problem = tdstar.OptimalControlProblem(
+        tdstar.KinematicSystem(lambda q, args: jnp.array(
+            [[1.0, 0.0], [0.0, 1.0], [-q[1] / 2, q[0] / 2]]), nq=3, nu=2),
+        lambda q, u, args: 0.5 * u @ u, quadratic=True)
+    c, omega = 0.8 + 0.6j, np.pi
+    xy = c * (np.exp(1j * omega) - 1) / (1j * omega)
+    end = np.array([xy.real, xy.imag, abs(c) ** 2 * omega / (2 * omega**2)])
+
+    def bvp(x0):
+        return tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed(q=x0), tdstar.Fixed(q=end))
+
+    def guess(t):  # the geodesic itself
+        e = jnp.exp(1j * omega * t)
+        xy = c * (e - 1) / (1j * omega)
+        z = abs(c) ** 2 * (omega * t - jnp.sin(omega * t)) / (2 * omega**2)
+        return (jnp.stack([xy.real, xy.imag, z]), jnp.zeros(0),
+                jnp.array([c.real, c.imag, omega]), jnp.zeros(0))
+
+    sol = tdstar.solve(bvp(np.zeros(3)), guess=guess)
+    fb = tdstar.feedback(sol)
+    h = 1e-5
+    K_fd = np.stack([
+        (np.asarray(tdstar.solve(bvp(h * e), guess=sol).controls(0.0))
+         - np.asarray(tdstar.solve(bvp(-h * e), guess=sol).controls(0.0))) / (2 * h)
+        for e in np.eye(3)], axis=1)
+    K = np.asarray(_gains(fb, jnp.zeros(1)))[0]
+    # Measured: 6.5e-10 relative to the gain's size.
+    assert K.shape == (2, 3)
+    assert np.max(np.abs(K - K_fd)) <= 1e-4 * np.max(np.abs(K_fd))
