@@ -125,11 +125,10 @@ def test_bad_input(sleigh):
     bare_sol = tdstar.solve(bvp, steps=8)
     with pytest.raises(ValueError, match="has no controls"):
         tdstar.feedback(bare_sol)
-    free = tdstar.BVP(problem, 0.0, tdstar.FreeTime(1.0),
-                      tdstar.Fixed(q=START[:3], y=START[3:]),
-                      tdstar.Fixed(q=END[:3], y=END[3:]))
-    with pytest.raises(ValueError, match="`bvp` has a free final time"):
-        tdstar.feedback(sol, free)
+    general = tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed(q=START[:3], y=START[3:]),
+                         None, bc=lambda z0, z1, args: z1[:5] - END)
+    with pytest.raises(ValueError, match="`bvp` has general boundary conditions"):
+        tdstar.feedback(sol, general)
     bounded = tdstar.OptimalControlProblem(problem.system, problem.cost,
                                            quadratic=True, bounds=(-20.0, 20.0))
     with pytest.raises(ValueError, match="`bvp`'s problem has control `bounds`"):
@@ -234,3 +233,41 @@ def test_gain_of_a_kinematic_problem():
     # Measured: 6.5e-10 relative to the gain's size.
     assert K.shape == (2, 3)
     assert np.max(np.abs(K - K_fd)) <= 1e-4 * np.max(np.abs(K_fd))
+
+
+def test_gain_with_a_free_final_time():
+    # The double integrator q'' = u with cost int (c + u^2 / 2), T free (README,
+    # "Free final time": H = pq y + py^2 / 2 - c, T* = (18 d^2 / c)^(1/4)). The
+    # gain keeps H = 0 at the moved end; against central differences of u* = py
+    # at t over the free-time problem re-solved from perturbed states on [t, T'].
+    H = tdstar.Hamiltonian(
+        lambda q, y, pq, py, args: jnp.sum(pq * y) + jnp.sum(py**2) / 2 - args["c"],
+        nq=1, ny=1, optimal_controls_fn=lambda q, y, pq, py, args: py)
+    args = {"c": 1.0}
+
+    def bvp(t0, x0, horizon):
+        return tdstar.BVP(H, t0, tdstar.FreeTime(horizon),
+                          tdstar.Fixed(q=x0[:1], y=x0[1:]),
+                          tdstar.Fixed(q=[1.0], y=[0.0]))
+
+    sol = tdstar.solve(bvp(0.0, np.zeros(2), 2.0), args, steps=32)
+    assert abs(float(sol.t1) - 18**0.25) < 1e-10
+    fb = tdstar.feedback(sol, bvp(0.0, np.zeros(2), 2.0))
+    times = np.array([0.0, 0.8])
+    q, y = _states(fb, jnp.asarray(times))
+    h = 1e-5
+    K_fd = np.zeros((2, 1, 2))
+    for k, t in enumerate(times):
+        centre = np.array([float(q[k][0]), float(y[k][0])])
+        for i, e in enumerate(np.eye(2)):
+            u = [float(tdstar.solve(bvp(t, centre + s * h * e, float(sol.t1) - t),
+                                    args, guess=sol, steps=32).zs[0][3])
+                 for s in (1, -1)]
+            K_fd[k, 0, i] = (u[0] - u[1]) / (2 * h)
+    K = np.asarray(_gains(fb, jnp.asarray(times)))
+    # Measured: 1.3e-11 and 2.5e-11 relative to the gain's size.
+    for k, k_fd in zip(K, K_fd):
+        assert np.max(np.abs(k - k_fd)) <= 1e-6 * np.max(np.abs(k_fd))
+    # The fixed horizon's gain differs: the free time matters.
+    fixed = np.asarray(_gains(tdstar.feedback(sol), jnp.asarray(times)))
+    assert np.max(np.abs(fixed - K)) > 0.1

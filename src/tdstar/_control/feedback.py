@@ -22,6 +22,11 @@ after the last such time and not before it, nor at `t1` itself for a fixed end
 (`X(t1) = 0`: the gain grows without bound towards the end, as it must to reach a
 fixed state; on the sleigh as `(t1 - t)^-4`).
 
+With a free final time the re-solved end moves to `t1 + dT`: the neighbours are
+`dz(t) = Y(t) c - f(z(t)) dT` (`f` Hamilton's vector field, which the variational
+flow carries along itself), with the end's `H = 0` kept to first order,
+`grad H(z(t)) . Y(t) c = 0`; `(c, dT)` solve `n + 1` linear equations in `dx`.
+
 The fields come from `sol`'s own discrete flow (its integrator and steps, each
 shooting segment from its node, on the grid of `tdstar.conjugate_points`) by
 forward-mode differentiation, as the conjugate-point test's do, but flowed
@@ -69,6 +74,9 @@ class Feedback(eqx.Module):
         there is none (the usual case). `gain(t)` and `fb(t, q, y)` are NaN for
         `t <= valid_from` when it is past `t0`.
     - `loop_gain`: `1` for the feedback, `0` for its open loop (`open_loop()`).
+    - `free_time`: whether the final time is free (`tdstar.FreeTime`): the
+        re-solved problem's horizon moves with the state, to keep `H = 0` at the
+        end.
     - `integrator`, `sub_steps`: how the fields are flowed between grid points.
 
     **Methods:** `gain(t)`, `state(t)`, `control(t)` and the call `fb(t, q, y)`,
@@ -87,6 +95,7 @@ class Feedback(eqx.Module):
     loop_gain: Float[Array, ""]
     integrator: AbstractIntegrator = eqx.field(static=True)
     sub_steps: int | None = eqx.field(static=True)
+    free_time: bool = eqx.field(static=True, default=False)
 
     @property
     def t0(self) -> Float[Array, ""]:
@@ -129,9 +138,21 @@ class Feedback(eqx.Module):
         n = z.shape[0] // 2
         Uz = jax.jacfwd(lambda z: self.hamiltonian.optimal_controls(z, self.args))(z)
         X, P = Y[:n], Y[n:]
-        # K = Ux + Up P X^{-1}: solve X^T K_p^T = (Up P)^T rather than invert X.
-        Kp = jnp.linalg.solve(X.T, (Uz[:, n:] @ P).T).T
-        K = Uz[:, :n] + Kp
+        if self.free_time:
+            # The neighbours dz(t) = Y c - f(z(t)) dT reach the end at T + dT (the
+            # flow's derivative carries the field f along itself), and keep the
+            # end's H = 0 where grad H . Y c = 0 (H and its linearisation are
+            # conserved, grad H . f = 0): solve [[X, -f_x], [grad H^T Y, 0]]
+            # [c; dT] = [dx; 0] for c and dT as linear maps of dx.
+            f = self.hamiltonian.vector_field(t, z, self.args)
+            g = jax.grad(self.hamiltonian)(z, self.args)
+            M = jnp.block([[X, -f[:n, None]], [(g @ Y)[None, :], jnp.zeros((1, 1))]])
+            CD = jnp.linalg.solve(M, jnp.eye(n + 1, n, dtype=z.dtype))
+            dp = P @ CD[:n] - f[n:, None] * CD[n:]
+            K = Uz[:, :n] + Uz[:, n:] @ dp
+        else:
+            # K = Ux + Up P X^{-1}: solve X^T K_p^T = (Up P)^T rather than invert X.
+            K = Uz[:, :n] + jnp.linalg.solve(X.T, (Uz[:, n:] @ P).T).T
         beyond = (self.valid_from > self.ts[0]) & (t <= self.valid_from)
         return jnp.where(beyond, jnp.nan, K)
 
@@ -291,13 +312,6 @@ def _check_inputs(sol, bvp, hold):
         if not isinstance(bvp, BVP):
             raise ValueError(
                 f"`bvp` must be a `tdstar.BVP` or None; got {type(bvp).__name__}.")
-        if bvp.free_time:
-            raise ValueError(
-                "`bvp` has a free final time (`tdstar.FreeTime`): the re-solved "
-                "problem's horizon would move with the state, which this feedback "
-                "does not model. Pass the fixed-horizon BVP, `tdstar.BVP(problem, "
-                "t0, float(sol.t1), start, end)`, for the feedback of the horizon "
-                "`sol` found.")
         if bvp.bc is not None or bvp.end is None:
             raise ValueError(
                 "`bvp` has general boundary conditions (`bc`): the feedback needs "
@@ -340,8 +354,12 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
         built from a `tdstar.OptimalControlProblem`, or a `tdstar.Hamiltonian` with
         `optimal_controls_fn`); its `args` are used.
     - `bvp`: the `tdstar.BVP` that `sol` solves, for its end's free components
-        (their costates stay zero when re-solved); `None` (default): the whole end
-        state fixed.
+        (their costates stay zero when re-solved) and a free final time
+        (`tdstar.FreeTime`: the re-solved horizon moves too, to keep `H = 0` at the
+        end; the conjugate-time check is then that of the fixed horizon
+        `sol.t1`); `None` (default): the whole end state fixed at the fixed time
+        `sol.t1`. Pass it for a free end or a free final time: the solution alone
+        does not say.
     - `hold`: the time before `t1` from which `fb(t, q, y)` holds the gain; default
         `1e-3 (t1 - t0)`.
 
@@ -349,8 +367,9 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
 
     **Raises:** `ValueError` for a non-converged or batched `sol`, one without a
     Hamiltonian or without controls (a bare `tdstar.Hamiltonian`), control bounds
-    (not supported), a `bvp` with a free final time or `bc` (not supported), a
-    `hold` outside `(0, t1 - t0)`, float32, or a call under `jax.jit`.
+    (not supported), a `bvp` with `bc` or without a `tdstar.Fixed` end (not
+    supported), a `hold` outside `(0, t1 - t0)`, float32, or a call under
+    `jax.jit`.
     """
     hold = _check_inputs(sol, bvp, hold)
     ham = sol.hamiltonian
@@ -363,7 +382,9 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
         raise ValueError(
             "the variational flow along `sol` is not finite: its Hamiltonian is "
             "singular along the extremal, or the integrator failed backwards.")
+    free_time = bvp is not None and bvp.free_time
     fb = Feedback(ts=ts, zs=zs, fields=Y, hamiltonian=ham, args=args,
+                  free_time=free_time,
                   hold=jnp.asarray(hold, float),
                   valid_from=jnp.asarray(host_ts[0], float),
                   loop_gain=jnp.asarray(1.0, float),
