@@ -65,7 +65,9 @@ nav:
       - From mechanics to the Hamiltonian: mechanics.md
       - Flows and integrators: integrators.md
       - "From nothing: tdstar.direct": direct.md
+      - Kinematic systems: kinematic.md
       - Free final time: free_time.md
+      - Terminal costs: terminal_costs.md
       - Bounded controls: bounds.md
       - State constraints: constraints.md
       - Sweeps, continuation, sensitivities: sweeps.md
@@ -81,6 +83,8 @@ nav:
       - Two branches by arclength: examples/obstacle_branches.md
       - A torque bound: examples/obstacle_torque_bound.md
       - Around a hard disc: examples/hard_disc.md
+      - Heisenberg geodesics: examples/heisenberg_geodesics.md
+      - Parking a unicycle: examples/unicycle_parking.md
       - The sleigh in minimum time: examples/sleigh_min_time.md
       - A rolling disk: examples/rolling_disk.md
       - Long-time energy: examples/long_time_energy.md

@@ -28,7 +28,6 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 
 import tdstar
 
@@ -56,6 +55,15 @@ def geodesic(t, a, omega):
     return np.stack([xy.real, xy.imag, z], axis=-1)
 
 
+def first_tan_root():
+    """The first positive root of tan(t) = t (4.4934094579...), by Newton's method
+    from 4.5 on t - tan(t) (the examples need numpy and matplotlib only)."""
+    t = 4.5
+    for _ in range(50):
+        t -= (t - np.tan(t)) / (1.0 - 1.0 / np.cos(t) ** 2)
+    return t
+
+
 def guess_path(a, omega):
     def path(t):
         c = jnp.exp(1j * a)
@@ -75,8 +83,7 @@ def main():
     system = tdstar.KinematicSystem(basis, nq=3, nu=2)
     problem = tdstar.OptimalControlProblem(system, lambda q, u, args: 0.5 * u @ u,
                                            quadratic=True)
-    tau1 = scipy.optimize.brentq(lambda t: np.tan(t) - t, np.pi + 0.1,
-                                 1.5 * np.pi - 1e-9)
+    tau1 = first_tan_root()
     print(f"{'omega':>8} {'a':>6} {'t_c1':>12} {'2pi/omega':>12} {'t_c2':>12} "
           f"{'2tau1/omega':>12}")
     runs = []
