@@ -361,7 +361,13 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
         `sol.t1`. Pass it for a free end or a free final time: the solution alone
         does not say.
     - `hold`: the time before `t1` from which `fb(t, q, y)` holds the gain; default
-        `1e-3 (t1 - t0)`.
+        `1e-3 (t1 - t0)`. A trade: the closer to `t1` the gain follows its growth,
+        the smaller the final error, but the stiffer the closed loop, and too
+        close the linear correction of a finite error diverges. On the sleigh
+        (gain ~ `(t1 - t)^-4`) from five starts 0.01-0.03 off rest, with
+        `tdstar.simulate`'s Tsit5: `hold = 3e-3` ended 0.27-0.60% of the open
+        loop's distance from the target in ~800 steps, `1e-3` 0.06-0.19% in
+        2300-4200, `1e-4` 0.01-0.10% in 6500-17000; `3e-5` and below diverged.
 
     **Returns:** a `tdstar.Feedback` (an equinox Module, usable under `jax.jit`).
 
