@@ -367,7 +367,8 @@ def feedback(sol: Solution, bvp: BVP | None = None, *, hold=None) -> Feedback:
         (gain ~ `(t1 - t)^-4`) from five starts 0.01-0.03 off rest, with
         `tdstar.simulate`'s Tsit5: `hold = 3e-3` ended 0.27-0.60% of the open
         loop's distance from the target in ~800 steps, `1e-3` 0.06-0.19% in
-        2300-4200, `1e-4` 0.01-0.10% in 6500-17000; `3e-5` and below diverged.
+        2300-4200, `1e-4` 0.01-0.10% in 6500-17000; at `3e-5` the closed loop
+        diverged from some of those starts, at `1e-5` from all tried.
 
     **Returns:** a `tdstar.Feedback` (an equinox Module, usable under `jax.jit`).
 
