@@ -62,9 +62,7 @@ def stop_at_round_off(root_finder: Any) -> Any:
     """`root_finder` wrapped by `_StopAtRoundOff` if it is of optimistix's
     Gauss-Newton family (whose `atol` and `norm` the test reads: abstract fields of
     that family); any other root finder (Newton, `tdstar.ContinuationNewton`, a
-    user's own, one with a true `stops_at_round_off` attribute: tdstar's default,
-    which has a floor test of its own) unchanged."""
-    if isinstance(root_finder, optx.AbstractGaussNewton) and not getattr(
-            root_finder, "stops_at_round_off", False):
+    user's own) unchanged."""
+    if isinstance(root_finder, optx.AbstractGaussNewton):
         return _StopAtRoundOff(root_finder)
     return root_finder

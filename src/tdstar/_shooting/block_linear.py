@@ -54,7 +54,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from .globalised import GlobalNewton, NewtonOrDamped
+from .globalised import GlobalNewton
 
 
 # Below this many segments the dense LU is about as fast and compiles faster, and the
@@ -488,10 +488,14 @@ def with_block_solver(root_finder, layout: BlockLayout | None):
         if _takes_block_solver(root_finder.linear_solver):
             return eqx.tree_at(lambda r: r.linear_solver, root_finder, solver)
         return root_finder
+    if isinstance(root_finder, GlobalNewton):
+        if _takes_block_solver(root_finder.core.descent.linear_solver):
+            return eqx.tree_at(lambda r: r.core.descent.linear_solver, root_finder,
+                               solver)
+        return root_finder
     descent = getattr(root_finder, "descent", None)
-    if (isinstance(root_finder, (optx.Dogleg, optx.GaussNewton, GlobalNewton))
-            and isinstance(descent, (optx.DoglegDescent, optx.NewtonDescent,
-                                     NewtonOrDamped))
+    if (isinstance(root_finder, (optx.Dogleg, optx.GaussNewton))
+            and isinstance(descent, (optx.DoglegDescent, optx.NewtonDescent))
             and _takes_block_solver(descent.linear_solver)):
         return eqx.tree_at(lambda r: r.descent.linear_solver, root_finder, solver)
     return root_finder

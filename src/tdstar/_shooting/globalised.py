@@ -164,26 +164,8 @@ class NewtonFirst(optx.AbstractSearch):
             jnp.where(finite, state.nonfinite_point, y_eval))
 
 
-class GlobalNewton(optx.AbstractGaussNewton):
-    """tdstar's default root finder: Newton's method, switching to
-    Levenberg-Marquardt's where Newton's step is not finite or grows the residual
-    too much (`NewtonFirst`, `NewtonOrDamped`; module docstring).
-
-    **Arguments:**
-
-    - `rtol`, `atol`: the convergence test's tolerances, in `norm`: a Newton step
-        below `atol + rtol |u|` from a residual below `atol` (as optimistix's
-        `Newton`); in the damped mode, an accepted step so small or a rejected
-        step, either with the residual below its floor (module docstring).
-    - `norm`: default `optimistix.max_norm`.
-    - `linear_solver`: the Newton step's (default lineax's automatic choice: LU for
-        the square shooting system; `tdstar.solve` puts the block solver there
-        from 32 segments).
-    - `growth`: how much Newton's mode lets `|r|^2` grow over its least (1e4).
-    """
-
-    # `stop_at_round_off` leaves it alone: its floor test is its own (`terminate`).
-    stops_at_round_off = True
+class _Core(optx.AbstractGaussNewton):
+    """The iterations of `GlobalNewton` (its arguments)."""
 
     rtol: float
     atol: float
@@ -259,3 +241,58 @@ class GlobalNewton(optx.AbstractGaussNewton):
 
 def _quiet(**kwargs) -> None:
     """optimistix's `verbose` hook, printing nothing."""
+
+
+class GlobalNewton(optx.AbstractRootFinder):
+    """tdstar's default root finder: Newton's method, switching to
+    Levenberg-Marquardt's where Newton's step is not finite or grows the residual
+    too much (`NewtonFirst`, `NewtonOrDamped`; module docstring).
+
+    A root finder (its iterations are optimistix's Gauss-Newton machinery, `_Core`):
+    `optimistix.root_find` differentiates its root by the implicit function
+    theorem on `r(u) = 0`, as it does Newton's, not on the least-squares
+    optimality `J^T r = 0` (which needs the residual's second derivatives).
+
+    **Arguments:**
+
+    - `rtol`, `atol`: the convergence test's tolerances, in `norm`: a Newton step
+        below `atol + rtol |u|` from a residual below `atol` (as optimistix's
+        `Newton`); in the damped mode, an accepted step so small or a rejected
+        step, either with the residual below its floor (module docstring).
+    - `norm`: default `optimistix.max_norm`.
+    - `linear_solver`: the Newton step's (default lineax's automatic choice: LU for
+        the square shooting system; `tdstar.solve` puts the block solver there
+        from 32 segments).
+    - `growth`: how much Newton's mode lets `|r|^2` grow over its least (1e4).
+    """
+
+    core: _Core
+
+    def __init__(self, rtol: float, atol: float, norm: Callable = optx.max_norm,
+                 linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(
+                     well_posed=None), growth: float = 1e4):
+        self.core = _Core(rtol, atol, norm, linear_solver, growth)
+
+    @property
+    def rtol(self):
+        return self.core.rtol
+
+    @property
+    def atol(self):
+        return self.core.atol
+
+    @property
+    def norm(self):
+        return self.core.norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return self.core.init(fn, y, args, options, f_struct, aux_struct, tags)
+
+    def step(self, fn, y, args, options, state, tags):
+        return self.core.step(fn, y, args, options, state, tags)
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return self.core.terminate(fn, y, args, options, state, tags)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.core.postprocess(fn, y, aux, args, options, state, tags, result)
