@@ -108,3 +108,15 @@ def test_rtol_refused():
     with pytest.raises(ValueError, match="`rtol` chooses the steps"):
         tdstar.solve(bvp, guess="linear", rtol=1e-8,
                      integrator=tdstar.Adaptive(diffrax.Dopri8()))
+
+
+def test_sweep_carries_it(obstacle, scipy_costs):
+    # Each point of a sweep has the estimate of a solve (the same numbers: the same
+    # nodes, the same finer pass), here against scipy's true error at two kappas.
+    bvp, sols = obstacle
+    kappas = jnp.array([0.025, 0.01])
+    batch = tdstar.sweep(bvp, {"kappa": kappas}, guess=sols[0.025])
+    assert batch.cost_error.shape == (2,)
+    for i, kappa in enumerate((0.025, 0.01)):
+        true = abs(float(batch.cost[i]) - scipy_costs[kappa])
+        assert 1 / 1.5 < float(batch.cost_error[i]) / true < 1.5

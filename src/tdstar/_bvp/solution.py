@@ -55,9 +55,10 @@ class Solution(eqx.Module):
     - `cost_error`: from `tdstar.solve`, an estimate of the discretisation error
         `|cost - exact cost|` of `cost` (the integrator's error, not the residual's):
         the segments flowed again from the solved nodes on twice the steps, their
-        cost corrected to first order for the defects at the nodes (docs in
-        `tdstar.solve`). `None` where not estimated (sweeps, `tdstar.direct`,
-        `tdstar.multi_arc`, after `tdstar.load`).
+        cost corrected to first order for the defects at the nodes
+        (src/tdstar/_shooting/cost_error.py); per point for `tdstar.sweep`. `None`
+        where not estimated (`tdstar.direct`, `tdstar.multi_arc`, after
+        `tdstar.load`).
     """
 
     converged: Bool[Array, ""]

@@ -10,6 +10,7 @@ from .._bvp.solution import Solution
 from .._core.checks import traced_args
 from .._core.results import RESULTS
 from .._core.tracing import persistent_jit
+from .._shooting.cost_error import cost_error
 from .._shooting.point import Point
 
 
@@ -152,6 +153,15 @@ def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
     # itself be vmapped over.
     ham = jtu.tree_map(broadcast, shooting.bvp.hamiltonian)
     fixed_b = jtu.tree_map(broadcast, fixed)
+
+    # Each point's cost error, as `tdstar.solve` estimates it (issue 32), in this
+    # program: one finer pass over every point's segments.
+    def error(u, d, cost):
+        return cost_error(shooting.bvp, shooting.integrator, shooting.steps,
+                          shooting.nodes(u), shooting.node_times(u),
+                          eqx.combine(d, fixed), cost)
+
+    errors = jax.vmap(error)(points.u, dyn, points.cost)
     return Solution(
         converged=points.result == RESULTS.successful,
         result=points.result,
@@ -164,4 +174,5 @@ def to_solution(shooting, points: Point, dyn, fixed, batch) -> Solution:
         args=eqx.combine(dyn, fixed_b),
         integrator=shooting.integrator,
         steps=shooting.steps,
+        cost_error=errors,
     )
