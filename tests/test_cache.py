@@ -106,6 +106,23 @@ def test_memory_within_a_process(folder):
     np.testing.assert_array_equal(a, program(X, 3))
 
 
+@eqx.filter_jit
+def _one_of(which, a, b):
+    return (a if which == 0 else b) * 2.0
+
+
+def test_programs_that_read_other_arguments_are_kept_apart(folder):
+    # JAX drops the arguments a program does not read from its text: `_one_of(0, ...)`
+    # and `_one_of(1, ...)` print alike, and the second loaded the first's executable
+    # and returned 2 a instead of 2 b (a silently wrong result, found through the
+    # structure analysis of two problems in one process).
+    a, b = jnp.ones(3), jnp.full(3, 5.0)
+    for which, expected in ((0, 2.0), (1, 10.0), (0, 2.0)):
+        out = cache.Programs()(_one_of, None, _one_of, (which, a, b), {})
+        np.testing.assert_array_equal(out, np.full(3, expected))
+    assert len(events("write")) == 2 and len(events("load")) == 1
+
+
 def test_compiler_options_are_passed_on_and_keyed(folder):
     # The per-program options of tdstar.direct on two cores (`scheduled_jit`).
     options = dict(SEQUENTIAL, **ONE_THREAD)

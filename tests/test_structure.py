@@ -111,4 +111,5 @@ def test_structure_of_a_problem_traced_whole():
     def value(p):
         return p.hamiltonian()(z)
 
-    np.testing.assert_allclose(eqx.filter_jit(value)(problem), value(problem), rtol=1e-14)
+    np.testing.assert_allclose(eqx.filter_jit(value)(problem), value(problem),
+                               rtol=1e-14)

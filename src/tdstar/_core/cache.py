@@ -295,6 +295,25 @@ class _Loaded(eqx.Module):
                                                                 kwargs)))
 
 
+def _arguments(lowered) -> str | None:
+    """Which of the call's arguments the program reads, and the types of all of them;
+    `None` where this JAX does not say.
+
+    The program's text lists only the arguments it reads: JAX drops the others and
+    keeps their indices beside the executable, which a loaded executable brings with
+    it. Two programs of one function that read different arguments of the same
+    types print alike (`f(which, a, b)` returning `a` or `b` by a static `which`),
+    and without this in the key the second would load the first's executable and
+    return the wrong argument's result."""
+    compile_args = getattr(getattr(lowered, "_lowering", None), "compile_args", None)
+    if not isinstance(compile_args, dict):
+        return None
+    kept, avals = compile_args.get("kept_var_idx"), compile_args.get("global_in_avals")
+    if kept is None or avals is None:
+        return None
+    return f"\0kept {sorted(kept)}\0avals {[str(a) for a in avals]}"
+
+
 def compile_cached(lowered, compiler_options=None, args=()):
     """`lowered.compile(compiler_options)` for an `eqx.filter_jit` function's
     `Lowered`, through tdstar's persistent cache (the module's docstring): loaded if
@@ -319,9 +338,12 @@ def compile_cached(lowered, compiler_options=None, args=()):
         return None
     if _CALLBACK.search(text):  # (equinox's runtime errors are callbacks too)
         return None
+    layout = _arguments(inner)
+    if layout is None:  # which arguments it reads unknown: not for the cache
+        return None
     module = re.match(r"module @(?:jit_)?([\w.\-]+)", text)
     name = module.group(1) if module else "program"
-    path = os.path.join(folder, _key(text, compiler_options, device) + ".xla")
+    path = os.path.join(folder, _key(text + layout, compiler_options, device) + ".xla")
     _span("/tdstar/cache/key", start, name)
     start = time.time()
     payload = _read(path)
