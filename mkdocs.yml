@@ -73,6 +73,7 @@ nav:
       - Sweeps, continuation, sensitivities: sweeps.md
       - Through folds (arclength): arclength.md
       - Conjugate points: second_order.md
+      - Feedback and closed loops: feedback.md
       - Saving and loading: saving.md
       - Errors and result codes: errors.md
       - Performance and caching: performance.md
@@ -85,6 +86,8 @@ nav:
       - Around a hard disc: examples/hard_disc.md
       - Heisenberg geodesics: examples/heisenberg_geodesics.md
       - Parking a unicycle: examples/unicycle_parking.md
+      - Feedback from perturbed starts: examples/sleigh_feedback.md
+      - Receding horizon: examples/sleigh_receding_horizon.md
       - The sleigh in minimum time: examples/sleigh_min_time.md
       - A rolling disk: examples/rolling_disk.md
       - Long-time energy: examples/long_time_energy.md
@@ -98,6 +101,7 @@ nav:
       - Integrators and flows: api/integrators.md
       - Sweeps: api/sweeps.md
       - Second order and sensitivities: api/analysis.md
+      - Feedback and closed loops: api/control.md
       - Results and errors: api/results.md
   - The paper's errata: errata.md
   - Architecture: architecture.md
