@@ -38,12 +38,58 @@ same method (`err / 2^order` for a fixed-step method of that order).
 """
 
 import dataclasses
+from typing import ClassVar
 
+import diffrax as dfx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._core.results import RESULTS
-from .._integrators.integrate import AbstractFixedStep, Adaptive, RungeKutta
+from .._integrators.integrate import AbstractFixedStep, Adaptive
+
+
+def _dense_tableau(tableau):
+    """`(c, A, b)` of a diffrax Butcher tableau as dense numpy arrays (diffrax keeps
+    `c` without its leading 0 and the strict lower triangle of `A` row by row)."""
+    s = len(tableau.b_sol)
+    c = np.concatenate([[0.0], np.asarray(tableau.c, float)])
+    a = np.zeros((s, s))
+    for i, row in enumerate(tableau.a_lower, start=1):
+        a[i, : len(row)] = np.asarray(row, float)
+    return c, a, np.asarray(tableau.b_sol, float)
+
+
+# DOP853 (diffrax's `Dopri8` tableau: Hairer, Norsett and Wanner, Solving ODEs I,
+# section II.10).
+_DOP853 = _dense_tableau(dfx.Dopri8.tableau)
+
+
+class ScannedDOP853(AbstractFixedStep):
+    """DOP853 with fixed steps, its stages in a `lax.scan` (one copy of the vector
+    field in the program, where `tdstar.RungeKutta` unrolls them): the finer pass
+    of `cost_error`, cheap to compile. The same method as
+    `tdstar.RungeKutta(diffrax.Dopri8())`, its stage sums as dense products."""
+
+    order: ClassVar[int] = 8
+    lockstep: ClassVar[bool] = True
+
+    def step(self, hamiltonian, t, z, h, args, state, integrand=None):
+        c, a, b = (jnp.asarray(x) for x in _DOP853)
+
+        def stage(carry, i):
+            ks, ls = carry
+            zi = z + h * (a[i] @ ks)
+            ti = t + c[i] * h
+            ks = ks.at[i].set(hamiltonian.vector_field(ti, zi, args))
+            if integrand is not None:
+                ls = ls.at[i].set(integrand(ti, zi))
+            return (ks, ls), None
+
+        init = (jnp.zeros((b.shape[0],) + z.shape, z.dtype),
+                jnp.zeros(b.shape, z.dtype))
+        (ks, ls), _ = jax.lax.scan(stage, init, jnp.arange(b.shape[0]))
+        return z + h * (b @ ks), RESULTS.successful, h * (b @ ls), state
 
 
 # The order from which an integrator is its own finer pass; below it, DOP853's.
@@ -64,8 +110,10 @@ def _finer(integrator, steps):
         # Explicit DOP853 on twice the steps: its error is orders of magnitude
         # below a lower-order method's, and without stage solves it costs a
         # fraction of them (obstacle, 8 x 8: 0.25 ms against GL3's 2.1 ms on twice
-        # the steps, beside a 10 ms warm solve).
-        return RungeKutta(), 2 * steps, 0.0
+        # the steps, beside a 10 ms warm solve). Its stages in a loop
+        # (`ScannedDOP853`): `tdstar.RungeKutta()` unrolls them, twelve copies
+        # of the vector field, which added 2.5 s to the default solve's compilation.
+        return ScannedDOP853(), 2 * steps, 0.0
     if order is None and isinstance(integrator, Adaptive):
         try:
             order = int(integrator.solver.order(None))
