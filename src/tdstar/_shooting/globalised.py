@@ -55,16 +55,25 @@ class _State(eqx.Module):
     f_info: optx.FunctionInfo.ResidualJac
     newton: jax.Array
     newton_ok: jax.Array
+    matrix: jax.Array | None  # the Jacobian, materialised once (dense solves)
 
 
 class NewtonOrDamped(optx.AbstractDescent):
-    """Newton's step at step size 1 where it is finite, else (and at every smaller
-    step size) a Levenberg-Marquardt step damped by `(1 / step_size - 1) |r|^2`
+    """Newton's step where the search asks for it (step size `inf`) and it is
+    finite; else a Levenberg-Marquardt step damped by `1 / step_size` (the trust
+    region's), or, where Newton's is not finite at Newton's turn, by `|r|^2`
     (module docstring). For residuals and unknowns that are single arrays (the
     shooting's)."""
 
     linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(well_posed=None)
-    damped_solver: lx.AbstractLinearSolver = lx.QR()
+
+    @property
+    def _dense(self) -> bool:
+        # lineax's automatic choice materialises the Jacobian (LU): then it is
+        # materialised once here and the damped step reuses it, instead of a
+        # second materialisation of the stacked system (compile time). The block
+        # solver (many segments) keeps the operator.
+        return isinstance(self.linear_solver, lx.AutoLinearSolver)
 
     def init(self, y, f_info_struct):
         # Zeros of the structure's shapes (its static parts kept), as optimistix's
@@ -72,33 +81,50 @@ class NewtonOrDamped(optx.AbstractDescent):
         f_info = jtu.tree_map(
             lambda x: jnp.zeros(x.shape, x.dtype)
             if isinstance(x, jax.ShapeDtypeStruct) else x, f_info_struct)
+        n = y.shape[0]
+        matrix = jnp.zeros((f_info.residual.shape[0], n), y.dtype) if self._dense \
+            else None
         return _State(f_info=f_info, newton=jnp.zeros_like(y),
-                      newton_ok=jnp.array(False))
+                      newton_ok=jnp.array(False), matrix=matrix)
 
     def query(self, y, f_info, state):
         del y, state
-        sol = lx.linear_solve(f_info.jac, f_info.residual, self.linear_solver,
+        if self._dense:
+            matrix = f_info.jac.as_matrix()
+            operator = lx.MatrixLinearOperator(matrix)
+        else:
+            matrix, operator = None, f_info.jac
+        sol = lx.linear_solve(operator, f_info.residual, self.linear_solver,
                               throw=False)
         ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        return _State(f_info=f_info, newton=sol.value, newton_ok=ok)
+        return _State(f_info=f_info, newton=sol.value, newton_ok=ok, matrix=matrix)
 
     def step(self, step_size, state):
         r = state.f_info.residual
-        jac = state.f_info.jac
-        # Newton's step where the search asks for it (`inf`) and it is finite;
-        # else damped by `1 / step_size` (the trust region's), or where Newton's
-        # is not finite at Newton's turn, by `|r|^2` (Yamashita and Fukushima).
         newton = state.newton_ok & jnp.isinf(step_size)
         safe = jnp.where(jnp.isinf(step_size), 1.0, step_size)
         tiny = jnp.finfo(r.dtype).tiny
         damping = jnp.where(jnp.isinf(step_size), jnp.sum(r**2), 1 / safe)
         damping = jnp.maximum(damping, tiny)
+        zeros = jnp.zeros_like(state.newton)
 
         def damped(_):
+            # The stacked least-squares system [J; sqrt(lambda) I] dx = [r; 0], by
+            # QR (not the normal equations, which square J's condition number).
+            if state.matrix is not None:
+                n = zeros.shape[0]
+                stacked = jnp.concatenate(
+                    [state.matrix, jnp.sqrt(damping) * jnp.eye(n, dtype=r.dtype)])
+                q, upper = jnp.linalg.qr(stacked)
+                dx = jax.scipy.linalg.solve_triangular(
+                    upper, q.T @ jnp.concatenate([r, zeros]))
+                ok = jnp.all(jnp.isfinite(dx))
+                return dx, optx.RESULTS.where(ok, optx.RESULTS.successful,
+                                              optx.RESULTS.singular)
             operator = lx.FunctionLinearOperator(
-                _Damped(jac, damping), jax.eval_shape(lambda: state.newton))
-            sol = lx.linear_solve(operator, (r, jnp.zeros_like(state.newton)),
-                                  self.damped_solver, throw=False)
+                _Damped(state.f_info.jac, damping),
+                jax.eval_shape(lambda: state.newton))
+            sol = lx.linear_solve(operator, (r, zeros), lx.QR(), throw=False)
             return sol.value, optx.RESULTS.promote(sol.result)
 
         def full(_):
