@@ -99,7 +99,8 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "point as `guess`."
     )
     controls_saturated = (
-        "The shooting Jacobian is singular (or the flow became non-finite) with every "
+        "The shooting failed (a singular Jacobian, a non-finite flow, or a root finder "
+        "that stalled) with every "
         "control at one of its bounds at most shooting nodes: where the controls are "
         "at their bounds the flow does not depend on the costates, so Newton's step "
         "is undefined there. The usual cause is end conditions that the bounded "

@@ -15,8 +15,10 @@ a guess at rest, `nonfinite_state` suspects a singular Hamiltonian):
   against the box (the barrier route). End conditions that the bounded controls
   cannot reach in the given time end that way, as does a guess whose costates put
   every control at a bound. When a solve fails with `singular_jacobian` or
-  `nonfinite_state` and its last point has every control at a bound at
-  `SATURATED_NODES` of the shooting nodes or more, it reports `controls_saturated`,
+  `nonfinite_state` (or, with the default root finder, which damps a singular
+  Jacobian and stalls, `shooting_max_steps` or `shooting_diverged`) and its last
+  point has every control at a bound at `SATURATED_NODES` of the shooting nodes or
+  more, it reports `controls_saturated`,
   whose message names both causes: the test is what the solve saw, not a proof that
   the problem is infeasible. (Where the maximiser is in closed form: the clip route,
   or the barrier of a cost affine in `u`; the barrier's Newton maximiser keeps the
@@ -58,8 +60,12 @@ def bounds_result(problem, ham, nodes, args, result: RESULTS) -> RESULTS:
         at = jax.vmap(lambda z: at_bounds(ham.optimal_controls(z, args), u_min,
                                           u_max))
         saturated = jnp.mean(at(nodes)) >= SATURATED_NODES
-        generic = (result == RESULTS.singular_jacobian) | (
-            result == RESULTS.nonfinite_state)
+        # The default root finder (`GlobalNewton`) damps a singular Jacobian and
+        # then stalls: its failure there is `shooting_max_steps` (or diverged).
+        generic = ((result == RESULTS.singular_jacobian)
+                   | (result == RESULTS.nonfinite_state)
+                   | (result == RESULTS.shooting_max_steps)
+                   | (result == RESULTS.shooting_diverged))
         result = RESULTS.where(generic & saturated, RESULTS.controls_saturated,
                                result)
     return RESULTS.where(empty_box(u_min, u_max), RESULTS.infeasible_bounds, result)

@@ -244,7 +244,11 @@ class _Core(optx.AbstractGaussNewton):
             DAMPED_FLOOR * self.atol,
             ROUND_OFF * jnp.finfo(residual.dtype).eps * (1 + self.norm(y))),
             self.atol)
-        done = done & (~damped | (residual < floor))
+        # In Newton's mode too: optimistix's own test (a small step and a small
+        # change of the residual) accepts a point where the iteration stalls with
+        # a large residual (an unreachable end: residual 0.087 reported as
+        # converged); a root has its residual below `atol`.
+        done = done & (residual < floor)
         # A rejected step at a residual below the floor: at round-off, where the
         # trust region's test of actual against predicted reduction is noise (as
         # `stop_at_round_off` for optimistix's trust-region solvers, whose floor is
