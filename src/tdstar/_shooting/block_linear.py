@@ -489,9 +489,13 @@ def with_block_solver(root_finder, layout: BlockLayout | None):
             return eqx.tree_at(lambda r: r.linear_solver, root_finder, solver)
         return root_finder
     if isinstance(root_finder, GlobalNewton):
+        # Its Newton steps solve the block structure; its damped steps would not
+        # (a dense QR of the stacked system: memory quadratic in the segments,
+        # which the block elimination exists to avoid), so from here on it is
+        # Newton alone, with Newton's test.
         if _takes_block_solver(root_finder.core.descent.linear_solver):
-            return eqx.tree_at(lambda r: r.core.descent.linear_solver, root_finder,
-                               solver)
+            return optx.Newton(root_finder.rtol, root_finder.atol,
+                               norm=root_finder.norm, linear_solver=solver)
         return root_finder
     descent = getattr(root_finder, "descent", None)
     if (isinstance(root_finder, (optx.Dogleg, optx.GaussNewton))

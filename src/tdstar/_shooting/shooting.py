@@ -566,7 +566,9 @@ def solve(
         reports it), switching to Levenberg-Marquardt's damped steps where a
         Newton step is not finite (a singular Jacobian: a free final time or a
         nonholonomic system from a guess at rest, a family of extremals that is
-        not isolated) or grows the residual 1e4-fold. For hard starts also try
+        not isolated) or grows the residual 1e4-fold (from 32 `segments`, where
+        the steps solve the block structure, Newton's steps alone: the damped
+        step would need the dense Jacobian). For hard starts also try
         `optimistix.LevenbergMarquardt(rtol, atol)` or `optimistix.Dogleg(rtol, atol)`
         (these trust-region solvers also stop at a rejected step once the residual
         is below their `atol`: at round-off their acceptance test is noise, and
