@@ -253,8 +253,11 @@ def test_state_sizes_and_dtypes_are_checked():
 def test_constructor_checks():
     with pytest.raises(ValueError, match="`nq` must be a positive int"):
         tdstar.Hamiltonian(lambda *a: 0.0, nq=0, ny=1)
-    with pytest.raises(ValueError, match="`ny` must be a positive int"):
-        tdstar.Hamiltonian(lambda *a: 0.0, nq=1, ny=1.5)
+    # ny = 0 is a kinematic system's (tests/test_kinematic.py); a negative or
+    # fractional count is not.
+    for ny in (1.5, -1):
+        with pytest.raises(ValueError, match="`ny` must be an int >= 0"):
+            tdstar.Hamiltonian(lambda *a: 0.0, nq=1, ny=ny)
     with pytest.raises(ValueError, match="`H` must be callable"):
         tdstar.Hamiltonian(3.0, nq=1, ny=1)
     with pytest.raises(ValueError, match=r"args=\{'kappa': value\}"):
