@@ -87,17 +87,22 @@ gc.set_threshold(10_000, 20, 100)
 # child process beside it), symplectic 28, free_time 28, block_linear 25,
 # shooting 21, bounds 20, arcs_conjugate 20, conjugate 17, errors 16, then those that
 # wait for child processes (user_xla 14 s, cache 8 s of wall time), compile_once 11,
-# interrupts 11, arclength 8, files 6, hamiltonians 2. pytest-xdist hands whole files
+# interrupts 11, arclength 8, files 6, hamiltonians 2; the files of 2026-12-24's
+# second session by their CPU time alone (constraints ~54 s, control ~49, kinematic
+# ~35, terminal_cost ~29, globalised ~15; docs and layers read files only). pytest-xdist hands whole files
 # to the two workers in collection order (`--dist loadfile --no-loadscope-reorder` in
 # pyproject.toml), each worker holding its next file while it runs one: the longest
 # first, the short ones last fill in, so that both workers finish together. A file not
 # listed runs last.
 HEAVIEST_FIRST = ("test_nonholonomic.py", "test_direct.py", "test_sweeps.py",
-                  "test_symplectic.py", "test_free_time.py", "test_block_linear.py",
+                  "test_constraints.py", "test_control.py", "test_kinematic.py",
+                  "test_symplectic.py", "test_free_time.py", "test_terminal_cost.py",
+                  "test_block_linear.py", "test_cost_error.py", "test_globalised.py",
                   "test_shooting.py", "test_bounds.py", "test_arcs_conjugate.py",
                   "test_conjugate.py", "test_errors.py", "test_user_xla.py",
                   "test_cache.py", "test_compile_once.py", "test_interrupts.py",
-                  "test_arclength.py", "test_files.py", "test_hamiltonians.py")
+                  "test_arclength.py", "test_files.py", "test_hamiltonians.py",
+                  "test_structure.py", "test_docs.py", "test_layers.py")
 
 
 def pytest_configure(config):
