@@ -90,8 +90,8 @@ gc.set_threshold(10_000, 20, 100)
 # interrupts 11, arclength 8, files 6, hamiltonians 2; the files of 2026-12-24's
 # second session by their CPU time alone (constraints ~54 s, control ~49, kinematic
 # ~35, terminal_cost ~29, globalised ~15; docs and layers read files only).
-# pytest-xdist hands whole files to the two workers in collection order (`--dist loadfile --no-loadscope-reorder` in
-# pyproject.toml), each worker holding its next file while it runs one: the longest
+# pytest-xdist hands whole files to the two workers in collection order
+# (`--dist loadfile --no-loadscope-reorder` in pyproject.toml), each worker holding its next file while it runs one: the longest
 # first, the short ones last fill in, so that both workers finish together. A file not
 # listed runs last.
 HEAVIEST_FIRST = ("test_nonholonomic.py", "test_direct.py", "test_sweeps.py",
