@@ -91,9 +91,9 @@ gc.set_threshold(10_000, 20, 100)
 # second session by their CPU time alone (constraints ~54 s, control ~49, kinematic
 # ~35, terminal_cost ~29, globalised ~15; docs and layers read files only).
 # pytest-xdist hands whole files to the two workers in collection order
-# (`--dist loadfile --no-loadscope-reorder` in pyproject.toml), each worker holding its next file while it runs one: the longest
-# first, the short ones last fill in, so that both workers finish together. A file not
-# listed runs last.
+# (`--dist loadfile --no-loadscope-reorder` in pyproject.toml), each worker holding
+# its next file while it runs one: the longest first, the short ones last fill in,
+# so that both workers finish together. A file not listed runs last.
 HEAVIEST_FIRST = ("test_nonholonomic.py", "test_direct.py", "test_sweeps.py",
                   "test_constraints.py", "test_control.py", "test_kinematic.py",
                   "test_symplectic.py", "test_free_time.py", "test_terminal_cost.py",
