@@ -118,9 +118,16 @@ class NewtonOrDamped(optx.AbstractDescent):
                 q, upper = jnp.linalg.qr(stacked)
                 dx = jax.scipy.linalg.solve_triangular(
                     upper, q.T @ jnp.concatenate([r, zeros]))
+                # Singular only where J and r are finite: a non-finite residual (a
+                # node on a singularity of H) is the non-finite machinery's to
+                # report (`nonfinite_state`), as lineax's solve left it.
+                finite_in = (jnp.all(jnp.isfinite(state.matrix))
+                             & jnp.all(jnp.isfinite(r)))
                 ok = jnp.all(jnp.isfinite(dx))
-                return dx, optx.RESULTS.where(ok, optx.RESULTS.successful,
-                                              optx.RESULTS.singular)
+                failure = optx.RESULTS.where(
+                    finite_in, optx.RESULTS.singular,
+                    optx.RESULTS.promote(lx.RESULTS.nonfinite_input))
+                return dx, optx.RESULTS.where(ok, optx.RESULTS.successful, failure)
             operator = lx.FunctionLinearOperator(
                 _Damped(state.f_info.jac, damping),
                 jax.eval_shape(lambda: state.newton))
@@ -248,7 +255,10 @@ class _Core(optx.AbstractGaussNewton):
         # change of the residual) accepts a point where the iteration stalls with
         # a large residual (an unreachable end: residual 0.087 reported as
         # converged); a root has its residual below `atol`.
-        done = done & (residual < floor)
+        # (A stop that optimistix ends with a failure, or at a non-finite
+        # residual, still ends here: the final pass then names the cause.)
+        done = done & ((residual < floor) | ~jnp.isfinite(residual)
+                       | (result != optx.RESULTS.successful))
         # A rejected step at a residual below the floor: at round-off, where the
         # trust region's test of actual against predicted reduction is noise (as
         # `stop_at_round_off` for optimistix's trust-region solvers, whose floor is
