@@ -213,6 +213,53 @@ class Solution(eqx.Module):
         files.write_atomically(path, arrays)
 
 
+class AlongArcs(eqx.Module):
+    """Evaluation along an extremal made of arcs, each a `tdstar.Solution` (`arcs`),
+    with the times between them (`_breaks`): `tdstar.Arcs`' switching times,
+    `tdstar.ConstrainedSolution`'s touch times. At a break, the arc after it."""
+
+    def _per_arc(self, method: str, t):
+        """Each arc's `Solution.<method>` at the times `t` (scalar or 1-D) that lie on
+        it: concrete times are split between the arcs (each arc evaluated only on its
+        own: a barrier arc's flow may not extend past its ends), traced ones
+        evaluated on every arc and selected."""
+        t = jnp.asarray(t, dtype=float)
+        ts = jnp.atleast_1d(t)
+        breaks = self._breaks
+        if is_traced((ts, breaks)):
+            k = jnp.searchsorted(breaks, ts, side="right")
+            values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
+            out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
+        else:
+            ts_np = np.asarray(ts)
+            k = np.searchsorted(np.asarray(breaks), ts_np, side="right")
+            parts = {j: np.asarray(getattr(self.arcs[j], method)(
+                jnp.asarray(ts_np[k == j]))) for j in np.unique(k)}
+            width = next(iter(parts.values())).shape[-1]
+            out = np.empty((ts_np.shape[0], width))
+            for j, values in parts.items():
+                out[k == j] = values
+            out = jnp.asarray(out)
+        return out[0] if t.ndim == 0 else out
+
+    def states(self, t) -> Float[Array, "... n2"]:
+        """The flat states `z(t)` (scalar or 1-D `t`), each from its own arc."""
+        return self._per_arc("states", t)
+
+    def evaluate(self, t):
+        """`(q, y, pq, py)` at `t` (scalar or 1-D), split as `tdstar.Solution` does."""
+        h = self.arcs[0].hamiltonian
+        z = self.states(t)
+        if jnp.ndim(t) == 0:
+            return h.split(z)
+        return tuple(jax.vmap(h.split)(z))
+
+    def controls(self, t) -> Float[Array, "... ny"]:
+        """The controls `u(t)`, each from its own arc (at their bounds or interior,
+        as `tdstar.Arcs`' structure says)."""
+        return self._per_arc("controls", t)
+
+
 def _times(t):
     """The times asked for, float64: a numpy array where concrete (no JAX dispatch),
     else the traced array."""

@@ -42,12 +42,11 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
-from .._bvp.solution import Solution
+from .._bvp.solution import AlongArcs, Solution
 from .._core.checks import (
     check_instance,
     check_int,
     check_x64,
-    is_traced,
     traced_args,
 )
 from .._core.results import first_failure_among, RESULTS, ShootingError
@@ -70,7 +69,7 @@ _INACTIVE = 1e-4
 _CHECK_GRID = 4001
 
 
-class ConstrainedSolution(eqx.Module):
+class ConstrainedSolution(AlongArcs):
     """The result of `tdstar.solve_constrained`: an extremal of a state-constrained
     problem made of arcs between touch points.
 
@@ -111,43 +110,9 @@ class ConstrainedSolution(eqx.Module):
     seed_multipliers: Float[Array, " K"]
     components: tuple[int, ...] = eqx.field(static=True)
 
-    def _per_arc(self, method: str, t):
-        """Each arc's `Solution.<method>` at the times `t` (scalar or 1-D) that lie on
-        it: concrete times are split between the arcs (each arc evaluated only on its
-        own), traced ones evaluated on every arc and selected."""
-        t = jnp.asarray(t, dtype=float)
-        ts = jnp.atleast_1d(t)
-        if is_traced((ts, self.touch_times)):
-            k = jnp.searchsorted(self.touch_times, ts, side="right")
-            values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
-            out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
-        else:
-            ts_np = np.asarray(ts)
-            k = np.searchsorted(np.asarray(self.touch_times), ts_np, side="right")
-            parts = {j: np.asarray(getattr(self.arcs[j], method)(
-                jnp.asarray(ts_np[k == j]))) for j in np.unique(k)}
-            width = next(iter(parts.values())).shape[-1]
-            out = np.empty((ts_np.shape[0], width))
-            for j, values in parts.items():
-                out[k == j] = values
-            out = jnp.asarray(out)
-        return out[0] if t.ndim == 0 else out
-
-    def states(self, t) -> Float[Array, "... n2"]:
-        """The flat states `z(t)` (scalar or 1-D `t`), each from its own arc."""
-        return self._per_arc("states", t)
-
-    def evaluate(self, t):
-        """`(q, y, pq, py)` at `t` (scalar or 1-D), split as `tdstar.Solution` does."""
-        h = self.arcs[0].hamiltonian
-        z = self.states(t)
-        if jnp.ndim(t) == 0:
-            return h.split(z)
-        return tuple(jax.vmap(h.split)(z))
-
-    def controls(self, t) -> Float[Array, "... ny"]:
-        """The optimal controls `u(t)`."""
-        return self._per_arc("controls", t)
+    @property
+    def _breaks(self):
+        return self.touch_times
 
 
 class _Touches(eqx.Module):

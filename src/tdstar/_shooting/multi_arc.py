@@ -29,7 +29,7 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
-from .._bvp.solution import Solution
+from .._bvp.solution import AlongArcs, Solution
 from .._core.checks import (
     check_instance,
     check_int,
@@ -104,7 +104,7 @@ def _arc_hamiltonian(problem, structure) -> Hamiltonian:
                        optimal_controls_fn=_ArcControls(problem, interior))
 
 
-class Arcs(eqx.Module):
+class Arcs(AlongArcs):
     """The result of `tdstar.multi_arc`: an extremal made of arcs.
 
     **Fields:**
@@ -132,31 +132,9 @@ class Arcs(eqx.Module):
     arcs: tuple[Solution, ...]
     structure: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
-    def _per_arc(self, method: str, t):
-        """Each arc's `Solution.<method>` at `t` (scalar or 1-D), taken from the arc
-        that `t` lies on."""
-        t = jnp.asarray(t, dtype=float)
-        ts = jnp.atleast_1d(t)
-        k = jnp.searchsorted(self.switching_times, ts, side="right")
-        values = jnp.stack([getattr(arc, method)(ts) for arc in self.arcs])
-        out = jnp.take_along_axis(values, k[None, :, None], axis=0)[0]
-        return out[0] if t.ndim == 0 else out
-
-    def states(self, t) -> Float[Array, "... n2"]:
-        """The flat states `z(t)` (scalar or 1-D `t`), each from its own arc."""
-        return self._per_arc("states", t)
-
-    def evaluate(self, t):
-        """`(q, y, pq, py)` at `t` (scalar or 1-D), split as `tdstar.Solution` does."""
-        h = self.arcs[0].hamiltonian
-        z = self.states(t)
-        if jnp.ndim(t) == 0:
-            return h.split(z)
-        return tuple(jax.vmap(h.split)(z))
-
-    def controls(self, t) -> Float[Array, "... ny"]:
-        """The controls `u(t)`, at their bounds or interior as the structure says."""
-        return self._per_arc("controls", t)
+    @property
+    def _breaks(self):
+        return self.switching_times
 
 
 def _runs(mask):
