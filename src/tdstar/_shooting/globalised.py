@@ -41,21 +41,10 @@ DAMPED_FLOOR = 1e-4
 ROUND_OFF = 100.0
 
 
-class _Damped(eqx.Module):
-    """`dx -> (J dx, sqrt(lambda) dx)`: the stacked LM system."""
-
-    jac: lx.AbstractLinearOperator
-    damping: jax.Array
-
-    def __call__(self, dx):
-        return self.jac.mv(dx), jnp.sqrt(self.damping) * dx
-
-
 class _State(eqx.Module):
     f_info: optx.FunctionInfo.ResidualJac
     newton: jax.Array
     newton_ok: jax.Array
-    matrix: jax.Array | None  # the Jacobian, materialised once (dense solves)
 
 
 class NewtonOrDamped(optx.AbstractDescent):
@@ -67,37 +56,21 @@ class NewtonOrDamped(optx.AbstractDescent):
 
     linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(well_posed=None)
 
-    @property
-    def _dense(self) -> bool:
-        # lineax's automatic choice materialises the Jacobian (LU): then it is
-        # materialised once here and the damped step reuses it, instead of a
-        # second materialisation of the stacked system (compile time). The block
-        # solver (many segments) keeps the operator.
-        return isinstance(self.linear_solver, lx.AutoLinearSolver)
-
     def init(self, y, f_info_struct):
         # Zeros of the structure's shapes (its static parts kept), as optimistix's
         # own descents start.
         f_info = jtu.tree_map(
             lambda x: jnp.zeros(x.shape, x.dtype)
             if isinstance(x, jax.ShapeDtypeStruct) else x, f_info_struct)
-        n = y.shape[0]
-        matrix = jnp.zeros((f_info.residual.shape[0], n), y.dtype) if self._dense \
-            else None
         return _State(f_info=f_info, newton=jnp.zeros_like(y),
-                      newton_ok=jnp.array(False), matrix=matrix)
+                      newton_ok=jnp.array(False))
 
     def query(self, y, f_info, state):
         del y, state
-        if self._dense:
-            matrix = f_info.jac.as_matrix()
-            operator = lx.MatrixLinearOperator(matrix)
-        else:
-            matrix, operator = None, f_info.jac
-        sol = lx.linear_solve(operator, f_info.residual, self.linear_solver,
+        sol = lx.linear_solve(f_info.jac, f_info.residual, self.linear_solver,
                               throw=False)
         ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        return _State(f_info=f_info, newton=sol.value, newton_ok=ok, matrix=matrix)
+        return _State(f_info=f_info, newton=sol.value, newton_ok=ok)
 
     def step(self, step_size, state):
         r = state.f_info.residual
@@ -107,32 +80,27 @@ class NewtonOrDamped(optx.AbstractDescent):
         damping = jnp.where(jnp.isinf(step_size), jnp.sum(r**2), 1 / safe)
         damping = jnp.maximum(damping, tiny)
         zeros = jnp.zeros_like(state.newton)
+        matrix = state.f_info.jac.as_matrix()  # (a matrix already)
 
         def damped(_):
             # The stacked least-squares system [J; sqrt(lambda) I] dx = [r; 0], by
             # QR (not the normal equations, which square J's condition number).
-            if state.matrix is not None:
-                n = zeros.shape[0]
-                stacked = jnp.concatenate(
-                    [state.matrix, jnp.sqrt(damping) * jnp.eye(n, dtype=r.dtype)])
-                q, upper = jnp.linalg.qr(stacked)
-                dx = jax.scipy.linalg.solve_triangular(
-                    upper, q.T @ jnp.concatenate([r, zeros]))
-                # Singular only where J and r are finite: a non-finite residual (a
-                # node on a singularity of H) is the non-finite machinery's to
-                # report (`nonfinite_state`), as lineax's solve left it.
-                finite_in = (jnp.all(jnp.isfinite(state.matrix))
-                             & jnp.all(jnp.isfinite(r)))
-                ok = jnp.all(jnp.isfinite(dx))
-                failure = optx.RESULTS.where(
-                    finite_in, optx.RESULTS.singular,
-                    optx.RESULTS.promote(lx.RESULTS.nonfinite_input))
-                return dx, optx.RESULTS.where(ok, optx.RESULTS.successful, failure)
-            operator = lx.FunctionLinearOperator(
-                _Damped(state.f_info.jac, damping),
-                jax.eval_shape(lambda: state.newton))
-            sol = lx.linear_solve(operator, (r, zeros), lx.QR(), throw=False)
-            return sol.value, optx.RESULTS.promote(sol.result)
+            n = zeros.shape[0]
+            stacked = jnp.concatenate(
+                [matrix, jnp.sqrt(damping) * jnp.eye(n, dtype=r.dtype)])
+            q, upper = jnp.linalg.qr(stacked)
+            dx = jax.scipy.linalg.solve_triangular(
+                upper, q.T @ jnp.concatenate([r, zeros]))
+            # Singular only where J and r are finite: a non-finite residual (a
+            # node on a singularity of H) is the non-finite machinery's to
+            # report (`nonfinite_state`), as lineax's solve left it.
+            finite_in = (jnp.all(jnp.isfinite(matrix))
+                         & jnp.all(jnp.isfinite(r)))
+            ok = jnp.all(jnp.isfinite(dx))
+            failure = optx.RESULTS.where(
+                finite_in, optx.RESULTS.singular,
+                optx.RESULTS.promote(lx.RESULTS.nonfinite_input))
+            return dx, optx.RESULTS.where(ok, optx.RESULTS.successful, failure)
 
         def full(_):
             return state.newton, optx.RESULTS.successful
@@ -197,15 +165,66 @@ class NewtonFirst(optx.AbstractSearch):
             jnp.where(finite, state.nonfinite_point, y_eval))
 
 
-class _Core(optx.AbstractGaussNewton):
-    """The iterations of `GlobalNewton` (its arguments)."""
+class _CoreState(eqx.Module):
+    """The iteration's state: optimistix's Gauss-Newton state, the Jacobian a
+    matrix (`_residual_and_jacobian`)."""
+
+    first_step: jax.Array
+    y_eval: jax.Array
+    search_state: _SearchState
+    f_info: optx.FunctionInfo.ResidualJac
+    aux: Any
+    descent_state: _State
+    terminate: jax.Array
+    result: optx.RESULTS
+    num_steps: jax.Array
+    num_accepted_steps: jax.Array
+    num_steps_since_acceptance: jax.Array
+
+
+def _residual_and_jacobian(fn, y, args, tags):
+    """The residual at `y`, with its Jacobian materialised by forward mode (the
+    primal once, a tangent per unknown), and the auxiliary output.
+
+    Not optimistix's `jax.linearize` into a `FunctionLinearOperator` (issue 31):
+    that operator carries the linearised program as a static part of the loop's
+    state, so that its `init` traced the flows and their linearisation a second
+    time only to learn that structure (0.8 s of the default solve's 1.8 s of
+    tracing on the obstacle problem), and every `jac.mv` (the trust region's
+    predicted reduction, at every step) was another pass of the tangent flows in
+    the program. A matrix has a structure known from the shapes alone, and its
+    products are products. (Both descents materialise it anyway.)
+    """
+
+    def value(y_):
+        residual, aux = fn(y_, args)
+        return residual, (residual, aux)
+
+    matrix, (residual, aux) = jax.jacfwd(value, has_aux=True)(y)
+    jac = lx.MatrixLinearOperator(matrix, tags)
+    return optx.FunctionInfo.ResidualJac(residual, jac), aux
+
+
+def _cauchy(rtol, atol, norm, y, y_diff, f, f_diff):
+    """optimistix's Cauchy test (`cauchy_termination`) for single arrays: small
+    differences in both the unknowns and the residual."""
+    y_ok = norm(jnp.abs(y_diff) / (atol + rtol * jnp.abs(y))) < 1
+    f_ok = norm(jnp.abs(f_diff) / (atol + rtol * jnp.abs(f))) < 1
+    return y_ok & f_ok
+
+
+class _Core(eqx.Module):
+    """The iterations of `GlobalNewton` (its arguments): optimistix's Gauss-Newton
+    iteration (`optimistix.AbstractGaussNewton`'s `init` and `step`, its search
+    and descent here), on a Jacobian materialised as a matrix
+    (`_residual_and_jacobian`), for unknowns and residuals that are single
+    arrays."""
 
     rtol: float
     atol: float
     norm: Callable = optx.max_norm
     descent: NewtonOrDamped
     search: NewtonFirst
-    verbose: Callable
 
     def __init__(self, rtol: float, atol: float, norm: Callable = optx.max_norm,
                  linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(
@@ -215,7 +234,79 @@ class _Core(optx.AbstractGaussNewton):
         self.norm = norm
         self.descent = NewtonOrDamped(linear_solver=linear_solver)
         self.search = NewtonFirst(growth, optx.ClassicalTrustRegion())
-        self.verbose = _quiet
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        del fn, args, options
+        if not (isinstance(y, jax.Array) and y.ndim == 1
+                and isinstance(f_struct, jax.ShapeDtypeStruct)
+                and len(f_struct.shape) == 1):
+            raise ValueError(
+                "`GlobalNewton` solves for unknowns and residuals that are single "
+                f"1-d arrays (tdstar's shooting); got unknowns {jax.typeof(y)} and "
+                f"a residual {f_struct}.")
+        # Zeros of the shapes: nothing is traced to learn the state's structure.
+        matrix = jnp.zeros(f_struct.shape + y.shape, y.dtype)
+        f_info = optx.FunctionInfo.ResidualJac(
+            jnp.zeros(f_struct.shape, f_struct.dtype),
+            lx.MatrixLinearOperator(matrix, tags))
+        return _CoreState(
+            first_step=jnp.array(True),
+            y_eval=y,
+            search_state=self.search.init(y, f_info),
+            f_info=f_info,
+            aux=jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct),
+            descent_state=self.descent.init(y, f_info),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+            num_steps=jnp.array(0),
+            num_accepted_steps=jnp.array(0),
+            num_steps_since_acceptance=jnp.array(0),
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        # optimistix's `AbstractGaussNewton.step`, but for two things: the
+        # Jacobian (`_residual_and_jacobian`), and the auxiliary output returned,
+        # that of the point accepted at this step (optimistix's gives the one
+        # before it): `optimistix.root_find` tests `|f| < atol` on it, which would
+        # otherwise lag one step behind.
+        del options
+        f_eval_info, aux_eval = _residual_and_jacobian(fn, state.y_eval, args, tags)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step, y, state.y_eval, state.f_info, f_eval_info,
+            state.search_state)
+        num_steps_since_acceptance = jnp.where(
+            accept, 0, state.num_steps_since_acceptance + 1)
+
+        def accepted(descent_state):
+            descent_state = self.descent.query(state.y_eval, f_eval_info,
+                                               descent_state)
+            terminate = _cauchy(self.rtol, self.atol, self.norm, state.y_eval,
+                                state.y_eval - y, f_eval_info.residual,
+                                f_eval_info.residual - state.f_info.residual)
+            return state.y_eval, f_eval_info, aux_eval, descent_state, terminate
+
+        def rejected(descent_state):
+            return y, state.f_info, state.aux, descent_state, jnp.array(False)
+
+        y, f_info, aux, descent_state, terminate = jax.lax.cond(
+            accept, accepted, rejected, state.descent_state)
+        y_descent, descent_result = self.descent.step(step_size, descent_state)
+        result = optx.RESULTS.where(search_result == optx.RESULTS.successful,
+                                    descent_result, search_result)
+        state = _CoreState(
+            first_step=jnp.array(False),
+            y_eval=y + y_descent,
+            search_state=search_state,
+            f_info=f_info,
+            aux=aux,
+            descent_state=descent_state,
+            terminate=terminate,
+            result=result,
+            num_steps=state.num_steps + 1,
+            num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
+            num_steps_since_acceptance=num_steps_since_acceptance,
+        )
+        return y, state, aux
 
     # Newton's own test (optimistix's `Newton`): a full Newton step below
     # `atol + rtol |y|` from a point whose residual is below `atol` ends the solve at
@@ -231,15 +322,9 @@ class _Core(optx.AbstractGaussNewton):
                 & (self.norm(d.newton) < self.atol + self.rtol * self.norm(y))
                 & (self.norm(state.f_info.residual) < self.atol))
 
-    def step(self, fn, y, args, options, state, tags):
-        # The auxiliary output of the point accepted at this step (optimistix's
-        # gives the one before it): `optimistix.root_find` tests `|f| < atol` on
-        # it, which would otherwise lag one step behind.
-        y, state, _ = super().step(fn, y, args, options, state, tags)
-        return y, state, state.aux
-
     def terminate(self, fn, y, args, options, state, tags):
-        done, result = super().terminate(fn, y, args, options, state, tags)
+        del fn, args, options, tags
+        done, result = state.terminate, state.result
         # Damped steps converge more slowly than Newton's (linearly where the
         # solutions are not isolated): a small step there does not mean the next
         # residual is at round-off, so it ends the solve only with the residual
@@ -276,11 +361,7 @@ class _Core(optx.AbstractGaussNewton):
         failed = (result != optx.RESULTS.successful) & search.nonfinite_seen
         y = jnp.where(self._newton_done(y, state), state.y_eval, y)
         y = jnp.where(failed, search.nonfinite_point, y)
-        return super().postprocess(fn, y, aux, args, options, state, tags, result)
-
-
-def _quiet(**kwargs) -> None:
-    """optimistix's `verbose` hook, printing nothing."""
+        return y, aux, {}
 
 
 class GlobalNewton(optx.AbstractRootFinder):
