@@ -14,6 +14,11 @@ from . import (
 from ._bvp.bvp import BVP as BVP, Fixed as Fixed, FreeTime as FreeTime
 from ._bvp.solution import load as load, Solution as Solution
 from ._control.feedback import Feedback as Feedback, feedback as feedback
+from ._control.receding import (
+    receding_horizon as receding_horizon,
+    RecedingHorizon as RecedingHorizon,
+    RecedingRun as RecedingRun,
+)
 from ._control.simulate import ClosedLoop as ClosedLoop, simulate as simulate
 from ._core.results import (
     IntegrationError as IntegrationError,
