@@ -7,10 +7,15 @@ segments x 8 GL3 steps (the solver's default). Measured in one run: the time of
 the backward fields on the 65 step points and the host's conjugate-time check), of
 one gain `K(t)` (jitted), and of `tdstar.simulate` of the closed loop; the final
 distance to the target from a start 0.01-0.03 off rest under the open loop and the
-feedback; and, under a persistent disturbance, the final distance and effort of the
-open loop, the feedback, and a shrinking-horizon loop re-solving every 0.05 warm
-(`examples/sleigh_receding_horizon.py`), with the warm re-solve times. Writes its
-section of BENCHMARKS.md.
+feedback; under a persistent disturbance, the final distance and cost of the open
+loop, the feedback and `tdstar.receding_horizon` (re-solving every 0.05,
+`examples/sleigh_receding_horizon.py`); and the warm re-solves of that loop,
+replayed from its measured states, by four designs: `tdstar.solve` warm-started
+from the previous Solution (the default solver, and RungeKutta with
+ContinuationNewton) and `RecedingHorizon.resolve` (its default 4 x 8 DOP853, and 8
+x 8), each with its compile time (first call) and the accuracy of its plans
+against a fine solve (GL3, 8 x 64 steps) from the same states. Writes its section
+of BENCHMARKS.md.
 
 Run: `TDSTAR_CACHE=0 python benchmarks/bench_feedback.py` (without tdstar's
 persistent cache, so that the first calls include their compilation).
@@ -63,6 +68,69 @@ def timed(fn, repeats):
     return first, statistics.median(times), out
 
 
+def designs(problem, sol, run):
+    """The loop's re-solves replayed by each design: rows of `(name, compile s,
+    median warm ms, max warm ms, iterations, costate error, cost error)`, the
+    errors the largest relative ones against fine solves from the same states."""
+    ts = np.asarray(run.ts)
+    at = [int(np.argmin(np.abs(ts - t))) for t in np.asarray(run.resolve_ts)]
+    states = [(float(ts[i]), np.concatenate([np.asarray(run.q[i]),
+                                             np.asarray(run.y[i])])) for i in at]
+    fine = []
+    for t, x in states:
+        fine.append(tdstar.solve(_bvp(problem, t, x), guess=sol, steps=64))
+
+    def by_solve(**kw):
+        def one(t, x, plan):
+            return tdstar.solve(_bvp(problem, t, x), guess=plan, **kw)
+        return one
+
+    def by_resolve(mpc):
+        def one(t, x, plan):
+            return mpc.resolve(jnp.asarray(t), jnp.asarray(x[:3]), jnp.asarray(x[3:]),
+                               plan)
+        return one
+
+    bvp = _bvp(problem, 0.0, START)
+    rows = []
+    for name, one in (
+        ("`tdstar.solve`, default (GL3, 8 x 8, GlobalNewton)", by_solve()),
+        ("`tdstar.solve`, RungeKutta + ContinuationNewton, 8 x 8",
+         by_solve(integrator=tdstar.RungeKutta(),
+                  root_finder=tdstar.ContinuationNewton())),
+        ("`RecedingHorizon.resolve`, default (DOP853, 4 x 8, chord Newton)",
+         by_resolve(tdstar.RecedingHorizon(bvp, DT, min_horizon=MIN_HORIZON))),
+        ("`RecedingHorizon.resolve`, DOP853, 8 x 8",
+         by_resolve(tdstar.RecedingHorizon(bvp, DT, min_horizon=MIN_HORIZON,
+                                           segments=8))),
+    ):
+        # The first re-solve from the solver's Solution (another node count for
+        # the 4-segment design: compiled for it), then the compile of the shape
+        # every later plan has (the first call timed).
+        plan0 = one(*states[0], sol)
+        tic = time.perf_counter()
+        jax.block_until_ready(one(*states[1], plan0).zs)
+        first = time.perf_counter() - tic
+        times, iterations, e_p, e_c = [], [], 0.0, 0.0
+        for repeat in range(3):
+            plan = plan0
+            for (t, x), ref in zip(states[1:], fine[1:]):
+                tic = time.perf_counter()
+                plan = one(t, x, plan)
+                jax.block_until_ready(plan.zs)
+                times.append(time.perf_counter() - tic)
+                if repeat == 0:
+                    iterations.append(int(plan.iterations))
+                    p, p_ref = np.asarray(plan.zs[0, 5:]), np.asarray(ref.zs[0, 5:])
+                    e_p = max(e_p, float(np.max(np.abs(p - p_ref))
+                                         / np.max(np.abs(p_ref))))
+                    e_c = max(e_c, abs(float(plan.cost) / float(ref.cost) - 1))
+        rows.append((name, first, 1e3 * statistics.median(times),
+                     1e3 * max(times), f"{min(iterations)}-{max(iterations)}",
+                     e_p, e_c))
+    return rows
+
+
 def main() -> None:
     problem = tdstar.chaplygin_sleigh_problem()
     sol = tdstar.solve(_bvp(problem, 0.0, START))
@@ -81,14 +149,16 @@ def main() -> None:
     e_open, e_closed = err(open_loop), err(closed)
 
     out = compare()
+    rows = designs(problem, sol, out["receding horizon loop"][2])
     lines = [
         "## Neighbouring-extremal feedback and receding horizon "
         "(`benchmarks/bench_feedback.py`)",
         "",
-        f"Machine: {machine()}. The sleigh rest to rest, 8 x 8 GL3 steps. Times "
-        "in one run on a shared machine (first call with compilation, "
-        f"TDSTAR_CACHE={os.environ.get('TDSTAR_CACHE', '1')}, then the median of "
-        "warm calls).",
+        "Command: `TDSTAR_CACHE=0 python benchmarks/bench_feedback.py` (from a "
+        f"snapshot of the repository). Machine: {machine()}. The sleigh rest to "
+        "rest, 8 x 8 GL3 steps. Times in one run on a shared machine (first call "
+        f"with compilation, TDSTAR_CACHE={os.environ.get('TDSTAR_CACHE', '1')}, "
+        "then the median of warm calls).",
         "",
         "| what | first call | warm (median) |",
         "| --- | --- | --- |",
@@ -106,21 +176,37 @@ def main() -> None:
         "was at most 1%).",
         "",
         f"Under the persistent disturbance d = {tuple(float(v) for v in DISTURBANCE)}"
-        " added to the controls, from rest; the receding horizon re-solves every "
-        f"{DT} on the remaining horizon (none under {MIN_HORIZON}), warm from the "
-        "previous Solution; effort is the controller's `int |u|^2 / 2` "
-        "(trapezoidal rule on the output times):",
+        " added to the controls, from rest; `tdstar.receding_horizon` re-solves "
+        f"every {DT} on the remaining horizon (none under {MIN_HORIZON}: there the "
+        "last plan's feedback runs, or with `final=\"plan\"` its open loop), warm "
+        "from the previous plan; cost is the controller's `int |u|^2 / 2` "
+        "(integrated with the plant for the receding horizon, the trapezoidal rule "
+        "on 801 output times for the others):",
         "",
     ]
     lines += report(out)
     lines += [
         "",
-        "The receding horizon's warm re-solves are GL3 Newton solves (3-4 "
-        "iterations), far from issue 37's 1 ms goal on this machine; the faster "
-        "configuration for warm starts (README: `tdstar.RungeKutta()` with "
-        "`tdstar.ContinuationNewton()`) was not tried here. Applying each plan "
-        "through its own feedback between re-solves and over the last stretch "
-        "(where no re-solve converged) is what brings the loop to the target.",
+        "The loop's warm re-solves replayed from its measured states, one design "
+        "per row (3 passes over the 18 re-solves after the first; compile: the first call; errors: "
+        "the largest over the re-solves, relative, of the initial costate and the "
+        "cost against a GL3 8 x 64 solve from the same state):",
+        "",
+        "| design | compile | warm median | warm max | iterations | costate error "
+        "| cost error |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, first, med, worst, its, e_p, e_c in rows:
+        lines.append(f"| {name} | {first:.1f} s | {med:.2f} ms | {worst:.2f} ms | "
+                     f"{its} | {e_p:.1e} | {e_c:.1e} |")
+    lines += [
+        "",
+        "`tdstar.solve` pays per call for its Python (argument checks, BVP and "
+        "guess preparation on the host: ~2 ms for the guess alone) and for what "
+        "its compiled solve does beyond the root find (the cost-error pass, the "
+        "globalised root finder's branches). `RecedingHorizon.resolve` is one "
+        "`jax.jit` of arrays: the warm start (the previous plan flowed to the new "
+        "nodes), the chord-Newton root find and the final pass, nothing else.",
     ]
     text = "\n".join(lines)
     print(text)

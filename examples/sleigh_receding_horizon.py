@@ -7,21 +7,23 @@ know of push it (added to its controls). Four controllers:
 
 - the open loop: the extremal's controls `u*(t)`;
 - the feedback `tdstar.feedback(sol)`: `u*(t) + K(t) (x - x*(t))`, no solve online;
-- a shrinking-horizon loop (receding horizon with the end fixed): every `dt`, the
-  problem re-solved from the measured state on `[t_k, t1]` (`tdstar.solve`
-  warm-started from the previous Solution: the BVP's new start and times reuse its
-  compiled program), its controls applied until the next measurement; no re-solve
-  on a horizon under `MIN_HORIZON` (there the last plan runs open loop);
-- the same loop with each plan applied through its own feedback
-  (`tdstar.feedback(plan)`) between re-solves and over the last stretch.
+- `tdstar.receding_horizon` (a shrinking horizon, the end fixed): every `dt`, the
+  problem re-solved on `[t_k, t1]` from the measured state (`RecedingHorizon.resolve`:
+  warm from the previous plan, 4 segments of 8 DOP853 steps, chord Newton), its
+  controls applied until the next measurement; no re-solve on a horizon under
+  `MIN_HORIZON`: there the last plan's own feedback runs to `t1`. The whole loop,
+  plant and re-solves, is one compiled program;
+- the same loop with the last plan's open loop over the last stretch
+  (`final="plan"`): what the re-solves alone achieve.
 
-The plant is `tdstar.simulate` (adaptive Tsit5, 1e-10) with the disturbed controls.
-The script prints each controller's final distance to the target and its effort
-`int |u|^2 / 2 dt` (the controller's output, not the disturbance) against the
-open-loop optimum, the re-solves' warm times, and draws the paths and the controls.
+The plant is the problem's controlled system (adaptive Tsit5, 1e-10) with the
+disturbed controls. The script prints each controller's final distance to the
+target and its cost `int |u|^2 / 2 dt` (the controller's output, not the
+disturbance) against the open-loop optimum, the warm re-solve times, and draws the
+paths and the controls.
 
-Run: `python examples/sleigh_receding_horizon.py [--out output]` (a minute or two
-on two cores, most of it compilation).
+Run: `python examples/sleigh_receding_horizon.py [--out output]` (a few minutes on
+two cores, nearly all of it compilation).
 """
 
 import argparse
@@ -47,10 +49,9 @@ DT = 0.05  # the re-solve period
 # No re-solve on a horizon shorter than this: from t = 0.95 (horizon 0.05) Newton
 # warm from the previous plan did not converge (residual 8.7e-4 after 64
 # iterations): on a short horizon the sleigh's sideways error needs large
-# manoeuvres, far from the previous plan. The last plan is kept instead.
+# manoeuvres, far from the previous plan. The last plan's feedback runs instead.
 MIN_HORIZON = 0.1
-POINTS = 41  # output times per re-solve period
-HOLD = 1e-3  # the feedbacks' hold before t1
+POINTS = 40  # output times per re-solve period
 
 
 class Disturbed(eqx.Module):
@@ -63,16 +64,8 @@ class Disturbed(eqx.Module):
         return self.controller(t, q, y) + self.d
 
 
-class Plan(eqx.Module):
-    """A Solution's own controls, whatever the state (one re-solve's open loop)."""
-
-    sol: tdstar.Solution
-
-    def __call__(self, t, q, y):
-        return self.sol.controls(t)
-
-
-NAMES = ("open loop", "feedback", "receding horizon", "receding horizon + feedback")
+NAMES = ("open loop", "feedback", "receding horizon",
+         "receding horizon, last plan open loop")
 
 
 def _bvp(problem, t0, x0):
@@ -81,8 +74,8 @@ def _bvp(problem, t0, x0):
 
 
 def _effort(ts, u):
-    # The trapezoidal rule on the output times (the controls are smooth between
-    # re-solves; a jump at a re-solve falls on a shared output time).
+    # The trapezoidal rule on the 801 output times of `tdstar.simulate` (the
+    # receding-horizon loop integrates its cost with the plant instead).
     return float(np.sum(0.5 * (ts[1:] - ts[:-1])
                         * 0.5 * (np.sum(u[1:] ** 2, 1) + np.sum(u[:-1] ** 2, 1))))
 
@@ -96,75 +89,92 @@ def run_fixed(problem, controller, d, x0=START, points=801):
     return ts, x, np.asarray(r.u) - d
 
 
-def receding_horizon(problem, sol, d, x0=START, dt=DT, with_feedback=False):
-    """The shrinking-horizon loop: `(ts, x, u, warm_times, iterations)`, the warm
-    times those of the re-solves after the first (which compiles). With
-    `with_feedback`, each plan is applied through its own neighbouring-extremal
-    feedback (`tdstar.feedback(plan)`, built after each re-solve) rather than open
-    loop."""
-    steps = int(round(1.0 / dt))
-    plan, x = sol, np.asarray(x0, float)
-    controller = tdstar.feedback(sol, hold=HOLD) if with_feedback else Plan(sol)
-    ts_all, xs_all, us_all, times, iterations = [], [], [], [], []
-    for k in range(steps):
-        t_k = k * dt
-        if k > 0 and 1.0 - t_k >= MIN_HORIZON - 1e-12:
-            # (The first plan is the extremal itself.)
+def controller(problem, sol, final="feedback"):
+    """The shrinking-horizon configuration of this example."""
+    return tdstar.RecedingHorizon(_bvp(problem, 0.0, START), DT,
+                                  min_horizon=MIN_HORIZON, final=final)
+
+
+def warm_times(mpc, sol, run, repeats=3):
+    """`(first, times, iterations)`: the first `mpc.resolve` on the plans' shape
+    (its compilation) and the warm re-solves of the loop `run` after its first,
+    replayed from its measured states, each from the previous plan, `repeats`
+    times over."""
+    ts = np.asarray(run.ts)
+    at = [int(np.argmin(np.abs(ts - t))) for t in np.asarray(run.resolve_ts)]
+    q, y = jnp.asarray(run.q), jnp.asarray(run.y)
+    # The first re-solve from the solver's Solution (8 segments: compiled for that
+    # shape), then the first from a 4-segment plan, the shape of every later one.
+    plan0 = mpc.resolve(ts[at[0]], q[at[0]], y[at[0]], sol)
+    tic = time.perf_counter()
+    jax.block_until_ready(mpc.resolve(ts[at[1]], q[at[1]], y[at[1]], plan0).zs)
+    first = time.perf_counter() - tic
+    times, iterations = [], []
+    for _ in range(repeats):
+        plan = plan0
+        for i in at[1:]:
+            t = jnp.asarray(ts[i])
             tic = time.perf_counter()
-            plan = tdstar.solve(_bvp(problem, t_k, x), guess=plan)
+            plan = mpc.resolve(t, q[i], y[i], plan)
             jax.block_until_ready(plan.zs)
             times.append(time.perf_counter() - tic)
             iterations.append(int(plan.iterations))
-            # The gain held over the last 1e-3 as for the first plan (the default
-            # hold is relative to the horizon, and the gain's growth is not).
-            controller = (tdstar.feedback(plan, hold=HOLD) if with_feedback
-                          else Plan(plan))
-        ts = np.linspace(t_k, t_k + dt, POINTS)
-        r = tdstar.simulate(problem, t_k, t_k + dt, x[:3], x[3:],
-                            Disturbed(controller, jnp.asarray(d)),
-                            ts=jnp.asarray(ts))
-        xs = np.concatenate([np.asarray(r.q), np.asarray(r.y)], axis=1)
-        ts_all.append(ts[:-1] if k < steps - 1 else ts)
-        xs_all.append(xs[:-1] if k < steps - 1 else xs)
-        us_all.append((np.asarray(r.u) - d)[:-1] if k < steps - 1
-                      else np.asarray(r.u) - d)
-        x = xs[-1]
-    return (np.concatenate(ts_all), np.concatenate(xs_all), np.concatenate(us_all),
-            np.asarray(times[1:]), np.asarray(iterations))
+    return first, np.asarray(times), np.asarray(iterations)
+
+
+def loop(mpc, sol, d, x0=START):
+    """`(ts, x, u, cost, run)` of `tdstar.receding_horizon` under `d`."""
+    run = tdstar.receding_horizon(mpc, sol, q0=x0[:3], y0=x0[3:],
+                                  disturbance=jnp.asarray(d), points=POINTS)
+    x = np.concatenate([np.asarray(run.q), np.asarray(run.y)], axis=1)
+    return np.asarray(run.ts), x, np.asarray(run.u), float(run.cost), run
 
 
 def compare(d=DISTURBANCE):
-    """Solve, build the feedback, run the three controllers; returns a dict."""
+    """Solve, build the feedback, run the four controllers; returns a dict."""
     problem = tdstar.chaplygin_sleigh_problem()
     sol = tdstar.solve(_bvp(problem, 0.0, START))
     fb = tdstar.feedback(sol)
     out = {"optimum": float(sol.cost), "sol": sol}
-    out["open loop"] = run_fixed(problem, fb.open_loop(), d)
-    out["feedback"] = run_fixed(problem, fb, d)
-    ts, x, u, warm, iterations = receding_horizon(problem, sol, d)
-    out["receding horizon"] = (ts, x, u)
-    out["warm"], out["iterations"] = warm, iterations
-    ts, x, u, _, _ = receding_horizon(problem, sol, d, with_feedback=True)
-    out["receding horizon + feedback"] = (ts, x, u)
+    for name, c in (("open loop", fb.open_loop()), ("feedback", fb)):
+        ts, x, u = run_fixed(problem, c, d)
+        out[name] = (ts, x, u, _effort(ts, u))
+    for name, final in (("receding horizon", "feedback"),
+                        ("receding horizon, last plan open loop", "plan")):
+        mpc = controller(problem, sol, final)
+        tic = time.perf_counter()
+        ts, x, u, cost, run = loop(mpc, sol, d)
+        first = time.perf_counter() - tic
+        tic = time.perf_counter()
+        jax.block_until_ready(loop(mpc, sol, d)[-1])
+        out[name] = (ts, x, u, cost)
+        out[name + " loop"] = (first, time.perf_counter() - tic, run)
+    mpc = controller(problem, sol)
+    out["warm"] = warm_times(mpc, sol, out["receding horizon loop"][2])
     return out
 
 
 def report(out) -> list[str]:
-    lines = [f"open-loop optimum (no disturbance): effort {out['optimum']:.6f}", "",
-             "| controller | final distance to the target | effort | effort / "
+    lines = [f"open-loop optimum (no disturbance): cost {out['optimum']:.6f}", "",
+             "| controller | final distance to the target | cost | cost / "
              "optimum |", "| --- | --- | --- | --- |"]
     for name in NAMES:
-        ts, x, u = out[name]
-        effort = _effort(ts, u)
+        ts, x, u, cost = out[name]
         lines.append(f"| {name} | {np.linalg.norm(x[-1] - END):.2e} | "
-                     f"{effort:.6f} | {effort / out['optimum']:.4f} |")
-    warm = out["warm"]
-    lines.append("")
-    lines.append(
-        f"receding horizon: {len(out['iterations'])} warm re-solves every {DT} "
-        f"(the first compiles), median {1e3 * statistics.median(warm):.1f} ms, "
-        f"max {1e3 * np.max(warm):.1f} ms, Newton iterations "
-        f"{int(np.min(out['iterations']))}-{int(np.max(out['iterations']))}")
+                     f"{cost:.6f} | {cost / out['optimum']:.4f} |")
+    first, warm, iterations = out["warm"]
+    loop_first, loop_warm, run = out["receding horizon loop"]
+    lines += ["", (
+        f"receding horizon: {len(run.resolve_ts)} re-solves every {DT} (none on a "
+        f"horizon under {MIN_HORIZON}), all converged: "
+        f"{bool(np.all(np.asarray(run.converged)))}; replayed one by one with "
+        f"`RecedingHorizon.resolve`: first call {first:.1f} s (compilation), then "
+        f"median {1e3 * statistics.median(warm):.2f} ms, max "
+        f"{1e3 * np.max(warm):.2f} ms ({len(warm)} warm re-solves: 3 passes over "
+        f"the {len(run.resolve_ts) - 1} after the first), "
+        f"{int(np.min(iterations))}-{int(np.max(iterations))} chord-Newton "
+        f"corrections; the whole closed loop in one program: first call "
+        f"{loop_first:.1f} s, then {loop_warm:.2f} s")]
     return lines
 
 
@@ -181,7 +191,7 @@ def figures(out_dir, out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5))
     sol = out["sol"]
     ts = np.linspace(0.0, 1.0, 401)
     q, _, _, _ = sol.evaluate(jnp.asarray(ts))
@@ -190,7 +200,7 @@ def figures(out_dir, out):
             label="extremal (no disturbance)")
     styles = dict(zip(NAMES, ("C3--", "C0-", "C2-.", "C1:")))
     for name, style in styles.items():
-        _, x, _ = out[name]
+        _, x, _, _ = out[name]
         ax.plot(x[:, 0], x[:, 1], style, lw=1.2, label=name)
     ax.plot([0, 1], [0, 1], "ko")
     ax.set_xlim(-0.1, 1.2)
@@ -207,12 +217,23 @@ def figures(out_dir, out):
         ax.plot(ts, u_nom[:, c], "k" + dash, lw=2,
                 label=f"extremal u{c + 1}")
         for name, style in styles.items():
-            t_run, _, u = out[name]
+            t_run, _, u, _ = out[name]
             ax.plot(t_run, u[:, c], style[:2] + dash, lw=1,
                     label=name if c == 0 else None)
     ax.set_xlabel("t")
     ax.set_ylabel("u (the controller's, without d)")
     ax.set_title("controls: u1 solid, u2 dotted")
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    for name, style in styles.items():
+        t_run, x, _, _ = out[name]
+        ax.semilogy(t_run, np.linalg.norm(x - END, axis=1), style, lw=1.2,
+                    label=name)
+    for t in np.asarray(out["receding horizon loop"][2].resolve_ts):
+        ax.axvline(t, color="0.85", lw=0.5, zorder=0)
+    ax.set_xlabel("t (grey: the re-solve times)")
+    ax.set_ylabel("|x(t) - x_end|")
+    ax.set_title("distance to the target")
     ax.legend(fontsize=8)
     fig.tight_layout()
     path = os.path.join(out_dir, "sleigh_receding_horizon.png")
