@@ -82,7 +82,7 @@ def designs(problem, sol, run):
 
     def by_solve(**kw):
         def one(t, x, plan):
-            return tdstar.solve(_bvp(problem, t, x), guess=plan, **kw)
+            return tdstar.solve(_bvp(problem, t, x), guess=plan, throw=False, **kw)
         return one
 
     def by_resolve(mpc):
@@ -96,8 +96,10 @@ def designs(problem, sol, run):
     for name, one in (
         ("`tdstar.solve`, default (GL3, 8 x 8, GlobalNewton)", by_solve()),
         ("`tdstar.solve`, RungeKutta + ContinuationNewton, 8 x 8",
+         # (Its default tolerances, 1e-12 on the unknowns, stalled at round-off
+         # here: residual 3.6e-15, but no step under them in 64 iterations.)
          by_solve(integrator=tdstar.RungeKutta(),
-                  root_finder=tdstar.ContinuationNewton())),
+                  root_finder=tdstar.ContinuationNewton(rtol=1e-10, atol=1e-10))),
         ("`RecedingHorizon.resolve`, default (DOP853, 4 x 8, chord Newton)",
          by_resolve(tdstar.RecedingHorizon(bvp, DT, min_horizon=MIN_HORIZON))),
         ("`RecedingHorizon.resolve`, DOP853, 8 x 8",
@@ -111,7 +113,7 @@ def designs(problem, sol, run):
         tic = time.perf_counter()
         jax.block_until_ready(one(*states[1], plan0).zs)
         first = time.perf_counter() - tic
-        times, iterations, e_p, e_c = [], [], 0.0, 0.0
+        times, iterations, e_p, e_c, failed = [], [], 0.0, 0.0, 0
         for repeat in range(3):
             plan = plan0
             for (t, x), ref in zip(states[1:], fine[1:]):
@@ -120,6 +122,7 @@ def designs(problem, sol, run):
                 jax.block_until_ready(plan.zs)
                 times.append(time.perf_counter() - tic)
                 if repeat == 0:
+                    failed += not bool(plan.converged)
                     iterations.append(int(plan.iterations))
                     p, p_ref = np.asarray(plan.zs[0, 5:]), np.asarray(ref.zs[0, 5:])
                     e_p = max(e_p, float(np.max(np.abs(p - p_ref))
@@ -127,7 +130,7 @@ def designs(problem, sol, run):
                     e_c = max(e_c, abs(float(plan.cost) / float(ref.cost) - 1))
         rows.append((name, first, 1e3 * statistics.median(times),
                      1e3 * max(times), f"{min(iterations)}-{max(iterations)}",
-                     e_p, e_c))
+                     e_p, e_c, failed))
     return rows
 
 
@@ -193,12 +196,12 @@ def main() -> None:
         "cost against a GL3 8 x 64 solve from the same state):",
         "",
         "| design | compile | warm median | warm max | iterations | costate error "
-        "| cost error |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| cost error | not converged |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for name, first, med, worst, its, e_p, e_c in rows:
+    for name, first, med, worst, its, e_p, e_c, failed in rows:
         lines.append(f"| {name} | {first:.1f} s | {med:.2f} ms | {worst:.2f} ms | "
-                     f"{its} | {e_p:.1e} | {e_c:.1e} |")
+                     f"{its} | {e_p:.1e} | {e_c:.1e} | {failed} |")
     lines += [
         "",
         "`tdstar.solve` pays per call for its Python (argument checks, BVP and "

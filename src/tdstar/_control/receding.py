@@ -31,6 +31,7 @@ horizon under `min_horizon`: the last plan's neighbouring-extremal feedback
 (`tdstar.feedback`, computed in the same program) runs over the last stretch.
 """
 
+import copy
 import functools as ft
 import math
 import weakref
@@ -181,13 +182,14 @@ class RecedingHorizon(eqx.Module):
         # (A `jax.jit` of arrays, this configuration closed over: `eqx.filter_jit`
         # of the whole Module would flatten the BVP and its Hamiltonian on every
         # call, ~0.3 ms on the sleigh, as much as the re-solve itself.)
-        out = _compiled(self)(t, q, y, plan.ts, plan.zs, args)
-        converged, result, iterations, residual, cost, ts, zs = out
-        return Solution(converged=converged, result=result,
-                        iterations=iterations,
-                        residual=residual, cost=cost, ts=ts, zs=zs,
-                        hamiltonian=self.bvp.hamiltonian, args=args,
-                        integrator=self.integrator, steps=self.steps)
+        fn, template = _compiled(self)
+        out = fn(t, q, y, plan.ts, plan.zs, args)
+        # The Solution as a copy of a template with its arrays set: its
+        # `__init__` (field checks) cost ~0.08 ms a call on the sleigh.
+        sol = copy.copy(template)
+        for name, value in zip(_OUTPUTS + ("args",), out + (args,)):
+            object.__setattr__(sol, name, value)
+        return sol
 
 
 def _positive(name, value) -> float:
@@ -261,24 +263,33 @@ def _root_find(shooting, root_finder, u0, args, max_steps):
                           root_finder, u0, args, max_steps=max_steps, throw=False)
 
 
+_OUTPUTS = ("converged", "result", "iterations", "residual", "cost", "ts", "zs")
+
+
 def _resolve_arrays(mpc, t, q, y, plan_ts, plan_zs, args):
     sol = _resolve_traced(mpc, t, jnp.concatenate([q, y]), plan_ts, plan_zs, args)
-    return (sol.converged, sol.result, sol.iterations, sol.residual, sol.cost,
-            sol.ts, sol.zs)
+    return tuple(getattr(sol, name) for name in _OUTPUTS)
 
 
-# One compiled re-solve per configuration object, dropped with it.
-_COMPILED: dict[int, Callable] = {}
+# One compiled re-solve per configuration object, dropped with it, and the
+# template of the Solutions it returns.
+_COMPILED: dict[int, tuple[Callable, Solution]] = {}
 
 
-def _compiled(mpc: RecedingHorizon) -> Callable:
+def _compiled(mpc: RecedingHorizon) -> tuple[Callable, Solution]:
     key = id(mpc)
-    fn = _COMPILED.get(key)
-    if fn is None:
-        fn = jax.jit(ft.partial(_resolve_arrays, mpc))
-        _COMPILED[key] = fn
+    entry = _COMPILED.get(key)
+    if entry is None:
+        zero = jnp.zeros(())
+        template = Solution(
+            converged=jnp.asarray(False), result=RESULTS.successful,
+            iterations=jnp.asarray(0), residual=zero, cost=zero, ts=zero, zs=zero,
+            hamiltonian=mpc.bvp.hamiltonian, integrator=mpc.integrator,
+            steps=mpc.steps)
+        entry = (jax.jit(ft.partial(_resolve_arrays, mpc)), template)
+        _COMPILED[key] = entry
         weakref.finalize(mpc, _COMPILED.pop, key, None)
-    return fn
+    return entry
 
 
 class RecedingRun(eqx.Module):
