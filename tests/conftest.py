@@ -68,6 +68,13 @@ if "TDSTAR_TEST_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["TDSTAR_TEST_CACHE_DIR"],
                     ignore_errors=True)
 os.environ["TDSTAR_CACHE_DIR"] = os.environ["TDSTAR_TEST_CACHE_DIR"]
+# A program found by its call key (src/tdstar/_core/fingerprint.py: loaded without
+# tracing) is traced anyway in the tests, and its text key compared with the entry
+# found: an unequal one fails the test that called it. The whole suite thus checks
+# that equal call keys are equal programs, at the cost of the tracing the call keys
+# save elsewhere (tests/test_call_keys.py and tests/test_cache.py test the path
+# without the check).
+os.environ.setdefault("TDSTAR_CACHE_CHECK_CALLS", "1")
 
 
 # Python's cyclic garbage collector, at its default thresholds (700, 10, 10), ran a

@@ -44,8 +44,10 @@ def folder(tmp_path, monkeypatch):
     cache._private.cache_clear()
 
 
-def entries(folder):
-    return sorted(os.listdir(folder)) if os.path.isdir(folder) else []
+def entries(folder, kind=".xla"):
+    """The entries of `kind`: `.xla` the programs, `.call` their call keys."""
+    return sorted(e for e in os.listdir(folder) if e.endswith(kind)) \
+        if os.path.isdir(folder) else []
 
 
 def raw(x, n):
@@ -290,10 +292,13 @@ CHILD = textwrap.dedent("""
     import json, sys
     import jax
     jax.config.update("jax_enable_x64", True)
-    loads = []
+    loads, traced = [], []
     jax.monitoring.register_event_time_span_listener(
         lambda event, s, t, **kw: loads.append(kw.get("fun_name"))
         if event == "/tdstar/cache/load" else None)
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, d, **kw: traced.append(kw.get("fun_name"))
+        if event == "/jax/core/compile/jaxpr_trace_duration" else None)
     import numpy as np
     import tdstar
     bvp = tdstar.BVP(tdstar.chaplygin_sleigh(1.2, 0.8, 0.5), 0.0, 1.0,
@@ -301,17 +306,21 @@ CHILD = textwrap.dedent("""
                      tdstar.Fixed(q=[1.0, 0.5, 0.3], y=[0.0, 1.0]))
     sol = tdstar.solve(bvp, segments=2, steps=4)
     zs = np.asarray(sol.zs)
-    print(json.dumps(dict(loads=loads, cost=float(sol.cost).hex(),
+    print(json.dumps(dict(loads=loads, traced=traced, cost=float(sol.cost).hex(),
                           zs=[float(v).hex() for v in zs.ravel()])))
 """)
 
 
 def test_same_bits_from_a_cached_and_an_uncached_process(tmp_path):
-    """A solve in three fresh processes: without the cache, with an empty one
-    (compiled, written), and with it filled (loaded): the same bits."""
+    """A solve in fresh processes: without the cache, with an empty one (compiled,
+    written), and with it filled: loaded by its call without tracing it
+    (`_core/fingerprint.py`), loaded by its call with the check that traces it and
+    compares its text key with the entry found, and loaded by its text with call
+    keys off. The same bits in all."""
 
     def start(**env):
-        full = {k: v for k, v in os.environ.items() if k != cache.CACHE_VARIABLE}
+        full = {k: v for k, v in os.environ.items()
+                if k not in (cache.CACHE_VARIABLE, cache.CHECK_VARIABLE)}
         full.update({cache.CACHE_DIR_VARIABLE: str(tmp_path)}, **env)
         return subprocess.Popen([sys.executable, "-c", CHILD], env=full, text=True,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -324,8 +333,17 @@ def test_same_bits_from_a_cached_and_an_uncached_process(tmp_path):
     # (The first two side by side: they share nothing.)
     uncached, writing = start(TDSTAR_CACHE="0"), start()
     uncached, writing = result(uncached), result(writing)
-    loading = result(start())
+    loading, checked, by_text = start(), start(**{cache.CHECK_VARIABLE: "1"}), \
+        start(**{cache.CALLS_VARIABLE: "0"})
+    loading, checked, by_text = result(loading), result(checked), result(by_text)
     assert uncached["loads"] == [] and writing["loads"] == []
-    assert "compiled_solve" in loading["loads"]
-    assert uncached["cost"] == writing["cost"] == loading["cost"]
-    assert uncached["zs"] == writing["zs"] == loading["zs"]
+    assert "compiled_solve" in writing["traced"]
+    for run in (loading, checked, by_text):
+        assert "compiled_solve" in run["loads"]
+        assert uncached["cost"] == run["cost"] and uncached["zs"] == run["zs"]
+    # Found by its call: not traced (nor is any other program it loaded; what it
+    # traces are the few eager operations around them).
+    assert not set(loading["loads"]) & set(loading["traced"])
+    assert "compiled_solve" in checked["traced"]
+    assert "compiled_solve" in by_text["traced"]
+    assert uncached["cost"] == writing["cost"] and uncached["zs"] == writing["zs"]

@@ -48,7 +48,9 @@ import collections
 import functools as ft
 import hashlib
 import importlib.metadata
+import io
 import os
+import pickle
 import platform
 import re
 import sys
@@ -63,10 +65,16 @@ import jax
 import jax.tree_util as jtu
 import jaxlib
 
+from .fingerprint import call_key, Unknown
+
 
 CACHE_VARIABLE = "TDSTAR_CACHE"
 CACHE_DIR_VARIABLE = "TDSTAR_CACHE_DIR"
 SIZE_VARIABLE = "TDSTAR_CACHE_MAX_MB"
+CALLS_VARIABLE = "TDSTAR_CACHE_CALLS"
+# Set (by the tests): a program found by its call is traced too, and its text key
+# checked against the entry found (`_CallKeys.load`).
+CHECK_VARIABLE = "TDSTAR_CACHE_CHECK_CALLS"
 # The most the entries of all versions may take together, in MB, before the least
 # recently used are deleted (down to 80% of it).
 _MAX_MB = 1024
@@ -144,14 +152,19 @@ def _on(device, args) -> bool:
     return True
 
 
+def _device_key(device) -> str:
+    """The versions, device and flags an executable is compiled for."""
+    client = device.client
+    return "\0".join((str(_LAYOUT), jax.__version__, jaxlib.__version__,
+                      _tdstar_version(), device.platform, client.platform_version,
+                      device.device_kind,
+                      _host() if device.platform == "cpu" else "",
+                      os.environ.get("XLA_FLAGS", "")))
+
+
 def _key(text: str, options, device) -> str:
     h = hashlib.sha256()
-    client = device.client
-    for part in (str(_LAYOUT), jax.__version__, jaxlib.__version__, _tdstar_version(),
-                 device.platform, client.platform_version, device.device_kind,
-                 _host() if device.platform == "cpu" else "",
-                 os.environ.get("XLA_FLAGS", ""),
-                 repr(sorted((options or {}).items())), text):
+    for part in (_device_key(device), repr(sorted((options or {}).items())), text):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()
@@ -256,7 +269,7 @@ def _trim(folder: str) -> None:
             if sub.is_dir(follow_symlinks=False):
                 for entry in os.scandir(sub.path):
                     stat = entry.stat(follow_symlinks=False)
-                    if entry.name.endswith(".xla"):
+                    if entry.name.endswith((".xla", ".call")):
                         entries.append((stat.st_mtime, stat.st_size, entry.path))
                     elif (entry.name.startswith(".tmp-")
                           and stat.st_mtime < time.time() - 3600):
@@ -315,6 +328,12 @@ def _arguments(lowered) -> str | None:
 
 
 def compile_cached(lowered, compiler_options=None, args=()):
+    """`lowered.compile(compiler_options)` through tdstar's persistent cache
+    (`_compile_cached`'s program)."""
+    return _compile_cached(lowered, compiler_options, args)[0]
+
+
+def _compile_cached(lowered, compiler_options=None, args=()):
     """`lowered.compile(compiler_options)` for an `eqx.filter_jit` function's
     `Lowered`, through tdstar's persistent cache (the module's docstring): loaded if
     this exact program was compiled before, else compiled and written; `None` where
@@ -323,11 +342,14 @@ def compile_cached(lowered, compiler_options=None, args=()):
 
     `args` are the call's arguments, to check that they are on the one device the
     cache serves. A failure to read or write the cache falls back on compiling.
+
+    **Returns:** `(program, entry)`, `entry` the entry's file and the program's text
+    where it is on disk (read or just written), else `None`.
     """
     folder = cache_folder()
     device = _device() if folder is not None else None
     if device is None or not _on(device, args):
-        return None
+        return None, None
     from jax.experimental import serialize_executable
 
     inner = lowered.lowered
@@ -335,12 +357,12 @@ def compile_cached(lowered, compiler_options=None, args=()):
     try:
         text = inner.as_text()
     except Exception:
-        return None
+        return None, None
     if _CALLBACK.search(text):  # (equinox's runtime errors are callbacks too)
-        return None
+        return None, None
     layout = _arguments(inner)
     if layout is None:  # which arguments it reads unknown: not for the cache
-        return None
+        return None, None
     module = re.match(r"module @(?:jit_)?([\w.\-]+)", text)
     name = module.group(1) if module else "program"
     path = os.path.join(folder, _key(text + layout, compiler_options, device) + ".xla")
@@ -357,17 +379,18 @@ def compile_cached(lowered, compiler_options=None, args=()):
             _used(path)
             _span("/tdstar/cache/load", start, name)
             return _Loaded(loaded, lowered.info, lowered.preprocess,
-                           lowered.postprocess)
+                           lowered.postprocess), (path, text)
     compiled = lowered.compile(compiler_options)
     start = time.time()
     try:
         payload = serialize_executable.serialize(compiled.compiled)[0]
     except Exception:  # not serialisable (closed-over constants, a backend without)
-        return compiled
-    if _write(folder, path, payload):
+        return compiled, None
+    written = _write(folder, path, payload)
+    if written:
         _trim(folder)
     _span("/tdstar/cache/write", start, name)
-    return compiled
+    return compiled, (path, text) if written else None
 
 
 def _spec(leaf):
@@ -396,12 +419,200 @@ class _Same:
         return isinstance(other, _Same) and other.obj is self.obj
 
 
+class _Pickler(pickle.Pickler):
+    """Pickles a loaded program's output structure with the objects of the call
+    (`Walk.objects`) by their index: the later process puts its own in their place."""
+
+    def __init__(self, file, walk):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self._index = {id(obj): i for i, obj in enumerate(walk.objects)}
+
+    def persistent_id(self, obj):
+        if isinstance(obj, (str, bytes, int, float, bool, type(None), tuple, list,
+                            dict)):
+            return None
+        index = self._index.get(id(obj))
+        if index is not None:
+            return index
+        # A library's own object that its module holds (equinox's `MISSING`
+        # sentinel, compared by identity): by its name, not a copy.
+        module = sys.modules.get(getattr(type(obj), "__module__", None) or "")
+        if module is not None and not isinstance(obj, type):
+            for name, value in vars(module).items():
+                if value is obj:
+                    return ("global", module.__name__, name)
+        return None
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, file, walk):
+        super().__init__(file)
+        self._objects = walk.objects
+
+    def persistent_load(self, index):
+        if isinstance(index, tuple):
+            _, module, name = index
+            return getattr(sys.modules[module], name)
+        return self._objects[index]
+
+
+# The targets of a program's custom calls, in its text.
+_CUSTOM_CALL = re.compile(r"custom_call\s*@([\w.\-]+)")
+
+
+@ft.cache
+def _ready_lapack() -> None:
+    """Ready LAPACK's kernels, as JAX's lowering of a LAPACK call does
+    (`jaxlib.lapack.prepare_lapack_call`): once per process."""
+    import numpy as np
+    from jaxlib import lapack
+
+    lapack.prepare_lapack_call("getrf_ffi", np.dtype(np.float64))
+
+
+def _eqx_parts(jitted):
+    """What `eqx.filter_jit`'s `Lowered` holds besides the program (its `info`,
+    `preprocess` and `postprocess`), from the jitted function itself, or `None`
+    where this equinox does not say (then no call is keyed: `_CallKeys`)."""
+    try:
+        from equinox import _jit as eqx_jit
+
+        info = (jitted._signature, jitted._dynamic_fun, jitted._static_fun,
+                jitted.donate_first, jitted.donate_rest)
+        return info, eqx_jit._preprocess, eqx_jit._postprocess
+    except (AttributeError, ImportError):
+        return None
+
+
+def _in_tree(parts, args, kwargs):
+    info, preprocess, _ = parts
+    return jtu.tree_structure((preprocess(info, args, kwargs), {}))
+
+
+class _CallKeys:
+    """Programs found by their call instead of their text (`fingerprint.py`): a
+    second process loads the executable without tracing or lowering the function.
+
+    Beside each entry `<text key>.xla`, an entry `<call key>.call` holds the text
+    key's file name and the program's output structure (pickled, the call's
+    objects by index). Written only where the parts that a later process rebuilds
+    without the lowering (equinox's `info` and `preprocess`, the input structure)
+    are checked equal to the lowering's own."""
+
+    @staticmethod
+    def key(fn, compiler_options, args, kwargs):
+        """The call's `Walk`, or `None` where it is not keyed (cache off, other
+        devices, a value the walk cannot read)."""
+        folder = cache_folder()
+        device = _device() if folder is not None else None
+        if device is None or not _on(device, jtu.tree_leaves((args, kwargs))):
+            return None
+        start = time.time()
+        try:
+            walk = call_key(fn, compiler_options, args, kwargs, _device_key(device))
+        except Unknown as error:
+            if os.environ.get("TDSTAR_CACHE_DEBUG"):
+                print(f"tdstar cache: {getattr(fn, '__name__', fn)} not keyed by its "
+                      f"call: {error}", file=sys.stderr)
+            return None
+        except Exception as error:  # a value whose walk fails otherwise: unreadable
+            if os.environ.get("TDSTAR_CACHE_DEBUG"):
+                print(f"tdstar cache: {getattr(fn, '__name__', fn)} not keyed by its "
+                      f"call: {error!r}", file=sys.stderr)
+            return None
+        _span("/tdstar/cache/call_key", start, getattr(fn, "__name__", "program"))
+        return walk
+
+    @staticmethod
+    def load(walk, jitted, compiler_options, args, kwargs):
+        """The program of the call keyed `walk`, loaded, or `None`."""
+        folder = cache_folder()
+        parts = _eqx_parts(jitted)
+        if folder is None or parts is None:
+            return None
+        start = time.time()
+        data = _read(os.path.join(folder, walk.digest() + ".call"))
+        if data is None:
+            return None
+        try:
+            entry = _Unpickler(io.BytesIO(data), walk).load()
+            path = os.path.join(folder, entry["entry"])
+            payload = _read(path)
+            if payload is None:
+                return None
+            if entry["lapack"]:
+                _ready_lapack()
+            from jax.experimental import serialize_executable
+
+            loaded = serialize_executable.deserialize_and_load(
+                payload, _in_tree(parts, args, kwargs), entry["out_tree"])
+        except Exception:  # damaged, stale or not loadable here: traced instead
+            return None
+        if os.environ.get(CHECK_VARIABLE):
+            # The check of the call keys (tests): the program traced after all,
+            # its text key compared with the entry the call key found.
+            lowered = jitted.lower(*args, **kwargs)
+            text = lowered.lowered.as_text() + (_arguments(lowered.lowered) or "")
+            if _key(text, compiler_options, _device()) + ".xla" != entry["entry"]:
+                raise AssertionError(
+                    f"tdstar's call key of {entry.get('name')} found the entry "
+                    f"{entry['entry']} of another program")
+        _used(path)
+        _span("/tdstar/cache/load", start, entry.get("name", "program"))
+        info, preprocess, postprocess = parts
+        return _Loaded(loaded, info, preprocess, postprocess)
+
+    @staticmethod
+    def write(walk, path, text, lowered, jitted, args, kwargs):
+        """Write the call entry of `walk` for the program at `path` (its `.xla`
+        entry, `text` its program), where the later load can rebuild what it
+        needs."""
+        parts = _eqx_parts(jitted)
+        if parts is None or _device().platform != "cpu":
+            return
+        # Calls into libraries that JAX readies while lowering (LAPACK's kernels on
+        # a CPU, initialised by the lowering of its first LU, QR, ...): a program
+        # loaded without lowering it calls them unreadied, and crashes. Only
+        # LAPACK's are readied here (`_ready`); a program calling anything else is
+        # not keyed by its call.
+        targets = set(_CUSTOM_CALL.findall(text))
+        if not all(t.startswith("lapack_") for t in targets):
+            return
+        info, preprocess, postprocess = parts
+        try:
+            same = (len(lowered.info) == len(info)
+                    and all(a is b for a, b in zip(lowered.info, info))
+                    and lowered.preprocess is preprocess
+                    and lowered.postprocess is postprocess
+                    and _in_tree(parts, args, kwargs) == lowered.lowered.in_tree)
+        except Exception:
+            same = False
+        if not same:
+            return
+        buffer = io.BytesIO()
+        try:
+            _Pickler(buffer, walk).dump({"entry": os.path.basename(path),
+                                         "out_tree": lowered.lowered.out_tree,
+                                         "name": jitted.fn,
+                                         "lapack": bool(targets)})
+        except Exception:  # an output object that cannot be pickled: not keyed
+            return
+        folder = os.path.dirname(path)
+        _write(folder, os.path.join(folder, walk.digest() + ".call"),
+               buffer.getvalue())
+
+
 class Programs:
     """Programs of `eqx.filter_jit` functions compiled in this process, by function
     and call signature (the arguments' structure, static values and array types),
-    the last `_MEMORY` of them, each through `compile_cached` at its first call."""
+    the last `_MEMORY` of them, each through `compile_cached` at its first call.
 
-    def __init__(self):
+    With `fn`, the Python function `jitted` compiles, a program not in memory is
+    first looked for by its call (`_CallKeys`: loaded without tracing), and a
+    compiled one is recorded under its call too."""
+
+    def __init__(self, fn: Callable | None = None):
+        self._fn = fn
         self._programs = collections.OrderedDict()
         self._lock = threading.Lock()
 
@@ -422,8 +633,17 @@ class Programs:
             if program is not None:
                 self._programs.move_to_end(key)
         if program is None:
-            program = compile_cached(jitted.lower(*args, **kwargs), compiler_options,
-                                     leaves)
+            walk = None
+            if self._fn is not None and _call_keys_on():
+                walk = _CallKeys.key(self._fn, compiler_options, args, kwargs)
+                if walk is not None:
+                    program = _CallKeys.load(walk, jitted, compiler_options, args,
+                                             kwargs)
+            if program is None:
+                lowered = jitted.lower(*args, **kwargs)
+                program, entry = _compile_cached(lowered, compiler_options, leaves)
+                if walk is not None and entry is not None:
+                    _CallKeys.write(walk, *entry, lowered, jitted, args, kwargs)
             if program is None:  # not for the cache: the call as without it
                 program = fallback
             with self._lock:
@@ -432,3 +652,8 @@ class Programs:
                     self._programs.popitem(last=False)
         return program(*args, **kwargs)
 
+
+def _call_keys_on() -> bool:
+    """Whether programs are looked for by their call (`TDSTAR_CACHE_CALLS=0` turns
+    it off, the text-keyed cache staying on)."""
+    return os.environ.get(CALLS_VARIABLE, "").strip().lower() not in _OFF

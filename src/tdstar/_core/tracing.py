@@ -134,7 +134,7 @@ def scheduled_jit(
 
     def decorator(fn: Callable) -> Callable:
         plain = eqx.filter_jit(fn)
-        programs = Programs()
+        programs = Programs(fn)
 
         @ft.cache
         def scheduled():

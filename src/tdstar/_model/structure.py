@@ -210,6 +210,12 @@ class _Parameters:
     def __hash__(self):
         return self._hash
 
+    def __fingerprint__(self):
+        # What a program traced from it reads: the problem (its structure is a
+        # function of it and of the call's `args`), for tdstar's call keys
+        # (`_core/fingerprint.py`).
+        return self.problem
+
 
 def _mechanics(problem, q, y, u, args) -> dict[str, Array]:
     """The functions whose structure `_find_structure` reads: the frame, the metric,
