@@ -102,15 +102,19 @@ def designs(problem, sol, run):
                   root_finder=tdstar.ContinuationNewton(rtol=1e-10, atol=1e-10))),
         ("`RecedingHorizon.resolve`, default (DOP853, 4 x 8, chord Newton)",
          by_resolve(tdstar.RecedingHorizon(bvp, DT, min_horizon=MIN_HORIZON))),
+        ("`RecedingHorizon.resolve`, 4 x 8, chord Newton to 1e-8",
+         by_resolve(tdstar.RecedingHorizon(
+             bvp, DT, min_horizon=MIN_HORIZON,
+             root_finder=tdstar.ContinuationNewton(rtol=1e-8, atol=1e-8)))),
         ("`RecedingHorizon.resolve`, DOP853, 8 x 8",
          by_resolve(tdstar.RecedingHorizon(bvp, DT, min_horizon=MIN_HORIZON,
                                            segments=8))),
     ):
         # The first re-solve from the solver's Solution (another node count for
-        # the 4-segment design: compiled for it), then the compile of the shape
-        # every later plan has (the first call timed).
-        plan0 = one(*states[0], sol)
+        # the 4-segment designs: compiled for it), then the first from its own
+        # plan (compiled for the shape of every later plan): "compile" is both.
         tic = time.perf_counter()
+        plan0 = one(*states[0], sol)
         jax.block_until_ready(one(*states[1], plan0).zs)
         first = time.perf_counter() - tic
         times, iterations, e_p, e_c, failed = [], [], 0.0, 0.0, 0
@@ -129,7 +133,7 @@ def designs(problem, sol, run):
                                          / np.max(np.abs(p_ref))))
                     e_c = max(e_c, abs(float(plan.cost) / float(ref.cost) - 1))
         rows.append((name, first, 1e3 * statistics.median(times),
-                     1e3 * max(times), f"{min(iterations)}-{max(iterations)}",
+                     1e3 * min(times), 1e3 * max(times), f"{min(iterations)}-{max(iterations)}",
                      e_p, e_c, failed))
     return rows
 
@@ -193,15 +197,17 @@ def main() -> None:
         "The loop's warm re-solves replayed from its measured states, one design "
         "per row (3 passes over the 18 re-solves after the first; compile: the first call; errors: "
         "the largest over the re-solves, relative, of the initial costate and the "
-        "cost against a GL3 8 x 64 solve from the same state):",
+        "cost against a GL3 8 x 64 solve from the same state; on a machine shared "
+        "with other work the median moves by several times between runs, the "
+        "minimum is the unloaded cost):",
         "",
-        "| design | compile | warm median | warm max | iterations | costate error "
-        "| cost error | not converged |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| design | compile | warm median | warm min | warm max | iterations | "
+        "costate error | cost error | not converged |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for name, first, med, worst, its, e_p, e_c, failed in rows:
-        lines.append(f"| {name} | {first:.1f} s | {med:.2f} ms | {worst:.2f} ms | "
-                     f"{its} | {e_p:.1e} | {e_c:.1e} | {failed} |")
+    for name, first, med, best, worst, its, e_p, e_c, failed in rows:
+        lines.append(f"| {name} | {first:.1f} s | {med:.2f} ms | {best:.2f} ms | "
+                     f"{worst:.2f} ms | {its} | {e_p:.1e} | {e_c:.1e} | {failed} |")
     lines += [
         "",
         "`tdstar.solve` pays per call for its Python (argument checks, BVP and "

@@ -227,14 +227,15 @@ def figures(out_dir, out):
     ax = axes[2]
     for name, style in styles.items():
         t_run, x, _, _ = out[name]
-        ax.semilogy(t_run, np.linalg.norm(x - END, axis=1), style, lw=1.2,
-                    label=name)
+        nominal = np.asarray(sol.states(jnp.asarray(t_run)))[:, :5]
+        ax.semilogy(t_run, np.linalg.norm(x - nominal, axis=1), style, lw=1.2,
+                    label=f"{name} (ends {np.linalg.norm(x[-1] - END):.1e} off)")
     for t in np.asarray(out["receding horizon loop"][2].resolve_ts):
         ax.axvline(t, color="0.85", lw=0.5, zorder=0)
     ax.set_xlabel("t (grey: the re-solve times)")
-    ax.set_ylabel("|x(t) - x_end|")
-    ax.set_title("distance to the target")
-    ax.legend(fontsize=8)
+    ax.set_ylabel("|x(t) - x*(t)|")
+    ax.set_title("distance from the extremal (no disturbance)")
+    ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     path = os.path.join(out_dir, "sleigh_receding_horizon.png")
     fig.savefig(path, dpi=110)

@@ -167,7 +167,9 @@ class RecedingHorizon(eqx.Module):
         **Returns:** a `tdstar.Solution` on `[t, t1]` with this configuration's
         segments, integrator and steps (its `cost_error` is `None`); `converged`
         says whether it may be used, and its `ts`, `zs` are the guess's nodes
-        otherwise. Jitted: compiled once per configuration and shapes.
+        otherwise. Jitted: compiled once per configuration and plan shape (a
+        plan with another node count, such as `tdstar.solve`'s 8-segment
+        Solution, compiles it once more).
 
         **Raises:** `ValueError` for malformed times or states (at trace time).
         """
@@ -237,6 +239,8 @@ def _on_plan(integrator, ham, steps, plan_ts, plan_zs, ts, args):
 
 
 def _resolve_traced(mpc: RecedingHorizon, t, x, plan_ts, plan_zs, args):
+    """The re-solve on `[t, t1]` from the state `x`, warm from the plan `(plan_ts,
+    plan_zs)`, as a Solution (traced; `cost_error` not estimated)."""
     bvp = _with_start(mpc.bvp, t, x)
     shooting = Shooting(bvp, mpc.integrator, mpc.steps, mpc.segments)
     ts = node_times(bvp, mpc.segments)
