@@ -196,21 +196,42 @@ def test_solve_dispatches_to_solve_constrained(solved):
         tdstar.solve(bvp, ARGS, check_second_order=True)
 
 
-def test_boundary_arc_is_reported_not_solved(solved):
-    # v <= 2: the constraint is active on an interval (order one: g' = -u2), which
-    # solve_constrained does not solve; it says so and returns the seed.
+# The disc and v <= 2 together (tests/boundary_arc_reference.py, CasADi + IPOPT,
+# degree-3 collocation): one mesh of 400 intervals with both hard, 15.316880834855;
+# four phases cut at the entry, the disc's touch and the exit, v = 2 on the middle
+# two, 50 and 100 intervals each: 15.316880708341, 15.316881837445 (junctions 0.38175,
+# 0.48700, 0.62299 at 100).
+BOTH_SINGLE, BOTH_PHASES = 15.316880834855164, 15.316881837445347
+
+
+@pytest.mark.slow  # about 2 min: the boundary arc's shooting compiles for the sleigh
+def test_boundary_arc_with_a_touch_point_inside(solved):
+    # v <= 2: the speed limit is active on an interval (order one: g' = -u2), and the
+    # disc touched inside that interval. Before, solve_constrained reported
+    # state_constraint_unsolved with the seed (cost 15.32647, 6e-4 above); now the
+    # extremal with the boundary arc and the touch point.
     bvp, _ = solved
-    res = tdstar.solve_constrained(bvp, {"vmax": 2.0}, throw=False)
-    assert not bool(res.converged)
-    assert res.result == tdstar.RESULTS.state_constraint_unsolved
-    assert bool(res.seed.converged)
-    speed = np.asarray(res.seed.zs[:, 4])
-    # The seed respects it where the transcription samples the cost, the midpoints
-    # (the nodes by 7e-5, measured).
-    assert (0.5 * (speed[1:] + speed[:-1])).max() < 2.0
-    assert speed.max() < 2.0 + 1e-3
-    with pytest.raises(tdstar.ShootingError, match="boundary arc"):
-        tdstar.solve_constrained(bvp, {"vmax": 2.0})
+    res = tdstar.solve_constrained(bvp, {"vmax": 2.0})
+    assert bool(res.converged) and float(res.residual) < 1e-10
+    assert res.arc_components == (1,) and res.orders == (1,)
+    assert res.components == (0,)
+    # Measured 9.0e-8 and 2.4e-8 (the phased reference converges from below at
+    # order 2 at this mesh: 1.1e-6 between 50 and 100 intervals).
+    cost = float(res.cost)
+    assert abs(cost - BOTH_SINGLE) / BOTH_SINGLE < 1e-6
+    assert abs(cost - BOTH_PHASES) / BOTH_PHASES < 1e-6
+    entry, touch, exit_ = (float(res.entry_times[0]), float(res.touch_times[0]),
+                           float(res.exit_times[0]))
+    assert entry < touch < exit_
+    assert np.max(np.abs(np.array([entry, touch, exit_])
+                         - [0.38175, 0.48700, 0.62299])) < 2e-4
+    ts = jnp.linspace(0.0, 1.0, 4001)
+    q, y, _, _ = res.evaluate(ts)
+    g = jax.vmap(lambda q, y: disc_and_speed(q, y, {"vmax": 2.0}))(q, y)
+    assert float(jnp.min(g)) > -1e-8
+    assert float(res.multipliers[0]) > 0
+    assert np.all(np.asarray(res.boundary_multiplier(
+        np.linspace(entry + 0.01, exit_ - 0.01, 21))) > 0)
 
 
 # The sleigh (no disc) with the torque bound |u1| <= 3 (the unbounded optimum's

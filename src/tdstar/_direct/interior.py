@@ -29,6 +29,7 @@ from .._core.checks import is_traced
 from .._core.results import ShootingError
 from .._model.bounds import check_bounds_at
 from .._model.constraints import (
+    check_eager,
     check_ends,
     constraint_values,
     count,
@@ -114,6 +115,7 @@ def interior_direct(direct, bvp: BVP, args, *, nodes, guess=None, integrator=Non
     **Raises:** the `ValueError`s of `check_constrained_bvp`, and
     `tdstar.ShootingError` with `throw=True` if the first subproblem fails.
     """
+    check_eager("tdstar.direct", bvp, args)
     args = {} if args is None else dict(args)
     g_scale = check_constrained_bvp(bvp, args)
     interior = BVP(interior_problem(bvp.problem), bvp.t0, bvp.t1, bvp.start, bvp.end)

@@ -50,6 +50,29 @@ def check_constraints(constraints) -> None:
         )
 
 
+def check_eager(entry: str, bvp, args) -> None:
+    """The constrained solves run eagerly: their schedule of barrier subproblems and
+    the structure read off the seed (touch points, boundary arcs) are decided on
+    concrete numbers, and the structure fixes the compiled shooting's shape.
+
+    **Raises:** `ValueError` naming `entry` and the traced argument (`bvp`, `args`),
+    or saying that the call is inside a transformation (`jax.jit`, `jax.vmap`, ...).
+    """
+    traced = [name for name, x in (("bvp", bvp), ("args", args)) if is_traced(x)]
+    # Under `jax.jit` every operation is staged, even on concrete inputs.
+    inside = isinstance(jnp.zeros(()), jax.core.Tracer)
+    if traced or inside:
+        which = (f"`{'` and `'.join(traced)}` traced" if traced
+                 else "called inside a transformation")
+        raise ValueError(
+            f"{entry} on a problem with `constraints` or control `bounds` runs "
+            f"eagerly, not under jax.jit, jax.vmap or jax.grad ({which}): the "
+            "barrier schedule and the arcs read off the seed are decided on "
+            "concrete numbers. Call it outside the transformation (a new `args` "
+            "reuses the compiled programs)."
+        )
+
+
 def constraint_values(constraints: Callable, q, y, args):
     """`g(q, y, args)` as a 1-D float array, its shape and type checked.
 

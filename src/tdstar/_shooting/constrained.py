@@ -55,7 +55,18 @@ from .._core.tracing import persistent_jit
 from .._direct.direct import direct
 from .._direct.interior import check_constrained_bvp, interior_direct
 from .._integrators.integrate import AbstractFixedStep, GaussLegendre
-from .._model.constraints import constraint_values, unconstrained_problem
+from .._model.constraints import (
+    check_eager,
+    constraint_values,
+    unconstrained_problem,
+)
+from .boundary_arcs import (
+    boundary_hamiltonian,
+    constraint_order,
+    jump_guess,
+    Junctions,
+    seed_structure,
+)
 
 
 # A midpoint carries the multiplier if its `h mu / g` is above this fraction of the
@@ -90,9 +101,19 @@ class ConstrainedSolution(AlongArcs):
     - `seed`: the last `tdstar.direct` solution of the interior-penalty problem.
     - `seed_multipliers`: the seed's multipliers `sum h mu / g_i` over each touch's
         intervals (the barrier's estimate of `multipliers`).
+    - `entry_times`, `exit_times`: the ends of each boundary arc, where a component
+        is active on an interval (`tdstar._shooting.boundary_arcs`).
+    - `arc_components`, `orders`: each boundary arc's component of `g` and its
+        order `k` (the first time derivative of `g_i` in which `u` appears).
+    - `entry_multipliers`: each boundary arc's `k` costate jumps at the entry,
+        `p(t_in+) = p(t_in-) - sum_j pi_j dg_i^(j)/d(q, y)` (the costate is
+        continuous at the exit).
+    - `junction_times`: the touch, entry and exit times together, increasing (the
+        ends of `arcs`).
 
     **Methods:** `evaluate(t)`, `states(t)`, `controls(t)` along the whole extremal,
-    as for `tdstar.Solution` (at a touch time, the arc after it).
+    as for `tdstar.Solution` (at a junction time, the arc after it);
+    `boundary_multiplier(t)`, the multiplier `eta` on the boundary arcs.
     """
 
     converged: Bool[Array, ""]
@@ -108,11 +129,35 @@ class ConstrainedSolution(AlongArcs):
     arcs: tuple[Solution, ...]
     seed: Solution
     seed_multipliers: Float[Array, " K"]
+    entry_times: Float[Array, " B"]
+    exit_times: Float[Array, " B"]
+    entry_multipliers: tuple[Float[Array, " k"], ...]
+    junction_times: Float[Array, " J"]
     components: tuple[int, ...] = eqx.field(static=True)
+    arc_components: tuple[int, ...] = eqx.field(static=True)
+    orders: tuple[int, ...] = eqx.field(static=True)
 
     @property
     def _breaks(self):
-        return self.touch_times
+        return self.junction_times
+
+    def boundary_multiplier(self, t):
+        """`eta(t)` on the boundary arcs, the multiplier of the arc's equation
+        `g^(k)(x, u) = 0` (`dP/du + eta dg^(k)/du = 0`, `P` the pre-Hamiltonian;
+        `tdstar._shooting.boundary_arcs`), 0 on the other arcs; `t` scalar or 1-D,
+        concrete."""
+        ts = np.atleast_1d(np.asarray(t, dtype=float))
+        out = np.zeros(ts.shape)
+        k = np.searchsorted(np.asarray(self.junction_times), ts, side="right")
+        for j in np.unique(k):
+            fn = self.arcs[j].hamiltonian.optimal_controls_fn
+            if not hasattr(fn, "multiplier"):
+                continue
+            z = self.arcs[j].states(jnp.asarray(ts[k == j]))
+            ham = self.arcs[j].hamiltonian
+            out[k == j] = np.asarray(jax.vmap(
+                lambda z: fn.multiplier(*ham.split(z), self.arcs[j].args))(z))
+        return out[0] if np.ndim(t) == 0 else out
 
 
 class _Touches(eqx.Module):
@@ -200,11 +245,10 @@ class _Touches(eqx.Module):
         return self.residual_of_flows(nodes, taus, nus, ends, args)
 
 
-def _result(segment_results, residual, cost, root_result) -> RESULTS:
+def _result(segment, residual, cost, root_result) -> RESULTS:
     """The codes as `tdstar.solve` gives them (`first_cause` there, which this module
     cannot import: `tdstar.solve` dispatches here): a failing segment's own code,
     then a singular Jacobian, non-finite numbers, the root finder's verdict."""
-    segment = first_failure_among(segment_results)
     root = RESULTS.promote(root_result)
     finite = jnp.all(jnp.isfinite(residual)) & jnp.isfinite(cost)
     result = RESULTS.where(root == RESULTS.nonlinear_max_steps_reached,
@@ -225,6 +269,8 @@ def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
     nodes, taus, nus, ends, results, cost = shooting.flows(root.value, args,
                                                           integrand=True)
     R = shooting.residual_of_flows(nodes, taus, nus, ends, args)
+    if not isinstance(shooting, Junctions):  # one code per segment
+        results = first_failure_among(results)
     result = _result(results, R, cost, root.result)
     return nodes, taus, nus, ends, cost, jnp.max(jnp.abs(R)), result, \
         root.stats["num_steps"]
@@ -240,35 +286,6 @@ def _midpoint_multipliers(seed: Solution, constraints, mu, args):
         constraints, *ham.split(z)[:2], args))(jnp.asarray(zm)))
     h = np.diff(ts)[:, None]
     return h * mu / np.where(g > 0, g, np.nan), tm, g
-
-
-def _touches(weights, tm, g, g_scale):
-    """`(components, times, multipliers, boundary_arc)` read off the midpoint
-    multipliers. A component whose seed stays farther than `_INACTIVE g_scale_i` from
-    its boundary is inactive (its barrier multiplier is spread thin, not zero).
-    For the others, a run of at most `_TOUCH_RUN` midpoints whose multiplier is above
-    `_SIGNIFICANT` of the component's largest is a touch at their weighted mean time,
-    its multiplier their sum (with one neighbour each side); a longer run is a
-    boundary arc."""
-    w = np.nan_to_num(weights, nan=0.0)
-    found, boundary_arc = [], False
-    for i in range(w.shape[1]):
-        top = np.max(w[:, i])
-        if not top > 0 or np.min(g[:, i]) > _INACTIVE * g_scale[i]:
-            continue
-        significant = w[:, i] > _SIGNIFICANT * top
-        edges = np.diff(np.r_[0, significant.astype(int), 0])
-        for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
-            if b - a > _TOUCH_RUN:
-                boundary_arc = True
-                continue
-            lo, hi = max(a - 1, 0), min(b + 1, w.shape[0])
-            mass = w[lo:hi, i].sum()
-            time = np.sum(w[a:b, i] * tm[a:b]) / np.sum(w[a:b, i])
-            found.append((time, i, mass))
-    found.sort()
-    return (tuple(i for _, i, _ in found), np.array([t for t, _, _ in found]),
-            np.array([m for _, _, m in found]), boundary_arc)
 
 
 def _node_guess(seed: Solution, times):
@@ -296,7 +313,9 @@ def _min_constraint(sol: ConstrainedSolution, constraints, args):
     for k, arc in enumerate(sol.arcs):
         a, b = float(arc.ts[0]), float(arc.ts[-1])
         tk = np.clip(ts[(ts >= a) & (ts <= b)], a, b)
-        tk = np.r_[a, tk, b]
+        # Padded with the arc's end to one length: one compiled dense output per
+        # Hamiltonian, whatever the junction times (1.5 s a solve otherwise).
+        tk = np.r_[a, tk, np.full(_CHECK_GRID + 1 - tk.size, b)]
         z = arc.states(jnp.asarray(tk))
         ham = arc.hamiltonian
         g = jax.vmap(lambda z: constraint_values(constraints, *ham.split(z)[:2],
@@ -353,6 +372,7 @@ def solve_constrained(
     """
     check_x64("tdstar.solve_constrained")
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
+    check_eager("tdstar.solve_constrained", bvp, args)
     problem = bvp.problem
     if problem is None or problem.constraints is None:
         raise ValueError(
@@ -385,13 +405,17 @@ def solve_constrained(
     mu, delta = weights
     w, tm, g_mid = _midpoint_multipliers(seed, constraints, mu,
                                          dict(args, mu=mu, delta=delta))
-    components, taus, masses, boundary_arc = _touches(
-        w, tm, g_mid, check_constrained_bvp(bvp, args))
-    if boundary_arc:
-        return _boundary_arc(seed, mu, masses, throw)
-
+    events = seed_structure(w, tm, g_mid, check_constrained_bvp(bvp, args),
+                            _SIGNIFICANT, _TOUCH_RUN, _INACTIVE)
     unconstrained = BVP(unconstrained_problem(problem), bvp.t0, bvp.t1, bvp.start,
                         bvp.end)
+    if any(kind == "arc" for kind, *_ in events):
+        return _solve_junctions(unconstrained, constraints, events, seed, mu, args,
+                                segments, integrator, steps, root_finder, max_steps,
+                                tol, throw)
+    components = tuple(i for _, i, _, _ in events)
+    taus = np.array([times[0] for _, _, times, _ in events])
+    masses = np.array([mass for *_, mass in events])
     shooting = _Touches(unconstrained, constraints, components, segments,
                         integrator, steps)
     times = np.asarray(shooting.times(jnp.asarray(taus, float)))
@@ -418,7 +442,19 @@ def solve_constrained(
         converged=converged, result=result, iterations=iterations, residual=res,
         cost=cost, t0=bvp.t0, t1=bvp.t1, touch_times=taus_, multipliers=nus,
         violation=jnp.zeros(()), arcs=arcs, seed=seed,
-        seed_multipliers=jnp.asarray(masses, float), components=components)
+        seed_multipliers=jnp.asarray(masses, float), entry_times=jnp.zeros(0),
+        exit_times=jnp.zeros(0), entry_multipliers=(), junction_times=taus_,
+        components=components, arc_components=(), orders=())
+    return _checked(out, constraints, args, tol, throw, mu, "touch-point")
+
+
+def _checked(out: ConstrainedSolution, constraints, args, tol, throw, mu,
+             what) -> ConstrainedSolution:
+    """The shooting's answer checked: the worst violation of `g >= 0` on the check
+    grid (`violation`), the touch multipliers' sign; a failure is
+    `state_constraint_unsolved` (raised with `throw`)."""
+    converged, result = out.converged, out.result
+    nus = np.asarray(out.multipliers)
     problems = []
     if bool(converged):
         g_min = _min_constraint(out, constraints, args)
@@ -426,11 +462,11 @@ def solve_constrained(
         out = eqx.tree_at(lambda s: s.violation, out, jnp.asarray(violation))
         if violation > tol:
             problems.append(f"the path crosses the boundary by {violation:.3e} "
-                            "between touch points (a touch point is missing)")
-        if np.any(np.asarray(nus) < 0):
-            problems.append(f"a multiplier is negative ({np.asarray(nus)})")
+                            "between junctions (a touch point or an arc is missing)")
+        if np.any(nus < 0):
+            problems.append(f"a multiplier is negative ({nus})")
     else:
-        problems.append(f"the touch-point shooting failed: {RESULTS[result]}")
+        problems.append(f"the {what} shooting failed: {RESULTS[result]}")
     if problems:
         failed = RESULTS.where(converged, RESULTS.state_constraint_unsolved, result)
         out = eqx.tree_at(lambda s: (s.converged, s.result), out,
@@ -438,21 +474,118 @@ def solve_constrained(
         if throw:
             raise ShootingError(
                 "tdstar.solve_constrained failed: " + "; ".join(problems) + ".\n"
-                f"Residual reached: {float(res):.3e} after {int(iterations)} "
-                f"iterations; touch times {np.asarray(taus_)}, multipliers "
-                f"{np.asarray(nus)}. The seed (`throw=False`, `.seed`) is the "
-                f"interior-penalty solution at mu = {mu:g}."
+                f"Residual reached: {float(out.residual):.3e} after "
+                f"{int(out.iterations)} iterations; junction times "
+                f"{np.asarray(out.junction_times)}, touch multipliers {nus}. The seed "
+                "(`throw=False`, `.seed`) is the interior-penalty solution at "
+                f"mu = {mu:g}."
             )
     return out
 
 
-def _boundary_arc(seed: Solution, mu, masses, throw) -> ConstrainedSolution:
-    """The answer where the seed shows a boundary arc: not solved (no shooting is
-    run), the seed its best approximation, as one arc."""
+def _solve_junctions(unconstrained: BVP, constraints, events, seed: Solution, mu,
+                     args, segments, integrator, steps, root_finder, max_steps, tol,
+                     throw) -> ConstrainedSolution:
+    """The extremal with boundary arcs (and touch points) of `events`
+    (`tdstar._shooting.boundary_arcs`), from the seed."""
+    problem = unconstrained.problem
+    ham = unconstrained.hamiltonian
+    ts, zs = np.asarray(seed.ts), np.asarray(seed.zs)
+    n = unconstrained.n
+    pattern, boundary, reason = [], [], None
+    for kind, i, times, _ in events:
+        if kind == "touch":
+            pattern.append(("touch", i, 0))
+            continue
+        inside = (ts >= times[0]) & (ts <= times[1])
+        xs = zs[inside, :n] if inside.sum() >= 1 else zs[:, :n]
+        k = constraint_order(problem, constraints, i, jnp.asarray(xs), args)
+        if k == 0:
+            reason = (f"the controls do not appear in the first {3} time derivatives "
+                      f"of `constraints` component {i}")
+            break
+        pattern.append(("arc", i, k))
+        boundary.append(boundary_hamiltonian(problem, constraints, ham, i, k))
+    # The junctions in the order of the seed's times (a touch of one component may
+    # lie inside another's boundary arc).
+    junctions = []
+    for e, (kind, _, times, _) in enumerate(events):
+        names = ("touch",) if kind == "touch" else ("entry", "exit")
+        junctions += [(t, name, e) for t, name in zip(times, names)]
+    junctions.sort()
+    depth = np.cumsum([{"entry": 1, "exit": -1}.get(name, 0)
+                       for _, name, _ in junctions])
+    if reason is None and np.any(depth > 1):
+        reason = "two components active on overlapping intervals are not supported"
+    if reason is None and problem.bounds is not None:
+        reason = "control `bounds` together with a boundary arc are not supported"
+    if reason is not None:
+        return _boundary_arc(seed, mu, None, throw, reason)
+    points = tuple((name, e) for _, name, e in junctions)
+    shooting = Junctions(unconstrained, problem, constraints, tuple(boundary),
+                         tuple(pattern), points, segments, integrator, steps)
+    taus = np.array([t for t, _, _ in junctions], float)
+    times = np.asarray(shooting.times(jnp.asarray(taus)))
+    z_nodes = _node_guess(seed, times)
+
+    def seed_state(t, arc):
+        # The seed's state at `t` from the nodes of the arc before (its own side).
+        inside = (ts >= times[arc, 0]) & (ts <= times[arc, -1])
+        tk, zk = (ts[inside], zs[inside]) if inside.sum() >= 2 else (ts, zs)
+        return np.array([np.interp(t, tk, zk[:, c]) for c in range(zs.shape[1])])
+
+    masses = [mass for *_, mass in events]
+    jumps = jump_guess(shooting, z_nodes, taus, masses, seed_state, args)
+    x0 = shooting.pack(jnp.asarray(z_nodes), jnp.asarray(taus),
+                       jnp.asarray(jumps, float))
+    if root_finder is None:
+        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
+    nodes_, taus_, jumps_, ends_, cost, res, result, iterations = _compiled(
+        shooting, x0, args, root_finder, max_steps)
+    T = shooting.times(taus_)
+    converged = result == RESULTS.successful
+    S = segments
+    arcs = tuple(
+        Solution(converged=converged, result=result, iterations=iterations,
+                 residual=res, cost=cost, ts=T[a],
+                 zs=jnp.concatenate([nodes_[a * S:(a + 1) * S],
+                                     ends_[(a + 1) * S - 1][None]]),
+                 hamiltonian=shooting.hamiltonian_of(a), args=args,
+                 integrator=integrator, steps=steps)
+        for a in range(T.shape[0])
+    )
+    offsets = np.cumsum((0,) + shooting.jump_sizes)
+    touches = [b for b, (what, _) in enumerate(points) if what == "touch"]
+    entries = [b for b, (what, _) in enumerate(points) if what == "entry"]
+    exits = [b for b, (what, _) in enumerate(points) if what == "exit"]
+    arc_events = [e for e, (kind, _, _) in enumerate(pattern) if kind == "arc"]
+    touch_events = [e for e, (kind, _, _) in enumerate(pattern) if kind == "touch"]
+    out = ConstrainedSolution(
+        converged=converged, result=result, iterations=iterations, residual=res,
+        cost=cost, t0=unconstrained.t0, t1=unconstrained.t1,
+        touch_times=taus_[np.array(touches, int)],
+        multipliers=jnp.stack([jumps_[offsets[e]] for e in touch_events])
+        if touch_events else jnp.zeros(0),
+        violation=jnp.zeros(()), arcs=arcs, seed=seed,
+        seed_multipliers=jnp.asarray([masses[e] for e in touch_events], float),
+        entry_times=taus_[np.array(entries, int)],
+        exit_times=taus_[np.array(exits, int)],
+        entry_multipliers=tuple(jumps_[offsets[e]:offsets[e + 1]]
+                                for e in arc_events),
+        junction_times=taus_,
+        components=tuple(pattern[e][1] for e in touch_events),
+        arc_components=tuple(pattern[e][1] for e in arc_events),
+        orders=tuple(pattern[e][2] for e in arc_events))
+    return _checked(out, constraints, args, tol, throw, mu, "boundary-arc")
+
+
+def _boundary_arc(seed: Solution, mu, masses, throw, reason) -> ConstrainedSolution:
+    """The answer where the seed shows a boundary arc that is not solved (no shooting
+    is run), the seed its best approximation, as one arc."""
     message = (
         "tdstar.solve_constrained failed: the seed shows a boundary arc (a constraint "
         "active on an interval: its barrier multiplier h mu / g is spread over more "
-        f"than {_TOUCH_RUN} intervals), which is not solved here (touch points are). "
+        f"than {_TOUCH_RUN} intervals), which is not solved here: {reason}. "
         "The seed (`throw=False`, `.seed`) is the interior-penalty solution at mu = "
         f"{mu:g}, feasible at its quadrature points."
     )
@@ -464,7 +597,9 @@ def _boundary_arc(seed: Solution, mu, masses, throw) -> ConstrainedSolution:
         iterations=jnp.asarray(0), residual=inf, cost=seed.cost, t0=seed.ts[0],
         t1=seed.ts[-1], touch_times=jnp.zeros(0), multipliers=jnp.zeros(0),
         violation=inf, arcs=(seed,), seed=seed,
-        seed_multipliers=jnp.zeros(0), components=())
+        seed_multipliers=jnp.zeros(0), entry_times=jnp.zeros(0),
+        exit_times=jnp.zeros(0), entry_multipliers=(), junction_times=jnp.zeros(0),
+        components=(), arc_components=(), orders=())
 
 
 def solve_from_solve(bvp: BVP, args, *, guess, integrator, steps, root_finder,

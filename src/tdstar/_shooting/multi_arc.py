@@ -28,7 +28,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
+from .._bvp.bvp import BVP, embed_start, end_cost, end_residual, start_unknowns
 from .._bvp.solution import AlongArcs, Solution
 from .._core.checks import (
     check_instance,
@@ -110,7 +110,8 @@ class Arcs(AlongArcs):
     **Fields:**
 
     - `converged`, `result`, `iterations`, `residual`, `cost`: as for
-        `tdstar.Solution` (`cost` integrates the cost without any barrier).
+        `tdstar.Solution` (`cost` integrates the cost without any barrier, plus the
+        terminal cost).
     - `t0`, `t1`: the ends (`t1` solved for a free final time).
     - `switching_times`: the `K - 1` junctions, in increasing order.
     - `structure`: for each of the `K` arcs, one entry per control: `+1` at `u_max`,
@@ -411,6 +412,9 @@ def _compiled(shooting: _MultiArc, x0, args, root_finder, max_steps):
                           args, max_steps=max_steps, throw=False)
     x = root.value
     nodes, durations, ends, results, cost = shooting.flows(x, args, integrand=True)
+    # With the terminal cost, as `tdstar.solve`'s cost has it (the end conditions
+    # already hold its transversality, `end_residual`).
+    cost = cost + end_cost(shooting.bvp, ends[-1], args)
     # From the same flows (the integrand changes no state): one copy of the arcs'
     # flows in the program instead of two.
     R = shooting.residual_of_flows(nodes, durations, ends, args)

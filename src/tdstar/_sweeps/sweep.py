@@ -151,6 +151,15 @@ def sweep(
     """
     check_x64("tdstar.sweep")
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
+    if getattr(bvp.problem, "constraints", None) is not None:
+        # Its Hamiltonian is the unconstrained one: a sweep of it would ignore them.
+        raise ValueError(
+            "`tdstar.sweep` does not take a problem with `constraints` (the "
+            "Hamiltonian it continues is the unconstrained one, and the arcs of a "
+            "constrained extremal may change along a sweep): call "
+            "`tdstar.solve_constrained(bvp, args)` at each point (a new `args` reuses "
+            "the compiled programs)."
+        )
     mode = _as_mode(mode)
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)

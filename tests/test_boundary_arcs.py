@@ -1,0 +1,152 @@
+"""Boundary arcs of state constraints in `tdstar.solve_constrained` (issue 35, goal 3):
+closed forms on the double integrator, and the sleigh against CasADi.
+
+The double integrator `x' = v`, `v' = u`, cost `int u^2 / 2 dt` on [0, 1] (tdstar's
+`H = p_x v + p_v u - u^2 / 2`, so `u = p_v`, `p_v' = -p_x`, `p_x` constant off the
+arcs), two constraints of the classical kind, derived here:
+
+**Order two, `x <= l`** (Bryson, Denham and Dreyfus 1963; Bryson and Ho 1975,
+section 3.11), from `x = 0, v = 1` to `x = 0, v = -1`. The unconstrained optimum is
+`x = t - t^2` (cost 2, top 1/4 at 1/2). For `l <= 1/6` a boundary arc `x = l` on
+`[3l, 1 - 3l]` (`u = 0` there): on the first arc the cubic with `x(0) = 0`,
+`v(0) = 1`, `x(3l) = l`, `v(3l) = 0`, `u(3l) = 0` is `x = l (1 - (1 - t/(3l))^3)`,
+`u = -(2/(3l)) (1 - t/(3l))`, cost `(1/2)(4/(9l^2))(3l/3) = 2/(9l)`; twice that,
+`4/(9l)`. Its costates: `p_x = -u' = -2/(9l^2)` on the first arc, `+2/(9l^2)` on the
+last and on the boundary arc (continuous at the exit), `p_v = u`, so that on the arc
+`p_v = (2/(9l^2)) (1 - 3l - t)` (zero at the exit). The entry's jump
+`p(t_in+) = p(t_in-) - pi_0 dg/dx - pi_1 dg'/dx` with `g = l - x`, `g' = -v`:
+`pi_0 = 4/(9l^2)`, `pi_1 = p_v(3l+) - 0 = 2 (1 - 6l)/(9l^2)`; the multiplier of
+`g'' = -u = 0` in Hartl, Sethi and Vickson's sign (`dP/du + eta dg''/du = 0`)
+`eta = p_v`. For `1/6 <= l <= 1/4` one touch point at 1/2: the cubic with
+`x(1/2) = l`, `v(1/2) = 0` has `u(0) = 24l - 8`, `u(1/2) = 4 - 24l`, cost
+`(u0^2 + u0 u1 + u1^2) / 6` (2.24 at l = 0.2; 8/3 = 4/(9l) at l = 1/6, where the two
+meet).
+
+**Order one, `v <= w`** (`w < 3/2`), from rest at 0 to rest at 1: a boundary arc
+`v = w` on `[t1, 1 - t1]`, on the first arc `v = w (1 - (1 - t/t1)^2)` (`u`
+continuous, zero at the entry), `x(t1) = 2 w t1 / 3`, so that
+`2 (2 w t1 / 3) + w (1 - 2 t1) = 1`, `t1 = 3 (w - 1) / (2 w)`; `u = (2w/t1)(1 - t/t1)`,
+cost `4 w^2 / (3 t1)` (7.68 at `w = 1.2`, `t1 = 1/4`; 6 at `w = 3/2`). `p_x = 2w/t1^2`
+everywhere, `p_v = p_x (1 - t1 - t)` on the arc, so that the entry's jump on
+`dg/dv = -1` is `pi = p_x (1 - 2 t1)` and `eta = p_v >= 0`, decreasing.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tdstar
+
+
+def _double_integrator():
+    return tdstar.NonholonomicSystem(
+        lambda q, args: jnp.eye(1), lambda q, args: jnp.eye(1), nq=1, ny=1
+    )
+
+
+def _effort(q, y, u, args):
+    return 0.5 * jnp.sum(u**2)
+
+
+def _wall(q, y, args):
+    return args["l"] - q[0]
+
+
+def _speed(q, y, args):
+    return args["w"] - y[0]
+
+
+TS = np.linspace(0.0, 1.0, 4001)
+
+
+@pytest.fixture(scope="module")
+def wall():
+    problem = tdstar.OptimalControlProblem(_double_integrator(), _effort,
+                                           quadratic=True, constraints=_wall)
+    return tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed([0.0], [1.0]),
+                      tdstar.Fixed([0.0], [-1.0]))
+
+
+@pytest.fixture(scope="module")
+def speed():
+    problem = tdstar.OptimalControlProblem(_double_integrator(), _effort,
+                                           quadratic=True, constraints=_speed)
+    return tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed([0.0], [0.0]),
+                      tdstar.Fixed([1.0], [0.0]))
+
+
+def _worst_violation(sol, g):
+    z = np.asarray(sol.states(jnp.asarray(TS)))
+    return max(0.0, -float(np.min(g(z))))
+
+
+# The second value of l reuses the first's compiled programs (l is in `args`).
+@pytest.mark.parametrize("l", [0.1, 0.125])
+def test_order_two_boundary_arc_closed_form(wall, l):
+    # Before: RESULTS.state_constraint_unsolved... at l = 0.1 the seed's multiplier
+    # sits at the entry and the exit only (g ~ 2e-4 between), and the touch-point
+    # solve was tried on two touches.
+    sol = tdstar.solve_constrained(wall, {"l": l})
+    assert bool(sol.converged)
+    assert sol.orders == (2,) and sol.arc_components == (0,)
+    assert sol.touch_times.shape == (0,)
+    # The polynomial arcs are integrated exactly by GL3: round-off (measured 0 and
+    # 2e-16 relative in cost, 1e-16 in the times).
+    assert abs(float(sol.cost) - 4 / (9 * l)) < 1e-12 * 4 / (9 * l)
+    assert abs(float(sol.entry_times[0]) - 3 * l) < 1e-11
+    assert abs(float(sol.exit_times[0]) - (1 - 3 * l)) < 1e-11
+    pi = np.asarray(sol.entry_multipliers[0])
+    expected = np.array([4 / (9 * l**2), 2 * (1 - 6 * l) / (9 * l**2)])
+    assert np.max(np.abs(pi - expected)) < 1e-9 * expected[0]
+    # The path never crosses the wall (goal: 1e-8), on 4001 times.
+    assert _worst_violation(sol, lambda z: l - z[:, 0]) < 1e-12
+    assert float(sol.violation) < 1e-12
+    # The controls: the cubic's on the outer arcs, 0 on the boundary arc.
+    s = np.minimum(TS, 1 - TS)
+    u_closed = np.where(s < 3 * l, -(2 / (3 * l)) * (1 - s / (3 * l)), 0.0)
+    u = np.asarray(sol.controls(jnp.asarray(TS)))[:, 0]
+    assert np.max(np.abs(u - u_closed)) < 1e-9
+    inside = TS[(TS > 3 * l + 0.01) & (TS < 1 - 3 * l - 0.01)]
+    eta = sol.boundary_multiplier(inside)
+    assert np.max(np.abs(eta - 2 / (9 * l**2) * (1 - 3 * l - inside))) < 1e-9
+
+
+def test_order_two_touch_point_above_one_sixth(wall):
+    # l = 0.2: one touch at 1/2, cost (u0^2 + u0 u1 + u1^2) / 6 = 2.24.
+    sol = tdstar.solve_constrained(wall, {"l": 0.2})
+    assert bool(sol.converged)
+    assert sol.orders == () and sol.components == (0,)
+    u0, u1 = 24 * 0.2 - 8, 4 - 24 * 0.2
+    assert abs(float(sol.cost) - (u0**2 + u0 * u1 + u1**2) / 6) < 1e-12
+    assert abs(float(sol.touch_times[0]) - 0.5) < 1e-11
+
+
+@pytest.mark.parametrize("w", [1.2, 1.3])
+def test_order_one_boundary_arc_closed_form(speed, w):
+    sol = tdstar.solve_constrained(speed, {"w": w})
+    assert bool(sol.converged)
+    assert sol.orders == (1,)
+    t1 = 3 * (w - 1) / (2 * w)
+    cost = 4 * w**2 / (3 * t1)
+    # Round-off: measured 2.7e-15 relative.
+    assert abs(float(sol.cost) - cost) < 1e-12 * cost
+    assert abs(float(sol.entry_times[0]) - t1) < 1e-11
+    assert abs(float(sol.exit_times[0]) - (1 - t1)) < 1e-11
+    px = 2 * w / t1**2
+    assert abs(float(sol.entry_multipliers[0][0]) - px * (1 - 2 * t1)) < 1e-9 * px
+    assert _worst_violation(sol, lambda z: w - z[:, 1]) < 1e-12
+    inside = TS[(TS > t1 + 0.01) & (TS < 1 - t1 - 0.01)]
+    eta = sol.boundary_multiplier(inside)
+    assert np.max(np.abs(eta - px * (1 - t1 - inside))) < 1e-9 * px
+    assert np.all(eta > 0) and np.all(np.diff(eta) < 0)
+    # H is constant along the extremal, across both junctions.
+    H = [float(arc.hamiltonian(arc.zs[0], arc.args)) for arc in sol.arcs]
+    assert np.ptp(H) < 1e-10 * abs(H[0])
+
+
+def test_seed_structure_is_reported_in_the_solution(speed):
+    # The fields a user reads: the ends of each arc between junctions.
+    sol = tdstar.solve_constrained(speed, {"w": 1.2})
+    assert len(sol.arcs) == 3
+    assert np.allclose(np.asarray(sol.junction_times),
+                       [float(sol.entry_times[0]), float(sol.exit_times[0])])
