@@ -127,10 +127,11 @@ class RESULTS(dfx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
     )
     state_constraint_unsolved = (
         "The state-constrained extremal was not found: the interior-penalty seed shows "
-        "a boundary arc (a constraint active on an interval, which "
-        "`tdstar.solve_constrained` does not solve: it solves touch points), or the "
-        "touch-point solution crosses the boundary between touch points or has a "
-        "negative multiplier. The seed (`.seed`, the barrier problem's solution at "
+        "a boundary arc that `tdstar.solve_constrained` does not solve (two "
+        "components active on overlapping intervals, an order above 3, or control "
+        "bounds with it), or the solution with the seed's touch points and boundary "
+        "arcs crosses the boundary between them or has a negative touch multiplier. "
+        "The seed (`.seed`, the barrier problem's solution at "
         "the smallest `mu`) is the best answer available: feasible at its "
         "quadrature points, its cost within O(mu) and O(h^2) of the constrained one."
     )
