@@ -1,5 +1,5 @@
 """State-constrained problems: a direct interior-penalty seed, then the exact extremal
-with touch points by multi-point shooting.
+with touch points and boundary arcs by multi-point shooting.
 
 A problem with `constraints=g` (`tdstar._model.constraints`) asks for `g(q, y) >= 0`
 along the path. `solve_constrained` takes two steps.
@@ -28,10 +28,14 @@ The shooting solution is then checked on a fine grid: every `g_i >= -tol` on eve
 arc (else a touch point is missing) and every `nu >= 0` (a negative jump is no
 multiplier); either failure is `RESULTS.state_constraint_unsolved`.
 
-A boundary arc (the constraint active on an interval, seen as a run of more than two
-intervals carrying the seed's multiplier) is not solved here: the result is then
-`converged=False` with `RESULTS.state_constraint_unsolved`, and its `seed` the best
-answer.
+A boundary arc (the constraint active on an interval: a run of more than two
+intervals carrying the seed's multiplier, or two runs of one component between which
+its seed stays within `2e-2` of its scale, the entry and exit atoms of an arc of order
+two) is solved by `tdstar._shooting.boundary_arcs`: the arc's Hamiltonian
+`H_b = min_s H(x, p - s dg^(k-1)/dx)`, the entry and exit times and the entry's `k`
+costate jumps as unknowns. Not solved (the result `state_constraint_unsolved` with the
+seed): two components active on overlapping intervals, an order above 3, control
+bounds together with a boundary arc.
 """
 
 import equinox as eqx
@@ -96,7 +100,7 @@ class ConstrainedSolution(AlongArcs):
         `p(tau+) = p(tau-) - nu dg_i/d(q, y)` (the measure of the constraint's
         multiplier, an atom at each touch point).
     - `violation`: `max(0, -min g)` over a grid of 4001 times on the arcs (`inf`
-        where not measured: a boundary arc).
+        where not measured: a boundary arc left unsolved).
     - `arcs`: one `tdstar.Solution` per arc, with the unconstrained Hamiltonian.
     - `seed`: the last `tdstar.direct` solution of the interior-penalty problem.
     - `seed_multipliers`: the seed's multipliers `sum h mu / g_i` over each touch's
@@ -341,8 +345,9 @@ def solve_constrained(
 
     An interior-penalty `tdstar.direct` seed (the cost plus `mu` times the relaxed
     logarithmic barrier of `g`, from the straight line, down `mu` and `delta`), whose
-    multipliers `h mu / g` locate the touch points; then the exact extremal with its
-    touch points by multi-point shooting (module docstring).
+    multipliers `h mu / g` locate the touch points and boundary arcs; then the exact
+    extremal with its touch points and boundary arcs by multi-point shooting (module
+    docstring).
 
     **Arguments:**
 
@@ -366,9 +371,11 @@ def solve_constrained(
         time or `bc`, `args` that are not a dict, `constraints` whose output is not a
         real array of shape `(m,)` or a scalar, or an end (`start`, `end`) that
         violates a constraint.
+    - `ValueError` under `jax.jit` (or another transformation), or with `bvp` or
+        `args` traced: the solve runs eagerly.
     - `tdstar.ShootingError` with `throw=True` if the seed or the shooting fails, the
-        seed shows a boundary arc (not solved here), the path crosses the boundary
-        between touch points or a multiplier is negative.
+        seed shows a boundary arc that is not solved (module docstring), the path
+        crosses the boundary between junctions or a touch multiplier is negative.
     """
     check_x64("tdstar.solve_constrained")
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
