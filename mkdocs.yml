@@ -84,6 +84,7 @@ nav:
       - Two branches by arclength: examples/obstacle_branches.md
       - A torque bound: examples/obstacle_torque_bound.md
       - Around a hard disc: examples/hard_disc.md
+      - Boundary arcs: examples/boundary_arc.md
       - Heisenberg geodesics: examples/heisenberg_geodesics.md
       - Parking a unicycle: examples/unicycle_parking.md
       - Feedback from perturbed starts: examples/sleigh_feedback.md
