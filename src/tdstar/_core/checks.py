@@ -48,7 +48,7 @@ def check_float(name: str, x: Any) -> Array:
             x = x.astype(float)
     # A weakly typed float64 (`jnp.asarray(1.0)`) as the float64 it is: a program
     # compiled for one is compiled again for the other (`strong`).
-    x = jnp.asarray(strong(x))
+    x = as_array(strong(x))
     if jnp.issubdtype(x.dtype, jnp.complexfloating):
         raise ValueError(
             f"`{name}` has complex dtype {x.dtype}; tdstar works on real states "
@@ -94,6 +94,16 @@ def check_instance(name: str, x: Any, cls: type, what: str):
     if not isinstance(x, cls):
         raise ValueError(f"`{name}` must be a `{what}`; got {type(x).__name__}.")
     return x
+
+
+def as_array(x):
+    """`jnp.asarray(x)`, a NumPy array put on the device as it is: `jnp.asarray` of
+    a NumPy array compiles a small copying program per shape (40-120 ms each on two
+    cores, several in a first solve), `jax.device_put` none. The same dtype and
+    values."""
+    if isinstance(x, (np.ndarray, np.generic)) and x.dtype != object:
+        return jax.device_put(x)
+    return jnp.asarray(x)
 
 
 def is_weak(x) -> bool:

@@ -6,7 +6,7 @@ the values are concrete, in the caller's program where they are traced.
 import jax.numpy as jnp
 import numpy as np
 
-from .checks import is_traced
+from .checks import as_array, is_traced
 
 
 def uniform_grid(t0, horizon, n: int):
@@ -18,7 +18,7 @@ def uniform_grid(t0, horizon, n: int):
     s = np.arange(n + 1) / n
     if is_traced((t0, horizon)):
         return t0 + horizon * s
-    return jnp.asarray(np.asarray(t0) + np.asarray(horizon) * s)
+    return as_array(np.asarray(t0) + np.asarray(horizon) * s)
 
 
 def linear_path(m0, v0, m1, v1, ts, t0, horizon):

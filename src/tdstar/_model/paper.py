@@ -7,8 +7,10 @@ The tests compare each built Hamiltonian with its hand-written twin
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
+from .._core.checks import as_array, is_traced
 from .hamiltonian import Hamiltonian
 from .nonholonomic import NonholonomicSystem
 from .problem import OptimalControlProblem
@@ -21,7 +23,16 @@ from .problem import OptimalControlProblem
 
 
 def _param(x) -> Array:
-    return jnp.asarray(x, dtype=float)
+    return jnp.asarray(x, dtype=float) if is_traced(x) else \
+        as_array(np.asarray(x, dtype=float))
+
+
+def _stacked(*xs) -> Array:
+    """`jnp.stack(xs)`, concrete parameters in NumPy: each eager JAX operation of
+    a first call compiles a small program (40-120 ms on two cores)."""
+    if is_traced(xs):
+        return jnp.stack(xs)
+    return as_array(np.stack([np.asarray(x, dtype=float) for x in xs]))
 
 
 class _DiagonalMetric(eqx.Module):
@@ -85,8 +96,9 @@ def _sleigh_system(m, J, b) -> NonholonomicSystem:
     # The reading of section 3.2's print that tdstar implements (module docstring):
     # the metric diag(m, m, b J), the printed diag(m, m, J) at b = 1.
     m, J, b = _param(m), _param(J), _param(b)
+    bJ = b * J if is_traced((b, J)) else np.asarray(b) * np.asarray(J)
     return NonholonomicSystem(
-        _DiagonalMetric(jnp.stack([m, m, b * J])), _SleighFrame(m, J), nq=3, ny=2
+        _DiagonalMetric(_stacked(m, m, bJ)), _SleighFrame(m, J), nq=3, ny=2
     )
 
 
@@ -103,7 +115,7 @@ def cvt_problem(
     """
     J1, J2, m = _param(J1), _param(J2), _param(m)
     system = NonholonomicSystem(
-        _DiagonalMetric(jnp.stack([J1, J2, m])), _CVTFrame(m), nq=3, ny=2
+        _DiagonalMetric(_stacked(J1, J2, m)), _CVTFrame(m), nq=3, ny=2
     )
     return OptimalControlProblem(system, _effort, quadratic=True)
 
@@ -138,7 +150,7 @@ def chaplygin_obstacle_problem(
 
     **Returns:** a `tdstar.OptimalControlProblem` (`nq = 3`, `ny = 2`).
     """
-    cost = _ObstacleCost(jnp.stack([_param(x_C), _param(y_C)]))
+    cost = _ObstacleCost(_stacked(x_C, y_C))
     return OptimalControlProblem(_sleigh_system(m, J, b), cost, quadratic=True)
 
 
