@@ -216,6 +216,12 @@ def main() -> None:
         "globalised root finder's branches). `RecedingHorizon.resolve` is one "
         "`jax.jit` of arrays: the warm start (the previous plan flowed to the new "
         "nodes), the chord-Newton root find and the final pass, nothing else.",
+        "",
+        "Compile: the default `tdstar.solve` row reuses the program the loop's "
+        "first solve compiled; the 4-segment designs compile twice (for the "
+        "solver's 9-node Solution, then for their own 5-node plans), the "
+        "8-segment one once. On a machine shared with other work compare the "
+        "rows' minima and their ratios within one run.",
     ]
     text = "\n".join(lines)
     print(text)
