@@ -228,8 +228,9 @@ def figures(out_dir, out):
     for name, style in styles.items():
         t_run, x, _, _ = out[name]
         nominal = np.asarray(sol.states(jnp.asarray(t_run)))[:, :5]
+        miss = np.linalg.norm(x[-1] - END)
         ax.semilogy(t_run, np.linalg.norm(x - nominal, axis=1), style, lw=1.2,
-                    label=f"{name} (ends {np.linalg.norm(x[-1] - END):.1e} off)")
+                    label=f"{name} (ends {miss:.1e} from the target)")
     for t in np.asarray(out["receding horizon loop"][2].resolve_ts):
         ax.axvline(t, color="0.85", lw=0.5, zorder=0)
     ax.set_xlabel("t (grey: the re-solve times)")

@@ -20,8 +20,10 @@ The warm re-solve is lean on purpose: no direct seed, no Python between re-solve
 no cost-error pass, and a fast configuration by default (the explicit DOP853 of
 `tdstar.RungeKutta` on 4 segments of 8 steps, with `tdstar.ContinuationNewton`'s
 chord iterations: one Jacobian, then residuals). Measured on the sleigh
-(BENCHMARKS.md, bench_feedback): a plan's initial costate within 1.4e-13
-(relative) of a 512-step Gauss-Legendre solve's, ~0.5 ms per warm re-solve.
+(BENCHMARKS.md, bench_feedback): the plans' initial costates within 9e-11
+(relative) of a 512-step Gauss-Legendre solve's from the same states; 1.45 ms per
+warm re-solve (median; 0.90 ms at best) on two loaded cores, where a warm
+`tdstar.solve` took 29.8 ms, and 0.5 ms unloaded.
 
 Towards a fixed end the re-solved problem becomes ill conditioned: on a horizon `h`
 the costates grow like a power of `1 / h` and a sideways error of a nonholonomic
