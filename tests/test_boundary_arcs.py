@@ -150,3 +150,22 @@ def test_seed_structure_is_reported_in_the_solution(speed):
     assert len(sol.arcs) == 3
     assert np.allclose(np.asarray(sol.junction_times),
                        [float(sol.entry_times[0]), float(sol.exit_times[0])])
+
+
+def test_misread_arc_is_reported(speed, monkeypatch):
+    # w = 1.6 is above the unconstrained optimum's top speed 3/2: the constraint is
+    # inactive. With an arc forced on [0.4, 0.6] (a structure misread off a seed)
+    # the shooting converged (before the check: reported successful, cost 6.068 for
+    # the optimum's 6) to an entry at 0.5625 after the exit at 0.4375, an arc
+    # flowed backwards with the jump pi = -1.26: reported, not returned as the
+    # constrained optimum.
+    from tdstar._shooting import constrained
+
+    def forced(*args):
+        return (("arc", 0, (0.4, 0.6), 1.0),)
+
+    monkeypatch.setattr(constrained, "seed_structure", forced)
+    sol = tdstar.solve_constrained(speed, {"w": 1.6}, throw=False)
+    assert sol.result == tdstar.RESULTS.state_constraint_unsolved
+    with pytest.raises(tdstar.ShootingError, match="out of order"):
+        tdstar.solve_constrained(speed, {"w": 1.6})

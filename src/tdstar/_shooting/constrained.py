@@ -472,6 +472,22 @@ def _checked(out: ConstrainedSolution, constraints, args, tol, throw, mu,
                             "between junctions (a touch point or an arc is missing)")
         if np.any(nus < 0):
             problems.append(f"a multiplier is negative ({nus})")
+        ends = np.r_[float(out.t0), np.asarray(out.junction_times), float(out.t1)]
+        if np.any(np.diff(ends) < 0):
+            # The residual holds for arcs of negative length too (flowed backwards).
+            problems.append(f"the junction times are out of order ({ends[1:-1]}): "
+                            "an arc of negative length")
+        for k, (a, b) in enumerate(zip(np.asarray(out.entry_times),
+                                       np.asarray(out.exit_times))):
+            # On an arc of order one the multiplier is >= 0 (Hartl, Sethi and
+            # Vickson 1995, section 5): an arc forced where the optimum leaves the
+            # boundary (two touches read as one arc) has eta < 0 somewhere.
+            if out.orders[k] != 1:
+                continue
+            eta = out.boundary_multiplier(np.linspace(a, b, 33)[1:-1])
+            if np.min(eta) < -1e-8 * max(1.0, np.max(np.abs(eta))):
+                problems.append(f"the multiplier of boundary arc {k} is negative "
+                                f"(down to {np.min(eta):.3e})")
     else:
         problems.append(f"the {what} shooting failed: {RESULTS[result]}")
     if problems:
