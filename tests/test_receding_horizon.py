@@ -140,3 +140,7 @@ def test_bad_arguments(setup):
         tdstar.receding_horizon(mpc, sol, q0=np.zeros(2))
     with pytest.raises(ValueError, match="`t`, `q`, `y`"):
         mpc.resolve(0.1, np.zeros(2), np.zeros(2), sol)
+    with pytest.raises(ValueError, match="`plan`"):
+        mpc.resolve(0.1, np.zeros(3), np.zeros(2), sol.zs)
+    with pytest.raises(ValueError, match="`points`"):
+        tdstar.receding_horizon(mpc, sol, points=0)

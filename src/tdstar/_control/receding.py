@@ -180,8 +180,10 @@ class RecedingHorizon(eqx.Module):
         if t.shape != () or q.shape != (nq,) or y.shape != (ny,):
             raise ValueError(f"`t`, `q`, `y` must have shapes (), ({nq},), ({ny},); "
                              f"got {t.shape}, {q.shape}, {y.shape}.")
-        if not isinstance(plan, Solution) or jnp.ndim(plan.zs) != 2:
-            raise ValueError("`plan` must be one `tdstar.Solution`.")
+        if (not isinstance(plan, Solution) or jnp.ndim(plan.zs) != 2
+                or plan.zs.shape[1] != 2 * (nq + ny)):
+            raise ValueError(f"`plan` must be one `tdstar.Solution` of states of "
+                             f"size {2 * (nq + ny)} (`bvp`'s).")
         args = traced_args(args)
         # (A `jax.jit` of arrays, this configuration closed over: `eqx.filter_jit`
         # of the whole Module would flatten the BVP and its Hamiltonian on every
