@@ -454,7 +454,8 @@ def main(argv=None):
         "## The defaults against scipy and CasADi C (`benchmarks/bench_defaults.py`)",
         "",
         f"Machine: {machine()}; load average {os.getloadavg()[0]:.1f} at the end of "
-        "the run. Command: `python benchmarks/bench_defaults.py --benchmarks-md`.",
+        "the run. Command: `python benchmarks/bench_defaults.py "
+        f"{' '.join(sys.argv[1:] if argv is None else argv)}`.",
         "",
         "Medians after compilation, the tdstar configurations and the C program "
         "interleaved (5 rounds of 10 calls; the sweeps 3 of 3); scipy medians of 3. "
