@@ -169,3 +169,42 @@ def test_misread_arc_is_reported(speed, monkeypatch):
     assert sol.result == tdstar.RESULTS.state_constraint_unsolved
     with pytest.raises(tdstar.ShootingError, match="out of order"):
         tdstar.solve_constrained(speed, {"w": 1.6})
+
+
+def _hill(q, y, args):
+    return q[1] + 0.1 - args["a"] * q[0] * (1 - q[0])
+
+
+def test_kinematic_path_over_a_hill():
+    # qdot = u in the plane, int |u|^2 / 2, (0, 0) to (1, 0) in unit time, above the
+    # hill y >= a x (1 - x) - 0.1 (a = 0.6: the straight line passes 0.05 below its
+    # top). The optimum runs at constant speed along the shortest path: the tangent
+    # from each end to the parabola (touching at x_t = sqrt(0.1 / a), where the
+    # line y = m x with m = a - 2 a x_t meets it), the parabola between, an arc of
+    # order one (u appears in g'). Cost L^2 / 2, entry time |tangent| / L; the
+    # parabola's length by scipy's quadrature. Before: the seed's g on the arc,
+    # 8.2e-4 of its scale at mu = 1e-4 (its multiplier density is small), was read
+    # as inactive, and the unconstrained line returned crossing the hill by 0.05.
+    from scipy.integrate import quad
+
+    a = 0.6
+    system = tdstar.KinematicSystem(lambda q, args: jnp.eye(2), nq=2, nu=2)
+    problem = tdstar.OptimalControlProblem(
+        system, lambda q, u, args: 0.5 * jnp.sum(u**2), quadratic=True,
+        constraints=_hill)
+    bvp = tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed(q=[0.0, 0.0]),
+                     tdstar.Fixed(q=[1.0, 0.0]))
+    sol = tdstar.solve_constrained(bvp, {"a": a})
+    xt = np.sqrt(0.1 / a)
+    tangent = np.hypot(xt, (a - 2 * a * xt) * xt)
+    top = quad(lambda x: np.sqrt(1 + (a - 2 * a * x) ** 2), xt, 1 - xt,
+               epsabs=1e-14, epsrel=1e-14)[0]
+    L = 2 * tangent + top
+    assert sol.orders == (1,)
+    # Measured 5e-15 relative; the times less tightly (the cost is stationary in
+    # them).
+    assert abs(float(sol.cost) - L**2 / 2) < 1e-12
+    assert abs(float(sol.entry_times[0]) - tangent / L) < 1e-7
+    assert abs(float(sol.exit_times[0]) - (1 - tangent / L)) < 1e-7
+    z = np.asarray(sol.states(jnp.asarray(TS)))
+    assert float(np.min(z[:, 1] + 0.1 - a * z[:, 0] * (1 - z[:, 0]))) > -1e-10

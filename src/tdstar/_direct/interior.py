@@ -103,14 +103,16 @@ def check_constrained_bvp(bvp: BVP, args) -> float:
 
 
 def interior_direct(direct, bvp: BVP, args, *, nodes, guess=None, integrator=None,
-                    max_steps=100, tol=1e-11, throw=True, schedule=SCHEDULE):
+                    max_steps=100, tol=1e-11, throw=True, schedule=SCHEDULE,
+                    previous=None):
     """The barrier subproblems of `bvp` down `schedule` (module docstring), each
     solved by `direct` (`tdstar.direct`, passed in: it dispatches here).
 
     **Returns:** `(solution, (mu, delta))`: the last converged subproblem's
     `tdstar.Solution` (with the barrier problem's Hamiltonian and `args` holding its
     `mu` and `delta`) and its weights (each solved to `max(tol, 1e-9)`); the first
-    subproblem's failed solution and `None` if that did not converge.
+    subproblem's failed solution and `None` if that did not converge. With
+    `previous` a list, the converged subproblems' solutions are appended to it.
 
     **Raises:** the `ValueError`s of `check_constrained_bvp`, and
     `tdstar.ShootingError` with `throw=True` if the first subproblem fails.
@@ -134,6 +136,8 @@ def interior_direct(direct, bvp: BVP, args, *, nodes, guess=None, integrator=Non
         if not bool(sol.converged):
             break
         best, weights = sol, (mu, delta * g_scale)
+        if previous is not None:
+            previous.append(sol)
         guess = NodePath(sol.ts, sol.zs, nq, ny)
     if best is None and throw:
         raise ShootingError(

@@ -188,15 +188,15 @@ def boundary_hamiltonian(problem, constraints, interior: Hamiltonian, i: int,
                        optimal_controls_fn=BoundaryControls(shift))
 
 
-def seed_structure(weights, tm, g, g_scale, significant, touch_run, inactive):
+def seed_structure(weights, tm, g, g_scale, active, significant, touch_run):
     """The events read off the seed's midpoint multipliers `weights = h mu / g`
     (shape `(N, m)`), at the midpoint times `tm`, with `g` there: a tuple of
     `(kind, component, times, mass)`, `kind` `"touch"` (one time) or `"arc"` (entry
     and exit), sorted by time.
 
-    A component whose seed stays farther than `inactive g_scale_i` from its boundary
-    is inactive. For the others, a run of midpoints whose multiplier is above
-    `significant` of the component's largest is a touch if at most `touch_run` long
+    Only the `active` components (a boolean per component) are read. For them, a
+    run of midpoints whose multiplier is above `significant` of the component's
+    largest is a touch if at most `touch_run` long
     (at their weighted mean time, the mass with one neighbour each side), part of a
     boundary arc otherwise; consecutive runs between which `g_i` stays below
     `_ARC_GAP g_scale_i` are one boundary arc (the entry and exit atoms of an arc of
@@ -206,7 +206,7 @@ def seed_structure(weights, tm, g, g_scale, significant, touch_run, inactive):
     events = []
     for i in range(w.shape[1]):
         top = np.max(w[:, i])
-        if not top > 0 or np.min(g[:, i]) > inactive * g_scale[i]:
+        if not top > 0 or not active[i]:
             continue
         big = w[:, i] > significant * top
         edges = np.diff(np.r_[0, big.astype(int), 0])

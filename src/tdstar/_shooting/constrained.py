@@ -82,6 +82,10 @@ _TOUCH_RUN = 2
 # seed's smallest g is 2.5e-7 of the scale, its neighbours' 1e-3 and more.)
 _INACTIVE = 1e-4
 _CHECK_GRID = 4001
+# A component whose seed comes within this fraction of its scale, and whose smallest
+# `g` shrinks by more than `_SHRINK` from the last subproblem but one (`mu` down by
+# 10), is active too (`_active`).
+_NEAR, _SHRINK = 1e-2, 3.0
 
 
 class ConstrainedSolution(AlongArcs):
@@ -292,6 +296,27 @@ def _midpoint_multipliers(seed: Solution, constraints, mu, args):
     return h * mu / np.where(g > 0, g, np.nan), tm, g
 
 
+def _active(history, constraints, g_mid, g_scale):
+    """Which components are active along the seed: its smallest `g_i` below
+    `_INACTIVE` of the scale (a touch point), or below `_NEAR` of it and shrinking
+    with `mu` between the last two subproblems by more than `_SHRINK` (on a boundary
+    arc `g ~ mu / eta`, which for a small multiplier density `eta` is far above a
+    touch point's `g`: a path over a hill, `g` 8e-4 of its scale at mu = 1e-4, 8e-3 at
+    1e-3; an inactive component's `g` does not follow `mu`)."""
+    last = np.min(g_mid, axis=0)
+    active = last <= _INACTIVE * g_scale
+    if len(history) >= 2:
+        before = history[-2]
+        ham = before.hamiltonian
+        zs = np.asarray(before.zs)
+        zm = jnp.asarray(0.5 * (zs[1:] + zs[:-1]))
+        g = np.asarray(jax.vmap(lambda z: constraint_values(
+            constraints, *ham.split(z)[:2], before.args))(zm))
+        shrinks = np.min(g, axis=0) > _SHRINK * np.maximum(last, 1e-300)
+        active |= (last <= _NEAR * g_scale) & shrinks
+    return active
+
+
 def _node_guess(seed: Solution, times):
     """The seed's nodes interpolated at the shooting nodes of each arc, each arc from
     the seed's nodes on its own side of the touches (the seed's costate jumps across
@@ -402,7 +427,9 @@ def solve_constrained(
         raise ValueError("`integrator` must be a fixed-step tdstar integrator.")
     args = traced_args({} if args is None else dict(args))
     constraints = problem.constraints
-    seed, weights = interior_direct(direct, bvp, args, nodes=nodes, throw=False)
+    history = []
+    seed, weights = interior_direct(direct, bvp, args, nodes=nodes, throw=False,
+                                    previous=history)
     if weights is None:
         raise ShootingError(
             "tdstar.solve_constrained: the interior-penalty seed (tdstar.direct with "
@@ -412,8 +439,10 @@ def solve_constrained(
     mu, delta = weights
     w, tm, g_mid = _midpoint_multipliers(seed, constraints, mu,
                                          dict(args, mu=mu, delta=delta))
-    events = seed_structure(w, tm, g_mid, check_constrained_bvp(bvp, args),
-                            _SIGNIFICANT, _TOUCH_RUN, _INACTIVE)
+    g_scale = check_constrained_bvp(bvp, args)
+    events = seed_structure(w, tm, g_mid, g_scale, _active(history, constraints,
+                                                           g_mid, g_scale),
+                            _SIGNIFICANT, _TOUCH_RUN)
     unconstrained = BVP(unconstrained_problem(problem), bvp.t0, bvp.t1, bvp.start,
                         bvp.end)
     if any(kind == "arc" for kind, *_ in events):
