@@ -46,10 +46,12 @@ START = np.zeros(5)  # (x, y, theta, omega, v)
 END = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
 DISTURBANCE = np.array([0.3, -0.5])  # torque and force, against |u| up to ~8
 DT = 0.05  # the re-solve period
-# No re-solve on a horizon shorter than this: from t = 0.95 (horizon 0.05) Newton
-# warm from the previous plan did not converge (residual 8.7e-4 after 64
-# iterations): on a short horizon the sleigh's sideways error needs large
-# manoeuvres, far from the previous plan. The last plan's feedback runs instead.
+# No re-solve on a horizon shorter than this: on a short horizon the sleigh's
+# sideways error needs large manoeuvres, far from the previous plan (from this
+# loop's states, warm from the plan of t = 0.9: 1 chord correction on the horizon
+# 0.1, 8 on 0.05, 16 on 0.031, to round-off; an earlier loop of GL3 Newton solves
+# from states further off did not converge on 0.05). The last plan's feedback
+# runs instead.
 MIN_HORIZON = 0.1
 POINTS = 40  # output times per re-solve period
 

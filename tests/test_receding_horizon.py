@@ -144,3 +144,4 @@ def test_bad_arguments(setup):
         mpc.resolve(0.1, np.zeros(3), np.zeros(2), sol.zs)
     with pytest.raises(ValueError, match="`points`"):
         tdstar.receding_horizon(mpc, sol, points=0)
+

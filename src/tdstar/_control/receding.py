@@ -27,9 +27,11 @@ warm re-solve (median; 0.90 ms at best) on two loaded cores, where a warm
 
 Towards a fixed end the re-solved problem becomes ill conditioned: on a horizon `h`
 the costates grow like a power of `1 / h` and a sideways error of a nonholonomic
-system needs manoeuvres far from the previous plan (on the sleigh, Newton warm from
-the previous plan did not converge on the horizon 0.05). So no re-solve runs on a
-horizon under `min_horizon`: the last plan's neighbouring-extremal feedback
+system needs manoeuvres far from the previous plan (on the sleigh, warm from the
+previous plan, 1 chord correction on the horizon 0.1, 8 on 0.05, 16 on 0.031, where
+the residual reached round-off and the corrections never met their tolerance; a
+GL3 Newton loop from states further off did not converge on 0.05). So no re-solve
+runs on a horizon under `min_horizon`: the last plan's neighbouring-extremal feedback
 (`tdstar.feedback`, computed in the same program) runs over the last stretch.
 """
 
@@ -169,9 +171,10 @@ class RecedingHorizon(eqx.Module):
         **Returns:** a `tdstar.Solution` on `[t, t1]` with this configuration's
         segments, integrator and steps (its `cost_error` is `None`); `converged`
         says whether it may be used, and its `ts`, `zs` are the guess's nodes
-        otherwise. Jitted: compiled once per configuration and plan shape (a
-        plan with another node count, such as `tdstar.solve`'s 8-segment
-        Solution, compiles it once more).
+        otherwise (a re-solve that runs out of `max_steps` with its residual
+        under 1e-10, at round-off, counts as converged). Jitted: compiled once
+        per configuration and plan shape (a plan with another node count, such
+        as `tdstar.solve`'s 8-segment Solution, compiles it once more).
 
         **Raises:** `ValueError` for malformed times or states (at trace time).
         """
@@ -255,8 +258,15 @@ def _resolve_traced(mpc: RecedingHorizon, t, x, plan_ts, plan_zs, args):
     u = jnp.where(jnp.all(jnp.isfinite(root.value)), root.value, u0)
     R, cost, ends, flows = final_pass(shooting, u, args)
     residual = jnp.max(jnp.abs(R))
-    result = horizon_result(shooting, u, first_cause(flows,
-                                                     RESULTS.promote(root.result)))
+    # A chord iteration at the round-off floor whose corrections stay above its
+    # tolerance (on the sleigh's horizon 0.03 the costates are large: residual
+    # 3.6e-15 after 16 corrections, none under 1e-10 relative) has converged as
+    # far as it can: accepted by its residual.
+    root_result = RESULTS.promote(root.result)
+    stalled = ((root_result == RESULTS.nonlinear_max_steps_reached)
+               & (residual <= ROUND_OFF_RESIDUAL))
+    root_result = RESULTS.where(stalled, RESULTS.successful, root_result)
+    result = horizon_result(shooting, u, first_cause(flows, root_result))
     converged = result == RESULTS.successful
     nodes = jnp.concatenate([shooting.nodes(u), ends[-1:]])
     return Solution(
@@ -264,6 +274,11 @@ def _resolve_traced(mpc: RecedingHorizon, t, x, plan_ts, plan_zs, args):
         residual=residual, cost=cost, ts=ts,
         zs=jnp.where(converged, nodes, guess), hamiltonian=bvp.hamiltonian,
         args=args, integrator=mpc.integrator, steps=mpc.steps)
+
+
+# The shooting residual (max norm) under which a re-solve that ran out of
+# root-finder steps is accepted (`_resolve_traced`).
+ROUND_OFF_RESIDUAL = 1e-10
 
 
 def _root_find(shooting, root_finder, u0, args, max_steps):
