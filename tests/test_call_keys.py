@@ -108,6 +108,29 @@ def test_code_and_defaults():
     assert len({key(first, X), key(second, X), key(third, X)}) == 3
 
 
+def test_a_librarys_closure_by_what_it_closed_over():
+    # A function tdstar (or JAX) returns closes over the user's values: its name is
+    # not enough. (Two problems whose constraints tdstar had wrapped in one of its
+    # closures had one key: the second, with one constraint instead of two, loaded
+    # the first's program and failed on its argument shapes.)
+    def wrap(g):
+        def combined(x):
+            return g(x)
+
+        return combined
+
+    wrap.__module__ = "tdstar._model.constraints"
+    first, second = wrap(make(1.0, SCALE)), wrap(make(2.0, SCALE))
+    first.__module__ = second.__module__ = "tdstar._model.constraints"
+    assert key(first, X) != key(second, X)
+    # A wrapper object holds its function and what it adds (a custom_jvp's rule).
+    f = jax.custom_jvp(make(1.0, SCALE))
+    f.defjvp(lambda p, t: (f(*p), t[0]))
+    g = jax.custom_jvp(make(1.0, SCALE))
+    g.defjvp(lambda p, t: (g(*p), 2 * t[0]))
+    assert key(f, X) != key(g, X)
+
+
 def test_modules_static_fields_and_partials():
     base = key(Model(jnp.ones(2), 2, jnp.sin), X)
     assert key(Model(jnp.zeros(2), 2, jnp.sin), X) == base  # an array field: data

@@ -65,6 +65,11 @@ _PRIMITIVE = (type(None), bool, int, float, complex, str, bytes, type(Ellipsis),
               type(NotImplemented))
 
 
+# The attributes of a wrapper that `functools.update_wrapper` copies from the function
+# it wraps (walked as that function).
+_WRAPPER_NAMES = frozenset({"__wrapped__", "__module__", "__name__", "__qualname__",
+                            "__doc__", "__annotations__", "__type_params__",
+                            "__signature__", "__text_signature__"})
 # How deep plain containers may nest (a deeper one, or a cycle, is `Unknown`).
 _DEPTH = 100
 
@@ -294,16 +299,41 @@ class Walk:
             return
         module = getattr(obj, "__module__", None)
         name = getattr(obj, "__qualname__", None) or getattr(obj, "__name__", None)
-        if callable(obj) and isinstance(module, str) and name and _library(module):
-            # A library's function object that is not a Python function (a NumPy
-            # ufunc, a jitted function of JAX's): by name. A user's jitted
-            # function: by the function it wraps.
+        if isinstance(obj, (types.BuiltinFunctionType, np.ufunc)) and \
+                isinstance(module, str) and name and _library(module):
+            # A library's compiled function (NumPy's ufuncs, C functions): by name.
             self._put("callable", module, name)
             return
         wrapped = getattr(obj, "__wrapped__", None)
+        info = getattr(obj, "_jit_info", None)
+        if callable(obj) and wrapped is not None and info is not None:
+            # A `jax.jit` function: the function and the options that change how
+            # it is staged; placements given by hand are not read.
+            try:
+                options = (info.static_argnums, info.static_argnames,
+                           info.donate_argnums, info.donate_argnames, info.inline,
+                           info.keep_unused, info.compiler_options_kvs)
+                placed = info.user_specified_in_shardings or any(
+                    x is not None for x in info.in_layouts_leaves
+                    + info.out_layouts_leaves) or info.device is not None \
+                    or info.backend is not None
+            except AttributeError as error:
+                raise Unknown("a jitted function of another JAX") from error
+            if placed:
+                raise Unknown("a jitted function with placements")
+            self._put("jitted", repr(options))
+            self.value(wrapped)
+            return
         if callable(obj) and wrapped is not None:
+            # A function wrapped by an object (a jitted function, a `custom_jvp`):
+            # the wrapper's type, the function, and what the wrapper holds beside
+            # it (a `custom_jvp`'s rule).
             self._put("wrapper", type(obj).__module__, type(obj).__qualname__)
             self.value(wrapped)
+            for key, item in sorted(getattr(obj, "__dict__", {}).items()):
+                if key not in _WRAPPER_NAMES:
+                    self._put(key)
+                    self.value(item)
             return
         if _library(type(obj).__module__) and not getattr(obj, "__dict__", None) \
                 and not getattr(type(obj), "__slots__", None):
@@ -348,11 +378,15 @@ class Walk:
     def function(self, fn: types.FunctionType) -> None:
         """A Python function: a library's by name; a user's by its code, defaults,
         closure and the globals it names."""
-        if _library(fn.__module__):
+        library = _library(fn.__module__)
+        if library:
+            # A library's code by name (its version or source hash is in the key);
+            # what it closed over is a value of the call all the same (a closure
+            # that a library function returned, over a user's function or numbers).
             self._put("library function", fn.__module__, fn.__qualname__)
-            return
-        self._put("function", fn.__qualname__)
-        self.code(fn.__code__)
+        else:
+            self._put("function", fn.__qualname__)
+            self.code(fn.__code__)
         self.value(fn.__defaults__)
         self.value(fn.__kwdefaults__)
         for cell in fn.__closure__ or ():
@@ -362,6 +396,8 @@ class Walk:
                 self._put("empty cell")
                 continue
             self.value(contents)
+        if library:
+            return
         space = fn.__globals__
         for name in sorted(_all_names(fn.__code__)):
             if name in space:
