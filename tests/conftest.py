@@ -102,14 +102,16 @@ gc.set_threshold(10_000, 20, 100)
 # its next file while it runs one: the longest first, the short ones last fill in,
 # so that both workers finish together. A file not listed runs last.
 HEAVIEST_FIRST = ("test_nonholonomic.py", "test_direct.py", "test_sweeps.py",
-                  "test_constraints.py", "test_control.py", "test_kinematic.py",
+                  "test_constraints.py", "test_receding_horizon.py",
+                  "test_boundary_arcs.py", "test_control.py", "test_kinematic.py",
                   "test_symplectic.py", "test_free_time.py", "test_terminal_cost.py",
                   "test_block_linear.py", "test_cost_error.py", "test_globalised.py",
                   "test_shooting.py", "test_bounds.py", "test_arcs_conjugate.py",
                   "test_conjugate.py", "test_errors.py", "test_user_xla.py",
                   "test_cache.py", "test_compile_once.py", "test_interrupts.py",
                   "test_arclength.py", "test_files.py", "test_hamiltonians.py",
-                  "test_structure.py", "test_docs.py", "test_layers.py")
+                  "test_structure.py", "test_constraint_limits.py",
+                  "test_call_keys.py", "test_docs.py", "test_layers.py")
 
 
 def pytest_configure(config):
