@@ -464,16 +464,9 @@ def solve_constrained(
         shooting, x0, args, root_finder, max_steps)
     T = shooting.times(taus_)
     converged = result == RESULTS.successful
-    S = segments
-    arcs = tuple(
-        Solution(converged=converged, result=result, iterations=iterations,
-                 residual=res, cost=cost, ts=T[k],
-                 zs=jnp.concatenate([nodes_[k * S:(k + 1) * S],
-                                     ends_[(k + 1) * S - 1][None]]),
-                 hamiltonian=unconstrained.hamiltonian, args=args,
-                 integrator=integrator, steps=steps)
-        for k in range(len(components) + 1)
-    )
+    arcs = _arc_solutions(T, nodes_, ends_, segments,
+                          lambda k: unconstrained.hamiltonian, converged, result,
+                          iterations, res, cost, args, integrator, steps)
     out = ConstrainedSolution(
         converged=converged, result=result, iterations=iterations, residual=res,
         cost=cost, t0=bvp.t0, t1=bvp.t1, touch_times=taus_, multipliers=nus,
@@ -482,6 +475,24 @@ def solve_constrained(
         exit_times=jnp.zeros(0), entry_multipliers=(), junction_times=taus_,
         components=components, arc_components=(), orders=())
     return _checked(out, constraints, args, tol, throw, mu, "touch-point")
+
+
+def _arc_solutions(T, nodes, ends, segments, hamiltonian_of, converged, result,
+                   iterations, residual, cost, args, integrator, steps):
+    """One `Solution` per arc between junctions (`T[a]` its node times, `segments`
+    nodes each, its end the last segment's), the shooting's verdict on each, with
+    `hamiltonian_of(a)` its Hamiltonian (the unconstrained one off boundary
+    arcs)."""
+    S = segments
+    return tuple(
+        Solution(converged=converged, result=result, iterations=iterations,
+                 residual=residual, cost=cost, ts=T[a],
+                 zs=jnp.concatenate([nodes[a * S:(a + 1) * S],
+                                     ends[(a + 1) * S - 1][None]]),
+                 hamiltonian=hamiltonian_of(a), args=args, integrator=integrator,
+                 steps=steps)
+        for a in range(T.shape[0])
+    )
 
 
 def _checked(out: ConstrainedSolution, constraints, args, tol, throw, mu,
@@ -596,16 +607,9 @@ def _solve_junctions(unconstrained: BVP, constraints, events, seed: Solution, mu
         shooting, x0, args, root_finder, max_steps)
     T = shooting.times(taus_)
     converged = result == RESULTS.successful
-    S = segments
-    arcs = tuple(
-        Solution(converged=converged, result=result, iterations=iterations,
-                 residual=res, cost=cost, ts=T[a],
-                 zs=jnp.concatenate([nodes_[a * S:(a + 1) * S],
-                                     ends_[(a + 1) * S - 1][None]]),
-                 hamiltonian=shooting.hamiltonian_of(a), args=args,
-                 integrator=integrator, steps=steps)
-        for a in range(T.shape[0])
-    )
+    arcs = _arc_solutions(T, nodes_, ends_, segments, shooting.hamiltonian_of,
+                          converged, result, iterations, res, cost, args, integrator,
+                          steps)
     offsets = np.cumsum((0,) + shooting.jump_sizes)
     touches = [b for b, (what, _) in enumerate(points) if what == "touch"]
     entries = [b for b, (what, _) in enumerate(points) if what == "entry"]
