@@ -49,6 +49,8 @@ A touch point is as in `tdstar._shooting.constrained`: `g_i = 0`, `g_i' = 0` and
 jump `p -> p - nu dg_i/dx`.
 """
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -234,7 +236,43 @@ def seed_structure(weights, tm, g, g_scale, active, significant, touch_run):
     return tuple(events)
 
 
-class Junctions(eqx.Module):
+class JunctionUnknowns(eqx.Module):
+    """The unknowns of a shooting cut at junction times (touches, entries, exits):
+    the start's, the states at the other nodes (each of the `junction_count + 1`
+    arcs cut into `segments` equal segments), the junction times, then the jumps.
+    Shared by the touch-point shooting (`constrained.py`) and `Junctions`; a
+    subclass has the fields `bvp` and `segments`."""
+
+    @property
+    @abc.abstractmethod
+    def junction_count(self) -> int:
+        """How many junction times are unknowns."""
+
+    @property
+    def nodes_count(self) -> int:
+        return (self.junction_count + 1) * self.segments
+
+    def unpack(self, x):
+        """`(nodes, junction times, jumps)` of the unknowns `x`."""
+        n, m, M = self.bvp.n, self.nodes_count, self.junction_count
+        first = embed_start(self.bvp, x[:n])
+        rest = x[n:n + 2 * n * (m - 1)].reshape(m - 1, 2 * n)
+        tail = x[n + 2 * n * (m - 1):]
+        return jnp.concatenate([first[None], rest]), tail[:M], tail[M:]
+
+    def pack(self, nodes, taus, jumps):
+        return jnp.concatenate([start_unknowns(self.bvp, nodes[0]),
+                                nodes[1:].reshape(-1), taus, jumps])
+
+    def times(self, taus):
+        """The node times, shape `(junction_count + 1, segments + 1)`: each arc
+        cut into equal segments."""
+        ends = jnp.concatenate([self.bvp.t0[None], taus, self.bvp.t1[None]])
+        s = jnp.linspace(0.0, 1.0, self.segments + 1)
+        return ends[:-1, None] + s[None, :] * (ends[1:] - ends[:-1])[:, None]
+
+
+class Junctions(JunctionUnknowns):
     """The multi-point shooting residual of an extremal with touch points and
     boundary arcs (module docstring), for a static pattern `events` of
     `(kind, component, order)` (`order` 0 for a touch) whose junctions come in the
@@ -281,25 +319,8 @@ class Junctions(eqx.Module):
                      for kind, _, order in self.events)
 
     @property
-    def nodes_count(self) -> int:
-        return (len(self.breakpoints) + 1) * self.segments
-
-    def unpack(self, x):
-        n, m, M = self.bvp.n, self.nodes_count, len(self.breakpoints)
-        first = embed_start(self.bvp, x[:n])
-        rest = x[n:n + 2 * n * (m - 1)].reshape(m - 1, 2 * n)
-        tail = x[n + 2 * n * (m - 1):]
-        return jnp.concatenate([first[None], rest]), tail[:M], tail[M:]
-
-    def pack(self, nodes, taus, jumps):
-        return jnp.concatenate([start_unknowns(self.bvp, nodes[0]),
-                                nodes[1:].reshape(-1), taus, jumps])
-
-    def times(self, taus):
-        """The node times, shape `(arcs, segments + 1)`."""
-        ends = jnp.concatenate([self.bvp.t0[None], taus, self.bvp.t1[None]])
-        s = jnp.linspace(0.0, 1.0, self.segments + 1)
-        return ends[:-1, None] + s[None, :] * (ends[1:] - ends[:-1])[:, None]
+    def junction_count(self) -> int:
+        return len(self.breakpoints)
 
     def hamiltonian_of(self, arc: int) -> Hamiltonian:
         b = self.arc_hamiltonians[arc]

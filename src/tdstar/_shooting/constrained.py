@@ -45,7 +45,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from .._bvp.bvp import BVP, embed_start, end_residual, start_unknowns
+from .._bvp.bvp import BVP, end_residual
 from .._bvp.solution import AlongArcs, Solution
 from .._core.checks import (
     check_instance,
@@ -69,6 +69,7 @@ from .boundary_arcs import (
     constraint_order,
     jump_guess,
     Junctions,
+    JunctionUnknowns,
     seed_structure,
 )
 
@@ -168,7 +169,7 @@ class ConstrainedSolution(AlongArcs):
         return out[0] if np.ndim(t) == 0 else out
 
 
-class _Touches(eqx.Module):
+class _Touches(JunctionUnknowns):
     """The touch-point shooting residual for a given number of touches (a pytree: new
     `args` or boundary values reuse the compiled solve)."""
 
@@ -184,25 +185,11 @@ class _Touches(eqx.Module):
         return len(self.components)
 
     @property
-    def nodes_count(self) -> int:
-        return (self.K + 1) * self.segments
+    def junction_count(self) -> int:
+        return self.K
 
-    def unpack(self, x):
-        n, m = self.bvp.n, self.nodes_count
-        first = embed_start(self.bvp, x[:n])
-        rest = x[n:n + 2 * n * (m - 1)].reshape(m - 1, 2 * n)
-        tail = x[n + 2 * n * (m - 1):]
-        return jnp.concatenate([first[None], rest]), tail[:self.K], tail[self.K:]
-
-    def pack(self, nodes, taus, nus):
-        return jnp.concatenate([start_unknowns(self.bvp, nodes[0]),
-                                nodes[1:].reshape(-1), taus, nus])
-
-    def times(self, taus):
-        """The node times `(K + 1, segments + 1)`: each arc cut in equal segments."""
-        ends = jnp.concatenate([self.bvp.t0[None], taus, self.bvp.t1[None]])
-        s = jnp.linspace(0.0, 1.0, self.segments + 1)
-        return ends[:-1, None] + s[None, :] * (ends[1:] - ends[:-1])[:, None]
+    def hamiltonian_of(self, arc: int):
+        return self.bvp.hamiltonian  # (no boundary arcs here)
 
     def g(self, z, args, i):
         ham = self.bvp.hamiltonian
@@ -210,6 +197,8 @@ class _Touches(eqx.Module):
         return constraint_values(self.constraints, q, y, args)[i]
 
     def flows(self, x, args, integrand=False):
+        """Every segment flowed: `(nodes, taus, nus, ends, result, cost)`, `result`
+        the first failing segment's code (as `Junctions.flows`)."""
         nodes, taus, nus = self.unpack(x)
         ham = self.bvp.hamiltonian
         T = self.times(taus)
@@ -217,7 +206,7 @@ class _Touches(eqx.Module):
         cost = (lambda t, z: ham.lagrangian(z, args)) if integrand else None
         ends, results, costs = self.integrator.segments(
             ham, nodes, t0s, t1s, args, self.steps, cost)
-        return nodes, taus, nus, ends, results, jnp.sum(costs)
+        return nodes, taus, nus, ends, first_failure_among(results), jnp.sum(costs)
 
     def jump(self, z, nu, args, i):
         """`p -> p - nu dg_i/d(q, y)` at the state `z` (the state unchanged)."""
@@ -277,8 +266,6 @@ def _compiled(shooting: _Touches, x0, args, root_finder, max_steps):
     nodes, taus, nus, ends, results, cost = shooting.flows(root.value, args,
                                                           integrand=True)
     R = shooting.residual_of_flows(nodes, taus, nus, ends, args)
-    if not isinstance(shooting, Junctions):  # one code per segment
-        results = first_failure_among(results)
     result = _result(results, R, cost, root.result)
     return nodes, taus, nus, ends, cost, jnp.max(jnp.abs(R)), result, \
         root.stats["num_steps"]
@@ -458,15 +445,8 @@ def solve_constrained(
     z_nodes = _node_guess(seed, times)
     x0 = shooting.pack(jnp.asarray(z_nodes), jnp.asarray(taus, float),
                        jnp.asarray(masses, float))
-    if root_finder is None:
-        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
-    nodes_, taus_, nus, ends_, cost, res, result, iterations = _compiled(
+    taus_, nus, cost, res, result, iterations, converged, arcs = _shoot(
         shooting, x0, args, root_finder, max_steps)
-    T = shooting.times(taus_)
-    converged = result == RESULTS.successful
-    arcs = _arc_solutions(T, nodes_, ends_, segments,
-                          lambda k: unconstrained.hamiltonian, converged, result,
-                          iterations, res, cost, args, integrator, steps)
     out = ConstrainedSolution(
         converged=converged, result=result, iterations=iterations, residual=res,
         cost=cost, t0=bvp.t0, t1=bvp.t1, touch_times=taus_, multipliers=nus,
@@ -477,22 +457,27 @@ def solve_constrained(
     return _checked(out, constraints, args, tol, throw, mu, "touch-point")
 
 
-def _arc_solutions(T, nodes, ends, segments, hamiltonian_of, converged, result,
-                   iterations, residual, cost, args, integrator, steps):
-    """One `Solution` per arc between junctions (`T[a]` its node times, `segments`
-    nodes each, its end the last segment's), the shooting's verdict on each, with
-    `hamiltonian_of(a)` its Hamiltonian (the unconstrained one off boundary
-    arcs)."""
-    S = segments
-    return tuple(
+def _shoot(shooting: JunctionUnknowns, x0, args, root_finder, max_steps):
+    """The compiled shooting from the unknowns `x0` (Newton to 1e-10 by default),
+    and one `Solution` per arc between junctions (its end the last segment's), each
+    with its arc's Hamiltonian: `(junction times, jumps, cost, residual, result,
+    iterations, converged, arcs)`."""
+    if root_finder is None:
+        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
+    nodes, taus, jumps, ends, cost, residual, result, iterations = _compiled(
+        shooting, x0, args, root_finder, max_steps)
+    T, S = shooting.times(taus), shooting.segments
+    converged = result == RESULTS.successful
+    arcs = tuple(
         Solution(converged=converged, result=result, iterations=iterations,
                  residual=residual, cost=cost, ts=T[a],
                  zs=jnp.concatenate([nodes[a * S:(a + 1) * S],
                                      ends[(a + 1) * S - 1][None]]),
-                 hamiltonian=hamiltonian_of(a), args=args, integrator=integrator,
-                 steps=steps)
+                 hamiltonian=shooting.hamiltonian_of(a), args=args,
+                 integrator=shooting.integrator, steps=shooting.steps)
         for a in range(T.shape[0])
     )
+    return taus, jumps, cost, residual, result, iterations, converged, arcs
 
 
 def _checked(out: ConstrainedSolution, constraints, args, tol, throw, mu,
@@ -601,15 +586,8 @@ def _solve_junctions(unconstrained: BVP, constraints, events, seed: Solution, mu
     jumps = jump_guess(shooting, z_nodes, taus, masses, seed_state, args)
     x0 = shooting.pack(jnp.asarray(z_nodes), jnp.asarray(taus),
                        jnp.asarray(jumps, float))
-    if root_finder is None:
-        root_finder = optx.Newton(rtol=1e-10, atol=1e-10)
-    nodes_, taus_, jumps_, ends_, cost, res, result, iterations = _compiled(
+    taus_, jumps_, cost, res, result, iterations, converged, arcs = _shoot(
         shooting, x0, args, root_finder, max_steps)
-    T = shooting.times(taus_)
-    converged = result == RESULTS.successful
-    arcs = _arc_solutions(T, nodes_, ends_, segments, shooting.hamiltonian_of,
-                          converged, result, iterations, res, cost, args, integrator,
-                          steps)
     offsets = np.cumsum((0,) + shooting.jump_sizes)
     touches = [b for b, (what, _) in enumerate(points) if what == "touch"]
     entries = [b for b, (what, _) in enumerate(points) if what == "entry"]
