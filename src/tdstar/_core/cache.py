@@ -65,7 +65,7 @@ import jax
 import jax.tree_util as jtu
 import jaxlib
 
-from .fingerprint import call_key, Unknown
+from .fingerprint import call_key
 
 
 CACHE_VARIABLE = "TDSTAR_CACHE"
@@ -168,6 +168,12 @@ def _key(text: str, options, device) -> str:
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()
+
+
+def _entry_name(text: str, layout: str | None, options, device) -> str:
+    """The file name of a program's entry: its key from its text and the layout of
+    its arguments (`_arguments`)."""
+    return _key(text + (layout or ""), options, device) + ".xla"
 
 
 _warned = threading.Event()
@@ -365,7 +371,7 @@ def _compile_cached(lowered, compiler_options=None, args=()):
         return None, None
     module = re.match(r"module @(?:jit_)?([\w.\-]+)", text)
     name = module.group(1) if module else "program"
-    path = os.path.join(folder, _key(text + layout, compiler_options, device) + ".xla")
+    path = os.path.join(folder, _entry_name(text, layout, compiler_options, device))
     _span("/tdstar/cache/key", start, name)
     start = time.time()
     payload = _read(path)
@@ -510,12 +516,7 @@ class _CallKeys:
         start = time.time()
         try:
             walk = call_key(fn, compiler_options, args, kwargs, _device_key(device))
-        except Unknown as error:
-            if os.environ.get("TDSTAR_CACHE_DEBUG"):
-                print(f"tdstar cache: {getattr(fn, '__name__', fn)} not keyed by its "
-                      f"call: {error}", file=sys.stderr)
-            return None
-        except Exception as error:  # a value whose walk fails otherwise: unreadable
+        except Exception as error:  # `Unknown`, or a walk that fails otherwise
             if os.environ.get("TDSTAR_CACHE_DEBUG"):
                 print(f"tdstar cache: {getattr(fn, '__name__', fn)} not keyed by its "
                       f"call: {error!r}", file=sys.stderr)
@@ -551,9 +552,9 @@ class _CallKeys:
         if os.environ.get(CHECK_VARIABLE):
             # The check of the call keys (tests): the program traced after all,
             # its text key compared with the entry the call key found.
-            lowered = jitted.lower(*args, **kwargs)
-            text = lowered.lowered.as_text() + (_arguments(lowered.lowered) or "")
-            if _key(text, compiler_options, _device()) + ".xla" != entry["entry"]:
+            inner = jitted.lower(*args, **kwargs).lowered
+            if _entry_name(inner.as_text(), _arguments(inner), compiler_options,
+                           _device()) != entry["entry"]:
                 raise AssertionError(
                     f"tdstar's call key of {entry.get('name')} found the entry "
                     f"{entry['entry']} of another program")
@@ -573,8 +574,8 @@ class _CallKeys:
         # Calls into libraries that JAX readies while lowering (LAPACK's kernels on
         # a CPU, initialised by the lowering of its first LU, QR, ...): a program
         # loaded without lowering it calls them unreadied, and crashes. Only
-        # LAPACK's are readied here (`_ready`); a program calling anything else is
-        # not keyed by its call.
+        # LAPACK's are readied here (`_ready_lapack`); a program calling anything
+        # else is not keyed by its call.
         targets = set(_CUSTOM_CALL.findall(text))
         if not all(t.startswith("lapack_") for t in targets):
             return

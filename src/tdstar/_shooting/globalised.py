@@ -381,9 +381,9 @@ class GlobalNewton(optx.AbstractRootFinder):
         `Newton`); in the damped mode, an accepted step so small or a rejected
         step, either with the residual below its floor (module docstring).
     - `norm`: default `optimistix.max_norm`.
-    - `linear_solver`: the Newton step's (default lineax's automatic choice: LU for
-        the square shooting system; `tdstar.solve` puts the block solver there
-        from 32 segments).
+    - `linear_solver`: the Newton step's, on the Jacobian's matrix (default
+        lineax's automatic choice: LU for the square shooting system; from 32
+        segments `tdstar.solve` uses Newton on the block solver instead).
     - `growth`: how much Newton's mode lets `|r|^2` grow over its least (1e4).
     """
 
