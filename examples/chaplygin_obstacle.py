@@ -37,10 +37,13 @@ import tdstar
 jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 
 KAPPAS = [0.0, 0.01, 0.1, 0.25, 0.5]
-# GL3 steps per segment (8 segments). `tdstar.solve`'s default of 8 leaves the cost
-# at kappa = 0.01, where the path passes 0.037 from the obstacle centre, 1e-5 off
-# (14.831821 against 14.831830 on 8 x 48 steps): 16 make every printed digit right
-# (8 x 16 and 8 x 48 steps differ by < 1e-8 at every kappa here).
+# The symplectic GL3, named: the table in the README was computed with it (8 x 16
+# GL3 steps), and stays digit for digit.
+# 8 GL3 steps per segment leave the cost at kappa = 0.01, where the path passes
+# 0.037 from the obstacle centre, 1e-5 off (14.831821 against 14.831830 on 8 x 48
+# steps): 16 make every printed digit right (8 x 16 and 8 x 48 steps differ by
+# < 1e-8 at every kappa here).
+INTEGRATOR = tdstar.GaussLegendre(3)
 STEPS = 16
 PAPER_COSTS = {0.25: 17.0242, 0.5: 18.4634}  # section 3.3
 M, J, B = 1.0, 1.0, 0.1
@@ -93,10 +96,11 @@ def solve_all(bvp):
         start = time.perf_counter()
         if kappa == 0.0 or previous is None:
             sol = tdstar.solve(bvp, {"kappa": kappa}, guess=lower_right_path,
-                               root_finder=COLD_ROOT_FINDER, steps=STEPS, throw=False)
+                               root_finder=COLD_ROOT_FINDER, integrator=INTEGRATOR,
+                               steps=STEPS, throw=False)
         else:
-            sol = tdstar.solve(bvp, {"kappa": kappa}, guess=previous, steps=STEPS,
-                               throw=False)
+            sol = tdstar.solve(bvp, {"kappa": kappa}, guess=previous,
+                               integrator=INTEGRATOR, steps=STEPS, throw=False)
         jax.block_until_ready(sol.cost)
         seconds[kappa] = time.perf_counter() - start
         solutions[kappa] = sol

@@ -77,6 +77,7 @@ from .conjugate import (
     nothing_to_search,
 )
 from .cost_error import check_rtol, cost_error, refined_steps
+from .defaults import default_integrator
 from .globalised import GlobalNewton
 
 
@@ -515,7 +516,7 @@ def solve(
     *,
     guess=None,
     segments: int = DEFAULT_SEGMENTS,
-    integrator: AbstractIntegrator = GaussLegendre(3),
+    integrator: AbstractIntegrator | None = None,
     steps: int | None = None,
     root_finder=None,
     max_steps: int = 64,
@@ -550,13 +551,15 @@ def solve(
         in memory and time linear in the segments, where lineax's dense LU is
         quadratic in memory (optimistix's `Newton`, `Chord`, `Dogleg` and
         `GaussNewton` with their default linear solver; BENCHMARKS.md, bench_scale).
-    - `integrator`: `tdstar.GaussLegendre(stages)` (default, 3 stages),
-        `tdstar.RungeKutta()` (explicit DOP853 with fixed steps: on short horizons
-        the fastest once compiled, but longer to compile; BENCHMARKS.md),
+    - `integrator`: `None` (default): `tdstar.RungeKutta(diffrax.Tsit5())`, explicit
+        order 5, on 16 steps per segment (BENCHMARKS.md, bench_defaults); or
+        `tdstar.RungeKutta()` (DOP853: faster once compiled, longer to compile),
+        `tdstar.GaussLegendre(stages)` (symplectic, implicit: for long horizons),
         `tdstar.SymplecticEuler()` or `tdstar.Adaptive(diffrax_solver, ...)`.
     - `steps`: for fixed-step integrators, the steps per segment (`None`, the
-        default, means 8). For `tdstar.Adaptive` (or a bare diffrax solver, which
-        means `Adaptive(solver)`), `None` adapts the steps to its tolerances and an
+        default, means 16 with no integrator named, 8 with one named). For
+        `tdstar.Adaptive` (or a bare diffrax solver, which means
+        `Adaptive(solver)`), `None` adapts the steps to its tolerances and an
         int `N` means `N` constant steps per segment with that solver.
     - `root_finder`: an optimistix root finder or least-squares solver; default
         a globalised Newton (`GlobalNewton(rtol=1e-8, atol=1e-8)`, in
@@ -573,7 +576,7 @@ def solve(
         (these trust-region solvers also stop at a rejected step once the residual
         is below their `atol`: at round-off their acceptance test is noise, and
         they would otherwise shrink the region for several more iterations).
-        For warm starts with `tdstar.RungeKutta()`, `tdstar.ContinuationNewton()`
+        For warm starts with an explicit `tdstar.RungeKutta`, `ContinuationNewton()`
         (chord iterations: one Jacobian, then residuals, each much cheaper than a
         Jacobian there) is faster than Newton.
     - `max_steps`: the most root-finder iterations.
@@ -581,12 +584,12 @@ def solve(
         error) if the solve fails; if `False`, return the Solution with
         `converged=False` and its `result`.
     - `rtol`: a relative tolerance on the cost's discretisation error: `None`
-        (default) solves on the `steps` given (8 by default) and reports the error's
+        (default) solves on the `steps` given (as above) and reports the error's
         estimate in `Solution.cost_error`; a float solves, then re-solves from that
         solution on more steps per segment (powers of two times `steps`, up to
         4096, each one compiled program) until `cost_error <= rtol |cost|`. The
-        defaults (8 segments of 8 GL3 steps) do not always reach `1e-8` (the
-        obstacle at kappa = 0.01: 6e-7), so `rtol=1e-8` may take 16 or 32 steps.
+        defaults (8 segments of 16 Tsit5 steps) reach `1e-8` on the obstacle down
+        to kappa = 0.01 (2.5e-9 there), but not on every problem.
         Fixed-step integrators only (`tdstar.Adaptive` with `steps=None` adapts
         its steps to its own tolerances).
     - `check_second_order`: also run the second-order test of
@@ -628,13 +631,16 @@ def solve(
         # interior-penalty seed and the touch-point shooting.
         from .constrained import solve_from_solve
 
+        # (No integrator named: solve_constrained's own default.)
+        integrator = GaussLegendre(3) if integrator is None else integrator
         return solve_from_solve(bvp, args, guess=guess, integrator=integrator,
                                 steps=steps, root_finder=root_finder,
                                 max_steps=max_steps, throw=throw,
                                 check_second_order=check_second_order)
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
-    integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
+    integrator, steps = check_integrator(*default_integrator(integrator, steps),
+                                         DEFAULT_STEPS)
     rtol = check_rtol(rtol, integrator, steps)
     if root_finder is None:
         root_finder = DEFAULT_ROOT_FINDER
