@@ -36,8 +36,9 @@ from .._core.checks import (
 from .._core.custom_types import Args
 from .._core.results import result_at, RESULTS, ShootingError
 from .._core.tracing import persistent_jit
-from .._integrators.integrate import AbstractIntegrator, check_integrator, GaussLegendre
+from .._integrators.integrate import AbstractIntegrator, check_integrator
 from .._shooting.continuation_newton import ContinuationNewton
+from .._shooting.defaults import default_integrator
 from .._shooting.shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
 from .arclength import Arclength, Branch, run_arclength
 from .args import batched_guess, split_args, to_solution
@@ -62,7 +63,7 @@ def sweep(
     mode: Continuation | Independent | Arclength | str = Continuation(),
     in_axes: Any = 0,
     segments: int = DEFAULT_SEGMENTS,
-    integrator: AbstractIntegrator = GaussLegendre(3),
+    integrator: AbstractIntegrator | None = None,
     steps: int | None = None,
     root_finder=None,
     max_steps: int = 64,
@@ -164,7 +165,8 @@ def sweep(
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
     chunk_size = check_int("chunk_size", chunk_size, optional=True)
-    integrator, steps = check_integrator(integrator, steps, DEFAULT_STEPS)
+    integrator, steps = check_integrator(*default_integrator(integrator, steps),
+                                         DEFAULT_STEPS)
     if root_finder is None:
         root_finder = ContinuationNewton()
     if isinstance(mode, Arclength):
