@@ -17,10 +17,15 @@ from helpers import lower_right_path, obstacle_problem
 import tdstar
 
 
+# The symplectic GL3, named where a test needs an error well above 1e-8 (8 x 8 GL3
+# steps, tdstar.solve's default before issue 32).
+GL3 = tdstar.GaussLegendre(3)
+
+
 @pytest.fixture(scope="module")
 def obstacle():
-    """The README's continuation in kappa down to 0.01 with the default 8 x 8 GL3
-    steps; `(bvp, {kappa: Solution})`."""
+    """The README's continuation in kappa down to 0.01 with the defaults (8 segments
+    of 16 Tsit5 steps); `(bvp, {kappa: Solution})`."""
     bvp = obstacle_problem()
     out, prev = {}, None
     for kappa in scipy_references.CONTINUATION:
@@ -39,30 +44,47 @@ def scipy_costs():
 
 
 def test_obstacle_default_steps(obstacle, scipy_costs):
-    # The issue's case: the defaults are 5.7e-7 (relative) off at kappa = 0.01
-    # (measured 9.63e-6 absolute), residual at round-off. The estimate was measured
-    # at 1.0007 times the true error; asked within a factor of 10, held here to 1.5.
+    # The defaults (Tsit5 x 16) are within 1e-8 (relative) of scipy's cost at every
+    # kappa of the continuation (measured 2.5e-9 at kappa = 0.01, the worst), and
+    # the estimate is within 1.5 of the true error where that error is far above the
+    # reference's own (~2e-11).
     _, sols = obstacle
+    for kappa, sol in sols.items():
+        assert abs(float(sol.cost) - scipy_costs[kappa]) < 1e-8 * scipy_costs[kappa]
     for kappa in (0.01, 0.1, 0.5):
         sol = sols[kappa]
         true = abs(float(sol.cost) - scipy_costs[kappa])
-        assert true > 5e-10  # far above the reference's own error (~2e-11)
+        assert true > 5e-10
         ratio = float(sol.cost_error) / true
         assert 1 / 1.5 < ratio < 1.5, (kappa, ratio)
-    assert float(sols[0.01].cost_error) / float(sols[0.01].cost) > 1e-7
+
+
+def test_obstacle_gl3_eight_steps(obstacle, scipy_costs):
+    # The issue's case, named: 8 x 8 GL3 steps (the default before) are 5.7e-7
+    # (relative) off at kappa = 0.01 (measured 9.63e-6 absolute), residual at
+    # round-off; the estimate was measured at 1.0007 times the true error (asked
+    # within a factor of 10, held here to 1.5).
+    bvp, sols = obstacle
+    sol = tdstar.solve(bvp, {"kappa": 0.01}, guess=sols[0.01], integrator=GL3)
+    assert sol.steps == 8
+    true = abs(float(sol.cost) - scipy_costs[0.01])
+    assert true / scipy_costs[0.01] > 1e-7
+    assert 1 / 1.5 < float(sol.cost_error) / true < 1.5
 
 
 def test_obstacle_rtol(obstacle, scipy_costs):
-    # rtol = 1e-8 chooses more steps per segment (16 or 32) and reaches it against
-    # scipy's reference; the estimate says so too.
+    # From GL3's 8 steps (5.7e-7 off), rtol = 1e-8 chooses more steps per segment
+    # (16 or 32) and reaches it against scipy's reference; the estimate says so too.
     bvp, sols = obstacle
-    sol = tdstar.solve(bvp, {"kappa": 0.01}, guess=sols[0.01], rtol=1e-8)
+    sol = tdstar.solve(bvp, {"kappa": 0.01}, guess=sols[0.01], integrator=GL3,
+                       rtol=1e-8)
     assert sol.steps in (16, 32)
     cost = scipy_costs[0.01]
     assert abs(float(sol.cost) - cost) / cost < 1e-8
     assert float(sol.cost_error) <= 1e-8 * abs(float(sol.cost))
     # Already within the tolerance: solved once, on the steps given.
-    again = tdstar.solve(bvp, {"kappa": 0.01}, guess=sol, steps=sol.steps, rtol=1e-6)
+    again = tdstar.solve(bvp, {"kappa": 0.01}, guess=sol, integrator=GL3,
+                         steps=sol.steps, rtol=1e-6)
     assert again.steps == sol.steps
 
 
@@ -89,8 +111,9 @@ def test_bound_active_most_of_the_time():
     assert 1 - 2 * tau > 0.8
     exact = U_MAX**2 * (0.5 - 2 * tau / 3)
     # The kinks of u fall inside steps and lower the order; measured with the
-    # defaults: error 5.0e-6 (7e-7 relative), estimate 1.02 times it (0.95-1.06
-    # on 8 to 64 steps, and for U = 4.2 and 5).
+    # defaults (Tsit5 x 16): error 1.3e-6 (1.8e-7 relative), estimate 1.03 times it
+    # (0.98-1.30 on 8 to 64 Tsit5 steps; with GL3, 0.95-1.06 on 8 to 64 steps, and
+    # for U = 4.2 and 5).
     sol = tdstar.solve(_bounded_bvp(), guess="linear")
     true = abs(float(sol.cost) - exact)
     assert true / exact > 1e-7
