@@ -101,9 +101,11 @@ def obstacle():
 
 @pytest.fixture(scope="module")
 def fine(obstacle):
-    """The same extremal on 8 segments x 32 GL3 steps (discretisation error ~1e-11)."""
+    """The same extremal on 8 segments x 32 GL3 steps (discretisation error ~1e-11),
+    named: the default Tsit5 on 32 steps leaves ~1e-9 in the end conditions."""
     bvp, coarse = obstacle
-    return tdstar.solve(bvp, {"kappa": 0.25}, guess=coarse, steps=32)
+    return tdstar.solve(bvp, {"kappa": 0.25}, guess=coarse,
+                        integrator=tdstar.GaussLegendre(3), steps=32)
 
 
 @pytest.mark.slow
@@ -123,9 +125,10 @@ def test_obstacle_agrees_with_scipy_collocation(obstacle):
 
 def test_converged_solution_is_honest(obstacle, fine):
     # Re-integrate the reported initial state with another integrator (diffrax Dopri8
-    # at 1e-13): the end conditions hold to the GL3 discretisation error (measured
-    # 8e-8 in y1 with the default 8 x 8 steps; with 8 x 32 steps, 4^6 times less),
-    # and the reported shooting residual is at round-off.
+    # at 1e-13): the end conditions hold to the discretisation error (measured
+    # 7.9e-8 with 8 x 8 GL3 steps, 4.1e-8 with the default 8 x 16 Tsit5 steps,
+    # 1.3e-11 with the 8 x 32 GL3 steps here, 4^6 times less than on 8), and the
+    # reported shooting residual is at round-off.
     bvp, _ = obstacle
     sol = fine
     assert float(sol.residual) < 1e-12
@@ -156,7 +159,8 @@ def test_cost_is_the_integral_of_the_running_cost(obstacle, fine):
         L = ((p2) ** 2 + (p1 / 0.1) ** 2) / 2 + 0.25 / (2 * r2)
         total += (b - a) / 2 * np.sum(w * L)
     np.testing.assert_allclose(float(sol.cost), total, rtol=1e-11)
-    # The default (8 x 8 steps) cost is within 1e-9 of it (measured 4e-11).
+    # The default (8 x 16 Tsit5 steps) cost is within 1e-9 of it (measured 6e-11
+    # against scipy's cost, tests/scipy_references.py).
     np.testing.assert_allclose(float(obstacle[1].cost), total, rtol=1e-9)
 
 
@@ -248,8 +252,9 @@ def test_bad_guesses_and_arguments(obstacle):
 
 def test_warm_start_onto_another_grid_and_from_arrays(obstacle):
     bvp, sol = obstacle
-    # A previous Solution on 8 segments warm-starts a solve on 4.
-    other = tdstar.solve(bvp, {"kappa": 0.25}, guess=sol, segments=4, steps=16)
+    # A previous Solution on 8 segments warm-starts a solve on 4, on the same step
+    # (twice the default 16 per segment): the same discrete extremal.
+    other = tdstar.solve(bvp, {"kappa": 0.25}, guess=sol, segments=4, steps=32)
     assert bool(other.converged) and int(other.iterations) <= 3
     np.testing.assert_allclose(other.cost, sol.cost, rtol=1e-9)
     # Node states as an array, and a full-state path, give the same solution.
