@@ -96,7 +96,9 @@ class KinematicSystem(eqx.Module):
         return self.rho(q, args) @ _check_vector("u", u, self.nu)
 
 
-_NO_Y = jnp.zeros((0,))
+# A NumPy constant, not a JAX array: a JAX array made at import would start XLA's
+# backend then, before the user's own XLA_FLAGS or JAX settings (tests/test_import.py).
+_NO_Y = np.zeros((0,))
 
 
 class KinematicProblem(OptimalControlProblem):
