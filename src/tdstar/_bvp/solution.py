@@ -190,27 +190,36 @@ class Solution(eqx.Module):
         function, another object), naming where it sits in `args` (nothing is
         written then); `OSError` from the file system, with any old file intact.
         """
-        arrays = dict(
-            converged=np.asarray(self.converged),
-            result=np.asarray(result_code(self.result)),
-            iterations=np.asarray(self.iterations),
-            residual=np.asarray(self.residual),
-            cost=np.asarray(self.cost),
-            ts=np.asarray(self.ts),
-            zs=np.asarray(self.zs),
-            steps=np.asarray(-1 if self.steps is None else self.steps),
-            integrator=np.asarray(json.dumps(files.describe_integrator(self.integrator))),
-        )
-        leaves = []
-        tree = files.encode_args(self.args, "args", leaves)
-        arrays["format"] = np.asarray(files.FORMAT)
-        arrays["args_tree"] = np.asarray(json.dumps(tree))
-        for i, leaf in enumerate(leaves):
-            arrays[f"args.{i}"] = leaf
-        if self.hamiltonian is not None:
-            arrays.update(files.fingerprint(self.hamiltonian, self.zs, self.args))
-        arrays["digest"] = files.digests(arrays)
-        files.write_atomically(path, arrays)
+        files.write_atomically(path, solution_arrays(self))
+
+
+def solution_arrays(sol: Solution) -> dict:
+    """The fields of `sol`'s file, as `Solution.save` writes them (digest included;
+    also the part of a `tdstar.ConstrainedSolution`'s file that holds each arc).
+
+    **Raises:** `ValueError` for `args` that cannot be saved (`Solution.save`).
+    """
+    arrays = dict(
+        converged=np.asarray(sol.converged),
+        result=np.asarray(result_code(sol.result)),
+        iterations=np.asarray(sol.iterations),
+        residual=np.asarray(sol.residual),
+        cost=np.asarray(sol.cost),
+        ts=np.asarray(sol.ts),
+        zs=np.asarray(sol.zs),
+        steps=np.asarray(-1 if sol.steps is None else sol.steps),
+        integrator=np.asarray(json.dumps(files.describe_integrator(sol.integrator))),
+    )
+    leaves = []
+    tree = files.encode_args(sol.args, "args", leaves)
+    arrays["format"] = np.asarray(files.FORMAT)
+    arrays["args_tree"] = np.asarray(json.dumps(tree))
+    for i, leaf in enumerate(leaves):
+        arrays[f"args.{i}"] = leaf
+    if sol.hamiltonian is not None:
+        arrays.update(files.fingerprint(sol.hamiltonian, sol.zs, sol.args))
+    arrays["digest"] = files.digests(arrays)
+    return arrays
 
 
 class AlongArcs(eqx.Module):
@@ -403,7 +412,13 @@ def load(
     path = os.fspath(path)
     if not os.path.exists(path) and os.path.exists(path + ".npz"):
         path = path + ".npz"
-    data = files.read_arrays(path)
+    return solution_from_arrays(path, files.read_arrays(path), hamiltonian,
+                                integrator)
+
+
+def solution_from_arrays(path: str, data: dict, hamiltonian, integrator) -> Solution:
+    """`tdstar.load`'s Solution from the fields `data` of a file (all its checks;
+    `path` names the file, or the part of one, in its errors)."""
     legacy, description, rebuilt, args_tree = files.check_fields(path, data)
     args = files.decode_args(args_tree, data)
     if integrator is not None:
