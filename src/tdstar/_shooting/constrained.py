@@ -43,10 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
 
 from .._bvp.bvp import BVP, end_residual
-from .._bvp.solution import AlongArcs, Solution
+from .._bvp.solution import Solution
 from .._core.checks import (
     check_instance,
     check_int,
@@ -72,6 +71,11 @@ from .boundary_arcs import (
     JunctionUnknowns,
     seed_structure,
 )
+from .constrained_solution import (
+    check_constrained_guess,
+    ConstrainedSolution,
+    constraint_pattern,
+)
 
 
 # A midpoint carries the multiplier if its `h mu / g` is above this fraction of the
@@ -87,86 +91,6 @@ _CHECK_GRID = 4001
 # `g` shrinks by more than `_SHRINK` from the last subproblem but one (`mu` down by
 # 10), is active too (`_active`).
 _NEAR, _SHRINK = 1e-2, 3.0
-
-
-class ConstrainedSolution(AlongArcs):
-    """The result of `tdstar.solve_constrained`: an extremal of a state-constrained
-    problem made of arcs between touch points.
-
-    **Fields:**
-
-    - `converged`, `result`, `iterations`, `residual`: as for `tdstar.Solution`, of
-        the touch-point shooting.
-    - `cost`: the cost along the arcs (no barrier in it).
-    - `t0`, `t1`: the ends.
-    - `touch_times`: the times where a constraint component is active, increasing.
-    - `components`: which component of `g` is active at each touch time.
-    - `multipliers`: the jumps `nu >= 0` of the costate there,
-        `p(tau+) = p(tau-) - nu dg_i/d(q, y)` (the measure of the constraint's
-        multiplier, an atom at each touch point).
-    - `violation`: `max(0, -min g)` over a grid of 4001 times on the arcs (`inf`
-        where not measured: a boundary arc left unsolved).
-    - `arcs`: one `tdstar.Solution` per arc, with the unconstrained Hamiltonian.
-    - `seed`: the last `tdstar.direct` solution of the interior-penalty problem.
-    - `seed_multipliers`: the seed's multipliers `sum h mu / g_i` over each touch's
-        intervals (the barrier's estimate of `multipliers`).
-    - `entry_times`, `exit_times`: the ends of each boundary arc, where a component
-        is active on an interval (`tdstar._shooting.boundary_arcs`).
-    - `arc_components`, `orders`: each boundary arc's component of `g` and its
-        order `k` (the first time derivative of `g_i` in which `u` appears).
-    - `entry_multipliers`: each boundary arc's `k` costate jumps at the entry,
-        `p(t_in+) = p(t_in-) - sum_j pi_j dg_i^(j)/d(q, y)` (the costate is
-        continuous at the exit).
-    - `junction_times`: the touch, entry and exit times together, increasing (the
-        ends of `arcs`).
-
-    **Methods:** `evaluate(t)`, `states(t)`, `controls(t)` along the whole extremal,
-    as for `tdstar.Solution` (at a junction time, the arc after it);
-    `boundary_multiplier(t)`, the multiplier `eta` on the boundary arcs.
-    """
-
-    converged: Bool[Array, ""]
-    result: RESULTS
-    iterations: Int[Array, ""]
-    residual: Float[Array, ""]
-    cost: Float[Array, ""]
-    t0: Float[Array, ""]
-    t1: Float[Array, ""]
-    touch_times: Float[Array, " K"]
-    multipliers: Float[Array, " K"]
-    violation: Float[Array, ""]
-    arcs: tuple[Solution, ...]
-    seed: Solution
-    seed_multipliers: Float[Array, " K"]
-    entry_times: Float[Array, " B"]
-    exit_times: Float[Array, " B"]
-    entry_multipliers: tuple[Float[Array, " k"], ...]
-    junction_times: Float[Array, " J"]
-    components: tuple[int, ...] = eqx.field(static=True)
-    arc_components: tuple[int, ...] = eqx.field(static=True)
-    orders: tuple[int, ...] = eqx.field(static=True)
-
-    @property
-    def _breaks(self):
-        return self.junction_times
-
-    def boundary_multiplier(self, t):
-        """`eta(t)` on the boundary arcs, the multiplier of the arc's equation
-        `g^(k)(x, u) = 0` (`dP/du + eta dg^(k)/du = 0`, `P` the pre-Hamiltonian;
-        `tdstar._shooting.boundary_arcs`), 0 on the other arcs; `t` scalar or 1-D,
-        concrete."""
-        ts = np.atleast_1d(np.asarray(t, dtype=float))
-        out = np.zeros(ts.shape)
-        k = np.searchsorted(np.asarray(self.junction_times), ts, side="right")
-        for j in np.unique(k):
-            fn = self.arcs[j].hamiltonian.optimal_controls_fn
-            if not hasattr(fn, "multiplier"):
-                continue
-            z = self.arcs[j].states(jnp.asarray(ts[k == j]))
-            ham = self.arcs[j].hamiltonian
-            out[k == j] = np.asarray(jax.vmap(
-                lambda z: fn.multiplier(*ham.split(z), self.arcs[j].args))(z))
-        return out[0] if np.ndim(t) == 0 else out
 
 
 class _Touches(JunctionUnknowns):
@@ -332,12 +256,20 @@ def _min_constraint(sol: ConstrainedSolution, constraints, args):
         # Padded with the arc's end to one length: one compiled dense output per
         # Hamiltonian, whatever the junction times (1.5 s a solve otherwise).
         tk = np.r_[a, tk, np.full(_CHECK_GRID + 1 - tk.size, b)]
-        z = arc.states(jnp.asarray(tk))
-        ham = arc.hamiltonian
-        g = jax.vmap(lambda z: constraint_values(constraints, *ham.split(z)[:2],
-                                                 args))(z)
-        values.append(np.min(np.asarray(g)))
+        values.append(float(_arc_min_constraint(arc, jnp.asarray(tk), constraints,
+                                                args)))
     return min(values)
+
+
+@persistent_jit
+def _arc_min_constraint(arc: Solution, ts, constraints, args):
+    """The smallest `g_i` on the arc at the times `ts`, in one program (the dense
+    output at the top level dispatches a program per 64 times: 0.35 s of a 0.38 s
+    warm solve of the double integrator)."""
+    z = arc.states(ts)
+    ham = arc.hamiltonian
+    return jnp.min(jax.vmap(lambda z: constraint_values(
+        constraints, *ham.split(z)[:2], args))(z))
 
 
 def solve_constrained(
@@ -352,8 +284,10 @@ def solve_constrained(
     max_steps: int = 64,
     tol: float = 1e-10,
     throw: bool = True,
+    guess: ConstrainedSolution | None = None,
 ) -> ConstrainedSolution:
-    """Solve a problem with state constraints `g(q, y, args) >= 0`, from no guess.
+    """Solve a problem with state constraints `g(q, y, args) >= 0`, from no guess or
+    from the solution of a neighbouring problem.
 
     An interior-penalty `tdstar.direct` seed (the cost plus `mu` times the relaxed
     logarithmic barrier of `g`, from the straight line, down `mu` and `delta`), whose
@@ -374,6 +308,15 @@ def solve_constrained(
     - `max_steps`: the most root-finder iterations.
     - `tol`: the largest violation `-min g` on the check grid that is accepted.
     - `throw`: raise `tdstar.ShootingError` if the solve fails.
+    - `guess`: optional, a `tdstar.ConstrainedSolution` of the same BVP (typically at
+        nearby `args`, the previous point of a sweep) on the same `segments`. The
+        interior-penalty seed is skipped: the shooting starts from the guess's
+        junction times, jumps and node states, with its structure (which components
+        touch, which have boundary arcs, in which order). Where the structure has
+        changed the solve fails (not converged, or the check below: the path
+        crossing the boundary, a negative multiplier, junctions out of order); solve
+        again without `guess` (`tdstar.sweep` does). The result's `seed` and
+        `seed_multipliers` are the guess's.
 
     **Returns:** a `tdstar.ConstrainedSolution`.
 
@@ -385,6 +328,8 @@ def solve_constrained(
         violates a constraint.
     - `ValueError` under `jax.jit` (or another transformation), or with `bvp` or
         `args` traced: the solve runs eagerly.
+    - `ValueError` for a `guess` that is not a converged `tdstar.ConstrainedSolution`
+        of this problem's state size and time interval on `segments` segments per arc.
     - `tdstar.ShootingError` with `throw=True` if the seed or the shooting fails, the
         seed shows a boundary arc that is not solved (module docstring), the path
         crosses the boundary between junctions or a touch multiplier is negative.
@@ -414,6 +359,13 @@ def solve_constrained(
         raise ValueError("`integrator` must be a fixed-step tdstar integrator.")
     args = traced_args({} if args is None else dict(args))
     constraints = problem.constraints
+    unconstrained = BVP(unconstrained_problem(problem), bvp.t0, bvp.t1, bvp.start,
+                        bvp.end)
+    if guess is not None:
+        check_constrained_guess(guess, unconstrained, segments)
+        return _solve_from_guess(unconstrained, constraints, guess, args, segments,
+                                 integrator, steps, root_finder, max_steps, tol,
+                                 throw)
     history = []
     seed, weights = interior_direct(direct, bvp, args, nodes=nodes, throw=False,
                                     previous=history)
@@ -430,8 +382,6 @@ def solve_constrained(
     events = seed_structure(w, tm, g_mid, g_scale, _active(history, constraints,
                                                            g_mid, g_scale),
                             _SIGNIFICANT, _TOUCH_RUN)
-    unconstrained = BVP(unconstrained_problem(problem), bvp.t0, bvp.t1, bvp.start,
-                        bvp.end)
     if any(kind == "arc" for kind, *_ in events):
         return _solve_junctions(unconstrained, constraints, events, seed, mu, args,
                                 segments, integrator, steps, root_finder, max_steps,
@@ -445,16 +395,24 @@ def solve_constrained(
     z_nodes = _node_guess(seed, times)
     x0 = shooting.pack(jnp.asarray(z_nodes), jnp.asarray(taus, float),
                        jnp.asarray(masses, float))
-    taus_, nus, cost, res, result, iterations, converged, arcs = _shoot(
-        shooting, x0, args, root_finder, max_steps)
-    out = ConstrainedSolution(
-        converged=converged, result=result, iterations=iterations, residual=res,
-        cost=cost, t0=bvp.t0, t1=bvp.t1, touch_times=taus_, multipliers=nus,
-        violation=jnp.zeros(()), arcs=arcs, seed=seed,
-        seed_multipliers=jnp.asarray(masses, float), entry_times=jnp.zeros(0),
-        exit_times=jnp.zeros(0), entry_multipliers=(), junction_times=taus_,
-        components=components, arc_components=(), orders=())
+    out = _touch_solution(shooting, x0, args, seed, jnp.asarray(masses, float),
+                          root_finder, max_steps)
     return _checked(out, constraints, args, tol, throw, mu, "touch-point")
+
+
+def _touch_solution(shooting: _Touches, x0, args, seed, seed_multipliers,
+                    root_finder, max_steps) -> ConstrainedSolution:
+    """The touch-point shooting from the unknowns `x0`, unchecked."""
+    taus, nus, cost, res, result, iterations, converged, arcs = _shoot(
+        shooting, x0, args, root_finder, max_steps)
+    bvp = shooting.bvp
+    return ConstrainedSolution(
+        converged=converged, result=result, iterations=iterations, residual=res,
+        cost=cost, t0=bvp.t0, t1=bvp.t1, touch_times=taus, multipliers=nus,
+        violation=jnp.zeros(()), arcs=arcs, seed=seed,
+        seed_multipliers=seed_multipliers, entry_times=jnp.zeros(0),
+        exit_times=jnp.zeros(0), entry_multipliers=(), junction_times=taus,
+        components=shooting.components, arc_components=(), orders=())
 
 
 def _shoot(shooting: JunctionUnknowns, x0, args, root_finder, max_steps):
@@ -586,6 +544,17 @@ def _solve_junctions(unconstrained: BVP, constraints, events, seed: Solution, mu
     jumps = jump_guess(shooting, z_nodes, taus, masses, seed_state, args)
     x0 = shooting.pack(jnp.asarray(z_nodes), jnp.asarray(taus),
                        jnp.asarray(jumps, float))
+    seed_multipliers = jnp.asarray([masses[e] for e, (kind, _, _) in
+                                    enumerate(pattern) if kind == "touch"], float)
+    out = _junction_solution(shooting, x0, args, seed, seed_multipliers, root_finder,
+                             max_steps)
+    return _checked(out, constraints, args, tol, throw, mu, "boundary-arc")
+
+
+def _junction_solution(shooting: Junctions, x0, args, seed, seed_multipliers,
+                       root_finder, max_steps) -> ConstrainedSolution:
+    """The shooting with boundary arcs from the unknowns `x0`, unchecked."""
+    unconstrained, points, pattern = shooting.bvp, shooting.points, shooting.events
     taus_, jumps_, cost, res, result, iterations, converged, arcs = _shoot(
         shooting, x0, args, root_finder, max_steps)
     offsets = np.cumsum((0,) + shooting.jump_sizes)
@@ -601,7 +570,7 @@ def _solve_junctions(unconstrained: BVP, constraints, events, seed: Solution, mu
         multipliers=jnp.stack([jumps_[offsets[e]] for e in touch_events])
         if touch_events else jnp.zeros(0),
         violation=jnp.zeros(()), arcs=arcs, seed=seed,
-        seed_multipliers=jnp.asarray([masses[e] for e in touch_events], float),
+        seed_multipliers=seed_multipliers,
         entry_times=taus_[np.array(entries, int)],
         exit_times=taus_[np.array(exits, int)],
         entry_multipliers=tuple(jumps_[offsets[e]:offsets[e + 1]]
@@ -610,7 +579,43 @@ def _solve_junctions(unconstrained: BVP, constraints, events, seed: Solution, mu
         components=tuple(pattern[e][1] for e in touch_events),
         arc_components=tuple(pattern[e][1] for e in arc_events),
         orders=tuple(pattern[e][2] for e in arc_events))
+    return out
+
+
+def _solve_from_guess(unconstrained: BVP, constraints, guess: ConstrainedSolution,
+                      args, segments, integrator, steps, root_finder, max_steps, tol,
+                      throw) -> ConstrainedSolution:
+    """The shooting of `guess`'s structure from its unknowns (its node states,
+    junction times and jumps), at `args`: no seed."""
+    z_nodes = jnp.concatenate([arc.zs[:-1] for arc in guess.arcs])
+    taus = guess.junction_times
+    seed_args = guess.seed.args
+    mu = float(seed_args["mu"]) if isinstance(seed_args, dict) and (
+        "mu" in seed_args) else float("nan")
+    if not guess.arc_components:
+        shooting = _Touches(unconstrained, constraints, guess.components, segments,
+                            integrator, steps)
+        x0 = shooting.pack(z_nodes, taus, guess.multipliers)
+        out = _touch_solution(shooting, x0, args, guess.seed, guess.seed_multipliers,
+                              root_finder, max_steps)
+        return _checked(out, constraints, args, tol, throw, mu, "touch-point")
+    shooting = _junctions_of(unconstrained, constraints, guess, segments, integrator,
+                             steps)
+    x0 = shooting.pack(z_nodes, taus, constraint_pattern(guess)[2])
+    out = _junction_solution(shooting, x0, args, guess.seed, guess.seed_multipliers,
+                             root_finder, max_steps)
     return _checked(out, constraints, args, tol, throw, mu, "boundary-arc")
+
+
+def _junctions_of(unconstrained: BVP, constraints, sol: ConstrainedSolution,
+                  segments, integrator, steps) -> Junctions:
+    """The boundary-arc shooting of `sol`'s structure (`_pattern`)."""
+    problem, ham = unconstrained.problem, unconstrained.hamiltonian
+    events, points, _ = constraint_pattern(sol)
+    boundary = tuple(boundary_hamiltonian(problem, constraints, ham, i, k)
+                     for kind, i, k in events if kind == "arc")
+    return Junctions(unconstrained, problem, constraints, boundary, events, points,
+                     segments, integrator, steps)
 
 
 def _boundary_arc(seed: Solution, mu, masses, throw, reason) -> ConstrainedSolution:
@@ -641,22 +646,27 @@ def solve_from_solve(bvp: BVP, args, *, guess, integrator, steps, root_finder,
     """`tdstar.solve` on a problem with `constraints`: `solve_constrained` with the
     options that mean the same there.
 
-    **Raises:** `ValueError` for a `guess` (the seed is the interior-penalty direct
-    solve: no guess is needed) or `check_second_order=True` (not defined across touch
-    points here).
+    **Raises:** `ValueError` for a `guess` other than a `tdstar.ConstrainedSolution`
+    (the seed is the interior-penalty direct solve: no guess is needed; a
+    ConstrainedSolution is `solve_constrained`'s `guess`) or `check_second_order=True`
+    (not defined across touch points here).
     """
-    if guess is not None:
+    if guess is not None and not isinstance(guess, ConstrainedSolution):
         raise ValueError(
-            "`guess` is not used for a problem with `constraints`: tdstar.solve seeds "
-            "it by tdstar.direct's interior-point subproblems "
-            "(tdstar.solve_constrained); pass guess=None."
+            "`guess` is not used for a problem with `constraints` unless it is a "
+            "tdstar.ConstrainedSolution (a warm start, solve_constrained's `guess`): "
+            "tdstar.solve seeds it by tdstar.direct's interior-point subproblems "
+            f"(tdstar.solve_constrained); got {type(guess).__name__}: pass "
+            "guess=None."
         )
     if check_second_order:
         raise ValueError(
             "`check_second_order=True` is not available for a problem with "
             "`constraints` (the Jacobi fields across touch points are not computed)."
         )
-    return solve_constrained(bvp, args, integrator=integrator,
+    # A warm start is on the guess's segments (solve_constrained's 4 otherwise).
+    segments = 4 if guess is None else guess.arcs[0].zs.shape[0] - 1
+    return solve_constrained(bvp, args, integrator=integrator, segments=segments,
                              steps=16 if steps is None else steps,
                              root_finder=root_finder, max_steps=max_steps,
-                             throw=throw)
+                             throw=throw, guess=guess)
