@@ -43,6 +43,7 @@ from .._shooting.shooting import DEFAULT_SEGMENTS, DEFAULT_STEPS, Shooting
 from .arclength import Arclength, Branch, run_arclength
 from .args import batched_guess, split_args, to_solution
 from .batching import Independent, run_independent, SweepInterrupted
+from .constrained_sweep import ConstrainedSweep, sweep_constrained
 from .continuation import Continuation, continuation_points, run_continuation
 from .progress import AbstractProgressMeter, NoProgressMeter
 
@@ -70,7 +71,7 @@ def sweep(
     chunk_size: int | None = None,
     progress_meter: AbstractProgressMeter = NoProgressMeter(),
     throw: bool = False,
-) -> Solution | Branch:
+) -> Solution | Branch | ConstrainedSweep:
     """Solve a boundary-value problem for many values of a parameter in `args`.
 
     **Arguments:**
@@ -130,6 +131,12 @@ def sweep(
     `tdstar.Arclength`, a `tdstar.Branch` instead: that Solution over the branch's
     points (`branch.solution`) with the parameter values, arclengths and tangents
     along it, and the folds and branch points located.
+    For a problem with state `constraints`, a `tdstar.ConstrainedSweep`: one
+    `tdstar.ConstrainedSolution` per point, solved one call after another (the arcs
+    may change along the sweep), in `Continuation` each from the previous point's
+    solution and again from no guess where that fails (`fell_back`); there
+    `segments` is per arc, `integrator` and `steps` default to `solve_constrained`'s,
+    and `tdstar.Arclength`, `chunk_size` and `jax.jit` are refused.
 
     **Raises:**
 
@@ -153,14 +160,13 @@ def sweep(
     check_x64("tdstar.sweep")
     check_instance("bvp", bvp, BVP, "tdstar.BVP")
     if getattr(bvp.problem, "constraints", None) is not None:
-        # Its Hamiltonian is the unconstrained one: a sweep of it would ignore them.
-        raise ValueError(
-            "`tdstar.sweep` does not take a problem with `constraints` (the "
-            "Hamiltonian it continues is the unconstrained one, and the arcs of a "
-            "constrained extremal may change along a sweep): call "
-            "`tdstar.solve_constrained(bvp, args)` at each point (a new `args` reuses "
-            "the compiled programs)."
-        )
+        # Its arcs may change along the sweep: a loop of solve_constrained.
+        return sweep_constrained(
+            bvp, args, guess=guess, mode=_as_mode(mode), in_axes=in_axes,
+            segments=check_int("segments", segments), integrator=integrator,
+            steps=steps, root_finder=root_finder,
+            max_steps=check_int("max_steps", max_steps), chunk_size=chunk_size,
+            progress_meter=progress_meter, throw=throw)
     mode = _as_mode(mode)
     segments = check_int("segments", segments)
     max_steps = check_int("max_steps", max_steps)
