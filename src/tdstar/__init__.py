@@ -77,6 +77,7 @@ from ._sweeps.batching import (
     Independent as Independent,
     SweepInterrupted as SweepInterrupted,
 )
+from ._sweeps.constrained_sweep import ConstrainedSweep as ConstrainedSweep
 from ._sweeps.continuation import Continuation as Continuation
 from ._sweeps.progress import (
     AbstractProgressMeter as AbstractProgressMeter,
