@@ -33,7 +33,8 @@ def test_bare_hamiltonian_free_time_from_default_guess():
     bvp = _double_integrator_free_time()
     sol = tdstar.solve(bvp)
     T = 18**0.25
-    # GL3 on 8 x 8 steps integrates the cubic x(t) exactly: round-off only.
+    # The default Tsit5 (order 5) integrates the cubic x(t) exactly, as GL3 did:
+    # round-off only.
     assert abs(float(sol.t1) - T) < 1e-12
     assert abs(float(sol.cost) - (T + 6 / T**3)) < 1e-12
     assert float(sol.residual) < 1e-12
@@ -76,8 +77,11 @@ def test_degenerate_family_warm_starts():
     for z in (1.1, 1.2, 1.3):
         sol = tdstar.solve(_heisenberg(z), guess=sol)
         assert float(sol.residual) < 1e-8
-        # The family's cost 2 pi z, to GL3's discretisation error on 8 x 8 steps
-        # (measured 1e-11 relative at z = 1 from the exact circle).
+        # The family's cost 2 pi z, to the discretisation error (measured 3.4e-12
+        # relative with the default 8 x 16 Tsit5 steps, 1.1e-11 with 8 x 8 GL3).
+        # Tsit5's discrete circles close only to 1.0e-11 in the residual (its
+        # least-squares minimum: no exact root), where the damped mode ends on a
+        # step within round-off (it ran to `max_steps` before).
         assert abs(float(sol.cost) / (2 * np.pi * z) - 1) < 1e-9
     old = tdstar.solve(_heisenberg(1.1), guess=tdstar.solve(_heisenberg(1.0),
                                                             guess=_circle(1.0)),
@@ -105,7 +109,8 @@ def test_sleigh_from_rest():
     # optimistix's Newton stops at once (`singular_jacobian`, tests/test_errors.py);
     # Levenberg-Marquardt converges (measured 28 iterations), and so does the
     # default now. Against scipy's solve_bvp (tests/scipy_references.py: cost
-    # 14.548607921975); GL3 on 8 x 8 steps is 1.0e-11 relative off.
+    # 14.548607921975); the default 8 x 16 Tsit5 steps are 2.1e-11 relative off
+    # (8 x 8 GL3 steps 1.0e-11).
     bvp = tdstar.BVP(tdstar.chaplygin_sleigh(), 0.0, 1.0,
                      tdstar.Fixed(q=[0.0, 0.0, 0.0], y=[0.0, 0.0]),
                      tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))

@@ -18,7 +18,9 @@ The damped mode converges more slowly (linearly where the solutions are not
 isolated), so a small step ends it only with the residual below a floor: `1e-4 atol`,
 or the residual's round-off, `100 eps (1 + |u|)`, where that is larger; and so
 does a rejected step at a residual below the floor (at round-off the trust
-region's test is noise: `stop_at_round_off`'s reasoning, with this floor).
+region's test is noise: `stop_at_round_off`'s reasoning, with this floor), and a
+next step within the unknowns' round-off at a residual below `atol` (a
+least-squares minimum: where the discretisation leaves no exact root).
 """
 
 from collections.abc import Callable
@@ -350,6 +352,14 @@ class _Core(eqx.Module):
         # their `atol`; that wrapper is not applied to this solver).
         rejected = state.num_steps_since_acceptance > 0
         done = done | (rejected & (residual < floor))
+        # A damped step to try next within the unknowns' round-off, with the
+        # residual below `atol`: nothing can change any more, at a least-squares
+        # minimum above the floor (a family of extremals broken by the
+        # discretisation, which leaves it no exact root: the Heisenberg circles on
+        # 8 x 16 Tsit5 steps stall at 1.0e-11, on 8 x 8 GL3 steps reach 5e-13).
+        still = self.norm(state.y_eval - y) <= (
+            ROUND_OFF * jnp.finfo(residual.dtype).eps * (1 + self.norm(y)))
+        done = done | (damped & still & (residual < self.atol))
         return done | self._newton_done(y, state), result
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
