@@ -14,14 +14,13 @@ Small `nodes`, `segments` and `steps`, shared by every test through one module
 fixture, so that each structure's programs compile once.
 """
 
-import logging
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from test_compile_once import compilations  # JAX's log of compilations
 
 import tdstar
 
@@ -50,17 +49,6 @@ def closed_form_cost(l):
     if l >= 0.25:
         return 2.0
     return touch_cost(l) if l >= 1 / 6 else 4 / (9 * l)
-
-
-def compilations(fn, caplog):
-    """`fn()` and the names of the programs JAX compiled while it ran (as
-    tests/test_compile_once.py counts them)."""
-    caplog.clear()
-    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
-        out = fn()
-        jax.block_until_ready(jax.tree_util.tree_leaves(eqx.filter(out, eqx.is_array)))
-    return out, [r.getMessage().split(" with ")[0] for r in caplog.records
-                 if r.getMessage().startswith("Compiling")]
 
 
 @pytest.fixture(scope="module")
@@ -118,14 +106,14 @@ def test_warm_points_do_not_compile(bvp, touch_sweep, caplog):
     # New values of the same structure: every program (the seed's, the shooting's,
     # the check's) is the fixture's.
     values = jnp.asarray([0.235, 0.215, 0.195, 0.175])
-    s, compiled = compilations(lambda: tdstar.sweep(bvp, {"l": values}, **KW), caplog)
+    s, compiled = compilations(caplog, lambda: tdstar.sweep(bvp, {"l": values}, **KW))
     assert compiled == []
     assert np.all(np.asarray(s.converged)) and np.all(np.asarray(s.warm)[1:])
     for i, l in enumerate(np.asarray(values)):
         assert abs(float(s.cost[i]) - touch_cost(l)) < 1e-12 * touch_cost(l)
     # One warm re-solve alone.
-    sol, compiled = compilations(lambda: tdstar.solve_constrained(
-        bvp, {"l": 0.19}, guess=touch_sweep[3], **KW), caplog)
+    sol, compiled = compilations(caplog, lambda: tdstar.solve_constrained(
+        bvp, {"l": 0.19}, guess=touch_sweep[3], **KW))
     assert compiled == []
     assert abs(float(sol.cost) - touch_cost(0.19)) < 1e-12 * touch_cost(0.19)
     assert int(sol.iterations) <= 3  # from the neighbour (measured 2)
