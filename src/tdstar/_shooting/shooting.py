@@ -600,7 +600,8 @@ def solve(
 
     **Returns:** for a problem with `constraints`, a `tdstar.ConstrainedSolution`
     (`tdstar.solve_constrained`, with this call's integrator, steps, root finder,
-    `max_steps` and `throw`; `segments` per arc its own). Otherwise
+    `max_steps` and `throw`; `segments` per arc its own; `guess` only a
+    `tdstar.ConstrainedSolution`, a warm start on its segments). Otherwise
     a `tdstar.Solution` (for a free final time, its `t1` and node times
     `ts` those solved for).
 
