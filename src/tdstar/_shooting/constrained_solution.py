@@ -79,7 +79,10 @@ class ConstrainedSolution(AlongArcs):
 
     **Methods:** `evaluate(t)`, `states(t)`, `controls(t)` along the whole extremal,
     as for `tdstar.Solution` (at a junction time, the arc after it);
-    `boundary_multiplier(t)`, the multiplier `eta` on the boundary arcs.
+    `boundary_multiplier(t)`, the multiplier `eta` on the boundary arcs; `save(path)`
+    and `tdstar.ConstrainedSolution.load(path, problem)`, its file. A converged one
+    is a `guess` for `tdstar.solve_constrained` at nearby `args` (a warm start, as
+    `tdstar.sweep` takes them).
     """
 
     converged: Bool[Array, ""]
