@@ -169,6 +169,31 @@ def test_failed_point_and_throw(bvp, touch_sweep, monkeypatch):
     assert isinstance(e.value.solution, tdstar.ConstrainedSweep)
 
 
+def test_failed_seed_does_not_abort_the_sweep(bvp, touch_sweep, monkeypatch):
+    # Before: solve_constrained raised ShootingError where its seed failed at the
+    # first barrier weight, `throw=False` or not, and a sweep ended there.
+    from tdstar._shooting import constrained
+
+    real = constrained.interior_direct
+
+    def failing_at_022(direct, bvp, args, **kwargs):
+        seed, weights = real(direct, bvp, args, **kwargs)
+        if float(args["l"]) == 0.22:
+            failed = eqx.tree_at(lambda s: (s.converged, s.result), seed,
+                                 (jnp.asarray(False),
+                                  tdstar.RESULTS.shooting_max_steps))
+            return failed, None
+        return seed, weights
+
+    monkeypatch.setattr(constrained, "interior_direct", failing_at_022)
+    s = tdstar.sweep(bvp, {"l": jnp.asarray(TOUCH[:2])}, mode=tdstar.Independent(),
+                     **KW)
+    np.testing.assert_array_equal(np.asarray(s.converged), [True, False])
+    assert s[1].result == tdstar.RESULTS.shooting_max_steps
+    with pytest.raises(tdstar.ShootingError, match="did not converge at the first"):
+        tdstar.solve_constrained(bvp, {"l": 0.22}, **KW)
+
+
 def test_arguments_that_do_not_apply_are_refused(bvp, touch_sweep):
     args = {"l": jnp.asarray(TOUCH)}
     with pytest.raises(ValueError, match="runs eagerly, not under jax.jit"):

@@ -370,11 +370,15 @@ def solve_constrained(
     seed, weights = interior_direct(direct, bvp, args, nodes=nodes, throw=False,
                                     previous=history)
     if weights is None:
-        raise ShootingError(
-            "tdstar.solve_constrained: the interior-penalty seed (tdstar.direct with "
-            f"the barrier) did not converge at the first weight: "
-            f"{RESULTS[seed.result]}; try more `nodes`."
-        )
+        if throw:
+            raise ShootingError(
+                "tdstar.solve_constrained: the interior-penalty seed (tdstar.direct "
+                "with the barrier) did not converge at the first weight: "
+                f"{RESULTS[seed.result]}; try more `nodes`."
+            )
+        # (`throw=False`: the failed seed as the answer, its own result code; a
+        # sweep goes on past the point.)
+        return _seed_only(seed, seed.result)
     mu, delta = weights
     w, tm, g_mid = _midpoint_multipliers(seed, constraints, mu,
                                          dict(args, mu=mu, delta=delta))
@@ -630,9 +634,14 @@ def _boundary_arc(seed: Solution, mu, masses, throw, reason) -> ConstrainedSolut
     )
     if throw:
         raise ShootingError(message)
+    return _seed_only(seed, RESULTS.state_constraint_unsolved)
+
+
+def _seed_only(seed: Solution, result) -> ConstrainedSolution:
+    """A failed answer with no shooting run: the seed as its one arc."""
     inf = jnp.asarray(jnp.inf)
     return ConstrainedSolution(
-        converged=jnp.asarray(False), result=RESULTS.state_constraint_unsolved,
+        converged=jnp.asarray(False), result=result,
         iterations=jnp.asarray(0), residual=inf, cost=seed.cost, t0=seed.ts[0],
         t1=seed.ts[-1], touch_times=jnp.zeros(0), multipliers=jnp.zeros(0),
         violation=inf, arcs=(seed,), seed=seed,
