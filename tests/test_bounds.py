@@ -57,7 +57,10 @@ def clipped():
         _system(), _effort, quadratic=True, bounds=(-U_MAX, U_MAX)
     )
     bvp = tdstar.BVP(problem, 0.0, 1.0, *ENDS)
-    return problem, tdstar.solve(bvp, guess="linear", steps=128)
+    # GL3, named: the errors below were measured with it (the default Tsit5 on 128
+    # steps has its control error at the kinks 7.5e-7).
+    return problem, tdstar.solve(bvp, guess="linear", steps=128,
+                                 integrator=tdstar.GaussLegendre(3))
 
 
 def test_saturation_closed_form(clipped, closed_form):
@@ -299,8 +302,12 @@ def test_minimum_time_homotopy_and_multi_arc():
     # cost of time, the controls stay well inside the box, and the sweep's first
     # Newton solve converges from the path without costates (at epsilon = 1 it does
     # not); then down in half-decades to 1e-6.
+    # GL3 (order 6), named: on 16 steps its error in T stays below the O(epsilon)
+    # gap down to 1e-6; the default Tsit5 (order 5) on 16 steps does not (the
+    # rate below measured 24 at epsilon = 1e-6).
     eps = jnp.geomspace(100.0, 1e-6, 17)
-    sweep = tdstar.sweep(bvp, {"epsilon": eps}, guess=path, steps=16)
+    sweep = tdstar.sweep(bvp, {"epsilon": eps}, guess=path, steps=16,
+                         integrator=tdstar.GaussLegendre(3))
     assert bool(jnp.all(sweep.converged))
     gap = np.asarray(sweep.t1) - T
     # T(epsilon) decreases to T at rate O(epsilon) (measured with d = 1:

@@ -187,8 +187,12 @@ def test_dense_output_under_jit_is_the_same(first):
     # program, as before: the same values as the chunks'.
     _, _, sol, _ = first
     t = np.linspace(0.0, 1.0, CHUNK + 5)
+    # The same values to round-off: bit for bit with GL3 (the default before issue
+    # 32); with the default Tsit5, whose explicit stages XLA vectorises otherwise
+    # in a batch of another size, 6.9e-14 off (of states up to 15), as measured.
     inside = jax.jit(lambda s: (s.states(t), s.evaluate(0.3)))(sol)
-    np.testing.assert_array_equal(np.asarray(inside[0]), np.asarray(sol.states(t)))
+    np.testing.assert_allclose(np.asarray(inside[0]), np.asarray(sol.states(t)),
+                               rtol=0, atol=1e-13)
     for a, b in zip(inside[1], sol.evaluate(0.3)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-13)
     assert sol.states(np.zeros(0)).shape == (0, 10)

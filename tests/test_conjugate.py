@@ -212,7 +212,12 @@ def test_obstacle_branches_are_locally_optimal(branches):
     bvp, sols, cps = branches
     lower, upper = sols
     # The two branches: mirror images of equal cost, on either side of the diagonal.
-    assert abs(float(lower.cost) - float(upper.cost)) < 1e-10
+    # Equal to the discretisation error: the default Tsit5 is not symmetric under
+    # time reversal (the mirror map reverses time), so the discrete branches are
+    # not exact mirror images; each cost is within 1e-9 of the exact one (measured
+    # 1.0e-9 against scipy, tests/test_cost_error.py), so within 2e-9 of each other
+    # (measured 1.2e-10; GL3, symmetric, within 1e-10).
+    assert abs(float(lower.cost) - float(upper.cost)) < 2e-9
     mid = len(lower.ts) // 2
     assert lower.zs[mid, 0] > lower.zs[mid, 1] and upper.zs[mid, 0] < upper.zs[mid, 1]
     for cp in cps:

@@ -501,8 +501,10 @@ def obstacle_direct(obstacle_bvp):
     for kappa in KAPPAS:
         args = {"kappa": kappa}
         sol = tdstar.direct(obstacle_bvp, args, guess=bent_path, throw=False)
+        # GL3, named: SHOT_ERROR was measured with it (the default is Tsit5).
         shot = tdstar.solve(obstacle_bvp, args, guess=sol, steps=16,
-                            root_finder=NEWTON, throw=False)
+                            integrator=tdstar.GaussLegendre(3), root_finder=NEWTON,
+                            throw=False)
         out[kappa] = sol, shot
     return out
 

@@ -344,11 +344,11 @@ def test_an_integrator_the_file_cannot_rebuild_must_be_passed(sol, tmp_path):
     assert loaded.integrator == ExplicitEuler()
     with pytest.raises(ValueError, match=r"`integrator` is .*GaussLegendre.*Explicit"):
         tdstar.load(path, HAM, integrator=tdstar.GaussLegendre())
-    # A rebuildable one passed must be the file's.
-    sol.save(tmp_path / "gl.npz")
+    # A rebuildable one passed must be the file's (the default's, Tsit5).
+    sol.save(tmp_path / "rk.npz")
     with pytest.raises(ValueError, match="`integrator` is"):
-        tdstar.load(tmp_path / "gl.npz", HAM, integrator=tdstar.GaussLegendre(2))
-    tdstar.load(tmp_path / "gl.npz", HAM, integrator=tdstar.GaussLegendre(3))
+        tdstar.load(tmp_path / "rk.npz", HAM, integrator=tdstar.GaussLegendre(3))
+    tdstar.load(tmp_path / "rk.npz", HAM, integrator=tdstar.RungeKutta(dfx.Tsit5()))
 
 
 # ---------------------------------------------------------------------------------
