@@ -125,6 +125,20 @@ def test_programs_that_read_other_arguments_are_kept_apart(folder):
     assert len(events("write")) == 2 and len(events("load")) == 1
 
 
+def test_programs_whose_unread_arguments_differ_in_shape_are_kept_apart(folder):
+    # An argument the program does not read is left out of its text, and JAX's
+    # `global_in_avals` lists only the arguments read: keyed by those, `_one_of(0, a,
+    # b)` with `b` of shape (2,) and then (1,) had one entry, and the second call
+    # loaded an executable compiled for the other shape ("compiled with float64[2]
+    # and called with float64[1]": the structure analysis of a problem with one
+    # constraint after one with two, in another process).
+    a = jnp.ones(3)
+    for b in (jnp.ones(2), jnp.ones(1), jnp.ones(2)):
+        out = cache.Programs()(_one_of, None, _one_of, (0, a, b), {})
+        np.testing.assert_array_equal(out, np.full(3, 2.0))
+    assert len(events("write")) == 2 and len(events("load")) == 1
+
+
 def test_compiler_options_are_passed_on_and_keyed(folder):
     # The per-program options of tdstar.direct on two cores (`scheduled_jit`).
     options = dict(SEQUENTIAL, **ONE_THREAD)

@@ -327,8 +327,17 @@ def _arguments(lowered) -> str | None:
     compile_args = getattr(getattr(lowered, "_lowering", None), "compile_args", None)
     if not isinstance(compile_args, dict):
         return None
-    kept, avals = compile_args.get("kept_var_idx"), compile_args.get("global_in_avals")
-    if kept is None or avals is None:
+    kept = compile_args.get("kept_var_idx")
+    # All the arguments' types, from `Lowered.in_avals` (public): JAX's
+    # `global_in_avals` holds only those of the arguments read, whose types the text
+    # has already, so that two calls differing only in an unread argument's shape
+    # had one key, and the second loaded an executable that refused its arguments
+    # (tests/test_cache.py).
+    try:
+        avals = jtu.tree_leaves(lowered.in_avals)
+    except Exception:
+        return None
+    if kept is None:
         return None
     return f"\0kept {sorted(kept)}\0avals {[str(a) for a in avals]}"
 
