@@ -1,5 +1,6 @@
 """What is left of issue 35 around state constraints and terminal costs: the entry
-points that do not solve a constrained problem say so (`tdstar.sweep`, `jax.jit`),
+points that do not solve a constrained problem say so (`tdstar.sweep` along an
+arclength branch or traced, `jax.jit`),
 and `tdstar.multi_arc` takes a terminal cost.
 
 The bounded double integrator with a terminal reward (closed form): `x' = v`,
@@ -69,11 +70,17 @@ def limited():
                       tdstar.Fixed([1.0], [0.0]))
 
 
-def test_sweep_refuses_constraints(limited):
-    # Before: tdstar.sweep solved the unconstrained Hamiltonian's problem, with the
-    # constraint ignored (silently wrong).
+def test_sweep_of_constraints_refuses_what_it_cannot_follow(limited):
+    # Before the constrained sweep (tests/test_constrained_sweep.py): tdstar.sweep
+    # solved the unconstrained Hamiltonian's problem, with the constraint ignored
+    # (silently wrong), then refused constraints outright. Now it solves them point
+    # by point; an arclength branch or a traced sweep, which would need one shooting
+    # for every point, is refused before anything is solved.
+    kappas = {"a": jnp.linspace(0.0, 1.0, 3)}
     with pytest.raises(ValueError, match="constraints"):
-        tdstar.sweep(limited, {"a": jnp.linspace(0.0, 1.0, 3)})
+        tdstar.sweep(limited, kappas, mode=tdstar.Arclength("a", ds=0.1, max_steps=5))
+    with pytest.raises(ValueError, match="jax.jit"):
+        jax.jit(lambda a: tdstar.sweep(limited, {"a": a}).costs)(kappas["a"])
 
 
 @pytest.mark.parametrize("entry", ["solve", "solve_constrained"])
