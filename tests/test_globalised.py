@@ -17,6 +17,8 @@ import scipy_references
 from helpers import lower_right_path, obstacle_problem
 
 import tdstar
+from tdstar._shooting.defaults import default_root_finder
+from tdstar._shooting.globalised import GlobalNewton
 
 
 def _double_integrator_free_time():
@@ -96,12 +98,32 @@ def test_regular_problem_is_newton(kappa):
     bvp = obstacle_problem()
     seed = tdstar.solve(bvp, {"kappa": 0.24}, guess=lower_right_path,
                         root_finder=optx.Dogleg(rtol=1e-10, atol=1e-10))
-    new = tdstar.solve(bvp, {"kappa": kappa}, guess=seed)
+    new = tdstar.solve(bvp, {"kappa": kappa}, guess=seed,
+                       root_finder=GlobalNewton(rtol=1e-8, atol=1e-8))
     old = tdstar.solve(bvp, {"kappa": kappa}, guess=seed,
                        root_finder=optx.Newton(rtol=1e-8, atol=1e-8))
     assert int(new.iterations) == int(old.iterations)
     assert float(new.residual) == float(old.residual)
     assert float(new.cost) == float(old.cost)
+    # The default for the default explicit integrator: chord steps while each
+    # reduces the residual 10-fold (measured: 1 Jacobian and 8 chord steps, the
+    # residual 3.8e-1, 5.3e-3, 1.5e-4, ..., 9.3e-14), then stopped at the
+    # residual's round-off: the same root to round-off (the costs measured 7e-15
+    # apart).
+    chord = tdstar.solve(bvp, {"kappa": kappa}, guess=seed)
+    assert bool(chord.converged) and int(chord.iterations) > int(old.iterations)
+    assert float(chord.residual) < 1e-12
+    assert abs(float(chord.cost) - float(old.cost)) < 1e-13 * float(old.cost)
+
+
+def test_chord_is_the_default_for_explicit_integrators_only():
+    # GaussLegendre's residual (its stage solves) costs nearly its Jacobian: chord
+    # steps were 1.2-1.3x slower warm there (src/tdstar/_shooting/defaults.py).
+    assert default_root_finder(tdstar.RungeKutta()).core.chord == 10.0
+    assert default_root_finder(tdstar.GaussLegendre(3)).core.chord is None
+    for bad in (1.0, 0.5, -2.0):
+        with pytest.raises(ValueError, match="`chord`"):
+            GlobalNewton(rtol=1e-8, atol=1e-8, chord=bad)
 
 
 def test_sleigh_from_rest():

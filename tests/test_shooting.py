@@ -172,7 +172,9 @@ def test_new_kappa_reuses_the_compiled_solve(obstacle):
     calls = counting.calls  # the first solve traced (and compiled) once
     warm2 = tdstar.solve(bvp, {"kappa": 0.27}, guess=warm)
     assert counting.calls == calls > 0  # the second reused it: H not even called
-    assert bool(warm2.converged) and int(warm2.iterations) <= 8
+    # (Iterations count the default's chord steps, one residual each: measured 9,
+    # where Newton's Jacobian at every step takes 4.)
+    assert bool(warm2.converged) and int(warm2.iterations) <= 12
     assert float(warm2.cost) > float(warm.cost) > float(sol.cost)
 
 

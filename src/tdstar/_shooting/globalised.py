@@ -47,6 +47,7 @@ class _State(eqx.Module):
     f_info: optx.FunctionInfo.ResidualJac
     newton: jax.Array
     newton_ok: jax.Array
+    lin_state: Any  # the linear solver's state (an LU) for f_info's Jacobian
 
 
 class NewtonOrDamped(optx.AbstractDescent):
@@ -65,14 +66,24 @@ class NewtonOrDamped(optx.AbstractDescent):
             lambda x: jnp.zeros(x.shape, x.dtype)
             if isinstance(x, jax.ShapeDtypeStruct) else x, f_info_struct)
         return _State(f_info=f_info, newton=jnp.zeros_like(y),
-                      newton_ok=jnp.array(False))
+                      newton_ok=jnp.array(False),
+                      lin_state=self.linear_solver.init(f_info.jac, {}))
 
-    def query(self, y, f_info, state):
-        del y, state
+    def query(self, y, f_info, state, kept=None):
+        """Newton's step at `f_info`; with `kept` true (a chord step: `f_info`'s
+        Jacobian the one `state` was for), from `state`'s factorisation."""
+        del y
+        if kept is None:
+            lin_state = self.linear_solver.init(f_info.jac, {})
+        else:
+            lin_state = jax.lax.cond(
+                kept, lambda _: state.lin_state,
+                lambda _: self.linear_solver.init(f_info.jac, {}), None)
         sol = lx.linear_solve(f_info.jac, f_info.residual, self.linear_solver,
-                              throw=False)
+                              state=lin_state, throw=False)
         ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        return _State(f_info=f_info, newton=sol.value, newton_ok=ok)
+        return _State(f_info=f_info, newton=sol.value, newton_ok=ok,
+                      lin_state=lin_state)
 
     def step(self, step_size, state):
         r = state.f_info.residual
@@ -182,6 +193,7 @@ class _CoreState(eqx.Module):
     num_steps: jax.Array
     num_accepted_steps: jax.Array
     num_steps_since_acceptance: jax.Array
+    stale: jax.Array  # f_info's Jacobian is an earlier point's (a chord step)
 
 
 def _residual_and_jacobian(fn, y, args, tags):
@@ -227,10 +239,15 @@ class _Core(eqx.Module):
     norm: Callable = optx.max_norm
     descent: NewtonOrDamped
     search: NewtonFirst
+    chord: float | None
 
     def __init__(self, rtol: float, atol: float, norm: Callable = optx.max_norm,
                  linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(
-                     well_posed=None), growth: float = 1e4):
+                     well_posed=None), growth: float = 1e4,
+                 chord: float | None = None):
+        if chord is not None and not chord > 1:
+            raise ValueError(f"`chord` must be None or above 1; got {chord!r}.")
+        self.chord = chord
         self.rtol = rtol
         self.atol = atol
         self.norm = norm
@@ -263,6 +280,7 @@ class _Core(eqx.Module):
             num_steps=jnp.array(0),
             num_accepted_steps=jnp.array(0),
             num_steps_since_acceptance=jnp.array(0),
+            stale=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -272,7 +290,12 @@ class _Core(eqx.Module):
         # before it): `optimistix.root_find` tests `|f| < atol` on it, which would
         # otherwise lag one step behind.
         del options
-        f_eval_info, aux_eval = _residual_and_jacobian(fn, state.y_eval, args, tags)
+        if self.chord is None:
+            f_eval_info, aux_eval = _residual_and_jacobian(fn, state.y_eval, args,
+                                                           tags)
+            kept = None
+        else:
+            f_eval_info, aux_eval, kept = self._chord_or_fresh(fn, args, state, tags)
         step_size, accept, search_result, search_state = self.search.step(
             state.first_step, y, state.y_eval, state.f_info, f_eval_info,
             state.search_state)
@@ -281,16 +304,19 @@ class _Core(eqx.Module):
 
         def accepted(descent_state):
             descent_state = self.descent.query(state.y_eval, f_eval_info,
-                                               descent_state)
+                                               descent_state, kept)
             terminate = _cauchy(self.rtol, self.atol, self.norm, state.y_eval,
                                 state.y_eval - y, f_eval_info.residual,
                                 f_eval_info.residual - state.f_info.residual)
-            return state.y_eval, f_eval_info, aux_eval, descent_state, terminate
+            stale = jnp.array(False) if kept is None else kept
+            return (state.y_eval, f_eval_info, aux_eval, descent_state, terminate,
+                    stale)
 
         def rejected(descent_state):
-            return y, state.f_info, state.aux, descent_state, jnp.array(False)
+            return (y, state.f_info, state.aux, descent_state, jnp.array(False),
+                    state.stale)
 
-        y, f_info, aux, descent_state, terminate = jax.lax.cond(
+        y, f_info, aux, descent_state, terminate, stale = jax.lax.cond(
             accept, accepted, rejected, state.descent_state)
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         result = optx.RESULTS.where(search_result == optx.RESULTS.successful,
@@ -307,8 +333,31 @@ class _Core(eqx.Module):
             num_steps=state.num_steps + 1,
             num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
             num_steps_since_acceptance=num_steps_since_acceptance,
+            stale=stale,
         )
         return y, state, aux
+
+    def _chord_or_fresh(self, fn, args, state, tags):
+        """The residual at the point to try, and the Jacobian to step from there:
+        the last one kept (a chord step) where Newton's mode has reduced the
+        residual `chord` times or more from the last accepted point, or reached
+        its round-off; else a fresh one. Returns `(f_info, aux, kept)`.
+
+        The residual first, and the Jacobian (forward mode, the primal again: one
+        residual more) only where it is needed. (Not `jax.linearize`, whose
+        primal pass keeps what the tangents need: measured 2.3x slower warm.)"""
+        y_eval = state.y_eval
+        residual, aux = fn(y_eval, args)
+        loss = jnp.sum(residual**2)
+        round_off = ROUND_OFF * jnp.finfo(loss.dtype).eps * (1 + self.norm(y_eval))
+        kept = (~state.first_step & ~state.search_state.damped & jnp.isfinite(loss)
+                & ((self.chord**2 * loss <= jnp.sum(state.f_info.residual**2))
+                   | (self.norm(residual) < round_off)))
+        matrix = jax.lax.cond(
+            kept, lambda _: state.f_info.jac.as_matrix(),
+            lambda _: jax.jacfwd(lambda u: fn(u, args)[0])(y_eval), None)
+        jac = lx.MatrixLinearOperator(matrix, tags)
+        return optx.FunctionInfo.ResidualJac(residual, jac), aux, kept
 
     # Newton's own test (optimistix's `Newton`): a full Newton step below
     # `atol + rtol |y|` from a point whose residual is below `atol` ends the solve at
@@ -318,7 +367,7 @@ class _Core(eqx.Module):
     # against 4, 22% more time).
     def _newton_done(self, y, state):
         d = state.descent_state
-        return (d.newton_ok & ~state.search_state.damped
+        return (d.newton_ok & ~state.search_state.damped & ~state.stale
                 & (state.num_steps_since_acceptance == 0)
                 & ~state.first_step
                 & (self.norm(d.newton) < self.atol + self.rtol * self.norm(y))
@@ -334,10 +383,11 @@ class _Core(eqx.Module):
         # at a residual below `atol` (`stop_at_round_off`: the round-off floor).
         damped = state.search_state.damped
         residual = self.norm(state.f_info.residual)
-        floor = jnp.where(damped, jnp.maximum(
-            DAMPED_FLOOR * self.atol,
-            ROUND_OFF * jnp.finfo(residual.dtype).eps * (1 + self.norm(y))),
-            self.atol)
+        # After a chord step (`chord`) the floor is the round-off's: a small chord
+        # step does not bring the quadratic accuracy of a small Newton step.
+        round_off = ROUND_OFF * jnp.finfo(residual.dtype).eps * (1 + self.norm(y))
+        floor = jnp.where(damped, jnp.maximum(DAMPED_FLOOR * self.atol, round_off),
+                          jnp.where(state.stale, round_off, self.atol))
         # In Newton's mode too: optimistix's own test (a small step and a small
         # change of the residual) accepts a point where the iteration stalls with
         # a large residual (an unreachable end: residual 0.087 reported as
@@ -357,8 +407,7 @@ class _Core(eqx.Module):
         # minimum above the floor (a family of extremals broken by the
         # discretisation, which leaves it no exact root: the Heisenberg circles on
         # 8 x 16 Tsit5 steps stall at 1.0e-11, on 8 x 8 GL3 steps reach 5e-13).
-        still = self.norm(state.y_eval - y) <= (
-            ROUND_OFF * jnp.finfo(residual.dtype).eps * (1 + self.norm(y)))
+        still = self.norm(state.y_eval - y) <= round_off
         done = done | (damped & still & (residual < self.atol))
         return done | self._newton_done(y, state), result
 
@@ -395,14 +444,25 @@ class GlobalNewton(optx.AbstractRootFinder):
         lineax's automatic choice: LU for the square shooting system; from 32
         segments `tdstar.solve` uses Newton on the block solver instead).
     - `growth`: how much Newton's mode lets `|r|^2` grow over its least (1e4).
+    - `chord`: `None` (default): a fresh Jacobian at every step. A float `c > 1`:
+        Newton's mode keeps its Jacobian and its factorisation (chord steps) while
+        each step reduces the residual `c` times or more, or once the residual is
+        at round-off, and takes a fresh one otherwise; it then stops at the
+        round-off floor rather than on a small step (a chord step's is not
+        Newton's quadratic accuracy). For integrators whose residual is much
+        cheaper than its Jacobian: `tdstar.solve` sets `chord=10` with an explicit
+        `tdstar.RungeKutta` (defaults.py). Under `jax.vmap` both branches run.
+
+    **Raises:** `ValueError` for a `chord` that is not above 1.
     """
 
     core: _Core
 
     def __init__(self, rtol: float, atol: float, norm: Callable = optx.max_norm,
                  linear_solver: lx.AbstractLinearSolver = lx.AutoLinearSolver(
-                     well_posed=None), growth: float = 1e4):
-        self.core = _Core(rtol, atol, norm, linear_solver, growth)
+                     well_posed=None), growth: float = 1e4,
+                 chord: float | None = None):
+        self.core = _Core(rtol, atol, norm, linear_solver, growth, chord)
 
     @property
     def rtol(self):

@@ -15,8 +15,9 @@ from .._bvp.bvp import BVP
 from .._bvp.solution import Solution
 from .._core.checks import check_instance, check_x64
 from .._core.tracing import persistent_jit
+from .defaults import DEFAULT_ROOT_FINDER
 from .point import solve_from
-from .shooting import DEFAULT_ROOT_FINDER, plain_residual, Shooting
+from .shooting import plain_residual, Shooting
 
 
 class Sensitivity(eqx.Module):

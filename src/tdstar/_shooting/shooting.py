@@ -77,8 +77,7 @@ from .conjugate import (
     nothing_to_search,
 )
 from .cost_error import check_rtol, cost_error, refined_steps
-from .defaults import default_integrator
-from .globalised import GlobalNewton
+from .defaults import default_integrator, default_root_finder
 
 
 # ---------------------------------------------------------------------------------
@@ -500,14 +499,6 @@ def horizon_result(shooting: Shooting, u, result: RESULTS) -> RESULTS:
 
 DEFAULT_SEGMENTS = 8
 DEFAULT_STEPS = 8
-# Newton's cauchy termination stops once a step is below atol + rtol |u| with the
-# residual below atol: by quadratic convergence the iterate after a step of 1e-8 is
-# accurate to ~1e-16, so 1e-8 saves an iteration without costing accuracy (the final
-# residual is reported, measured ~1e-14 on the obstacle problem). Globalised
-# (globalised.py): Newton's steps and test, the same iterations as
-# `optimistix.Newton` on a regular problem, Levenberg-Marquardt's from where a Newton
-# step is not finite (a singular Jacobian) or grows the residual (issue 32).
-DEFAULT_ROOT_FINDER = GlobalNewton(rtol=1e-8, atol=1e-8)
 
 
 def solve(
@@ -576,9 +567,11 @@ def solve(
         (these trust-region solvers also stop at a rejected step once the residual
         is below their `atol`: at round-off their acceptance test is noise, and
         they would otherwise shrink the region for several more iterations).
-        For warm starts with an explicit `tdstar.RungeKutta`, `ContinuationNewton()`
-        (chord iterations: one Jacobian, then residuals, each much cheaper than a
-        Jacobian there) is faster than Newton.
+        With an explicit `tdstar.RungeKutta` (the default) its Newton mode keeps
+        the Jacobian and its LU while each step reduces the residual 10-fold
+        (`chord=10`: residuals are much cheaper than Jacobians there), to the
+        residual's round-off; `tdstar.ContinuationNewton()` (chord iterations to
+        1e-12 in the unknowns, not globalised) is about as fast warm.
     - `max_steps`: the most root-finder iterations.
     - `throw`: raise `tdstar.ShootingError` (or, inside `jax.jit`, an equinox runtime
         error) if the solve fails; if `False`, return the Solution with
@@ -644,7 +637,7 @@ def solve(
                                          DEFAULT_STEPS)
     rtol = check_rtol(rtol, integrator, steps)
     if root_finder is None:
-        root_finder = DEFAULT_ROOT_FINDER
+        root_finder = default_root_finder(integrator)
     args = traced_args(args)
     # Bounds given as `bounds(args)`: checked here, on concrete values, before the
     # compiled solve traces them.
