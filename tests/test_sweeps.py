@@ -119,12 +119,13 @@ def test_continuation_inside_jit_equals_outside(problem, continuation):
 
 # The vmapped sweeps: 64 points (with 50 or more lanes XLA:CPU hung, idle, on the
 # batched `lax.cond` of ContinuationNewton's Jacobian refresh, while 12 lanes ran; the
-# vmapped solves now select instead, `branchless`), on 2 steps per segment (each lane
-# runs every branch of the stage solver's `cond`, so it is the slowest configuration
-# here, and what is checked does not depend on the step count). One compiled program
-# for the clean and the disturbed values.
+# vmapped solves now select instead, `branchless`), on the default steps: the
+# default Tsit5 has no stage solver whose `cond` every lane runs (with GL3 this was
+# the slowest configuration here, on 2 steps per segment); on 2 Tsit5 steps kappa =
+# -2 has a discrete root, so the disturbed point would not fail. One compiled
+# program for the clean and the disturbed values.
 VMAP_KAPPAS = np.linspace(1.0, 0.8, 64)
-VMAP_STEPS = 2
+VMAP_STEPS = None
 
 
 @pytest.fixture(scope="module")
