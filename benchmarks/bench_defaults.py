@@ -100,13 +100,22 @@ def tsit5():
     return dict(integrator=tdstar.RungeKutta(dfx.Tsit5()), steps=16)
 
 
+def tsit5_newton():
+    """The default integrator with GlobalNewton's fresh Jacobian at every step (no
+    chord steps): what the chord steps of the default root finder save."""
+    from tdstar._shooting.globalised import GlobalNewton
+
+    return dict(tsit5(), root_finder=GlobalNewton(rtol=1e-8, atol=1e-8))
+
+
 CONFIGS = {"defaults": (dict, dict), "before": (before_solve, before_sweep)}
 LABELS = {"defaults": "defaults (nothing named)",
           "before": "GaussLegendre(3), GlobalNewton (the defaults before)",
           "rk": "RungeKutta() (DOP853) named, 8 x 8, default root finder",
-          "tsit5": "RungeKutta(Tsit5()) named, 8 x 16, default root finder"}
+          "tsit5": "RungeKutta(Tsit5()) named, 8 x 16, default root finder",
+          "newton": "RungeKutta(Tsit5()), 8 x 16, GlobalNewton without chord steps"}
 # `--with rk,tsit5`: candidate defaults, named, timed beside the others.
-CANDIDATES = {"rk": (rk, rk), "tsit5": (tsit5, tsit5)}
+CANDIDATES = {"rk": (rk, rk), "tsit5": (tsit5, tsit5), "newton": (tsit5_newton, tsit5)}
 
 
 def median_seconds(fn, repeats):
@@ -358,7 +367,8 @@ def main(argv=None):
     cvt = cvt_bvp()
     cvt_fine = tdstar.solve(cvt, guess=cvt_guess, **fine_kw)
     cvt_ref = float(cvt_fine.cost)
-    cvt_check = abs(float(tdstar.solve(cvt, guess=cvt_guess, steps=48).cost)
+    cvt_check = abs(float(tdstar.solve(cvt, guess=cvt_guess, steps=48,
+                                       integrator=tdstar.GaussLegendre(3)).cost)
                     - cvt_ref) / abs(cvt_ref)
 
     # --- the warm solves, tdstar -------------------------------------------------
