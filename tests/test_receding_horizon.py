@@ -29,10 +29,16 @@ def _bvp(t0=0.0, x0=np.zeros(5)):
 CONFIG = dict(segments=4, integrator=tdstar.RungeKutta(dfx.Tsit5()), steps=8)
 
 
+# The open-loop optimum on the default integrator with 64 steps per segment: the
+# fine solve that test_resolve_matches_solve compares with is then the same compiled
+# program (one GL3 solve fewer to compile than on the default steps).
+FINE = dict(steps=64)
+
+
 @pytest.fixture(scope="module")
 def setup():
     bvp = _bvp()
-    sol = tdstar.solve(bvp)
+    sol = tdstar.solve(bvp, **FINE)
     mpc = tdstar.RecedingHorizon(bvp, 0.05, min_horizon=0.1, **CONFIG)
     return bvp, sol, mpc
 
@@ -65,7 +71,7 @@ def test_resolve_matches_solve(setup):
     p, p_same = np.asarray(plan.zs[0, 5:]), np.asarray(same.zs[0, 5:])
     np.testing.assert_allclose(p, p_same, rtol=1e-9, atol=0)
     np.testing.assert_allclose(float(plan.cost), float(same.cost), rtol=1e-10)
-    fine = tdstar.solve(_bvp(t, x), guess=same, steps=64)
+    fine = tdstar.solve(_bvp(t, x), guess=same, **FINE)
     np.testing.assert_allclose(p, np.asarray(fine.zs[0, 5:]), rtol=2e-6, atol=0)
     # Warm from its own answer: converged at once.
     again = mpc.resolve(t, x[:3], x[3:], plan)
