@@ -331,19 +331,25 @@ def test_grad_and_jacfwd_through_solve(problem, continuation):
     guess, kappa = point(continuation, i), KAPPAS[i]
 
     # From its own solution: converged at once, within the two Newton steps of
-    # test_derivatives_of_a_failed_solve's solves, whose compiled programs (forward,
-    # `grad`, `jacfwd`; `max_steps` is static) these are then (that test 10 s -> 1 s).
+    # test_derivatives_of_a_failed_solve's solves, whose compiled programs (`grad`,
+    # `jacfwd`; `max_steps` is static) these are then (that test 10 s -> 1 s). The
+    # solve's own output (`converged`) is read off `jacfwd`'s program (`has_aux`):
+    # no third program for the plain solve.
     def solve(k):
         return tdstar.solve(bvp, {"kappa": k}, guess=guess, max_steps=2, throw=False)
 
-    assert bool(solve(jnp.asarray(kappa)).converged)
+    def costates(k):
+        s = solve(k)
+        return s.zs[0, 5:], s.converged
+
+    jac, converged = jax.jacfwd(costates, has_aux=True)(jnp.asarray(kappa))
+    assert bool(converged)
     grad = jax.grad(lambda k: solve(k).cost)(jnp.asarray(kappa))
     fd = central_difference(bvp, guess, kappa, 1e-4, lambda s: s.cost)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
     sens = tdstar.sensitivity(bvp, continuation)
     np.testing.assert_allclose(grad, sens.cost["kappa"][i], rtol=1e-10)
-    # The initial costates (pq, py at t = 0).
-    jac = jax.jacfwd(lambda k: solve(k).zs[0, 5:])(jnp.asarray(kappa))
+    # The initial costates (pq, py at t = 0), `jac` above.
     fd = central_difference(bvp, guess, kappa, 1e-4, lambda s: s.zs[0, 5:])
     np.testing.assert_allclose(jac, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
     np.testing.assert_allclose(jac, sens.zs["kappa"][i, 0, 5:], rtol=1e-10)
@@ -360,10 +366,16 @@ def test_derivatives_of_a_failed_solve(problem):
         return tdstar.solve(bvp, {"kappa": k}, guess=start, max_steps=2,
                             throw=throw).cost
 
-    assert not bool(tdstar.solve(bvp, {"kappa": 0.4}, guess=start, max_steps=2,
-                                 throw=False).converged)
+    def cost_and_converged(k):
+        # The solve's own `converged` from `jacfwd`'s program (`has_aux`): the plain
+        # solve would be a program of its own to compile.
+        s = tdstar.solve(bvp, {"kappa": k}, guess=start, max_steps=2, throw=False)
+        return s.cost, s.converged
+
+    derivative, converged = jax.jacfwd(cost_and_converged, has_aux=True)(0.4)
+    assert not bool(converged)
     assert np.isnan(float(jax.grad(cost)(0.4, False)))
-    assert np.isnan(float(jax.jacfwd(cost)(0.4, False)))
+    assert np.isnan(float(derivative))
     with pytest.raises(tdstar.ShootingError, match="after 2 iterations"):
         jax.grad(cost)(0.4, True)
 
