@@ -119,12 +119,15 @@ def test_gain_stops_at_the_conjugate_time():
 
 def test_bad_input(sleigh):
     problem, sol, fb = sleigh
-    bare = tdstar.Hamiltonian(_closed_form_H, nq=1, ny=1)
-    bvp = tdstar.BVP(bare, 0.0, 1.0, tdstar.Fixed(q=[0.0], y=[0.0]),
-                     tdstar.Fixed(q=[1.0], y=[0.0]))
-    bare_sol = tdstar.solve(bvp, steps=8)
+    # A solution whose Hamiltonian is a bare one (no `optimal_controls_fn`), as a
+    # solve of a BVP built from it returns: the extremal's own, swapped (a solve of
+    # its own would be one more program to compile, for a check that reads
+    # `sol.hamiltonian` only).
+    bare = tdstar.Hamiltonian(lambda q, y, pq, py, args: sol.hamiltonian(
+        jnp.concatenate([q, y, pq, py]), args), nq=3, ny=2)
+    assert bare.optimal_controls_fn is None
     with pytest.raises(ValueError, match="has no controls"):
-        tdstar.feedback(bare_sol)
+        tdstar.feedback(eqx.tree_at(lambda s: s.hamiltonian, sol, bare))
     general = tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed(q=START[:3], y=START[3:]),
                          None, bc=lambda z0, z1, args: z1[:5] - END)
     with pytest.raises(ValueError, match="`bvp` has general boundary conditions"):
