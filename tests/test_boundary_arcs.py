@@ -48,31 +48,47 @@ def _effort(q, y, u, args):
     return 0.5 * jnp.sum(u**2)
 
 
-def _wall(q, y, args):
-    return args["l"] - q[0]
+def _wall_and_speed(q, y, args):
+    """Both constraints of the module docstring, `x <= l` (component 0) and `v <= w`
+    (component 1), in one problem, so that the wall's solves and the speed's share
+    the seed's compiled programs (the ends are data): each test sets the other's
+    bound to FAR, where it is inactive (the optima here keep |x| <= 1, |v| <= 3/2)."""
+    return jnp.stack([args["l"] - q[0], args["w"] - y[0]])
 
 
-def _speed(q, y, args):
-    return args["w"] - y[0]
-
-
+FAR = 10.0
 TS = np.linspace(0.0, 1.0, 4001)
 
 
 @pytest.fixture(scope="module")
-def wall():
-    problem = tdstar.OptimalControlProblem(_double_integrator(), _effort,
-                                           quadratic=True, constraints=_wall)
+def problem():
+    return tdstar.OptimalControlProblem(_double_integrator(), _effort,
+                                        quadratic=True, constraints=_wall_and_speed)
+
+
+@pytest.fixture(scope="module")
+def wall(problem):
     return tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed([0.0], [1.0]),
                       tdstar.Fixed([0.0], [-1.0]))
 
 
 @pytest.fixture(scope="module")
-def speed():
-    problem = tdstar.OptimalControlProblem(_double_integrator(), _effort,
-                                           quadratic=True, constraints=_speed)
+def speed(problem):
     return tdstar.BVP(problem, 0.0, 1.0, tdstar.Fixed([0.0], [0.0]),
                       tdstar.Fixed([1.0], [0.0]))
+
+
+@pytest.fixture(scope="module")
+def speed_solution(speed):
+    """`solve_constrained` on the speed limit at `w`, each `w` solved once."""
+    solved = {}
+
+    def solve(w):
+        if w not in solved:
+            solved[w] = tdstar.solve_constrained(speed, {"l": FAR, "w": w})
+        return solved[w]
+
+    return solve
 
 
 def _worst_violation(sol, g):
@@ -86,7 +102,7 @@ def test_order_two_boundary_arc_closed_form(wall, l):
     # Before: RESULTS.state_constraint_unsolved... at l = 0.1 the seed's multiplier
     # sits at the entry and the exit only (g ~ 2e-4 between), and the touch-point
     # solve was tried on two touches.
-    sol = tdstar.solve_constrained(wall, {"l": l})
+    sol = tdstar.solve_constrained(wall, {"l": l, "w": FAR})
     assert bool(sol.converged)
     assert sol.orders == (2,) and sol.arc_components == (0,)
     assert sol.touch_times.shape == (0,)
@@ -113,7 +129,7 @@ def test_order_two_boundary_arc_closed_form(wall, l):
 
 def test_order_two_touch_point_above_one_sixth(wall):
     # l = 0.2: one touch at 1/2, cost (u0^2 + u0 u1 + u1^2) / 6 = 2.24.
-    sol = tdstar.solve_constrained(wall, {"l": 0.2})
+    sol = tdstar.solve_constrained(wall, {"l": 0.2, "w": FAR})
     assert bool(sol.converged)
     assert sol.orders == () and sol.components == (0,)
     u0, u1 = 24 * 0.2 - 8, 4 - 24 * 0.2
@@ -122,10 +138,10 @@ def test_order_two_touch_point_above_one_sixth(wall):
 
 
 @pytest.mark.parametrize("w", [1.2, 1.3])
-def test_order_one_boundary_arc_closed_form(speed, w):
-    sol = tdstar.solve_constrained(speed, {"w": w})
+def test_order_one_boundary_arc_closed_form(speed_solution, w):
+    sol = speed_solution(w)
     assert bool(sol.converged)
-    assert sol.orders == (1,)
+    assert sol.orders == (1,) and sol.arc_components == (1,)
     t1 = 3 * (w - 1) / (2 * w)
     cost = 4 * w**2 / (3 * t1)
     # Round-off: measured 2.7e-15 relative.
@@ -144,9 +160,10 @@ def test_order_one_boundary_arc_closed_form(speed, w):
     assert np.ptp(H) < 1e-10 * abs(H[0])
 
 
-def test_seed_structure_is_reported_in_the_solution(speed):
-    # The fields a user reads: the ends of each arc between junctions.
-    sol = tdstar.solve_constrained(speed, {"w": 1.2})
+def test_seed_structure_is_reported_in_the_solution(speed_solution):
+    # The fields a user reads: the ends of each arc between junctions (the solve of
+    # test_order_one_boundary_arc_closed_form[1.2]).
+    sol = speed_solution(1.2)
     assert len(sol.arcs) == 3
     assert np.allclose(np.asarray(sol.junction_times),
                        [float(sol.entry_times[0]), float(sol.exit_times[0])])
@@ -162,13 +179,13 @@ def test_misread_arc_is_reported(speed, monkeypatch):
     from tdstar._shooting import constrained
 
     def forced(*args):
-        return (("arc", 0, (0.4, 0.6), 1.0),)
+        return (("arc", 1, (0.4, 0.6), 1.0),)
 
     monkeypatch.setattr(constrained, "seed_structure", forced)
-    sol = tdstar.solve_constrained(speed, {"w": 1.6}, throw=False)
+    sol = tdstar.solve_constrained(speed, {"l": FAR, "w": 1.6}, throw=False)
     assert sol.result == tdstar.RESULTS.state_constraint_unsolved
     with pytest.raises(tdstar.ShootingError, match="out of order"):
-        tdstar.solve_constrained(speed, {"w": 1.6})
+        tdstar.solve_constrained(speed, {"l": FAR, "w": 1.6})
 
 
 def _hill(q, y, args):
