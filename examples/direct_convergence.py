@@ -78,7 +78,9 @@ def main():
     for i, kappa in enumerate(KAPPAS):
         args = {"kappa": kappa}
         fine = tdstar.direct(bvp, args, nodes=256, guess=bent_path)
-        shot = tdstar.solve(bvp, args, guess=fine, steps=16, root_finder=newton)
+        # GL3, named (the default is Tsit5): the text above is GL3's.
+        shot = tdstar.solve(bvp, args, guess=fine, steps=16, root_finder=newton,
+                            integrator=tdstar.GaussLegendre(3))
         for j, N in enumerate(NODES):
             sol = tdstar.direct(bvp, args, nodes=N, guess=bent_path)
             cost_err[i, j] = abs(float(sol.cost) - float(shot.cost))

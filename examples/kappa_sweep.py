@@ -15,11 +15,11 @@ it from there (its predictor and halved steps keep it on the branch as the path 
 in on the obstacle).
 
 Accuracy: 8 segments x 16 GL3 steps (as examples/chaplygin_obstacle.py), accurate to
-~1e-8 in the cost everywhere (benchmarks/RESULTS_sweep.md). `--steps 8`, the solver's
-default, is ~20% faster and accurate to ~1e-9 for most of the range but only to
-~1e-5 at kappa = 0.01, where the path passes within 0.037 of the obstacle centre. The
-two derivatives agree to round-off either way: the envelope identity holds exactly
-for the discretised problem.
+~1e-8 in the cost everywhere (benchmarks/RESULTS_sweep.md). `--steps 8` (the
+solver's default before it took Tsit5 x 16) is ~20% faster and accurate to ~1e-9
+for most of the range but only to ~1e-5 at kappa = 0.01, where the path passes
+within 0.037 of the obstacle centre. The two derivatives agree to round-off either
+way: the envelope identity holds exactly for the discretised problem.
 
 Run: `python examples/kappa_sweep.py [--points 1000] [--steps 16] [--out output]
 [--no-figures]`.
@@ -43,6 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from chaplygin_obstacle import (  # noqa: E402
     CENTRE,
     COLD_ROOT_FINDER,
+    INTEGRATOR,
     lower_right_path,
     obstacle_problem,
     PAPER_COSTS,
@@ -55,7 +56,7 @@ KAPPA_FIRST, KAPPA_LAST = 0.5, 0.01
 def start_solution(bvp):
     """kappa = 0.5, cold from the path bent below/right of the obstacle (Dogleg)."""
     return tdstar.solve(bvp, {"kappa": KAPPA_FIRST}, guess=lower_right_path,
-                        root_finder=COLD_ROOT_FINDER)
+                        root_finder=COLD_ROOT_FINDER, integrator=INTEGRATOR)
 
 
 def inverse_square(t, z):
@@ -152,11 +153,13 @@ def main(argv=None):
     # steps halved up to 8 times.
     mode = tdstar.Continuation(predictor="quartic", max_halvings=8)
     begin = time.perf_counter()
-    sol = tdstar.sweep(bvp, args, guess=start, mode=mode, steps=options.steps)
+    sol = tdstar.sweep(bvp, args, guess=start, mode=mode, steps=options.steps,
+                       integrator=INTEGRATOR)
     jax.block_until_ready(sol.cost)
     first = time.perf_counter() - begin
     begin = time.perf_counter()
-    sol = tdstar.sweep(bvp, args, guess=start, mode=mode, steps=options.steps)
+    sol = tdstar.sweep(bvp, args, guess=start, mode=mode, steps=options.steps,
+                       integrator=INTEGRATOR)
     jax.block_until_ready(sol.cost)
     again = time.perf_counter() - begin
 

@@ -32,6 +32,7 @@ jax.config.update("jax_enable_x64", True)  # tdstar computes in float64
 KAPPA = 0.25
 FRACTION = 0.6
 STEPS = 64  # GL3 steps per segment: the kinks lower the order (docs/bounds.md)
+INTEGRATOR = tdstar.GaussLegendre(3)  # named: the default is Tsit5
 START = tdstar.Fixed([0.0, 0.0, 0.0], [0.0, 0.0])
 END = tdstar.Fixed([1.0, 1.0, 0.0], [0.0, 0.0])
 
@@ -48,7 +49,8 @@ def main(out: str) -> None:
     free = tdstar.chaplygin_obstacle_problem()
     bvp_free = tdstar.BVP(free, 0.0, 1.0, START, END)
     seed = tdstar.direct(bvp_free, args, nodes=64, guess=rough)
-    unbounded = tdstar.solve(bvp_free, args, guess=seed, steps=STEPS)
+    unbounded = tdstar.solve(bvp_free, args, guess=seed, steps=STEPS,
+                             integrator=INTEGRATOR)
     ts = np.linspace(0.0, 1.0, 1001)
     u_free = np.asarray(unbounded.controls(ts))
     peak = float(np.max(np.abs(u_free[:, 0])))
@@ -58,7 +60,7 @@ def main(out: str) -> None:
         bounds=(jnp.array([-u1_max, -jnp.inf]), jnp.array([u1_max, jnp.inf])),
     )
     bounded = tdstar.solve(tdstar.BVP(bounded_problem, 0.0, 1.0, START, END), args,
-                           guess=unbounded, steps=STEPS)
+                           guess=unbounded, steps=STEPS, integrator=INTEGRATOR)
     u = np.asarray(bounded.controls(ts))
     sigma = np.asarray(bounded.switching(ts))
     active = np.abs(u[:, 0]) >= u1_max * (1 - 1e-12)

@@ -48,6 +48,7 @@ START = tdstar.Fixed([0.0, 0.0, 0.0], [0.0, 0.0])
 END = tdstar.Fixed([1.0, 1.0, 0.0], [0.0, 0.0])
 T_GUESS = 4.0
 STEPS = 16  # GL3 steps per segment (8 segments)
+INTEGRATOR = tdstar.GaussLegendre(3)  # named: the default is Tsit5
 EPSILONS = np.geomspace(1.0, 1e-5, 11)
 SCALES = np.linspace(1.0, 2.0, 6)
 
@@ -75,11 +76,11 @@ def main(out: str) -> None:
     energy = tdstar.solve(tdstar.BVP(tdstar.chaplygin_sleigh_problem(), 0.0, T_GUESS,
                                      START, END))
     first = tdstar.solve(bvp, {"epsilon": 1.0, "scale": 1.0}, guess=energy,
-                         steps=STEPS, max_steps=200,
+                         steps=STEPS, integrator=INTEGRATOR, max_steps=200,
                          root_finder=optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10))
     homotopy = tdstar.sweep(bvp, {"epsilon": EPSILONS, "scale": 1.0},
                             in_axes={"epsilon": 0, "scale": None}, guess=first,
-                            steps=STEPS)
+                            steps=STEPS, integrator=INTEGRATOR)
     print(f"homotopy in epsilon ({time.perf_counter() - tic:.1f} s with compilation)")
     print("  epsilon      T(epsilon)     converged")
     for e, t1, ok in zip(EPSILONS, np.asarray(homotopy.t1),
@@ -125,7 +126,7 @@ def main(out: str) -> None:
     tic = time.perf_counter()
     scaled = tdstar.sweep(bvp, {"epsilon": EPSILONS[last_k], "scale": SCALES},
                           in_axes={"epsilon": None, "scale": 0}, guess=last,
-                          steps=STEPS)
+                          steps=STEPS, integrator=INTEGRATOR)
     T_s = np.asarray(scaled.t1)
     law = T_s[0] / np.sqrt(SCALES)
     print(f"time against the bound ({time.perf_counter() - tic:.1f} s): "
