@@ -739,17 +739,27 @@ def test_equivalence_cvt_printed_lagrangian():
     assert np.ptp(np.asarray(s[:, 2])) > 0.05 and np.ptp(np.asarray(s[:, -1])) > 0.05
 
 
+def _random_cost(q, y, u, args):
+    # A q-dependent quadratic cost with a linear term.
+    W = jnp.array([[2.0 + jnp.sin(q[0]), 0.3], [0.3, 1.0 + q[1] ** 2]])
+    return 0.5 * u @ W @ u + 0.2 * jnp.sum(y * u) + jnp.cos(q[2])
+
+
+def random_acceleration_problem():
+    """The random 3-dimensional system with potential, `_random_cost` and
+    acceleration controls: built of module-level parts, so that the same problem
+    built again has the structure found for the first (`structure_of`'s cache, by
+    value): its analysis (`_find_structure`, exact algebra over the generic
+    entries) takes 10-20 s of CPU."""
+    return OptimalControlProblem(random_system(seed=14, n=3, k=2), _random_cost,
+                                 controls="acceleration", quadratic=True)
+
+
 def test_equivalence_random_system():
     """A random 3-dimensional system with potential and a q-dependent quadratic cost,
     acceleration controls: eqELmulti of the built L vs the flow of the built H."""
-    random_sys = random_system(seed=14, n=3, k=2)
-
-    def cost(q, y, u, args):
-        W = jnp.array([[2.0 + jnp.sin(q[0]), 0.3], [0.3, 1.0 + q[1] ** 2]])
-        return 0.5 * u @ W @ u + 0.2 * jnp.sum(y * u) + jnp.cos(q[2])
-
-    problem = OptimalControlProblem(random_sys, cost, controls="acceleration",
-                                    quadratic=True)
+    problem = random_acceleration_problem()
+    random_sys = problem.system
     rng = np.random.default_rng(11)
     z0 = jnp.asarray(0.3 * rng.normal(size=10))
     err, _ = compare_with_multipliers(
@@ -901,7 +911,7 @@ def test_structure_of_the_paper_systems():
     B(x)) depends on x, and the only non-zero symbol Gamma^2_12
     (test_cvt_christoffel_closed_form) leaves the spray's second component alone. A
     generic system keeps everything."""
-    from tdstar._model.structure import _find_structure
+    from tdstar._model.structure import _find_structure, structure_of
 
     sleigh = _find_structure(tdstar.chaplygin_obstacle_problem(**SLEIGH_P),
                              {"kappa": 0.25})
@@ -917,9 +927,10 @@ def test_structure_of_the_paper_systems():
     cvt = _find_structure(tdstar.cvt_problem(**CVT_P), None)
     assert cvt.restricted == ((0, 0), (1, 1)) and cvt.restricted_at is None
     assert cvt.spray == (1,)
-    generic = _find_structure(
-        OptimalControlProblem(random_system(seed=14, n=3, k=2), cosh_cost),
-        RANDOM_ARGS)
+    # The generic system of test_equivalence_random_system, whose structure that
+    # test found (`structure_of`: `_find_structure` once per problem; the entries
+    # asserted are the system's, whatever the cost).
+    generic = structure_of(random_acceleration_problem(), RANDOM_ARGS)
     assert len(generic.rho) == 6 and len(generic.metric) == 9
     assert generic.restricted == ((0, 0), (0, 1), (1, 1))
     assert generic.restricted_at is None
@@ -1011,12 +1022,8 @@ def test_entry_form_is_the_matrix_form_generic(controls):
     dense = random_system(seed=14, n=3, k=2)
     system = NonholonomicSystem(dense.metric, ZeroEntry(dense.basis), dense.potential,
                                 nq=3, ny=2)
-
-    def cost(q, y, u, args):
-        W = jnp.array([[2.0 + jnp.sin(q[0]), 0.3], [0.3, 1.0 + q[1] ** 2]])
-        return 0.5 * u @ W @ u + 0.2 * jnp.sum(y * u) + jnp.cos(q[2])
-
-    problem = OptimalControlProblem(system, cost, controls=controls, quadratic=True)
+    problem = OptimalControlProblem(system, _random_cost, controls=controls,
+                                    quadratic=True)
     built = problem.hamiltonian()
     matrix = tdstar.Hamiltonian(problem.hamiltonian_value, nq=3, ny=2)
     z = jnp.asarray(0.5 * np.random.default_rng(17).normal(size=(N_POINTS, 10)))
@@ -1026,9 +1033,10 @@ def test_entry_form_is_the_matrix_form_generic(controls):
             H(z_, RANDOM_ARGS), jax.grad(H)(z_, RANDOM_ARGS))))(z)
 
     from tdstar._model.problem import built_lagrangian
-    from tdstar._model.structure import _find_structure
+    from tdstar._model.structure import structure_of
 
-    assert _find_structure(problem, RANDOM_ARGS).folds(3, 2)
+    # (`structure_of`: the structure that `built` then reads, found once.)
+    assert structure_of(problem, RANDOM_ARGS).folds(3, 2)
     close(evaluate(built), evaluate(matrix))
 
     # The Lagrangian that `tdstar.direct` differentiates, over the same entries:
