@@ -56,15 +56,29 @@ SEGMENTS, SEGMENT_STEPS = 8, 8
 REPEATS = 200
 
 
-def casadi_programs(workdir):
+def obstacle_hamiltonian(ca, z, kappa):
+    """The obstacle Hamiltonian of section 3.3 in CasADi's symbols."""
+    x, y, th, y1, y2, px, py, pth, p1, p2 = (z[i] for i in range(10))
+    r2 = (x - XC) ** 2 + (y - YC) ** 2
+    return (J**2 * p1**2 / (2 * B**2) + M**2 * p2**2 / 2 + px * ca.cos(th) * y2 / M
+            + py * ca.sin(th) * y2 / M + pth * y1 / J - kappa / (2 * r2))
+
+
+# The obstacle's ends: rest at (0, 0, 0) and at (1, 1, 0).
+OBSTACLE_START, OBSTACLE_END = (0.0,) * 5, (1.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def casadi_programs(workdir, hamiltonian=obstacle_hamiltonian, start=OBSTACLE_START,
+                    end=OBSTACLE_END):
+    """The flow, the flow with its Jacobian and the multiple-shooting Newton in C
+    for `hamiltonian(casadi, z, kappa)` (10 states: 3 q, 2 y and their costates),
+    from `start` to `end` (the 5 states (q, y) at each end); the C Newton's unknowns
+    are the initial costates and the inner nodes' states."""
     import casadi as ca
 
     z = ca.SX.sym("z", 10)
     kappa = ca.SX.sym("kappa")
-    x, y, th, y1, y2, px, py, pth, p1, p2 = (z[i] for i in range(10))
-    r2 = (x - XC) ** 2 + (y - YC) ** 2
-    H = (J**2 * p1**2 / (2 * B**2) + M**2 * p2**2 / 2 + px * ca.cos(th) * y2 / M
-         + py * ca.sin(th) * y2 / M + pth * y1 / J - kappa / (2 * r2))
+    H = hamiltonian(ca, z, kappa)
     g = ca.gradient(H, z)
     field = ca.Function("field", [z, kappa], [ca.vertcat(g[5:], -g[:5])])
 
@@ -113,7 +127,8 @@ def casadi_programs(workdir):
         if name == "segment":
             driver = os.path.join(workdir, "newton.c")
             with open(driver, "w") as f:
-                f.write(NEWTON_C)
+                f.write(NEWTON_C % {"start": ", ".join(map(repr, map(float, start))),
+                                    "end": ", ".join(map(repr, map(float, end)))})
             sources.append(driver)
         subprocess.run(["gcc", "-O3", "-march=native", "-fPIC", "-shared", *sources,
                         "-o", so_file, "-lm"], check=True)
@@ -163,12 +178,12 @@ static int segment_flow(const double* z, double kappa, double t0, double t1,
 %(lu_solve)s
 int newton(double* u, double kappa, double tol, int max_iter) {
   static double A[NU * NU], r[NU], z[10], z1[10], jac[100];
-  const double end[5] = {1.0, 1.0, 0.0, 0.0, 0.0};
+  const double start[5] = {%%(start)s}, end[5] = {%%(end)s};
   for (int it = 0; it < max_iter; it++) {
     memset(A, 0, sizeof(A));
     for (int k = 0; k < SEG; k++) {
       const double* node;
-      if (k == 0) { memset(z, 0, 5 * sizeof(double)); memcpy(z + 5, u, 5 * sizeof(double)); node = z; }
+      if (k == 0) { memcpy(z, start, 5 * sizeof(double)); memcpy(z + 5, u, 5 * sizeof(double)); node = z; }
       else node = u + 5 + 10 * (k - 1);
       if (segment_flow(node, kappa, (double)k / SEG, (double)(k + 1) / SEG, z1, jac))
         return -2;
