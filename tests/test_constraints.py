@@ -211,7 +211,12 @@ def test_boundary_arc_with_a_touch_point_inside(solved):
     # state_constraint_unsolved with the seed (cost 15.32647, 6e-4 above); now the
     # extremal with the boundary arc and the touch point.
     bvp, _ = solved
-    res = tdstar.solve_constrained(bvp, {"vmax": 2.0})
+    # On 8 GL3 steps per segment rather than the default 16: the seed is the
+    # fixture's compiled program either way, and the four arcs' shooting (compiled
+    # for this test alone) runs about half the integration per Newton iteration. Its
+    # discretisation error is far below the references' spread: the cost, the
+    # junction times and their errors below moved by 5e-12 (relative) from 16 steps.
+    res = tdstar.solve_constrained(bvp, {"vmax": 2.0}, steps=8)
     assert bool(res.converged) and float(res.residual) < 1e-10
     assert res.arc_components == (1,) and res.orders == (1,)
     assert res.components == (0,)
