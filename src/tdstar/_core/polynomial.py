@@ -95,25 +95,32 @@ class Poly:
         return self._lift(other) - self
 
     def __mul__(self, other):
+        # The products' terms are collected in one dict: adding each to a new Poly
+        # copied and filtered the whole sum so far every time (quadratic in the
+        # terms: 33 s of a generic 3-dof system's 16-20 s structure analyses, under
+        # cProfile, went to that copy).
         other = self._lift(other)
-        out = Poly(self.atoms, {})
+        terms = {}
         for m1, c1 in self.terms.items():
             for m2, c2 in other.terms.items():
-                out = out + _reduce(self.atoms, _merge(m1, m2), c1 * c2)
-        return out
+                _add_reduced(self.atoms, terms, _merge(m1, m2), c1 * c2)
+        return Poly(self.atoms, terms)
 
     __rmul__ = __mul__
 
     def derivative(self, wrt: int) -> "Poly":
         """The partial derivative in the input atom `wrt`."""
-        out = Poly(self.atoms, {})
+        terms, derivatives = {}, {}  # (as in `__mul__`); each atom's derivative once
         for m, c in self.terms.items():
             for i, (a, e) in enumerate(m):
-                d = _atom_derivative(self.atoms, a, wrt)
+                if a not in derivatives:
+                    derivatives[a] = _atom_derivative(self.atoms, a, wrt)
+                d = derivatives[a]
                 if d.terms:
                     rest = m[:i] + (((a, e - 1),) if e > 1 else ()) + m[i + 1:]
-                    out = out + Poly(self.atoms, {rest: c * e}) * d
-        return out
+                    for m2, c2 in d.terms.items():
+                        _add_reduced(self.atoms, terms, _merge(rest, m2), c * e * c2)
+        return Poly(self.atoms, terms)
 
     def reaches(self, inputs) -> bool:
         """Whether an atom of the polynomial depends on one of the input atoms."""
@@ -128,9 +135,10 @@ def _merge(m1, m2):
     return tuple(sorted(powers.items()))
 
 
-def _reduce(atoms, monomial, coefficient) -> Poly:
-    """`coefficient * monomial` with every `sin^2 p` replaced by `1 - cos^2 p`, and
-    `inv(p) * p`-free (inverses are atoms of their own)."""
+def _add_reduced(atoms, terms: dict, monomial, coefficient) -> None:
+    """Add `coefficient * monomial` to `terms` (in place), with every `sin^2 p`
+    replaced by `1 - cos^2 p` (inverses are atoms of their own). Terms whose
+    coefficients cancel are left at 0, which `Poly` drops."""
     for a, e in monomial:
         kind, arg = atoms.info[a]
         if kind == "sin" and e >= 2:
@@ -138,9 +146,11 @@ def _reduce(atoms, monomial, coefficient) -> Poly:
             rest = dict(monomial)
             rest[a] = e - 2
             rest = tuple(sorted((b, f) for b, f in rest.items() if f))
-            one_minus = Poly(atoms, {(): Fraction(1), ((c, 2),): Fraction(-1)})
-            return Poly(atoms, {rest: coefficient}) * one_minus
-    return Poly(atoms, {monomial: coefficient})
+            # rest (1 - cos^2 p); rest may hold another sine squared.
+            _add_reduced(atoms, terms, rest, coefficient)
+            _add_reduced(atoms, terms, _merge(rest, ((c, 2),)), -coefficient)
+            return
+    terms[monomial] = terms.get(monomial, 0) + coefficient
 
 
 def _atom_derivative(atoms, a, wrt) -> Poly:
