@@ -750,7 +750,8 @@ def random_acceleration_problem():
     acceleration controls: built of module-level parts, so that the same problem
     built again has the structure found for the first (`structure_of`'s cache, by
     value): its analysis (`_find_structure`, exact algebra over the generic
-    entries) takes 10-20 s of CPU."""
+    entries) takes 3-5 s of CPU, 13-17 s before polynomial.py collected its terms in
+    one dict."""
     return OptimalControlProblem(random_system(seed=14, n=3, k=2), _random_cost,
                                  controls="acceleration", quadratic=True)
 
