@@ -62,6 +62,8 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "examples"))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from _common import machine, write_section  # noqa: E402
+from bench_cvt import scipy_problem  # noqa: E402
+from bench_sweep import scipy_loop  # noqa: E402
 from chaplygin_obstacle import lower_right_path, obstacle_problem  # noqa: E402
 from cvt import END, guess as cvt_guess, START  # noqa: E402
 from helpers import obstacle_scipy  # noqa: E402
@@ -228,36 +230,12 @@ def scipy_warm(kappa, previous, tol):
     return statistics.median(times), cost, warm.x.size
 
 
-def scipy_loop(kappas, start, tol):
-    """solve_bvp over `kappas`, each from the previous solution (the first from the
-    kappa = 0.5 tdstar solution on 41 nodes): `(seconds, solutions)`."""
-    t = np.linspace(0.0, 1.0, 41)
-    x, y = t, np.asarray(start.states(jnp.asarray(t))).T
-    sols = []
-    begin = time.perf_counter()
-    for kappa in kappas:
-        sol, _ = obstacle_scipy(float(kappa), x, y, tol=tol, with_cost=False)
-        sols.append(sol)
-        if sol.status == 0:
-            x, y = sol.x, sol.y
-    return time.perf_counter() - begin, sols
-
-
 def checked_points(n):
     return sorted(set(range(0, n, 10)) | set(range(n - 5, n)))
 
 
 def scipy_cvt(tol):
-    H = cvt_bvp().hamiltonian
-    field = jax.jit(jax.vmap(lambda z: H.vector_field(0.0, z, None)))
-    jac = jax.jit(jax.vmap(jax.jacfwd(lambda z: H.vector_field(0.0, z, None))))
-    cost = jax.jit(lambda z: H.lagrangian(z, None))
-    start = np.concatenate([START["q"], START["y"]])
-    end = np.concatenate([END["q"], END["y"]])
-    n = start.size
-    fun = lambda t, Z: np.asarray(field(Z.T)).T  # noqa: E731
-    fun_jac = lambda t, Z: np.transpose(np.asarray(jac(Z.T)), (1, 2, 0))  # noqa: E731
-    bc = lambda za, zb: np.concatenate([za[:n] - start, zb[:n] - end])  # noqa: E731
+    fun, fun_jac, bc, cost = scipy_problem(cvt_bvp().hamiltonian)
     nodes = np.linspace(0.0, 1.0, 41)
     q, y = jax.vmap(cvt_guess)(jnp.asarray(nodes))
     z = np.concatenate([np.asarray(q), np.asarray(y), np.zeros((nodes.size, 5))],
@@ -271,7 +249,7 @@ def scipy_cvt(tol):
         out = run()
         times.append(time.perf_counter() - start_t)
     assert out.success, out.message
-    c = scipy.integrate.quad(lambda t: float(cost(jnp.asarray(out.sol(t)))), 0.0, 1.0,
+    c = scipy.integrate.quad(lambda t: cost(out.sol(t)), 0.0, 1.0,
                              epsabs=1e-13, epsrel=1e-13, limit=500,
                              points=list(out.x[1:-1])[:400])[0]
     return statistics.median(times), c, out.x.size
