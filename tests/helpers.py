@@ -161,6 +161,23 @@ def obstacle_problem():
                       tdstar.Fixed(q=[1.0, 1.0, 0.0], y=[0.0, 0.0]))
 
 
+def _unit(q, args):
+    return jnp.eye(1)
+
+
+def double_integrator_system():
+    """`x' = v, v' = u`: q = x with D = TQ (rho = 1, y = v) and metric 1, so that a
+    force control is `u = ydot` (the constraint, bound and multi-arc tests)."""
+    import tdstar
+
+    return tdstar.NonholonomicSystem(_unit, _unit, nq=1, ny=1)
+
+
+def effort(q, y, u, args):
+    """The running cost `|u|^2 / 2`."""
+    return 0.5 * jnp.sum(u**2)
+
+
 def lower_right_path(t, offset=0.3):
     """A path below and to the right of the obstacle with consistent kinematics:
     position (t + d, t - d), d = offset sin(pi t), heading along the velocity,

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import double_integrator_system as _double_integrator, effort as _effort
 
 import tdstar
 from tdstar._core.results import RESULTS
@@ -33,16 +34,6 @@ from tdstar._shooting.multi_arc import arcs_result
 
 X1, V1 = 21 / 50, 3 / 5
 COST = 5 / 18
-
-
-def _double_integrator():
-    return tdstar.NonholonomicSystem(
-        lambda q, args: jnp.eye(1), lambda q, args: jnp.eye(1), nq=1, ny=1
-    )
-
-
-def _effort(q, y, u, args):
-    return 0.5 * jnp.sum(u**2)
 
 
 @pytest.fixture(scope="module")

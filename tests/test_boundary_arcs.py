@@ -34,18 +34,9 @@ everywhere, `p_v = p_x (1 - t1 - t)` on the arc, so that the entry's jump on
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import double_integrator_system as _double_integrator, effort as _effort
 
 import tdstar
-
-
-def _double_integrator():
-    return tdstar.NonholonomicSystem(
-        lambda q, args: jnp.eye(1), lambda q, args: jnp.eye(1), nq=1, ny=1
-    )
-
-
-def _effort(q, y, u, args):
-    return 0.5 * jnp.sum(u**2)
 
 
 def _wall_and_speed(q, y, args):

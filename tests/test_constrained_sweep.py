@@ -20,19 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from helpers import double_integrator_system as _double_integrator
 from test_compile_once import compilations  # JAX's log of compilations
 
 import tdstar
 
 
 KW = dict(segments=2, steps=8)  # the sweep's and solve_constrained's
-
-
-
-def _double_integrator():
-    return tdstar.NonholonomicSystem(
-        lambda q, args: jnp.eye(1), lambda q, args: jnp.eye(1), nq=1, ny=1
-    )
 
 
 def _wall(q, y, args):

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import double_integrator_system as _double_integrator, effort as _effort
 
 import tdstar
 
@@ -23,16 +24,6 @@ import tdstar
 C = 2.0
 COST = -7.0 / 12.0
 SWITCH = 0.5
-
-
-def _double_integrator():
-    return tdstar.NonholonomicSystem(
-        lambda q, args: jnp.eye(1), lambda q, args: jnp.eye(1), nq=1, ny=1
-    )
-
-
-def _effort(q, y, u, args):
-    return 0.5 * jnp.sum(u**2)
 
 
 def _reward(q, y, args):
