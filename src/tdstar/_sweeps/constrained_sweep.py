@@ -28,8 +28,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool
 
-from .._core.checks import is_traced
 from .._core.results import RESULTS, ShootingError
+from .._core.tracing import top_level
 from .._shooting.constrained import ConstrainedSolution, solve_constrained
 from .._shooting.continuation_newton import ContinuationNewton
 from .args import split_args
@@ -161,7 +161,7 @@ def sweep_constrained(bvp, args, *, guess, mode, in_axes, segments, integrator,
     `tdstar.ConstrainedSolution`; and as `split_args` and `solve_constrained`.
     `tdstar.ShootingError` with `throw=True` if a point failed.
     """
-    if is_traced((bvp, args)) or isinstance(jnp.zeros(()), jax.core.Tracer):
+    if not top_level(bvp, args):
         raise ValueError(
             "`tdstar.sweep` on a problem with `constraints` runs eagerly, not under "
             "jax.jit, jax.vmap or jax.grad: the arcs of a constrained extremal (which "
